@@ -1,0 +1,7 @@
+"""Allow ``python -m slamperf``."""
+
+import sys
+
+from slamperf.cli import main
+
+sys.exit(main())
