@@ -1,0 +1,7 @@
+"""Labels stage: per-frame relative pose error, quantile classes, splits, one dataset table.
+
+Modules: :mod:`.rpe` (vectorised RPE), :mod:`.status` (SLAM run status files),
+:mod:`.segments` (KITTI devkit 100–800 m errors), :mod:`.quantiles` (train-only class edges),
+:mod:`.splits` and :mod:`.leakage` (frame/sequence/fold/block splits and their neighbour
+leakage), :mod:`.table` (the dataset table + sidecar), :mod:`.plots`, :mod:`.cli`.
+"""
