@@ -1,0 +1,322 @@
+"""YAML configuration validated against the JSON Schemas in ``slamperf/schemas/``.
+
+A config is validated once, at the edge, against ``<schema>.schema.json`` (Draft 2020-12);
+``$ref`` between the files of the schema folder is resolved through a ``referencing``
+registry (a file's ``$id``, when present, must equal its file name). Every error is reported,
+each as ``FILE: key.path: what was wrong``; unknown keys (``additionalProperties: false``)
+are named with the keys allowed there. After validation, schema ``default`` values are filled
+in (see :func:`apply_defaults`) and the result is validated again, so a bad default in a
+schema is caught too. Stages turn their section of the returned plain dict into typed objects.
+"""
+
+from __future__ import annotations
+
+import copy
+import difflib
+import hashlib
+import json
+import os
+import re
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+import yaml
+from referencing import Registry, Resource
+from referencing.exceptions import Unresolvable
+from referencing.jsonschema import DRAFT202012
+
+from slamperf.errors import ConfigError
+
+SCHEMA_DIR = Path(__file__).with_name("schemas")
+SCHEMA_SUFFIX = ".schema.json"
+#: Schema files that hold shared definitions, not a section of a study config.
+SHARED_SCHEMAS = frozenset({"common"})
+_MAX_MESSAGE = 240
+
+
+# ---------------------------------------------------------------------------------- YAML
+class _Loader(yaml.SafeLoader):
+    """SafeLoader that rejects duplicate keys and reads ``1e-3`` as a float (YAML 1.2).
+
+    PyYAML follows YAML 1.1, where ``1e-3`` (no dot) is a *string*; a learning rate written
+    that way would fail a ``number`` schema with a confusing message.
+    """
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        seen: set[Any] = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=True)
+            if key in seen:
+                mark = key_node.start_mark
+                raise yaml.constructor.ConstructorError(None, None, f"duplicate key {key!r}", mark)
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:\d[\d_]*)?(?:\.\d*)?[eE][-+]?\d+$"),
+    list("-+0123456789."),
+)
+
+
+def read_yaml(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Parse a YAML file whose top level is a mapping (errors name file, line and column)."""
+    path = Path(path)
+    try:
+        data = yaml.load(path.read_text(), Loader=_Loader)
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read: {err}") from err
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f":{mark.line + 1}:{mark.column + 1}" if mark else ""
+        problem = getattr(err, "problem", None) or str(err)
+        raise ConfigError(f"{path}{where}: invalid YAML: {problem}") from err
+    if not isinstance(data, dict):
+        kind = "an empty file" if data is None else type(data).__name__
+        raise ConfigError(f"{path}: expected a mapping of keys at the top level, got {kind}")
+    return data
+
+
+# ------------------------------------------------------------------------------- schemas
+def _registry(schema_dir: Path) -> Registry:
+    """Every ``*.schema.json`` of ``schema_dir``, keyed by file name, each checked.
+
+    Read on every load (a few small files) so an edited schema is never served stale.
+    """
+    resources = []
+    for file in sorted(schema_dir.glob(f"*{SCHEMA_SUFFIX}")):
+        try:
+            contents = json.loads(file.read_text())
+        except (OSError, ValueError) as err:
+            raise ConfigError(f"{file}: not a readable JSON schema: {err}") from err
+        if not isinstance(contents, dict):
+            raise ConfigError(f"{file}: a schema must be a JSON object")
+        if contents.get("$id", file.name) != file.name:
+            raise ConfigError(f"{file}: $id is {contents['$id']!r}, expected {file.name!r}")
+        try:
+            jsonschema.Draft202012Validator.check_schema(contents)
+        except jsonschema.SchemaError as err:
+            raise ConfigError(f"{file}: invalid schema: {err.message}") from err
+        resources.append((file.name, Resource.from_contents(contents, DRAFT202012)))
+    return Registry().with_resources(resources)
+
+
+def available_schemas(schema_dir: str | os.PathLike[str] = SCHEMA_DIR) -> list[str]:
+    """Names ``X`` of the ``X.schema.json`` files in ``schema_dir``, sorted."""
+    return sorted(
+        p.name.removesuffix(SCHEMA_SUFFIX) for p in Path(schema_dir).glob(f"*{SCHEMA_SUFFIX}")
+    )
+
+
+def _schema(name: str, schema_dir: Path) -> tuple[Registry, dict[str, Any]]:
+    registry = _registry(schema_dir)
+    uri = f"{name}{SCHEMA_SUFFIX}"
+    try:
+        return registry, registry.contents(uri)
+    except LookupError:
+        known = ", ".join(available_schemas(schema_dir)) or "none"
+        raise ConfigError(f"no schema {uri} in {schema_dir} (have: {known})") from None
+
+
+# ---------------------------------------------------------------------------- validation
+def _key_path(parts: Iterable[Any]) -> str:
+    out = ""
+    for part in parts:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out or "(top level)"
+
+
+def _describe(error: jsonschema.ValidationError, prefix: tuple[Any, ...]) -> list[str]:
+    """One or more ``key.path: message`` lines for a validation error."""
+    path = prefix + tuple(error.absolute_path)
+    if error.validator == "additionalProperties" and isinstance(error.instance, dict):
+        allowed = sorted(error.schema.get("properties", {}))
+        patterns = list(error.schema.get("patternProperties", {}))
+        lines = []
+        for key in error.instance:
+            if key in allowed or any(re.search(p, str(key)) for p in patterns):
+                continue
+            hint = difflib.get_close_matches(str(key), allowed, n=1)
+            hint_text = f"did you mean {hint[0]!r}? " if hint else ""
+            lines.append(
+                f"{_key_path((*path, key))}: unknown key; {hint_text}"
+                f"allowed here: {', '.join(allowed) or 'none'}"
+            )
+        return lines
+    if error.context:  # anyOf/oneOf: name every branch, or the nested one that came closest
+        if all(not e.relative_path for e in error.context):
+            branches = dict.fromkeys(e.message for e in error.context)
+            return [f"{_key_path(path)}: {_short('; or '.join(branches))}"]
+        best = jsonschema.exceptions.best_match(error.context)
+        return [f"{_key_path(path + tuple(best.relative_path))}: {_short(best.message)}"]
+    return [f"{_key_path(path)}: {_short(error.message)}"]
+
+
+def _short(message: str) -> str:
+    return message if len(message) <= _MAX_MESSAGE else message[: _MAX_MESSAGE - 1] + "…"
+
+
+def _errors(
+    instance: Any, schema: Mapping[str, Any], registry: Registry, prefix: tuple[Any, ...] = ()
+) -> list[str]:
+    validator = jsonschema.Draft202012Validator(schema, registry=registry)
+    try:
+        found = sorted(validator.iter_errors(instance), key=lambda e: [str(p) for p in e.path])
+        return [line for err in found for line in _describe(err, prefix)]
+    except Unresolvable as err:
+        raise ConfigError(f"{schema.get('$id', 'schema')}: unresolvable $ref {err}") from err
+
+
+def apply_defaults(instance: Any, schema: Mapping[str, Any], registry: Registry) -> Any:
+    """A copy of ``instance`` with schema ``default`` values filled in, recursively.
+
+    A missing property takes its ``default``; a missing property without one whose schema is
+    an object (``type: object`` with ``properties``) is created as ``{}`` and filled in turn,
+    unless that leaves one of its ``required`` keys missing (then it stays absent). Only
+    ``properties`` and ``$ref`` are followed: defaults under anyOf/oneOf/if are ambiguous.
+    """
+    resolver = registry.resolver(schema.get("$id", ""))
+
+    def resolve(sub: Mapping[str, Any], res: Any) -> tuple[Mapping[str, Any], Any]:
+        while "$ref" in sub:
+            resolved = res.lookup(sub["$ref"])
+            sub, res = resolved.contents, resolved.resolver
+        return sub, res
+
+    def fill(value: Any, sub: Mapping[str, Any], res: Any) -> Any:
+        sub, res = resolve(sub, res)
+        if not isinstance(value, dict) or "properties" not in sub:
+            return copy.deepcopy(value)
+        out = {key: copy.deepcopy(v) for key, v in value.items()}
+        for key, prop in sub["properties"].items():
+            prop_schema, prop_res = resolve(prop, res)
+            if key in out:
+                out[key] = fill(out[key], prop_schema, prop_res)
+            elif "default" in prop or "default" in prop_schema:
+                out[key] = copy.deepcopy(prop.get("default", prop_schema.get("default")))
+            elif prop_schema.get("type") == "object" and "properties" in prop_schema:
+                made = fill({}, prop_schema, prop_res)
+                if all(req in made for req in prop_schema.get("required", ())):
+                    out[key] = made
+        return out
+
+    return fill(instance, schema, resolver)
+
+
+def _source(source: str | os.PathLike[str] | Mapping[str, Any]) -> tuple[str, dict[str, Any]]:
+    if isinstance(source, Mapping):
+        return "<mapping>", copy.deepcopy(dict(source))
+    return str(source), read_yaml(source)
+
+
+def _validated(
+    data: Any, schema: str, schema_dir: Path, defaults: bool, prefix: tuple[Any, ...] = ()
+) -> tuple[Any, list[str]]:
+    """``data`` (with defaults filled in when it is valid) and its problems, one per line."""
+    registry, contents = _schema(schema, schema_dir)
+    problems = _errors(data, contents, registry, prefix)
+    if problems or not defaults:
+        return data, problems
+    filled = apply_defaults(data, contents, registry)
+    bad_defaults = _errors(filled, contents, registry, prefix)
+    return filled, [f"{line} (after filling in defaults of {schema})" for line in bad_defaults]
+
+
+def _raise(name: str, problems: list[str]) -> None:
+    if problems:
+        head = f"{name}: {problems[0]}"
+        more = "".join(f"\n{name}: {line}" for line in problems[1:])
+        count = f" ({len(problems)} errors)" if len(problems) > 1 else ""
+        raise ConfigError(head + count + more)
+
+
+def load_config(
+    source: str | os.PathLike[str] | Mapping[str, Any],
+    schema: str,
+    *,
+    schema_dir: str | os.PathLike[str] = SCHEMA_DIR,
+    defaults: bool = True,
+) -> dict[str, Any]:
+    """Read a YAML file (or take a mapping) and validate it against ``<schema>.schema.json``.
+
+    Returns a new plain dict, with schema defaults filled in unless ``defaults`` is False.
+    Raises :class:`ConfigError` listing every problem, one ``FILE: key.path: message`` a line.
+    """
+    name, data = _source(source)
+    data, problems = _validated(data, schema, Path(schema_dir), defaults)
+    _raise(name, problems)
+    return data
+
+
+def load_study(
+    source: str | os.PathLike[str] | Mapping[str, Any],
+    *,
+    required: Iterable[str] = (),
+    schema_dir: str | os.PathLike[str] = SCHEMA_DIR,
+    defaults: bool = True,
+) -> dict[str, Any]:
+    """Validate a study config: each top-level section ``X`` against ``X.schema.json``.
+
+    A top-level key without a section schema is an unknown key; sections in ``required``
+    must be present. Errors of all sections are reported together.
+    """
+    name, data = _source(source)
+    schema_dir = Path(schema_dir)
+    sections = [s for s in available_schemas(schema_dir) if s not in SHARED_SCHEMAS]
+    problems = [f"{s}: required section is missing" for s in required if s not in data]
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        if key not in sections:
+            hint = difflib.get_close_matches(str(key), sections, n=1)
+            hint_text = f"did you mean {hint[0]!r}? " if hint else ""
+            problems.append(f"{key}: unknown section; {hint_text}known: {', '.join(sections)}")
+            continue
+        out[key], found = _validated(value, key, schema_dir, defaults, (key,))
+        problems += found
+    _raise(name, problems)
+    return out
+
+
+# ----------------------------------------------------------------------- hashing, params
+def canonical_json(mapping: Mapping[str, Any]) -> str:
+    """Sorted-key compact JSON (paths as strings, tuples as lists); NaN/inf are refused.
+
+    ``1`` and ``1.0`` stay different, as they are different YAML values.
+    """
+
+    def plain(value: Any) -> Any:
+        if isinstance(value, os.PathLike):
+            return os.fspath(value)
+        raise ConfigError(f"config value {value!r} of type {type(value).__name__} is not JSON")
+
+    try:
+        return json.dumps(
+            mapping, sort_keys=True, separators=(",", ":"), allow_nan=False, default=plain
+        )
+    except (ValueError, TypeError) as err:
+        raise ConfigError(f"config cannot be hashed: {err}") from err
+
+
+def config_hash(mapping: Mapping[str, Any]) -> str:
+    """First 16 hex digits of SHA-256 over :func:`canonical_json`: a stable run id."""
+    return hashlib.sha256(canonical_json(mapping).encode()).hexdigest()[:16]
+
+
+def flatten(mapping: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``{"a": {"b": 1}, "c": [1, 2]}`` → ``{"a.b": 1, "c": [1, 2]}`` (values kept as they are).
+
+    An empty mapping stays as ``{}`` so no key is lost; a key containing ``.`` would make the
+    result ambiguous and is refused.
+    """
+    out: dict[str, Any] = {}
+    for key, value in mapping.items():
+        if not isinstance(key, str) or "." in key:
+            raise ConfigError(f"{prefix}{key!r}: keys must be strings without '.' to flatten")
+        if isinstance(value, Mapping) and value:
+            out.update(flatten(value, prefix=f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out

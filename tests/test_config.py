@@ -1,0 +1,272 @@
+"""slamperf.config: YAML + JSON Schema validation, defaults, hashing and flattening."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from slamperf import config
+from slamperf.errors import ConfigError
+
+COMMON = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "$id": "common.schema.json",
+    "$defs": {"rate": {"type": "number", "minimum": 0}},
+}
+TRAIN = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "$id": "train.schema.json",
+    "type": "object",
+    "additionalProperties": False,
+    "required": ["epochs"],
+    "properties": {
+        "epochs": {"type": "integer", "minimum": 1},
+        "name": {"type": "string", "default": "run"},
+        "optimizer": {
+            "type": "object",
+            "additionalProperties": False,
+            "properties": {
+                "lr": {"$ref": "common.schema.json#/$defs/rate", "default": 0.01},
+                "momentum": {"type": "number", "default": 0.9},
+            },
+        },
+        "sched": {"$ref": "#/$defs/sched"},
+        "needs": {
+            "type": "object",
+            "required": ["x"],
+            "properties": {"x": {"type": "integer"}, "y": {"default": 1}},
+        },
+        "layers": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "additionalProperties": False,
+                "properties": {"width": {"type": "integer", "minimum": 1}},
+            },
+        },
+        "choice": {"anyOf": [{"type": "integer"}, {"enum": ["auto"]}]},
+    },
+    "$defs": {
+        "sched": {
+            "type": "object",
+            "additionalProperties": False,
+            "properties": {"gamma": {"type": "number", "default": 0.1}},
+        }
+    },
+}
+STUDY = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "$id": "study.schema.json",
+    "type": "object",
+    "additionalProperties": False,
+    "required": ["name"],
+    "properties": {"name": {"type": "string"}, "seed": {"type": "integer", "default": 0}},
+}
+
+
+@pytest.fixture
+def schema_dir(tmp_path: Path) -> Path:
+    folder = tmp_path / "schemas"
+    folder.mkdir()
+    for schema in (COMMON, TRAIN, STUDY):
+        (folder / schema["$id"]).write_text(json.dumps(schema))
+    return folder
+
+
+def write_yaml(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
+
+
+def test_valid_config_gets_defaults_through_refs(tmp_path: Path, schema_dir: Path) -> None:
+    path = write_yaml(tmp_path / "c.yaml", "epochs: 3\noptimizer: {momentum: 0.5}\n")
+    got = config.load_config(path, "train", schema_dir=schema_dir)
+    assert got == {
+        "epochs": 3,
+        "name": "run",
+        "optimizer": {"lr": 0.01, "momentum": 0.5},
+        "sched": {"gamma": 0.1},  # created from a $ref'd object schema
+        # "needs" stays absent: its required key x has no default
+    }
+
+
+def test_defaults_can_be_switched_off(tmp_path: Path, schema_dir: Path) -> None:
+    path = write_yaml(tmp_path / "c.yaml", "epochs: 3\n")
+    assert config.load_config(path, "train", schema_dir=schema_dir, defaults=False) == {"epochs": 3}
+
+
+def test_input_mapping_is_not_mutated(schema_dir: Path) -> None:
+    source = {"epochs": 2, "optimizer": {}}
+    got = config.load_config(source, "train", schema_dir=schema_dir)
+    assert source == {"epochs": 2, "optimizer": {}}
+    assert got["optimizer"] == {"lr": 0.01, "momentum": 0.9}
+
+
+def test_error_names_file_and_key_path(tmp_path: Path, schema_dir: Path) -> None:
+    path = write_yaml(tmp_path / "demo.yaml", "epochs: 3\noptimizer:\n  lr: -1\n")
+    with pytest.raises(ConfigError) as err:
+        config.load_config(path, "train", schema_dir=schema_dir)
+    assert str(err.value) == f"{path}: optimizer.lr: -1 is less than the minimum of 0"
+
+
+def test_all_errors_are_reported(tmp_path: Path, schema_dir: Path) -> None:
+    text = "epochs: 0\noptimizer: {lr: x, momentun: 1}\nlayers: [{width: 2}, {width: 0}]\n"
+    path = write_yaml(tmp_path / "c.yaml", text)
+    with pytest.raises(ConfigError) as err:
+        config.load_config(path, "train", schema_dir=schema_dir)
+    lines = str(err.value).splitlines()
+    assert lines[0].endswith("(4 errors)")
+    assert all(line.startswith(f"{path}: ") for line in lines)
+    body = "\n".join(lines)
+    assert "epochs: 0 is less than the minimum of 1" in body
+    assert "optimizer.lr: 'x' is not of type 'number'" in body
+    assert (
+        "optimizer.momentun: unknown key; did you mean 'momentum'? allowed here: lr, momentum"
+        in body
+    )
+    assert "layers[1].width: 0 is less than the minimum of 1" in body
+
+
+def test_unknown_top_level_key_and_missing_required(tmp_path: Path, schema_dir: Path) -> None:
+    path = write_yaml(tmp_path / "c.yaml", "epochz: 3\n")
+    with pytest.raises(ConfigError) as err:
+        config.load_config(path, "train", schema_dir=schema_dir)
+    text = str(err.value)
+    assert "(top level): 'epochs' is a required property" in text
+    assert "epochz: unknown key; did you mean 'epochs'?" in text
+
+
+def test_any_of_names_every_branch(schema_dir: Path) -> None:
+    with pytest.raises(ConfigError) as err:
+        config.load_config({"epochs": 1, "choice": "manual"}, "train", schema_dir=schema_dir)
+    assert str(err.value) == (
+        "<mapping>: choice: 'manual' is not of type 'integer'; or 'manual' is not one of ['auto']"
+    )
+
+
+def test_yaml_problems(tmp_path: Path, schema_dir: Path) -> None:
+    cases = {
+        "dup.yaml": (
+            "epochs: 1\nepochs: 2\n",
+            r"dup.yaml:2:1: invalid YAML: duplicate key 'epochs'",
+        ),
+        "bad.yaml": ("epochs: [1\n", r"bad.yaml:2:1: invalid YAML"),
+        "empty.yaml": ("", r"empty.yaml: expected a mapping .* got an empty file"),
+        "list.yaml": ("- 1\n", r"list.yaml: expected a mapping .* got list"),
+    }
+    for name, (text, pattern) in cases.items():
+        path = write_yaml(tmp_path / name, text)
+        with pytest.raises(ConfigError, match=pattern):
+            config.load_config(path, "train", schema_dir=schema_dir)
+    with pytest.raises(ConfigError, match=r"missing.yaml: cannot read"):
+        config.load_config(tmp_path / "missing.yaml", "train", schema_dir=schema_dir)
+
+
+def test_exponent_without_dot_is_a_float(tmp_path: Path, schema_dir: Path) -> None:
+    path = write_yaml(tmp_path / "c.yaml", "epochs: 1\noptimizer: {lr: 1e-3, momentum: -2E+1}\n")
+    got = config.load_config(path, "train", schema_dir=schema_dir)
+    assert got["optimizer"] == {"lr": 0.001, "momentum": -20.0}
+    assert config.read_yaml(write_yaml(tmp_path / "s.yaml", "a: e5\nb: '1e3'\n")) == {
+        "a": "e5",
+        "b": "1e3",
+    }
+
+
+def test_schema_problems(tmp_path: Path, schema_dir: Path) -> None:
+    with pytest.raises(
+        ConfigError, match=r"no schema nope.schema.json in .* \(have: common, study, train\)"
+    ):
+        config.load_config({}, "nope", schema_dir=schema_dir)
+    (schema_dir / "broken.schema.json").write_text("{not json")
+    with pytest.raises(ConfigError, match=r"broken.schema.json: not a readable JSON schema"):
+        config.load_config({"epochs": 1}, "train", schema_dir=schema_dir)
+    (schema_dir / "broken.schema.json").write_text('{"$id": "other.json"}')
+    with pytest.raises(ConfigError, match=r"broken.schema.json: \$id is 'other.json'"):
+        config.load_config({"epochs": 1}, "train", schema_dir=schema_dir)
+    (schema_dir / "broken.schema.json").write_text('{"type": 5}')
+    with pytest.raises(ConfigError, match=r"broken.schema.json: invalid schema"):
+        config.load_config({"epochs": 1}, "train", schema_dir=schema_dir)
+    (schema_dir / "broken.schema.json").write_text('{"$ref": "absent.schema.json"}')
+    with pytest.raises(ConfigError, match=r"unresolvable \$ref"):
+        config.load_config({}, "broken", schema_dir=schema_dir)
+
+
+def test_bad_default_in_schema_is_caught(tmp_path: Path) -> None:
+    schema = {"type": "object", "properties": {"n": {"type": "integer", "default": "ten"}}}
+    (tmp_path / "s.schema.json").write_text(json.dumps(schema))
+    with pytest.raises(ConfigError, match=r"n: 'ten' is not of type 'integer' \(after filling in"):
+        config.load_config({}, "s", schema_dir=tmp_path)
+
+
+def test_load_study_validates_each_section(tmp_path: Path, schema_dir: Path) -> None:
+    path = write_yaml(tmp_path / "study.yaml", "study: {name: demo}\ntrain:\n  epochs: 2\n")
+    got = config.load_study(path, required=["study"], schema_dir=schema_dir)
+    assert got["study"] == {"name": "demo", "seed": 0}
+    assert got["train"]["optimizer"]["lr"] == 0.01
+
+    bad = "study: {seed: 1}\ntrian: {}\ntrain:\n  epochs: 2\n  optimizer: {lr: -1}\n"
+    path = write_yaml(tmp_path / "bad.yaml", bad)
+    with pytest.raises(ConfigError) as err:
+        config.load_study(path, schema_dir=schema_dir)
+    text = str(err.value)
+    assert f"{path}: train.optimizer.lr: -1 is less than the minimum of 0" in text
+    assert "study: 'name' is a required property" in text
+    assert "trian: unknown section; did you mean 'train'? known: study, train" in text
+    with pytest.raises(ConfigError, match=r"<mapping>: study: required section is missing"):
+        config.load_study({"train": {"epochs": 1}}, required=["study"], schema_dir=schema_dir)
+
+
+def test_real_schema_folder_is_consistent() -> None:
+    names = config.available_schemas()
+    assert {"common", "study"} <= set(names)
+    got = config.load_config({"name": "demo"}, "study")
+    assert got == {"name": "demo", "seed": 0}
+    with pytest.raises(ConfigError, match=r"name: 'two words' does not match"):
+        config.load_config({"name": "two words"}, "study")
+    # every section schema (other engineers' too) loads, resolves its $refs and is valid
+    for name in names:
+        registry, contents = config._schema(name, config.SCHEMA_DIR)
+        config._errors({}, contents, registry)
+
+
+def test_real_train_schema_rejects_unknown_key() -> None:
+    if "train" not in config.available_schemas():
+        pytest.skip("train.schema.json not written yet")
+    with pytest.raises(ConfigError, match=r"train.bogus: unknown key; allowed here: .*epochs"):
+        config.load_study({"train": {"bogus": 1}})
+
+
+def test_config_hash_is_stable_and_order_free() -> None:
+    a = {"train": {"lr": 0.1, "epochs": 3}, "study": {"name": "x"}}
+    b = {"study": {"name": "x"}, "train": {"epochs": 3, "lr": 0.1}}
+    assert config.config_hash(a) == config.config_hash(b)
+    assert len(config.config_hash(a)) == 16
+    # the hash of this canonical text is fixed for all time: run ids must not drift
+    assert config.canonical_json(a) == '{"study":{"name":"x"},"train":{"epochs":3,"lr":0.1}}'
+    assert config.config_hash({"a": 1}) == "015abd7f5cc57a2d"
+    assert config.config_hash({"a": 1}) != config.config_hash({"a": 1.0})
+    assert config.config_hash({"p": Path("x/y")}) == config.config_hash({"p": "x/y"})
+    with pytest.raises(ConfigError, match="not JSON"):
+        config.config_hash({"a": object()})
+    with pytest.raises(ConfigError, match="cannot be hashed"):
+        config.config_hash({"a": float("nan")})
+
+
+def test_config_hash_matches_tracking_hash_for_plain_data() -> None:
+    runs = pytest.importorskip("slamperf.tracking.runs")
+    value = {"train": {"lrs": {"new": 1e-3}, "epochs": 3}, "grid": [1, "a", None, True]}
+    assert config.config_hash(value) == runs.config_hash(value)
+
+
+def test_flatten() -> None:
+    nested = {"train": {"optimizer": {"lr": 0.1}, "layers": [1, 2], "empty": {}}, "seed": 0}
+    assert config.flatten(nested) == {
+        "train.optimizer.lr": 0.1,
+        "train.layers": [1, 2],
+        "train.empty": {},
+        "seed": 0,
+    }
+    with pytest.raises(ConfigError, match=r"train.'a.b': keys must be strings without '.'"):
+        config.flatten({"train": {"a.b": 1}})
