@@ -1,0 +1,169 @@
+"""Expand a grid (a shared cartesian product plus named hypotheses) into resolved configs.
+
+A grid file looks like::
+
+    product:                 # shared by every hypothesis
+      labels.split: [random, sequence]
+    hypotheses:
+      - name: classification
+        product: {train.freeze: [new-only, +conv5], train.loss: [ce, emd2]}
+      - name: regression
+        set: {train.loss: mse, train.freeze: +conv5}
+
+Keys are dotted paths into the study config. Each hypothesis contributes the product of
+the shared axes and its own axes, with its ``set`` values applied on top; a hypothesis
+value wins over a shared one for the same key. Without ``hypotheses`` the shared product
+alone is one hypothesis named ``default``. Two points that resolve to the same config are
+refused: they would train the same model twice under one id.
+
+The id of a point is the hash of its resolved config without the sections that do not
+change what is trained (``grid``, ``resources``, ``mlflow``), so adding a point, moving a
+job to a bigger node or pointing at another store keeps every other id and its finished
+result.
+"""
+
+from __future__ import annotations
+
+import copy
+import itertools
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from slamperf.config import config_hash, load_study
+from slamperf.errors import ConfigError, WorkflowError
+
+#: Sections of a study config that say how/where to run, not what to train.
+NON_IDENTITY_SECTIONS: tuple[str, ...] = ("grid", "resources", "mlflow")
+
+DEFAULT_HYPOTHESIS = "default"
+
+
+@dataclass(frozen=True)
+class Hypothesis:
+    """One named set of overrides: fixed values plus its own product axes."""
+
+    name: str
+    set: Mapping[str, Any] = field(default_factory=dict)
+    product: Mapping[str, list[Any]] = field(default_factory=dict)
+    tags: Mapping[str, str] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class GridSpec:
+    """A parsed grid: shared product axes and the hypotheses that extend them."""
+
+    product: Mapping[str, list[Any]]
+    hypotheses: tuple[Hypothesis, ...]
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], source: str = "grid") -> GridSpec:
+        """Build from an already schema-validated mapping (``grid.schema.json#/$defs/spec``)."""
+        product = dict(data.get("product") or {})
+        raw = data.get("hypotheses") or [{"name": DEFAULT_HYPOTHESIS}]
+        hypotheses = tuple(
+            Hypothesis(
+                h["name"],
+                dict(h.get("set") or {}),
+                dict(h.get("product") or {}),
+                dict(h.get("tags") or {}),
+            )
+            for h in raw
+        )
+        names = [h.name for h in hypotheses]
+        dupes = sorted({n for n in names if names.count(n) > 1})
+        if dupes:
+            raise WorkflowError(f"{source}: hypotheses: duplicate name(s) {dupes}")
+        for key, values in product.items():
+            if not values:
+                raise WorkflowError(f"{source}: product.{key}: empty list of values")
+        return cls(product, hypotheses)
+
+
+@dataclass(frozen=True)
+class GridPoint:
+    """One configuration of the grid: what was overridden and the resolved config."""
+
+    index: int
+    id: str
+    hypothesis: str
+    overrides: Mapping[str, Any]
+    config: Mapping[str, Any]
+    tags: Mapping[str, str] = field(default_factory=dict)
+
+
+def set_dotted(config: dict[str, Any], key: str, value: Any, source: str = "grid") -> None:
+    """Set ``config[a][b][c] = value`` for ``key = "a.b.c"``, creating missing mappings.
+
+    Refuses to descend into a non-mapping (``train.lr.x`` where ``train.lr`` is a number):
+    that is a typo in the grid, not a new section.
+    """
+    parts = key.split(".")
+    node: Any = config
+    for depth, part in enumerate(parts[:-1]):
+        child = node.setdefault(part, {})
+        if not isinstance(child, dict):
+            prefix = ".".join(parts[: depth + 1])
+            raise WorkflowError(
+                f"{source}: key {key!r}: {prefix!r} is a {type(child).__name__}, not a mapping"
+            )
+        node = child
+    node[parts[-1]] = copy.deepcopy(value)
+
+
+def identity(config: Mapping[str, Any]) -> dict[str, Any]:
+    """The part of a resolved config that defines what is trained (hashed into the id)."""
+    return {k: v for k, v in config.items() if k not in NON_IDENTITY_SECTIONS}
+
+
+def _validated(config: dict[str, Any], where: str) -> dict[str, Any]:
+    """The point's config checked against the study schemas (a grid key may be a typo)."""
+    try:
+        return load_study(config)
+    except ConfigError as err:
+        raise ConfigError(str(err).replace("<mapping>", where, 1)) from err
+
+
+def _product(axes: Mapping[str, list[Any]]) -> list[dict[str, Any]]:
+    keys = list(axes)
+    return [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*axes.values())]
+
+
+def expand_grid(spec: GridSpec, base: Mapping[str, Any], source: str = "grid") -> list[GridPoint]:
+    """Resolve every point of ``spec`` against ``base``; refuse duplicate configurations.
+
+    Points are numbered 0..N-1 in hypothesis order, then product order (last axis fastest);
+    that index is the SLURM array task id.
+    """
+    base_row = identity(base)
+    points: list[GridPoint] = []
+    seen: dict[str, GridPoint] = {}
+    for hyp in spec.hypotheses:
+        for shared in _product(spec.product):
+            for own in _product(hyp.product):
+                overrides = {**shared, **own, **hyp.set}
+                config = copy.deepcopy(base_row)
+                for key, value in overrides.items():
+                    set_dotted(config, key, value, source)
+                config = _validated(config, f"{source}: point {len(points)} ({hyp.name})")
+                point_id = config_hash(config)
+                point = GridPoint(len(points), point_id, hyp.name, overrides, config, hyp.tags)
+                if point_id in seen:
+                    other = seen[point_id]
+                    raise WorkflowError(
+                        f"{source}: duplicate configuration: point {point.index} "
+                        f"({hyp.name} {overrides}) resolves to the same config as point "
+                        f"{other.index} ({other.hypothesis} {dict(other.overrides)}), id {point_id}"
+                    )
+                seen[point_id] = point
+                points.append(point)
+    return points
+
+
+def load_spec(path: str | Path) -> GridSpec:
+    """Read and validate a grid file (``grid.schema.json#/$defs/spec``)."""
+    from slamperf.grid.schema import validate_spec
+
+    path = Path(path)
+    return GridSpec.from_dict(validate_spec(path), str(path))

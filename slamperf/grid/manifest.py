@@ -1,0 +1,184 @@
+"""The grid manifest: one row per configuration, read by array tasks by their index.
+
+Layout next to the manifest file ``DIR/manifest.csv`` (or ``.parquet``)::
+
+    DIR/configs/<id>.yaml     resolved config of each row (what the task trains)
+
+Columns: ``index`` (the SLURM array task id), ``id`` (config hash), ``hypothesis``,
+``config`` and ``run_dir`` (paths relative to the manifest's folder, so a manifest stays
+valid when the project folder is moved or mounted elsewhere on a compute node), then one
+``set.<dotted key>`` column per overridden key with its value as JSON (exact for numbers
+and lists, comparable across rows) and one ``tag.<name>`` column per hypothesis tag.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from enum import Enum
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+import yaml
+
+from slamperf.atomic import atomic_path, write_text
+from slamperf.errors import WorkflowError
+from slamperf.grid.expand import GridPoint
+
+RESULT_FILE = "result.json"
+REQUIRED_COLUMNS = ("index", "id", "hypothesis", "config", "run_dir")
+
+
+class ManifestFormat(Enum):
+    """File formats a manifest can be written in, chosen by suffix."""
+
+    CSV = ".csv"
+    PARQUET = ".parquet"
+
+    @classmethod
+    def of(cls, path: Path) -> ManifestFormat:
+        try:
+            return cls(path.suffix.lower())
+        except ValueError:
+            raise WorkflowError(
+                f"{path}: manifest must end in .csv or .parquet, got {path.suffix!r}"
+            ) from None
+
+
+@dataclass(frozen=True)
+class ManifestRow:
+    """One configuration with absolute paths resolved against the manifest's folder."""
+
+    index: int
+    id: str
+    hypothesis: str
+    config_path: Path
+    run_dir: Path
+    overrides: dict[str, Any]
+    tags: dict[str, str]
+
+    @property
+    def result_path(self) -> Path:
+        """Written last by training: its presence means the configuration is finished."""
+        return self.run_dir / RESULT_FILE
+
+    def load_config(self) -> dict[str, Any]:
+        """The resolved config this row trains."""
+        with self.config_path.open() as fh:
+            return yaml.safe_load(fh)
+
+
+def _rel(path: Path, start: Path) -> str:
+    return os.path.relpath(path.resolve(), start.resolve())
+
+
+def write_manifest(points: Sequence[GridPoint], out: str | Path, runs_dir: str | Path) -> Path:
+    """Write the resolved configs, then the manifest (last, atomically); return its path.
+
+    ``runs_dir`` is where each row's training run goes (``runs_dir/<id>/``).
+    """
+    out = Path(out)
+    fmt = ManifestFormat.of(out)
+    folder = out.parent
+    folder.mkdir(parents=True, exist_ok=True)
+    runs_dir = Path(runs_dir)
+    records = []
+    for point in points:
+        config_path = folder / "configs" / f"{point.id}.yaml"
+        write_text(config_path, yaml.safe_dump(dict(point.config), sort_keys=False))
+        record: dict[str, Any] = {
+            "index": point.index,
+            "id": point.id,
+            "hypothesis": point.hypothesis,
+            "config": _rel(config_path, folder),
+            "run_dir": _rel(runs_dir / point.id, folder),
+        }
+        for key, value in point.overrides.items():
+            record[f"set.{key}"] = json.dumps(value)
+        for key, value in point.tags.items():
+            record[f"tag.{key}"] = value
+        records.append(record)
+    frame = pd.DataFrame.from_records(records, columns=_columns(records))
+    with atomic_path(out) as tmp:
+        if fmt is ManifestFormat.CSV:
+            frame.to_csv(tmp, index=False)
+        else:
+            frame.to_parquet(tmp, index=False)
+    return out
+
+
+def _columns(records: list[dict[str, Any]]) -> list[str]:
+    extra: list[str] = []
+    for record in records:
+        extra.extend(k for k in record if k not in REQUIRED_COLUMNS and k not in extra)
+    return [*REQUIRED_COLUMNS, *extra]
+
+
+@dataclass(frozen=True)
+class Manifest:
+    """A loaded manifest: rows by array index."""
+
+    path: Path
+    rows: tuple[ManifestRow, ...]
+
+    def row(self, index: int) -> ManifestRow:
+        """The row of SLURM array task ``index``."""
+        if not 0 <= index < len(self.rows):
+            raise WorkflowError(
+                f"{self.path}: no row with index {index} (manifest has {len(self.rows)} rows)"
+            )
+        return self.rows[index]
+
+    def by_id(self, point_id: str) -> ManifestRow:
+        """The row with config hash ``point_id``."""
+        for row in self.rows:
+            if row.id == point_id:
+                return row
+        raise WorkflowError(f"{self.path}: no row with id {point_id!r}")
+
+    def missing(self) -> list[ManifestRow]:
+        """Rows whose training has not written its result file yet."""
+        return [row for row in self.rows if not row.result_path.is_file()]
+
+
+def read_manifest(path: str | Path) -> Manifest:
+    """Load and check a manifest written by :func:`write_manifest`."""
+    path = Path(path)
+    fmt = ManifestFormat.of(path)
+    if not path.is_file():
+        raise WorkflowError(f"{path}: manifest not found")
+    if fmt is ManifestFormat.CSV:
+        frame = pd.read_csv(path, dtype=str, keep_default_na=False)
+    else:
+        frame = pd.read_parquet(path).fillna("").astype(str)
+    absent = [c for c in REQUIRED_COLUMNS if c not in frame.columns]
+    if absent:
+        raise WorkflowError(f"{path}: missing column(s) {absent}; expected {REQUIRED_COLUMNS}")
+    folder = path.parent
+    rows = []
+    for line, rec in enumerate(frame.to_dict("records"), start=2):
+        try:
+            index = int(rec["index"])
+        except ValueError:
+            raise WorkflowError(
+                f"{path}:{line}: index {rec['index']!r} is not an integer"
+            ) from None
+        if index != len(rows):
+            raise WorkflowError(f"{path}:{line}: index {index}, expected {len(rows)}")
+        overrides = {k[4:]: json.loads(v) for k, v in rec.items() if k.startswith("set.") and v}
+        tags = {k[4:]: v for k, v in rec.items() if k.startswith("tag.") and v}
+        rows.append(
+            ManifestRow(
+                index=index,
+                id=rec["id"],
+                hypothesis=rec["hypothesis"],
+                config_path=(folder / rec["config"]).resolve(),
+                run_dir=(folder / rec["run_dir"]).resolve(),
+                overrides=overrides,
+                tags=tags,
+            )
+        )
+    return Manifest(path, tuple(rows))

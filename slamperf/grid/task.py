@@ -1,0 +1,121 @@
+"""One grid configuration: read its manifest row, train, log to MLflow, leave result.json.
+
+Run by each SLURM array task (``slurm/array.sbatch``: row = ``$SLURM_ARRAY_TASK_ID``) or by
+one snakemake job per point. The task wires training to tracking
+(``slamperf.learn.train.train`` with a ``slamperf.tracking.observer.MlflowObserver``); the
+MLflow run is found again by the row's id (tag ``slamperf.config_hash``), so a retried or
+requeued task continues the same run, and training continues from ``checkpoint.pt``.
+
+Requeue: when training stops on SIGTERM/SIGUSR1 (SLURM's warning before a time limit or
+preemption) after writing its checkpoint, the task asks SLURM to requeue itself
+(``scontrol requeue``; the template submits with ``--requeue``) and exits with
+:data:`REQUEUE_EXIT_CODE`.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import subprocess
+from collections.abc import Mapping
+from dataclasses import dataclass
+from enum import StrEnum
+from pathlib import Path
+from typing import Any
+
+from slamperf.atomic import write_text
+from slamperf.errors import WorkflowError
+from slamperf.grid.manifest import ManifestRow, read_manifest
+
+log = logging.getLogger(__name__)
+
+#: Exit status of a task that checkpointed and asked SLURM to run it again.
+REQUEUE_EXIT_CODE = 85
+
+
+class TaskOutcome(StrEnum):
+    """How a task ended."""
+
+    ALREADY_DONE = "already_done"
+    TRAINED = "trained"
+    REQUEUED = "requeued"
+
+
+@dataclass(frozen=True)
+class TrackingTarget:
+    """Store, experiment and parent run made by ``slamperf grid submit`` before the tasks."""
+
+    uri: str
+    experiment_id: str
+    parent_run_id: str | None = None
+
+
+def _get(config: Mapping[str, Any], dotted: str) -> Any:
+    node: Any = config
+    for part in dotted.split("."):
+        if not isinstance(node, Mapping) or part not in node:
+            return None
+        node = node[part]
+    return node
+
+
+def run_tags(row: ManifestRow, config: Mapping[str, Any]) -> dict[str, str]:
+    """MLflow tags that let figures select this run (see slamperf.tracking.tags)."""
+    tags = {
+        "slamperf.config_hash": row.id,
+        "slamperf.hypothesis": row.hypothesis,
+        "slamperf.grid_index": str(row.index),
+    }
+    for tag, key in (("freeze", "train.freeze.schedule"), ("loss", "train.loss.kind")):
+        value = _get(config, key)
+        if value is not None:
+            tags[f"slamperf.{tag}"] = str(value)
+    tags.update({f"slamperf.{k}": v for k, v in row.tags.items()})
+    return tags
+
+
+def _observer(row: ManifestRow, config: Mapping[str, Any], tracking: TrackingTarget) -> Any:
+    from slamperf.tracking.observer import MlflowObserver
+
+    table = _get(config, "train.table")
+    sidecar = Path(table).with_suffix(".json") if table else None
+    return MlflowObserver(
+        tracking.uri,
+        tracking.experiment_id,
+        tracking.parent_run_id,
+        run_tags(row, config),
+        label_sidecar=sidecar if sidecar and sidecar.is_file() else None,
+    )
+
+
+def _requeue() -> None:
+    job = os.environ.get("SLURM_JOB_ID")
+    if not job:
+        raise WorkflowError("training was interrupted outside SLURM; rerun it to resume")
+    subprocess.run(["scontrol", "requeue", job], check=True, timeout=60)
+
+
+def run_task(
+    manifest_path: str | Path, index: int, tracking: TrackingTarget | None = None
+) -> TaskOutcome:
+    """Train row ``index`` of the manifest unless its result file already exists."""
+    from slamperf.learn.train import TrainingInterrupted, train
+
+    row = read_manifest(manifest_path).row(index)
+    if row.result_path.is_file():
+        log.info("row %d (%s): %s exists; nothing to do", index, row.id, row.result_path)
+        return TaskOutcome.ALREADY_DONE
+    config = row.load_config()
+    observers = [_observer(row, config, tracking)] if tracking else []
+    row.run_dir.mkdir(parents=True, exist_ok=True)
+    log.info("row %d (%s, %s): training into %s", index, row.id, row.hypothesis, row.run_dir)
+    try:
+        result = train(config, row.run_dir, observers=observers)
+    except TrainingInterrupted:
+        log.warning("row %d (%s): interrupted after checkpoint; requeueing", index, row.id)
+        _requeue()
+        return TaskOutcome.REQUEUED
+    if not row.result_path.is_file():
+        write_text(row.result_path, json.dumps(result, indent=2, sort_keys=True, default=str))
+    return TaskOutcome.TRAINED

@@ -1,0 +1,214 @@
+"""Grid expansion, manifest round trip, array specs and sacct parsing (no SLURM needed)."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import yaml
+
+from slamperf.config import config_hash, load_study
+from slamperf.errors import ConfigError, WorkflowError
+from slamperf.grid.expand import GridSpec, expand_grid, identity, load_spec, set_dotted
+from slamperf.grid.manifest import read_manifest, write_manifest
+from slamperf.grid.slurm import TaskState, array_spec, check_array_size, parse_sacct
+
+BASE = {"study": {"name": "gridtest", "seed": 3}, "train": {"epochs": 2, "batch_size": 4}}
+GRID = {
+    "product": {"train.seed": [0, 1]},
+    "hypotheses": [
+        {
+            "name": "classification",
+            "product": {
+                "train.freeze.schedule": ["new-only", "+fc-last", "+fc-all", "+conv5"],
+                "train.loss.kind": ["ce", "emd2"],
+            },
+            "tags": {"experiment_group": "exp2"},
+        },
+        {"name": "regression", "set": {"train.loss.kind": "mse"}},
+    ],
+}
+
+
+def _write(path: Path, data: dict) -> Path:
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def _points(grid: dict = GRID, base: dict = BASE):
+    return expand_grid(GridSpec.from_dict(grid), load_study(base))
+
+
+def test_expand_counts_order_and_overrides() -> None:
+    points = _points()
+    # (4 freeze x 2 losses + 1 regression) x 2 seeds
+    assert len(points) == 18
+    assert [p.index for p in points] == list(range(18))
+    expected = [
+        {"train.seed": s, "train.freeze.schedule": f, "train.loss.kind": k}
+        for s, f, k in itertools.product(
+            [0, 1], ["new-only", "+fc-last", "+fc-all", "+conv5"], ["ce", "emd2"]
+        )
+    ]
+    assert [dict(p.overrides) for p in points[:16]] == expected
+    assert [p.hypothesis for p in points] == ["classification"] * 16 + ["regression"] * 2
+    reg = points[16]
+    assert reg.config["train"]["loss"]["kind"] == "mse"
+    assert reg.config["train"]["seed"] == 0
+    assert points[3].config["train"]["freeze"]["schedule"] == "+fc-last"
+    assert points[3].config["train"]["loss"]["kind"] == "emd2"
+    # untouched base values survive, schema defaults filled in
+    assert points[3].config["train"]["epochs"] == 2
+    assert points[3].config["train"]["lrs"]["new"] == pytest.approx(1e-3)
+    assert points[0].tags == {"experiment_group": "exp2"} and points[16].tags == {}
+
+
+def test_ids_are_config_hashes_stable_and_ignore_run_sections() -> None:
+    points = _points()
+    for p in points:
+        assert p.id == config_hash(p.config)
+        assert len(p.id) == 16
+    assert len({p.id for p in points}) == len(points)
+    again = _points()
+    assert [p.id for p in again] == [p.id for p in points]
+    # adding a point or changing only resources-like sections keeps every other id
+    bigger = json.loads(json.dumps(GRID))
+    bigger["product"]["train.seed"].append(2)
+    ids = {p.id for p in _points(bigger)}
+    assert {p.id for p in points} <= ids and len(ids) == 27
+    base_with_grid = {**BASE, "grid": {"max_parallel": 7}}
+    assert [p.id for p in _points(base=base_with_grid)] == [p.id for p in points]
+    assert "grid" not in identity(base_with_grid)
+    # a different base value changes the ids
+    other = {**BASE, "train": {**BASE["train"], "epochs": 3}}
+    assert not ({p.id for p in _points(base=other)} & {p.id for p in points})
+
+
+def test_duplicate_configurations_refused() -> None:
+    grid = {"product": {"train.loss.kind": ["ce", "emd2"]},
+            "hypotheses": [{"name": "a"}, {"name": "b", "set": {"train.loss.kind": "ce"}}]}  # fmt: skip
+    with pytest.raises(WorkflowError, match=r"duplicate configuration: point 2 \(b .*point 0 \(a"):
+        _points(grid)
+    # a value equal to the base's default is a duplicate as well
+    with pytest.raises(WorkflowError, match="duplicate configuration"):
+        _points({"product": {"train.epochs": [2, 2]}})
+    with pytest.raises(WorkflowError, match="duplicate name"):
+        GridSpec.from_dict({"hypotheses": [{"name": "x"}, {"name": "x"}]})
+
+
+def test_bad_key_and_value_named(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"point 0 \(default\).*train.loss.kind"):
+        _points({"product": {"train.loss.kind": ["hinge"]}})
+    with pytest.raises(ConfigError, match=r"train.optimiser: unknown key"):
+        _points({"product": {"train.optimiser.name": ["sgd"]}})
+    with pytest.raises(WorkflowError, match=r"'train.epochs' is a int, not a mapping"):
+        set_dotted({"train": {"epochs": 1}}, "train.epochs.x", 1)
+    bad = _write(tmp_path / "g.yaml", {"product": {"train.seed": []}, "hypothesis": []})
+    with pytest.raises(ConfigError) as err:
+        load_spec(bad)
+    assert f"{bad}: (top level): Additional properties" in str(err.value)
+    assert f"{bad}: product.train.seed:" in str(err.value)
+
+
+def test_manifest_round_trip_csv_and_parquet(tmp_path: Path) -> None:
+    points = _points()
+    for name in ("manifest.csv", "manifest.parquet"):
+        out = tmp_path / name
+        write_manifest(points, out, tmp_path / "runs")
+        manifest = read_manifest(out)
+        assert [r.id for r in manifest.rows] == [p.id for p in points]
+        for row, point in zip(manifest.rows, points, strict=True):
+            assert row.overrides == dict(point.overrides)
+            assert row.tags == dict(point.tags)
+            assert row.load_config() == point.config
+            assert row.run_dir == (tmp_path / "runs" / point.id).resolve()
+        assert manifest.row(5).index == 5 and manifest.by_id(points[7].id).index == 7
+        with pytest.raises(WorkflowError, match="no row with index 18"):
+            manifest.row(18)
+    assert sorted(p.name for p in (tmp_path / "configs").iterdir()) == sorted(
+        f"{p.id}.yaml" for p in points
+    )
+    frame = pd.read_csv(tmp_path / "manifest.csv")
+    assert list(frame.columns[:5]) == ["index", "id", "hypothesis", "config", "run_dir"]
+
+
+def test_manifest_paths_relative_and_missing(tmp_path: Path) -> None:
+    points = _points()[:3]
+    write_manifest(points, tmp_path / "a" / "manifest.csv", tmp_path / "a" / "runs")
+    moved = tmp_path / "b"
+    (tmp_path / "a").rename(moved)
+    manifest = read_manifest(moved / "manifest.csv")
+    assert manifest.rows[0].config_path.is_file()
+    assert [r.index for r in manifest.missing()] == [0, 1, 2]
+    done = manifest.rows[1].result_path
+    done.parent.mkdir(parents=True)
+    done.write_text("{}")
+    assert [r.index for r in manifest.missing()] == [0, 2]
+
+
+def test_manifest_malformed(tmp_path: Path) -> None:
+    bad = tmp_path / "m.csv"
+    bad.write_text("index,id,hypothesis,config\n0,a,b,c\n")
+    with pytest.raises(WorkflowError, match=r"missing column\(s\) \['run_dir'\]"):
+        read_manifest(bad)
+    bad.write_text("index,id,hypothesis,config,run_dir\n0,a,b,c,d\n2,a,b,c,d\n")
+    with pytest.raises(WorkflowError, match=r"m.csv:3: index 2, expected 1"):
+        read_manifest(bad)
+    with pytest.raises(WorkflowError, match=r"must end in .csv or .parquet"):
+        read_manifest(tmp_path / "m.txt")
+
+
+def test_array_spec() -> None:
+    assert array_spec([0, 1, 2, 5, 7, 8], 4) == "0-2,5,7-8%4"
+    assert array_spec([3]) == "3"
+    assert array_spec([9, 2, 3, 2]) == "2-3,9"
+    with pytest.raises(WorkflowError):
+        array_spec([])
+
+
+def test_check_array_size() -> None:
+    check_array_size([0, 1000], limit=1001)
+    with pytest.raises(WorkflowError, match=r"needs index 1001, but the cluster's MaxArraySize"):
+        check_array_size([5, 1001], limit=1001)
+
+
+def test_parse_sacct() -> None:
+    text = "\n".join(
+        [
+            "77_0|78|COMPLETED|0:0",
+            "77_1|79|FAILED|3:0",
+            "77_2|80|CANCELLED by 0|0:15",
+            "77_[3-5,8%2]|77|PENDING|0:0",
+            "78|78|COMPLETED|0:0",
+            "76_4|70|COMPLETED|0:0",
+        ]
+    )
+    tasks = parse_sacct(text, "77")
+    assert sorted(tasks) == [0, 1, 2, 3, 4, 5, 8]
+    assert tasks[1].state is TaskState.FAILED and tasks[1].exit_code == "3:0"
+    assert tasks[2].state is TaskState.CANCELLED and tasks[2].state.final
+    assert tasks[4].state is TaskState.PENDING and not tasks[4].state.final
+    assert tasks[0].raw_job_id == "78"
+
+
+def test_cli_expand(tmp_path: Path) -> None:
+    base = _write(tmp_path / "base.yaml", {**BASE, "grid": {"file": str(tmp_path / "g.yaml")}})
+    _write(tmp_path / "g.yaml", GRID)
+    out = tmp_path / "out" / "manifest.csv"
+    cmd = [sys.executable, "-m", "slamperf", "grid", "expand", "--base", str(base), "--out"]
+    done = subprocess.run([*cmd, str(out)], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert "18 configuration(s)" in done.stdout
+    assert len(read_manifest(out).rows) == 18
+    dup = _write(tmp_path / "dup.yaml", {"product": {"train.epochs": [1, 1]}})
+    done = subprocess.run(
+        [*cmd[:5], str(dup), *cmd[5:], str(tmp_path / "d.csv")], capture_output=True, text=True
+    )
+    assert done.returncode == 2
+    assert "duplicate configuration" in done.stderr
+    assert not (tmp_path / "d.csv").exists()
