@@ -122,6 +122,23 @@ def test_real_sequence_07_sample_has_too_few_images(kitti_root: Path) -> None:
         kitti.open_sequence(kitti_root / "sequences" / "07")
 
 
+def test_real_sample_cut_to_its_60_frames_opens(kitti_root: Path, tmp_path: Path) -> None:
+    real = kitti_root / "sequences" / "07"
+    seq_dir = tmp_path / "sequences" / "07"
+    seq_dir.mkdir(parents=True)
+    (seq_dir / "image_0").symlink_to(real / "image_0")
+    (seq_dir / "calib.txt").symlink_to(real / "calib.txt")
+    kitti.write_times(seq_dir / "times.txt", kitti.read_times(real / "times.txt")[:60])
+    gt = kitti.read_poses(kitti_root / "poses" / "07.txt")[:60]
+    kitti.write_poses(tmp_path / "poses" / "07.txt", gt)
+    seq = kitti.open_sequence(seq_dir)
+    assert (seq.sequence_id, len(seq), len(seq.image_0)) == ("07", 60, 60)
+    assert seq.image_1 == () and seq.velodyne == ()
+    assert seq.poses is not None
+    np.testing.assert_array_equal(seq.poses, gt)
+    assert seq.calib.fx == pytest.approx(707.0912)
+
+
 def test_real_sequence_00_sample_has_no_images(kitti_root: Path) -> None:
     with pytest.raises(KittiFormatError, match=r"image_0: no such directory"):
         kitti.open_sequence(kitti_root / "sequences" / "00")
@@ -255,6 +272,8 @@ def test_list_frames_rejects_gaps_and_odd_names(tmp_path: Path) -> None:
         KittiFormatError, match=r"image_0: frame 000001.png is missing \(next is 000002.png\)"
     ):
         kitti.list_frames(seq_dir, "image_0")
+    with pytest.raises(KittiFormatError, match=r"unknown sensor 'image_2', expected one of"):
+        kitti.list_frames(seq_dir, "image_2")
     (seq_dir / "velodyne" / "scan.bin").write_bytes(b"")
     with pytest.raises(KittiFormatError, match=r"scan.bin: not a frame file, expected NNNNNN.bin"):
         kitti.list_frames(seq_dir, kitti.Sensor.VELODYNE)
@@ -275,7 +294,10 @@ GOOD = pose_line(np.eye(4))
         ([GOOD, GOOD.replace("0.000000e+00", "-inf", 1)], r"p.txt:2: column 2: '-inf' is not"),
         ([GOOD, GOOD, "end of file"], r"p.txt:3: 3 columns, expected 12"),
         ([GOOD, GOOD, "1.0 2.0"], r"p.txt:3: 2 columns"),
-        ([GOOD, "", GOOD], r"p.txt:2: 0 columns"),
+        ([GOOD, "", GOOD], r"p.txt:2: empty line, expected 12 pose values"),
+        (["  ", GOOD], r"p.txt:1: empty line"),
+        ([GOOD, "1,0 " * 12], r"p.txt:2: column 1: '1,0' is not a number"),
+        ([GOOD, GOOD + " # comment"], r"p.txt:2: 14 columns, expected 12 like line 1"),
         ([GOOD, GOOD.replace("1.000000e+00", "1.010000e+00")], r"p.txt:2: rotation is not orth"),
         ([GOOD.replace("1.000000e+00", "-1.000000e+00", 1)], r"p.txt:1: .*det = -1"),
         ([GOOD.replace("0.000000e+00", "5.000000e-02", 1)], r"p.txt:1: rotation is not orth"),
@@ -290,6 +312,9 @@ GOOD = pose_line(np.eye(4))
         "trailing-text",
         "trailing-short-row",
         "blank-line-inside",
+        "blank-first-line",
+        "decimal-comma",
+        "comment",
         "scaled-rotation",
         "reflection",
         "sheared-rotation",
