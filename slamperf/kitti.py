@@ -153,8 +153,9 @@ def read_indexed_poses(path: PathLike) -> tuple[np.ndarray, np.ndarray]:
         col = table[:, 0]
         bad = np.flatnonzero((col != np.round(col)) | (col < 0) | (col > 2**53))
         if len(bad):
+            value = float(col[bad[0]])
             raise KittiFormatError(
-                f"{path}:{bad[0] + 1}: frame index {float(col[bad[0]])!r} is not a non-negative integer"
+                f"{path}:{bad[0] + 1}: frame index {value!r} is not a non-negative integer"
             )
         frames = col.astype(np.int64)
         bad = np.flatnonzero(np.diff(frames) <= 0)
@@ -175,8 +176,8 @@ def write_poses(
 ) -> None:
     """Write (N, 4, 4) poses atomically: 12 columns, or 13 (frame index first) with ``frames``.
 
-    The poses must be what :func:`read_poses` accepts (finite, last row 0 0 0 1, orthonormal
-    rotations), so a written file always reads back, bit-exactly.
+    The poses must be what :func:`read_poses` accepts (finite, orthonormal rotations; last row
+    0 0 0 1 within 1e-9), so a written file always reads back, its 3×4 blocks bit-exactly.
     """
     path = Path(path)
     poses = np.asarray(poses, dtype=np.float64)
@@ -184,8 +185,9 @@ def write_poses(
         raise KittiFormatError(f"{path}: poses of shape {poses.shape}, expected (N>0, 4, 4)")
     if not np.isfinite(poses).all():
         raise KittiFormatError(f"{path}: poses contain NaN or inf")
-    if not (poses[:, 3] == [0.0, 0.0, 0.0, 1.0]).all():
-        raise KittiFormatError(f"{path}: poses whose last row is not 0 0 0 1")
+    # The last row is implicit in the file; accept round-off from inverting or composing.
+    if np.abs(poses[:, 3] - [0.0, 0.0, 0.0, 1.0]).max() > 1e-9:
+        raise KittiFormatError(f"{path}: poses whose last row is not 0 0 0 1 (within 1e-9)")
     _check_rotations(poses, f"{path} (pose index)", first_line=0)
     table = poses[:, :3, :].reshape(-1, 12)
     if frames is None:
@@ -213,8 +215,9 @@ def read_times(path: PathLike) -> np.ndarray:
     bad = np.flatnonzero(np.diff(times) <= 0)
     if len(bad):
         i = int(bad[0]) + 1
+        now, before = float(times[i]), float(times[i - 1])
         raise KittiFormatError(
-            f"{path}:{i + 1}: time {float(times[i])!r} after {float(times[i - 1])!r}, expected increasing"
+            f"{path}:{i + 1}: time {now!r} after {before!r}, expected increasing"
         )
     return times
 

@@ -153,6 +153,14 @@ def test_pose_round_trip_is_bit_exact(tmp_path: Path) -> None:
     assert len(lines) == 500 and all(len(line.split()) == 12 for line in lines)
 
 
+def test_write_accepts_round_off_in_last_row(tmp_path: Path) -> None:
+    poses = np.linalg.inv(random_poses(10, seed=6))  # last row may carry ~1e-17 round-off
+    kitti.write_poses(tmp_path / "p.txt", poses)
+    got = kitti.read_poses(tmp_path / "p.txt")
+    np.testing.assert_array_equal(got[:, :3], poses[:, :3])
+    np.testing.assert_array_equal(got[:, 3], np.tile([0.0, 0.0, 0.0, 1.0], (10, 1)))
+
+
 def test_indexed_pose_round_trip(tmp_path: Path) -> None:
     poses = random_poses(50, seed=1)
     frames = np.array([0, 1, 2, 5, 9] + list(range(20, 65)), dtype=np.int64)
@@ -394,6 +402,10 @@ def test_write_poses_rejects_bad_input(tmp_path: Path) -> None:
     bad = random_poses(3)
     bad[2, :3, :3] *= 2
     with pytest.raises(KittiFormatError, match=r"pose index\):2: rotation is not orthonormal"):
+        kitti.write_poses(path, bad)
+    bad = random_poses(3)
+    bad[0, 3, 0] = 1e-6
+    with pytest.raises(KittiFormatError, match="last row is not 0 0 0 1"):
         kitti.write_poses(path, bad)
     with pytest.raises(KittiFormatError, match="strictly increasing"):
         kitti.write_poses(path, random_poses(3), frames=[0, 2, 2])
