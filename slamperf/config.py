@@ -146,6 +146,9 @@ def _describe(error: jsonschema.ValidationError, prefix: tuple[Any, ...]) -> lis
                 f"allowed here: {', '.join(allowed) or 'none'}"
             )
         return lines
+    if error.validator == "required" and isinstance(error.instance, dict):
+        missing = [k for k in error.validator_value if k not in error.instance]
+        return [f"{_key_path((*path, key))}: required key is missing" for key in missing]
     if error.context:  # anyOf/oneOf: name every branch, or the nested one that came closest
         if all(not e.relative_path for e in error.context):
             branches = dict.fromkeys(e.message for e in error.context)
@@ -165,7 +168,8 @@ def _errors(
     validator = jsonschema.Draft202012Validator(schema, registry=registry)
     try:
         found = sorted(validator.iter_errors(instance), key=lambda e: [str(p) for p in e.path])
-        return [line for err in found for line in _describe(err, prefix)]
+        # one error per missing required key would repeat the same lines: keep each once
+        return list(dict.fromkeys(line for err in found for line in _describe(err, prefix)))
     except Unresolvable as err:
         raise ConfigError(f"{schema.get('$id', 'schema')}: unresolvable $ref {err}") from err
 
@@ -175,8 +179,9 @@ def apply_defaults(instance: Any, schema: Mapping[str, Any], registry: Registry)
 
     A missing property takes its ``default``; a missing property without one whose schema is
     an object (``type: object`` with ``properties``) is created as ``{}`` and filled in turn,
-    unless that leaves one of its ``required`` keys missing (then it stays absent). Only
-    ``properties`` and ``$ref`` are followed: defaults under anyOf/oneOf/if are ambiguous.
+    unless that leaves one of its ``required`` keys missing (then it stays absent). Objects in
+    arrays are filled through ``items``. Only ``properties``, ``items`` and ``$ref`` are
+    followed: defaults under anyOf/oneOf/if are ambiguous and left alone.
     """
     resolver = registry.resolver(schema.get("$id", ""))
 
@@ -188,6 +193,8 @@ def apply_defaults(instance: Any, schema: Mapping[str, Any], registry: Registry)
 
     def fill(value: Any, sub: Mapping[str, Any], res: Any) -> Any:
         sub, res = resolve(sub, res)
+        if isinstance(value, list) and isinstance(sub.get("items"), dict):
+            return [fill(item, sub["items"], res) for item in value]
         if not isinstance(value, dict) or "properties" not in sub:
             return copy.deepcopy(value)
         out = {key: copy.deepcopy(v) for key, v in value.items()}

@@ -43,7 +43,10 @@ TRAIN = {
             "items": {
                 "type": "object",
                 "additionalProperties": False,
-                "properties": {"width": {"type": "integer", "minimum": 1}},
+                "properties": {
+                    "width": {"type": "integer", "minimum": 1},
+                    "act": {"default": "relu"},
+                },
             },
         },
         "choice": {"anyOf": [{"type": "integer"}, {"enum": ["auto"]}]},
@@ -92,6 +95,13 @@ def test_valid_config_gets_defaults_through_refs(tmp_path: Path, schema_dir: Pat
     }
 
 
+def test_defaults_fill_array_items(schema_dir: Path) -> None:
+    got = config.load_config(
+        {"epochs": 1, "layers": [{"width": 2}, {"act": "tanh"}]}, "train", schema_dir=schema_dir
+    )
+    assert got["layers"] == [{"width": 2, "act": "relu"}, {"act": "tanh"}]
+
+
 def test_defaults_can_be_switched_off(tmp_path: Path, schema_dir: Path) -> None:
     path = write_yaml(tmp_path / "c.yaml", "epochs: 3\n")
     assert config.load_config(path, "train", schema_dir=schema_dir, defaults=False) == {"epochs": 3}
@@ -134,7 +144,7 @@ def test_unknown_top_level_key_and_missing_required(tmp_path: Path, schema_dir: 
     with pytest.raises(ConfigError) as err:
         config.load_config(path, "train", schema_dir=schema_dir)
     text = str(err.value)
-    assert "(top level): 'epochs' is a required property" in text
+    assert "epochs: required key is missing" in text
     assert "epochz: unknown key; did you mean 'epochs'?" in text
 
 
@@ -212,7 +222,7 @@ def test_load_study_validates_each_section(tmp_path: Path, schema_dir: Path) -> 
         config.load_study(path, schema_dir=schema_dir)
     text = str(err.value)
     assert f"{path}: train.optimizer.lr: -1 is less than the minimum of 0" in text
-    assert "study: 'name' is a required property" in text
+    assert "study.name: required key is missing" in text
     assert "trian: unknown section; did you mean 'train'? known: study, train" in text
     with pytest.raises(ConfigError, match=r"<mapping>: study: required section is missing"):
         config.load_study({"train": {"epochs": 1}}, required=["study"], schema_dir=schema_dir)
@@ -270,3 +280,19 @@ def test_flatten() -> None:
     }
     with pytest.raises(ConfigError, match=r"train.'a.b': keys must be strings without '.'"):
         config.flatten({"train": {"a.b": 1}})
+
+
+def test_each_missing_required_key_is_named_once(tmp_path: Path) -> None:
+    schema = {
+        "type": "object",
+        "required": ["a", "b"],
+        "properties": {"c": {"type": "object", "required": ["x"]}},
+    }
+    (tmp_path / "s.schema.json").write_text(json.dumps(schema))
+    with pytest.raises(ConfigError) as err:
+        config.load_config({"c": {}}, "s", schema_dir=tmp_path)
+    assert str(err.value).splitlines() == [
+        "<mapping>: a: required key is missing (3 errors)",
+        "<mapping>: b: required key is missing",
+        "<mapping>: c.x: required key is missing",
+    ]
