@@ -42,7 +42,20 @@ def _ok(cmd: list[str]) -> bool:
 
 
 def _slurm_up() -> bool:
-    return _ok(["sinfo", "-h"]) and _ok(["sacct", "-n", "-X", "-S", "now"])
+    """A node that takes jobs (not down/drained/not responding) and accounting that answers."""
+    if shutil.which("sinfo") is None:
+        return False
+    try:
+        nodes = subprocess.run(
+            ["sinfo", "-h", "-N", "-t", "idle,mix,alloc", "-o", "%N %t"],
+            capture_output=True,
+            text=True,
+            timeout=20,
+        ).stdout.splitlines()
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    responding = [n for n in nodes if n.strip() and not n.rstrip().endswith(("*", "~", "#"))]
+    return bool(responding) and _ok(["sacct", "-n", "-X", "-S", "now"])
 
 
 def _containers_up() -> bool:
@@ -60,7 +73,13 @@ def _containers_up() -> bool:
 
 def _postgres_up() -> bool:
     return bool(os.environ.get("SLAMPERF_TEST_POSTGRES_URI")) and _ok(
-        ["pg_isready", "-h", "127.0.0.1", "-p", os.environ.get("SLAMPERF_TEST_POSTGRES_PORT", "5432")]
+        [
+            "pg_isready",
+            "-h",
+            "127.0.0.1",
+            "-p",
+            os.environ.get("SLAMPERF_TEST_POSTGRES_PORT", "5432"),
+        ]
     )
 
 
