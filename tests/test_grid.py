@@ -14,23 +14,31 @@ import yaml
 
 from slamperf.config import config_hash, load_study
 from slamperf.errors import ConfigError, WorkflowError
-from slamperf.grid.expand import GridSpec, expand_grid, identity, load_spec, set_dotted
+from slamperf.grid.expand import (
+    GridSpec,
+    expand_grid,
+    identity,
+    labels_id,
+    load_spec,
+    set_dotted,
+)
 from slamperf.grid.manifest import read_manifest, write_manifest
 from slamperf.grid.slurm import TaskState, array_spec, check_array_size, parse_sacct
 
-BASE = {"study": {"name": "gridtest", "seed": 3}, "train": {"epochs": 2, "batch_size": 4}}
+# Only the study and labels sections: their schemas are the stable ones this test relies on.
+BASE = {"study": {"name": "gridtest", "seed": 3}, "labels": {"delta": 1, "leakage_k": [1, 5]}}
 GRID = {
-    "product": {"train.seed": [0, 1]},
+    "product": {"study.seed": [0, 1]},
     "hypotheses": [
         {
             "name": "classification",
             "product": {
-                "train.freeze.schedule": ["new-only", "+fc-last", "+fc-all", "+conv5"],
-                "train.loss.kind": ["ce", "emd2"],
+                "labels.split.kind": ["random", "sequence", "loso", "block"],
+                "labels.classes": [3, 5],
             },
             "tags": {"experiment_group": "exp2"},
         },
-        {"name": "regression", "set": {"train.loss.kind": "mse"}},
+        {"name": "regression", "set": {"labels.delta": 2}},
     ],
 }
 
@@ -46,25 +54,23 @@ def _points(grid: dict = GRID, base: dict = BASE):
 
 def test_expand_counts_order_and_overrides() -> None:
     points = _points()
-    # (4 freeze x 2 losses + 1 regression) x 2 seeds
+    # (4 splits x 2 class counts + 1 regression) x 2 seeds
     assert len(points) == 18
     assert [p.index for p in points] == list(range(18))
     expected = [
-        {"train.seed": s, "train.freeze.schedule": f, "train.loss.kind": k}
-        for s, f, k in itertools.product(
-            [0, 1], ["new-only", "+fc-last", "+fc-all", "+conv5"], ["ce", "emd2"]
-        )
+        {"study.seed": s, "labels.split.kind": f, "labels.classes": k}
+        for s, f, k in itertools.product([0, 1], ["random", "sequence", "loso", "block"], [3, 5])
     ]
     assert [dict(p.overrides) for p in points[:16]] == expected
     assert [p.hypothesis for p in points] == ["classification"] * 16 + ["regression"] * 2
     reg = points[16]
-    assert reg.config["train"]["loss"]["kind"] == "mse"
-    assert reg.config["train"]["seed"] == 0
-    assert points[3].config["train"]["freeze"]["schedule"] == "+fc-last"
-    assert points[3].config["train"]["loss"]["kind"] == "emd2"
+    assert reg.config["labels"]["delta"] == 2
+    assert reg.config["study"]["seed"] == 0
+    assert points[3].config["labels"]["split"]["kind"] == "sequence"
+    assert points[3].config["labels"]["classes"] == 5
     # untouched base values survive, schema defaults filled in
-    assert points[3].config["train"]["epochs"] == 2
-    assert points[3].config["train"]["lrs"]["new"] == pytest.approx(1e-3)
+    assert points[3].config["labels"]["leakage_k"] == [1, 5]
+    assert points[3].config["labels"]["split"]["val_fraction"] == pytest.approx(0.2)
     assert points[0].tags == {"experiment_group": "exp2"} and points[16].tags == {}
 
 
@@ -78,41 +84,41 @@ def test_ids_are_config_hashes_stable_and_ignore_run_sections() -> None:
     assert [p.id for p in again] == [p.id for p in points]
     # adding a point or changing only resources-like sections keeps every other id
     bigger = json.loads(json.dumps(GRID))
-    bigger["product"]["train.seed"].append(2)
+    bigger["product"]["study.seed"].append(2)
     ids = {p.id for p in _points(bigger)}
     assert {p.id for p in points} <= ids and len(ids) == 27
     base_with_grid = {**BASE, "grid": {"max_parallel": 7}}
     assert [p.id for p in _points(base=base_with_grid)] == [p.id for p in points]
     assert "grid" not in identity(base_with_grid)
     # a different base value changes the ids
-    other = {**BASE, "train": {**BASE["train"], "epochs": 3}}
+    other = {**BASE, "labels": {**BASE["labels"], "leakage_k": [1]}}
     assert not ({p.id for p in _points(base=other)} & {p.id for p in points})
 
 
 def test_duplicate_configurations_refused() -> None:
-    grid = {"product": {"train.loss.kind": ["ce", "emd2"]},
-            "hypotheses": [{"name": "a"}, {"name": "b", "set": {"train.loss.kind": "ce"}}]}  # fmt: skip
+    grid = {"product": {"labels.classes": [3, 4]},
+            "hypotheses": [{"name": "a"}, {"name": "b", "set": {"labels.classes": 3}}]}  # fmt: skip
     with pytest.raises(WorkflowError, match=r"duplicate configuration: point 2 \(b .*point 0 \(a"):
         _points(grid)
     # a value equal to the base's default is a duplicate as well
     with pytest.raises(WorkflowError, match="duplicate configuration"):
-        _points({"product": {"train.epochs": [2, 2]}})
+        _points({"product": {"labels.delta": [1, 1]}})
     with pytest.raises(WorkflowError, match="duplicate name"):
         GridSpec.from_dict({"hypotheses": [{"name": "x"}, {"name": "x"}]})
 
 
 def test_bad_key_and_value_named(tmp_path: Path) -> None:
-    with pytest.raises(ConfigError, match=r"point 0 \(default\).*train.loss.kind"):
-        _points({"product": {"train.loss.kind": ["hinge"]}})
-    with pytest.raises(ConfigError, match=r"train.optimiser: unknown key"):
-        _points({"product": {"train.optimiser.name": ["sgd"]}})
-    with pytest.raises(WorkflowError, match=r"'train.epochs' is a int, not a mapping"):
-        set_dotted({"train": {"epochs": 1}}, "train.epochs.x", 1)
-    bad = _write(tmp_path / "g.yaml", {"product": {"train.seed": []}, "hypothesis": []})
+    with pytest.raises(ConfigError, match=r"point 0 \(default\).*labels.split.kind"):
+        _points({"product": {"labels.split.kind": ["hinge"]}})
+    with pytest.raises(ConfigError, match=r"labels.split.sead: unknown key; did you mean 'seed'"):
+        _points({"product": {"labels.split.sead": [1]}})
+    with pytest.raises(WorkflowError, match=r"'labels.delta' is a int, not a mapping"):
+        set_dotted({"labels": {"delta": 1}}, "labels.delta.x", 1)
+    bad = _write(tmp_path / "g.yaml", {"product": {"study.seed": []}, "hypothesis": []})
     with pytest.raises(ConfigError) as err:
         load_spec(bad)
     assert f"{bad}: (top level): Additional properties" in str(err.value)
-    assert f"{bad}: product.train.seed:" in str(err.value)
+    assert f"{bad}: product.study.seed:" in str(err.value)
 
 
 def test_manifest_round_trip_csv_and_parquet(tmp_path: Path) -> None:
@@ -185,6 +191,8 @@ def test_parse_sacct() -> None:
             "77_2|80|CANCELLED by 0|0:15",
             "77_[3-5,8%2]|77|PENDING|0:0",
             "78|78|COMPLETED|0:0",
+            "90_[0-2%1]|90|CANCELLED by 0|0:0",
+            "90_0|91|CANCELLED by 0|0:0",
             "76_4|70|COMPLETED|0:0",
         ]
     )
@@ -194,6 +202,9 @@ def test_parse_sacct() -> None:
     assert tasks[2].state is TaskState.CANCELLED and tasks[2].state.final
     assert tasks[4].state is TaskState.PENDING and not tasks[4].state.final
     assert tasks[0].raw_job_id == "78"
+    cancelled = parse_sacct(text, "90")
+    assert sorted(cancelled) == [0, 1, 2] and cancelled[0].raw_job_id == "91"
+    assert {t.state for t in cancelled.values()} == {TaskState.CANCELLED}
 
 
 def test_cli_expand(tmp_path: Path) -> None:
@@ -205,10 +216,21 @@ def test_cli_expand(tmp_path: Path) -> None:
     assert done.returncode == 0, done.stderr
     assert "18 configuration(s)" in done.stdout
     assert len(read_manifest(out).rows) == 18
-    dup = _write(tmp_path / "dup.yaml", {"product": {"train.epochs": [1, 1]}})
+    dup = _write(tmp_path / "dup.yaml", {"product": {"labels.delta": [1, 1]}})
     done = subprocess.run(
         [*cmd[:5], str(dup), *cmd[5:], str(tmp_path / "d.csv")], capture_output=True, text=True
     )
     assert done.returncode == 2
     assert "duplicate configuration" in done.stderr
     assert not (tmp_path / "d.csv").exists()
+
+
+def test_tables_follow_the_labels_section(tmp_path: Path) -> None:
+    grid = {"product": {"labels.split.kind": ["random", "sequence"], "study.seed": [1, 2]}}
+    points = expand_grid(GridSpec.from_dict(grid), load_study(BASE), tables_dir=tmp_path / "t")
+    tables = [p.config["train"]["table"] for p in points]
+    assert len(set(tables)) == 2 and len(points) == 4
+    for point, table in zip(points, tables, strict=True):
+        assert table == str(tmp_path / "t" / labels_id(point.config) / "table.parquet")
+        assert point.id == config_hash(point.config)
+    assert labels_id(points[0].config) == config_hash(points[0].config["labels"])

@@ -36,7 +36,7 @@ def _expand(args: argparse.Namespace) -> int:
             spec, source = load_spec(section["file"]), section["file"]
         else:
             spec, source = GridSpec.from_dict(section, f"{args.base}: grid"), f"{args.base}"
-    points = expand_grid(spec, base, source)
+    points = expand_grid(spec, base, source, tables_dir=args.tables)
     runs = args.runs if args.runs is not None else Path(args.out).parent / "runs"
     out = write_manifest(points, args.out, runs)
     print(f"{out}: {len(points)} configuration(s)")
@@ -71,7 +71,8 @@ def _submit(args: argparse.Namespace) -> int:
 
 def _task(args: argparse.Namespace) -> int:
     from slamperf.grid.submit import ENV_EXPERIMENT_ID, ENV_PARENT_RUN_ID, ENV_TRACKING_URI
-    from slamperf.grid.task import REQUEUE_EXIT_CODE, TaskOutcome, TrackingTarget, run_task
+    from slamperf.grid.task import TaskOutcome, TrackingTarget, run_task
+    from slamperf.learn.train import REQUEUE_EXIT_CODE
 
     index = args.index
     if index is None:
@@ -99,6 +100,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--base", type=Path, required=True, help="study config the grid varies")
     p.add_argument("--out", type=Path, required=True, help="manifest.csv or manifest.parquet")
     p.add_argument("--runs", type=Path, help="folder of the runs (default: OUT's folder/runs)")
+    p.add_argument("--tables", type=Path,
+                   help="set train.table to TABLES/<labels hash>/table.parquet per point")  # fmt: skip
     p.set_defaults(func=_expand)
 
     p = sub.add_parser("submit", help="submit unfinished rows as ONE sbatch --array and wait")

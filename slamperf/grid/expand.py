@@ -130,11 +130,28 @@ def _product(axes: Mapping[str, list[Any]]) -> list[dict[str, Any]]:
     return [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*axes.values())]
 
 
-def expand_grid(spec: GridSpec, base: Mapping[str, Any], source: str = "grid") -> list[GridPoint]:
+def labels_id(config: Mapping[str, Any]) -> str:
+    """Hash of a resolved config's ``labels`` section: names the label table it trains on."""
+    return config_hash(dict(config.get("labels") or {}))
+
+
+def table_path(tables_dir: str | Path, config: Mapping[str, Any]) -> str:
+    """``TABLES/<labels id>/table.parquet``: one label table per distinct labels section."""
+    return str(Path(tables_dir) / labels_id(config) / "table.parquet")
+
+
+def expand_grid(
+    spec: GridSpec,
+    base: Mapping[str, Any],
+    source: str = "grid",
+    tables_dir: str | Path | None = None,
+) -> list[GridPoint]:
     """Resolve every point of ``spec`` against ``base``; refuse duplicate configurations.
 
     Points are numbered 0..N-1 in hypothesis order, then product order (last axis fastest);
-    that index is the SLURM array task id.
+    that index is the SLURM array task id. With ``tables_dir``, each point's ``train.table``
+    is set to :func:`table_path` of its ``labels`` section, so a grid axis over
+    ``labels.split.*`` (random 80/20 vs sequence-held-out) trains on the matching table.
     """
     base_row = identity(base)
     points: list[GridPoint] = []
@@ -147,6 +164,8 @@ def expand_grid(spec: GridSpec, base: Mapping[str, Any], source: str = "grid") -
                 for key, value in overrides.items():
                     set_dotted(config, key, value, source)
                 config = _validated(config, f"{source}: point {len(points)} ({hyp.name})")
+                if tables_dir is not None:
+                    config.setdefault("train", {})["table"] = table_path(tables_dir, config)
                 point_id = config_hash(config)
                 point = GridPoint(len(points), point_id, hyp.name, overrides, config, hyp.tags)
                 if point_id in seen:

@@ -169,7 +169,8 @@ def parse_sacct(text: str, job_id: str) -> dict[int, TaskStatus]:
             tasks[index] = TaskStatus(index, TaskState.parse(state), exit_code, raw)
         elif (m := _PENDING.match(name)) and m.group(1) == job_id:
             for index in _expand(m.group(2)):
-                tasks.setdefault(index, TaskStatus(index, TaskState.PENDING, exit_code, raw))
+                # not started yet: the group's state (PENDING, or CANCELLED if cancelled)
+                tasks.setdefault(index, TaskStatus(index, TaskState.parse(state), exit_code, raw))
     return tasks
 
 

@@ -9,12 +9,11 @@ requeued task continues the same run, and training continues from ``checkpoint.p
 Requeue: when training stops on SIGTERM/SIGUSR1 (SLURM's warning before a time limit or
 preemption) after writing its checkpoint, the task asks SLURM to requeue itself
 (``scontrol requeue``; the template submits with ``--requeue``) and exits with
-:data:`REQUEUE_EXIT_CODE`.
+``slamperf.learn.train.REQUEUE_EXIT_CODE`` (75); the next attempt resumes.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import subprocess
@@ -24,14 +23,10 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
-from slamperf.atomic import write_text
 from slamperf.errors import WorkflowError
 from slamperf.grid.manifest import ManifestRow, read_manifest
 
 log = logging.getLogger(__name__)
-
-#: Exit status of a task that checkpointed and asked SLURM to run it again.
-REQUEUE_EXIT_CODE = 85
 
 
 class TaskOutcome(StrEnum):
@@ -111,11 +106,12 @@ def run_task(
     row.run_dir.mkdir(parents=True, exist_ok=True)
     log.info("row %d (%s, %s): training into %s", index, row.id, row.hypothesis, row.run_dir)
     try:
-        result = train(config, row.run_dir, observers=observers)
+        # resume=True: continue from checkpoint.pt when a previous attempt left one
+        train(config, row.run_dir, observers=observers, resume=True)
     except TrainingInterrupted:
         log.warning("row %d (%s): interrupted after checkpoint; requeueing", index, row.id)
         _requeue()
         return TaskOutcome.REQUEUED
     if not row.result_path.is_file():
-        write_text(row.result_path, json.dumps(result, indent=2, sort_keys=True, default=str))
+        raise WorkflowError(f"row {index} ({row.id}): training returned without {row.result_path}")
     return TaskOutcome.TRAINED
