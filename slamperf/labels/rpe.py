@@ -253,15 +253,40 @@ def align_estimate(
     return est_frames
 
 
-def label_files(
-    gt_path: str | Path,
-    est_path: str | Path,
-    status_path: str | Path | None = None,
-    *,
-    delta: int = 1,
-    anchor: Anchor = Anchor.START,
-) -> FrameErrors:
-    """RPE labels of a trajectory file against a ground-truth file (both KITTI format)."""
+@dataclass(frozen=True)
+class AlignedRun:
+    """A ground truth and an estimate on one frame axis, with the run's status masks.
+
+    ``gt_frames`` (N,) / ``est_frames`` (M,) frame numbers of the (·, 4, 4) poses;
+    ``usable`` / ``new_map`` (N,) bool masks from ``status``, or None without one.
+    """
+
+    gt_frames: np.ndarray
+    gt_poses: np.ndarray
+    est_frames: np.ndarray
+    est_poses: np.ndarray
+    usable: np.ndarray | None
+    new_map: np.ndarray | None
+    status: RunStatus | None
+    where: str
+
+    def has_estimate(self) -> np.ndarray:
+        """(max_frame+1,) bool: frames with a usable estimate."""
+        has = np.zeros(int(self.gt_frames[-1]) + 1, dtype=bool)
+        has[self.est_frames] = True
+        return has if self.usable is None else has & self.usable
+
+    def dense_estimate(self) -> np.ndarray:
+        """(max_frame+1, 4, 4) estimate per frame number, identity where there is none."""
+        dense = np.tile(np.eye(4), (int(self.gt_frames[-1]) + 1, 1, 1))
+        dense[self.est_frames] = self.est_poses
+        return dense
+
+
+def load_run(
+    gt_path: str | Path, est_path: str | Path, status_path: str | Path | None = None
+) -> AlignedRun:
+    """Read and align a trajectory file with a ground-truth file (both KITTI format)."""
     gt_path, est_path = Path(gt_path), Path(est_path)
     gt_frames, gt_poses = _read(gt_path, "ground truth")
     est_frames, est_poses = _read(est_path, "estimate")
@@ -271,14 +296,33 @@ def label_files(
     if status is not None:
         usable = status.has_pose & ~status.lost
         new_map = status.reinitialised
+    return AlignedRun(
+        gt_frames, gt_poses, est_frames, est_poses, usable, new_map, status, str(est_path)
+    )
+
+
+def label_run(run: AlignedRun, *, delta: int = 1, anchor: Anchor = Anchor.START) -> FrameErrors:
+    """Per-frame RPE labels of an aligned run (see :func:`frame_errors`)."""
     return frame_errors(
-        gt_frames,
-        gt_poses,
-        est_frames,
-        est_poses,
+        run.gt_frames,
+        run.gt_poses,
+        run.est_frames,
+        run.est_poses,
         delta=delta,
         anchor=anchor,
-        usable=usable,
-        new_map=new_map,
-        where=str(est_path),
+        usable=run.usable,
+        new_map=run.new_map,
+        where=run.where,
     )
+
+
+def label_files(
+    gt_path: str | Path,
+    est_path: str | Path,
+    status_path: str | Path | None = None,
+    *,
+    delta: int = 1,
+    anchor: Anchor = Anchor.START,
+) -> FrameErrors:
+    """RPE labels of a trajectory file against a ground-truth file (both KITTI format)."""
+    return label_run(load_run(gt_path, est_path, status_path), delta=delta, anchor=anchor)

@@ -1,0 +1,277 @@
+"""The dataset table: one row per labelled frame, with sensor paths, raw errors, classes, split.
+
+``build_table`` turns a sequences root and one SLAM run per sequence into
+``TABLE.parquet`` (or ``.csv``) with columns ``sequence, frame, timestamp, image_0, image_1,
+velodyne, rpe_t, rpe_r, class_t, class_r, split`` (loso adds per-fold class columns, see
+:mod:`.labelset`) and a sidecar ``TABLE.json`` with class edges, class counts per part,
+leakage report, per-run devkit segment errors and provenance (SHA-256 of every trajectory,
+status and ground-truth file, each run's ``run.json``, the config and its hash).
+``resplit_table`` re-splits an existing table under another config.
+
+Paths are absolute; a sensor folder that a sequence does not have gives null paths. Both
+files are written under temporary names and renamed only after everything succeeded.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import enum
+import hashlib
+import json
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from tqdm import tqdm
+
+from slamperf import __version__, kitti
+from slamperf.atomic import atomic_path
+from slamperf.config import config_hash
+from slamperf.errors import KittiFormatError, LabelError
+from slamperf.labels.labelset import LabelConfig, apply_labels
+from slamperf.labels.rpe import label_run, load_run
+from slamperf.labels.segments import segment_errors
+
+BASE_COLUMNS = (
+    "sequence",
+    "frame",
+    "timestamp",
+    "image_0",
+    "image_1",
+    "velodyne",
+    "rpe_t",
+    "rpe_r",
+)
+RUN_FILES = ("trajectory.txt", "status.csv", "run.json")
+#: status.csv timestamps must agree with times.txt to this many seconds (KITTI: 0.1 s frames).
+TIME_TOL_S = 1e-3
+SIDECAR_VERSION = 1
+
+
+class TableFormat(enum.Enum):
+    """File format of the dataset table (the sidecar is always JSON)."""
+
+    PARQUET = "parquet"
+    CSV = "csv"
+
+    @classmethod
+    def for_path(cls, path: Path) -> TableFormat:
+        """Format from the file suffix (``.parquet`` or ``.csv``)."""
+        for fmt in cls:
+            if path.suffix == f".{fmt.value}":
+                return fmt
+        raise LabelError(f"{path}: table file must end in .parquet or .csv")
+
+
+@dataclass(frozen=True)
+class RunInput:
+    """One SLAM run directory (trajectory.txt, status.csv, run.json) of one sequence."""
+
+    sequence: str
+    path: Path
+
+
+def sidecar_path(table_path: Path) -> Path:
+    """``TABLE.parquet`` → ``TABLE.json``."""
+    return table_path.with_suffix(".json")
+
+
+def sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def _read_run_json(path: Path) -> dict[str, Any]:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise LabelError(f"{path}: cannot read run.json: {err}") from err
+    if not isinstance(data, dict):
+        raise LabelError(f"{path}: run.json must hold a JSON object, got {type(data).__name__}")
+    return data
+
+
+def _label_sequence(root: Path, run: RunInput, cfg: LabelConfig) -> tuple[pd.DataFrame, dict]:
+    """Rows and sidecar run entry of one sequence (errors name the sequence and file)."""
+    seq_dir = root / "sequences" / run.sequence
+    gt_path = root / "poses" / f"{run.sequence}.txt"
+    if not gt_path.is_file():
+        raise LabelError(f"sequence {run.sequence}: no ground truth {gt_path}")
+    for name in RUN_FILES:
+        if not (run.path / name).is_file():
+            raise LabelError(f"sequence {run.sequence}: run directory {run.path} has no {name}")
+    try:
+        seq = kitti.open_sequence(seq_dir)
+    except KittiFormatError as err:
+        raise LabelError(f"sequence {run.sequence}: {err}") from err
+    traj, status_path = run.path / "trajectory.txt", run.path / "status.csv"
+    aligned = load_run(gt_path, traj, status_path)
+    errors = label_run(aligned, delta=cfg.delta, anchor=cfg.anchor)
+    status = aligned.status
+    assert status is not None  # load_run was given the status file
+    off = np.flatnonzero(np.abs(status.timestamps - seq.times) > TIME_TOL_S)
+    if len(off):
+        i = int(off[0])
+        raise LabelError(
+            f"{status_path}:{i + 2}: timestamp {float(status.timestamps[i])!r} of frame {i} does not "
+            f"match {seq_dir / 'times.txt'} ({float(seq.times[i])!r}, tolerance {TIME_TOL_S} s)"
+        )
+    f = errors.frames
+
+    def paths(files: tuple[Path, ...]) -> list[str | None]:
+        if not files:
+            return [None] * len(f)
+        return [str(files[i].resolve()) for i in f]
+
+    rows = pd.DataFrame(
+        {
+            "sequence": run.sequence,
+            "frame": f,
+            "timestamp": seq.times[f],
+            "image_0": paths(seq.image_0),
+            "image_1": paths(seq.image_1),
+            "velodyne": paths(seq.velodyne),
+            "rpe_t": errors.rpe_t,
+            "rpe_r": errors.rpe_r,
+        }
+    )
+    entry = {
+        "run_dir": str(run.path.resolve()),
+        "frames": len(seq),
+        "labelled": len(f),
+        "summary": errors.summary(),
+        "segments": segment_errors(
+            aligned.gt_poses, aligned.dense_estimate(), aligned.has_estimate()
+        ).as_dict(),
+        "sha256": {
+            "trajectory.txt": sha256(traj),
+            "status.csv": sha256(status_path),
+            "ground_truth": sha256(gt_path),
+        },
+        "run_json": _read_run_json(run.path / "run.json"),
+        "sensors": [s for s in ("image_0", "image_1", "velodyne") if getattr(seq, s)],
+    }
+    return rows, entry
+
+
+def _json_ready(value: Any) -> Any:
+    """NaN/inf (a summary of nothing) → null, so the sidecar is strict JSON."""
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    if isinstance(value, Mapping):
+        return {k: _json_ready(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_ready(v) for v in value]
+    return value
+
+
+def write_table(table: pd.DataFrame, sidecar: dict[str, Any], out: Path) -> Path:
+    """Write the table and its sidecar atomically (both renamed only when both are written)."""
+    fmt = TableFormat.for_path(out)
+    text = json.dumps(sidecar, indent=2, sort_keys=True, allow_nan=False) + "\n"
+    with atomic_path(out) as tmp_table, atomic_path(sidecar_path(out)) as tmp_side:
+        if fmt is TableFormat.PARQUET:
+            table.to_parquet(tmp_table, index=False)
+        else:
+            table.to_csv(tmp_table, index=False)
+        tmp_side.write_text(text)
+    return out
+
+
+def read_table(path: str | os.PathLike[str]) -> tuple[pd.DataFrame, dict[str, Any]]:
+    """Read a table and its sidecar; refuse a table without its sidecar."""
+    path = Path(path)
+    fmt = TableFormat.for_path(path)
+    side = sidecar_path(path)
+    if not path.is_file() or not side.is_file():
+        raise LabelError(f"{path}: table or its sidecar {side.name} does not exist")
+    try:
+        if fmt is TableFormat.PARQUET:
+            table = pd.read_parquet(path)
+        else:
+            table = pd.read_csv(path, dtype={"sequence": str})
+        meta = json.loads(side.read_text())
+    except (OSError, ValueError) as err:
+        raise LabelError(f"{path}: cannot read table: {err}") from err
+    missing = [c for c in BASE_COLUMNS if c not in table.columns]
+    if missing:
+        raise LabelError(f"{path}: missing column(s) {', '.join(missing)}")
+    return table, meta
+
+
+def _sidecar(
+    table_path: Path, cfg: LabelConfig, split_meta: dict, extra: Mapping[str, Any]
+) -> dict[str, Any]:
+    config = cfg.as_dict()
+    sidecar = {
+        "version": SIDECAR_VERSION,
+        "table": table_path.name,
+        "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        "slamperf_version": __version__,
+        "config": config,
+        "config_hash": config_hash(config),
+        "split": split_meta,
+        **extra,
+    }
+    return _json_ready(sidecar)
+
+
+def build_table(
+    root: str | os.PathLike[str],
+    runs: list[RunInput],
+    cfg: LabelConfig,
+    out: str | os.PathLike[str],
+) -> tuple[pd.DataFrame, dict[str, Any]]:
+    """Label every run, split, classify and write ``out`` + sidecar; return both."""
+    root, out = Path(root), Path(out)
+    TableFormat.for_path(out)
+    if not runs:
+        raise LabelError("label build: no SLAM runs given")
+    names = [r.sequence for r in runs]
+    dupes = sorted({s for s in names if names.count(s) > 1})
+    if dupes:
+        raise LabelError(f"label build: more than one run for sequence(s) {', '.join(dupes)}")
+    parts, entries = [], {}
+    for run in tqdm(runs, desc="label", unit="seq", disable=None):
+        rows, entries[run.sequence] = _label_sequence(root, run, cfg)
+        parts.append(rows)
+    table, split_meta = apply_labels(pd.concat(parts, ignore_index=True), cfg)
+    sidecar = _sidecar(out, cfg, split_meta, {"root": str(root.resolve()), "runs": entries})
+    write_table(table, sidecar, out)
+    return table, sidecar
+
+
+def resplit_table(
+    table_path: str | os.PathLike[str], cfg: LabelConfig, out: str | os.PathLike[str]
+) -> tuple[pd.DataFrame, dict[str, Any]]:
+    """Re-split an existing table: new split, classes from the new training part, new sidecar.
+
+    The raw errors are reused, so ``delta`` and ``anchor`` must be those the table was made
+    with.
+    """
+    table_path, out = Path(table_path), Path(out)
+    TableFormat.for_path(out)
+    table, old = read_table(table_path)
+    made = old.get("config", {})
+    for key, value in (("delta", cfg.delta), ("anchor", cfg.anchor.value)):
+        if made.get(key) != value:
+            raise LabelError(
+                f"{table_path}: made with labels.{key} = {made.get(key)!r}, config asks "
+                f"{value!r}; re-splitting cannot change it (rebuild the table)"
+            )
+    table, split_meta = apply_labels(table[list(BASE_COLUMNS)], cfg)
+    extra = {
+        "root": old.get("root"),
+        "runs": old.get("runs", {}),
+        "resplit_from": {"table": str(table_path.resolve()), "sha256": sha256(table_path)},
+    }
+    sidecar = _sidecar(out, cfg, split_meta, extra)
+    write_table(table, sidecar, out)
+    return table, sidecar
