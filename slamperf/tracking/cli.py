@@ -1,0 +1,133 @@
+"""``slamperf mlflow init|serve|merge|launch`` and ``slamperf figures``.
+
+``--uri`` defaults to ``$MLFLOW_TRACKING_URI`` or the SQLite store
+``results/mlflow/mlflow.db`` under the current directory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+import yaml
+
+from slamperf.errors import TrackingError
+
+
+def _default_uri() -> str:
+    from slamperf.tracking.store import default_uri
+
+    return os.environ.get("MLFLOW_TRACKING_URI") or default_uri()
+
+
+def _init(args: argparse.Namespace) -> int:
+    from slamperf.tracking.store import init_store
+
+    info = init_store(args.uri or _default_uri(), args.experiment, args.artifact_location)
+    print(info.experiment_id)  # alone on stdout, so a launcher can capture it
+    return 0
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from slamperf.tracking.serve import ServerSpec, serve
+
+    spec = ServerSpec(
+        backend_uri=args.backend_store_uri or _default_uri(),
+        artifacts=Path(args.artifacts),
+        host=args.host,
+        port=args.port,
+        workers=args.workers,
+        ui_only=args.ui,
+    )
+    return serve(spec)
+
+
+def _merge(args: argparse.Namespace) -> int:
+    from slamperf.tracking.merge import merge
+
+    report = merge(args.sources, args.into)
+    print(
+        f"merged into {args.into}: {report.copied} runs copied ({report.redone} redone), "
+        f"{report.skipped} already present, {report.models} models; "
+        f"experiments: {', '.join(sorted(report.experiments)) or 'none'}"
+    )
+    return 0
+
+
+def _launch(args: argparse.Namespace) -> int:
+    from slamperf.tracking.runs import start_launch_run
+
+    try:
+        grid = yaml.safe_load(Path(args.grid_file).read_text())
+    except (OSError, yaml.YAMLError) as err:
+        raise TrackingError(f"{args.grid_file}: cannot read the grid: {err}") from err
+    tags = dict(tag.split("=", 1) for tag in args.tag)
+    handle = start_launch_run(
+        args.uri or _default_uri(), args.experiment_id, grid, name=args.name, tags=tags
+    )
+    print(handle.run_id)
+    return 0
+
+
+def _figures(args: argparse.Namespace) -> int:
+    from slamperf.tracking.figures import build_figures
+
+    result = build_figures(
+        args.uri or _default_uri(),
+        args.experiment,
+        Path(args.out),
+        split=args.split,
+        only=args.only,
+    )
+    for path in result.files:
+        print(path)
+    return 0
+
+
+def _tag(text: str) -> str:
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected KEY=VALUE")
+    return text
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``mlflow`` (with init/serve/merge/launch) and ``figures``."""
+    mlflow = subparsers.add_parser("mlflow", help="MLflow store: init, serve, merge, launch")
+    sub = mlflow.add_subparsers(dest="mlflow_command", metavar="ACTION", required=True)
+
+    p = sub.add_parser("init", help="create the store and the experiment; print its id")
+    p.add_argument("--uri", help="tracking URI (sqlite:////abs.db, postgresql://…, http://…)")
+    p.add_argument("--experiment", required=True, help="experiment name (one per study)")
+    p.add_argument("--artifact-location", help="artifact directory or URI (made absolute)")
+    p.set_defaults(func=_init)
+
+    p = sub.add_parser("serve", help="run a tracking server (binds 127.0.0.1 by default)")
+    p.add_argument("--backend-store-uri", help="sqlite:////abs.db or postgresql+psycopg://…")
+    p.add_argument("--artifacts", required=True, help="artifact directory (shared filesystem)")
+    p.add_argument("--host", default="127.0.0.1", help="interface to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=5000, help="port (0 = any free port)")
+    p.add_argument("--workers", type=int, default=2, help="server worker processes")
+    p.add_argument("--ui", action="store_true", help="run `mlflow ui` (single process)")
+    p.set_defaults(func=_serve)
+
+    p = sub.add_parser("merge", help="import per-task stores into one, idempotently")
+    p.add_argument("sources", nargs="+", metavar="SRC", help="store URI or .db file")
+    p.add_argument("--into", required=True, help="target store URI or .db file")
+    p.set_defaults(func=_merge)
+
+    p = sub.add_parser("launch", help="find or create a grid launch's parent run; print its id")
+    p.add_argument("--uri", help="tracking URI")
+    p.add_argument("--experiment-id", required=True, help="from `slamperf mlflow init`")
+    p.add_argument("--grid-file", required=True, help="the grid YAML (its hash names the launch)")
+    p.add_argument("--name", help="run name of the parent")
+    p.add_argument("--tag", action="append", default=[], type=_tag, help="KEY=VALUE tag")
+    p.set_defaults(func=_launch)
+
+    p = subparsers.add_parser("figures", help="rebuild the paper's figures from MLflow")
+    p.add_argument("--experiment", required=True, help="experiment name")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--uri", help="tracking URI")
+    p.add_argument("--split", default="val", choices=["train", "val"], help="matrices' split")
+    p.add_argument("--only", nargs="+", metavar="FIG", help="subset, e.g. fig2 fig5")
+    p.set_defaults(func=_figures)

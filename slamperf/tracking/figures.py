@@ -1,0 +1,149 @@
+"""Rebuild the paper's figures from MLflow alone.
+
+- Figure 2: aggregated probability matrices (translation, rotation) of Experiment 1's frozen
+  baseline (``experiment_group=exp1``, ``freeze=frozen``).
+- Figures 3 and 4: training and validation loss (``train.loss``, ``val.loss``) per epoch,
+  one line per freezing configuration of Experiment 2 (``experiment_group=exp2``).
+- Figures 5 and 6: aggregated probability matrices of Experiment 3's final configuration
+  trained with EMD² (``loss=emd2``) and with CE (``loss=ce``).
+
+Aggregated probability matrix: row i = true class i, column j = mean predicted probability
+of class j over the frames of class i (the ``{split}.{head}.aggregated_probs`` the training
+logs, K×K). Each figure is written as ``figN.png`` and ``figN.pdf``; the numbers behind all
+figures go to ``figures.json`` so they can be checked against the store.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import slamperf.tracking  # noqa: F401  (offline environment before mlflow is imported)
+from slamperf.atomic import write_text
+from slamperf.errors import TrackingError
+from slamperf.tracking import select
+from slamperf.tracking.plots import draw_matrix, new_figure, save_figure
+from slamperf.tracking.select import FREEZE_TAG, GROUP_TAG, HEAD_TITLES, LOSS_TAG, Group, Head
+from slamperf.tracking.store import experiment_id
+from slamperf.tracking.tables import results_table, write_table
+
+
+@dataclass
+class FigureSet:
+    """What :func:`build_figures` wrote: the data behind each figure and the files."""
+
+    data: dict[str, Any] = field(default_factory=dict)
+    files: list[Path] = field(default_factory=list)
+
+
+def _matrices_figure(client, exp_id: str, tags: dict[str, str], split: str, label: str):
+    run = select.one_run(client, exp_id, tags, label)
+    matrices = {
+        head.value: select.final_matrix(client, run, f"{split}.{head}.aggregated_probs", label)
+        for head in Head
+    }
+    fig = new_figure(7.0, 3.3)
+    axes = fig.subplots(1, 2)
+    for ax, head in zip(axes, Head, strict=True):
+        draw_matrix(ax, matrices[head.value], HEAD_TITLES[head], vmax=1.0)
+    fig.suptitle(label)
+    data = {"run_id": run.info.run_id, "matrices": {k: v.tolist() for k, v in matrices.items()}}
+    return fig, data
+
+
+def figure2(client, exp_id: str, split: str):
+    """Experiment 1, frozen baseline: aggregated probabilities per RPE component."""
+    tags = {GROUP_TAG: Group.EXP1.value, FREEZE_TAG: select.FROZEN}
+    return _matrices_figure(client, exp_id, tags, split, f"Figure 2: frozen baseline ({split})")
+
+
+def _loss_figure(client, exp_id: str, split: str, number: int):
+    label = f"Figure {number}: {'training' if split == 'train' else 'validation'} loss"
+    runs = select.finished_runs(client, exp_id, {GROUP_TAG: Group.EXP2.value})
+    if not runs:
+        raise TrackingError(
+            f"{label}: no FINISHED run in experiment {exp_id} with {GROUP_TAG}={Group.EXP2}; "
+            "run Experiment 2 of the grid first"
+        )
+    curves: dict[str, dict[str, Any]] = {}
+    for run in runs:
+        freeze = run.data.tags.get(FREEZE_TAG)
+        if not freeze:
+            raise TrackingError(f"{label}: run {run.info.run_id} has no tag {FREEZE_TAG}")
+        if freeze in curves:
+            raise TrackingError(
+                f"{label}: two FINISHED exp2 runs with {FREEZE_TAG}={freeze} "
+                f"({curves[freeze]['run_id']}, {run.info.run_id}); expected one per configuration"
+            )
+        steps, values = select.history(client, run, f"{split}.loss", label)
+        curves[freeze] = {
+            "run_id": run.info.run_id,
+            "epochs": steps.tolist(),
+            "loss": values.tolist(),
+        }
+    fig = new_figure(5.0, 3.4)
+    ax = fig.add_subplot()
+    for freeze in sorted(curves):
+        ax.plot(curves[freeze]["epochs"], curves[freeze]["loss"], marker="o", ms=3, label=freeze)
+    ax.set_xlabel("epoch")
+    ax.set_ylabel(f"{split}.loss")
+    ax.set_title(label)
+    ax.grid(True, alpha=0.3)
+    ax.legend(title="freezing", fontsize=7)
+    return fig, {"curves": {k: curves[k] for k in sorted(curves)}}
+
+
+def _final_figure(client, exp_id: str, split: str, loss: select.Loss, number: int):
+    tags = {GROUP_TAG: Group.EXP3.value, LOSS_TAG: loss.value}
+    name = "EMD²" if loss is select.Loss.EMD2 else "CE"
+    return _matrices_figure(
+        client, exp_id, tags, split, f"Figure {number}: final configuration, {name} ({split})"
+    )
+
+
+FIGURES: dict[str, Callable[[Any, str, str], tuple[Any, dict]]] = {
+    "fig2": figure2,
+    "fig3": lambda c, e, s: _loss_figure(c, e, "train", 3),
+    "fig4": lambda c, e, s: _loss_figure(c, e, "val", 4),
+    "fig5": lambda c, e, s: _final_figure(c, e, s, select.Loss.EMD2, 5),
+    "fig6": lambda c, e, s: _final_figure(c, e, s, select.Loss.CE, 6),
+}
+
+
+def build_figures(
+    uri: str,
+    experiment: str,
+    out: Path,
+    *,
+    split: str = "val",
+    only: list[str] | None = None,
+) -> FigureSet:
+    """Write the figures (``only`` a subset of :data:`FIGURES`) and the results table to ``out``.
+
+    ``split``: whose matrices Figures 2, 5 and 6 show (``val`` by default). Every figure
+    needs its runs: a missing or ambiguous run raises :class:`TrackingError` before anything
+    of that figure is written.
+    """
+    from mlflow import MlflowClient
+
+    names = only or list(FIGURES)
+    unknown = sorted(set(names) - set(FIGURES))
+    if unknown:
+        raise TrackingError(f"figures: unknown {unknown}; expected some of {sorted(FIGURES)}")
+    client = MlflowClient(tracking_uri=uri)
+    exp_id = experiment_id(uri, experiment)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    result = FigureSet()
+    for name in names:
+        fig, data = FIGURES[name](client, exp_id, split)
+        result.files += save_figure(fig, out / name)
+        result.data[name] = data
+    table = results_table(client, exp_id)
+    result.files += write_table(table, out / "results")
+    write_text(out / "figures.json", json.dumps(result.data, indent=1, sort_keys=True) + "\n")
+    result.files.append(out / "figures.json")
+    return result

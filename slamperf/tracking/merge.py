@@ -1,0 +1,244 @@
+"""Import per-task stores into one store, idempotently.
+
+For clusters whose compute nodes cannot reach a tracking server: each task logs into its own
+SQLite store (on node-local or its own file), and ``slamperf mlflow merge SRC... --into URI``
+copies every run — tags, params, full metric histories, artifacts and logged models —
+into the experiment of the same name in the target. MLflow cannot create a run with a given
+id, so a copied run carries ``slamperf.merged_from`` = its source run id, and
+``slamperf.merge_complete`` = ``true`` once everything is copied: a second merge skips
+complete copies (adds nothing) and redoes a copy that a crash left half done. Parent links
+(``mlflow.parentRunId``) are rewritten to the copied parent, or kept when the parent already
+lives in the target (a launcher that created the parent there).
+"""
+
+from __future__ import annotations
+
+import logging
+import tempfile
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from tqdm import tqdm
+
+import slamperf.tracking  # noqa: F401  (offline environment before mlflow is imported)
+from slamperf.errors import TrackingError
+from slamperf.tracking.runs import PARENT_TAG
+from slamperf.tracking.store import init_store, sqlite_uri
+from slamperf.tracking.tags import PREFIX
+
+log = logging.getLogger(__name__)
+
+MERGED_FROM_TAG = f"{PREFIX}merged_from"
+MERGE_COMPLETE_TAG = f"{PREFIX}merge_complete"
+
+
+@dataclass
+class MergeReport:
+    """Counts of what one merge did."""
+
+    copied: int = 0
+    skipped: int = 0
+    redone: int = 0
+    models: int = 0
+    experiments: set[str] = field(default_factory=set)
+
+
+def as_uri(source: str) -> str:
+    """A store URI for ``source``: URIs pass through, a ``.db`` file becomes ``sqlite:///``."""
+    if "://" in source:
+        return source
+    path = Path(source)
+    if not path.is_file():
+        raise TrackingError(f"{source}: no such store file (expected a .db file or a store URI)")
+    return sqlite_uri(path)
+
+
+def _paged(fetch) -> Iterable:
+    token = None
+    while True:
+        page = fetch(token)
+        yield from page
+        token = page.token
+        if not token:
+            return
+
+
+def _all_runs(client, experiment_id: str) -> list:
+    from mlflow.entities import ViewType
+
+    return list(
+        _paged(
+            lambda token: client.search_runs(
+                [experiment_id], run_view_type=ViewType.ACTIVE_ONLY, page_token=token
+            )
+        )
+    )
+
+
+def _parents_first(runs: Sequence) -> list:
+    """Order runs so that a parent in the same source comes before its children."""
+    ids = {r.info.run_id for r in runs}
+    done: set[str] = set()
+    ordered: list = []
+    pending = list(runs)
+    while pending:
+        rest = []
+        for run in pending:
+            parent = run.data.tags.get(PARENT_TAG)
+            if parent in ids and parent not in done and parent != run.info.run_id:
+                rest.append(run)
+            else:
+                ordered.append(run)
+                done.add(run.info.run_id)
+        if len(rest) == len(pending):  # a cycle: cannot happen in MLflow, but never loop
+            ordered.extend(rest)
+            break
+        pending = rest
+    return ordered
+
+
+class _Target:
+    """The store runs are merged into, with an index of what it already holds."""
+
+    def __init__(self, uri: str) -> None:
+        from mlflow import MlflowClient
+
+        self.uri = uri
+        self.client = MlflowClient(tracking_uri=uri)
+        self.experiments: dict[str, str] = {}
+        self.copies: dict[str, object] = {}  # source run id -> copied run
+
+    def experiment(self, name: str) -> str:
+        if name not in self.experiments:
+            exp_id = init_store(self.uri, name).experiment_id
+            self.experiments[name] = exp_id
+            for run in _all_runs(self.client, exp_id):
+                source = run.data.tags.get(MERGED_FROM_TAG)
+                if source:
+                    self.copies[source] = run
+        return self.experiments[name]
+
+    def has_run(self, run_id: str) -> bool:
+        from mlflow.exceptions import MlflowException
+
+        try:
+            self.client.get_run(run_id)
+        except MlflowException:
+            return False
+        return True
+
+
+def _copy_run(src, target: _Target, run, exp_id: str, id_map: dict[str, str]) -> str:
+    from mlflow.entities import Metric, Param
+
+    tags = dict(run.data.tags)
+    parent = tags.get(PARENT_TAG)
+    if parent:
+        if parent in id_map:
+            tags[PARENT_TAG] = id_map[parent]
+        elif not target.has_run(parent):
+            log.warning("run %s: parent %s is in neither store; link kept", run.info.run_id, parent)
+    tags[MERGED_FROM_TAG] = run.info.run_id
+    tags.pop(MERGE_COMPLETE_TAG, None)
+    client = target.client
+    new = client.create_run(
+        exp_id, start_time=run.info.start_time, tags=tags, run_name=run.info.run_name
+    )
+    new_id = new.info.run_id
+    params = [Param(k, v) for k, v in run.data.params.items()]
+    for start in range(0, len(params), 100):
+        client.log_batch(new_id, params=params[start : start + 100])
+    metrics = [
+        Metric(m.key, m.value, m.timestamp, m.step)
+        for key in run.data.metrics
+        for m in src.get_metric_history(run.info.run_id, key)
+    ]
+    for start in range(0, len(metrics), 1000):
+        client.log_batch(new_id, metrics=metrics[start : start + 1000])
+    if src.list_artifacts(run.info.run_id):
+        with tempfile.TemporaryDirectory() as tmp:
+            local = src.download_artifacts(run.info.run_id, "", tmp)
+            client.log_artifacts(new_id, local)
+    return new_id
+
+
+def _copy_models(src, target: _Target, src_exp: str, exp_id: str, fresh: dict[str, str]) -> int:
+    """Copy the logged models (MLflow 3 keeps them outside the run) of freshly copied runs.
+
+    ``fresh``: source run id → id of its copy made by this merge.
+    """
+    import mlflow.artifacts
+
+    count = 0
+    models = list(_paged(lambda t: src.search_logged_models([src_exp], page_token=t)))
+    for model in models:
+        new_run = fresh.get(model.source_run_id or "")
+        if new_run is None:
+            continue
+        copy = target.client.create_logged_model(
+            exp_id,
+            name=model.name,
+            source_run_id=new_run,
+            tags={**model.tags, MERGED_FROM_TAG: model.model_id},
+            params=model.params,
+            model_type=model.model_type,
+        )
+        with tempfile.TemporaryDirectory() as tmp:
+            local = mlflow.artifacts.download_artifacts(
+                artifact_uri=model.artifact_location, dst_path=tmp, tracking_uri=src.tracking_uri
+            )
+            target.client.log_model_artifacts(copy.model_id, local)
+        target.client.finalize_logged_model(copy.model_id, "READY")
+        count += 1
+    return count
+
+
+def merge(sources: Sequence[str], into: str) -> MergeReport:
+    """Copy every active run of every experiment with runs in ``sources`` into ``into``."""
+    from mlflow import MlflowClient
+
+    if not sources:
+        raise TrackingError("merge: no source stores given")
+    target = _Target(as_uri(into))
+    report = MergeReport()
+    for source in sources:
+        uri = as_uri(source)
+        if uri == target.uri:
+            raise TrackingError(f"merge: source {source} is the target store")
+        src = MlflowClient(tracking_uri=uri)
+        for experiment in src.search_experiments():
+            runs = _all_runs(src, experiment.experiment_id)
+            if not runs:
+                continue
+            exp_id = target.experiment(experiment.name)
+            report.experiments.add(experiment.name)
+            id_map: dict[str, str] = {}
+            fresh: dict[str, str] = {}
+            for run in tqdm(_parents_first(runs), desc=f"merge {experiment.name}", leave=False):
+                rid = run.info.run_id
+                existing = target.copies.get(rid)
+                if existing is not None and existing.data.tags.get(MERGE_COMPLETE_TAG) == "true":
+                    id_map[rid] = existing.info.run_id
+                    report.skipped += 1
+                    continue
+                if existing is not None:
+                    target.client.delete_run(existing.info.run_id)
+                    report.redone += 1
+                id_map[rid] = fresh[rid] = _copy_run(src, target, run, exp_id, id_map)
+                report.copied += 1
+            report.models += _copy_models(src, target, experiment.experiment_id, exp_id, fresh)
+            for run in runs:
+                if run.info.run_id in fresh:
+                    _finish_copy(target.client, run, fresh[run.info.run_id])
+    return report
+
+
+def _finish_copy(client, run, new_id: str) -> None:
+    """Give the copy its source's status and end time, then mark it complete."""
+    status = run.info.status
+    if status in {"FINISHED", "FAILED", "KILLED"}:
+        client.set_terminated(new_id, status=status, end_time=run.info.end_time)
+    else:
+        client.update_run(new_id, status=status)
+    client.set_tag(new_id, MERGE_COMPLETE_TAG, "true")

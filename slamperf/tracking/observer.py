@@ -1,0 +1,307 @@
+"""``MlflowObserver``: logs one training run to MLflow (the training ↔ tracking contract).
+
+Implements ``slamperf.learn.observer.TrainingObserver`` by duck typing (no import of the
+learning package). What lands in the run:
+
+- params: every resolved config value, flattened (:mod:`slamperf.tracking.params`);
+  artifact ``config.resolved.json`` keeps the untruncated config.
+- tags: see :mod:`slamperf.tracking.tags` (config hash, git, SLURM, labels, SLAM,
+  ``slamperf.run_dir``, ``slamperf.checkpoint``) plus the ``tags`` given by the grid task,
+  and ``mlflow.parentRunId`` when a parent is given.
+- metrics per epoch (step = epoch) named ``{split}.{head}.{metric}`` / ``{split}.loss``;
+  at the end the numeric entries of ``result`` (including ``baseline.*``) at the last epoch.
+- matrices (``{split}.{head}.confusion``, ``{split}.{head}.aggregated_probs``) as JSON
+  ``matrices/epoch_NNNN/NAME.json`` each epoch and ``matrices/final/NAME.json`` plus a PNG
+  ``figures/NAME.png`` at the end; label sidecar (quantile edges) and label plots under
+  ``labels/``; the model as an MLflow PyTorch model named ``model`` with an input example.
+
+Retries: on start the run is looked up by config hash (:func:`runs.find_or_create_run`). A
+FINISHED run makes the observer inert (``skipped`` is True) — the grid task should check
+:meth:`MlflowObserver.existing_outcome` first and not train at all. A crashed run is
+resumed. Re-logging a metric at a step it already has is skipped, so after a resume each
+metric has exactly one value per epoch (the first one logged wins).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import tempfile
+import time
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import slamperf.tracking  # noqa: F401  (offline environment before mlflow is imported)
+from slamperf.errors import TrackingError
+from slamperf.tracking import runs
+from slamperf.tracking.params import config_params, flatten
+from slamperf.tracking.plots import matrix_figure
+from slamperf.tracking.tags import PREFIX, git_tags, label_tags, slam_tags, slurm_tags
+
+log = logging.getLogger(__name__)
+
+MODEL_NAME = "model"
+FINAL_MATRICES = "matrices/final"
+_BATCH = 100  # MLflow accepts at most 100 params/tags and 1000 metrics per log_batch
+
+
+def _chunks(items: Sequence, size: int) -> Iterable[Sequence]:
+    for start in range(0, len(items), size):
+        yield items[start : start + size]
+
+
+def _now_ms() -> int:
+    return int(time.time() * 1000)
+
+
+def numeric_items(result: Mapping[str, Any], prefix: str = "") -> dict[str, float]:
+    """Flat ``key → float`` of every int/float in a (nested) result; bools and text dropped."""
+    out: dict[str, float] = {}
+    for key, value in result.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            out.update(numeric_items(value, f"{name}."))
+        elif isinstance(value, int | float) and not isinstance(value, bool):
+            out[name] = float(value)
+    return out
+
+
+class MlflowObserver:
+    """Log one configuration's training to MLflow; safe to use again on a retried task.
+
+    ``tracking_uri``/``experiment_id``: from ``slamperf mlflow init`` (never created here).
+    ``parent_run_id``: the grid launch's run. ``tags``: from the grid task (hypothesis,
+    experiment_group, freeze, loss, split, …). Keyword-only extras: ``label_sidecar`` (the
+    label table's JSON sidecar: provenance tags and quantile edges), ``label_plots`` (files
+    logged under ``labels/``), ``slam_run_json`` (backend/image tags), ``run_name``,
+    ``log_model`` (False skips the model artifact, e.g. for quick tests).
+    """
+
+    def __init__(
+        self,
+        tracking_uri: str,
+        experiment_id: str,
+        parent_run_id: str | None = None,
+        tags: Mapping[str, str] | None = None,
+        *,
+        label_sidecar: Path | None = None,
+        label_plots: Sequence[Path] = (),
+        slam_run_json: Path | None = None,
+        run_name: str | None = None,
+        log_model: bool = True,
+    ) -> None:
+        from mlflow import MlflowClient
+
+        self.tracking_uri = tracking_uri
+        self.experiment_id = str(experiment_id)
+        self.parent_run_id = parent_run_id
+        self.tags = dict(tags or {})
+        self.label_sidecar = Path(label_sidecar) if label_sidecar else None
+        self.label_plots = [Path(p) for p in label_plots]
+        self.slam_run_json = Path(slam_run_json) if slam_run_json else None
+        self.run_name = run_name
+        self.log_model = log_model
+        self.client = MlflowClient(tracking_uri=tracking_uri)
+        self.run_id: str | None = None
+        self.outcome: runs.Outcome | None = None
+        self._logged: set[tuple[str, int]] = set()
+        self._last_step = 0
+        self._last_matrices: dict[str, list[list[float]]] = {}
+
+    @property
+    def skipped(self) -> bool:
+        """True when the run was already FINISHED: nothing is logged."""
+        return self.outcome is runs.Outcome.FINISHED
+
+    def config_hash(self, config: Mapping[str, Any]) -> str:
+        """The grid's ``slamperf.config_hash`` tag if given, else the hash of ``config``."""
+        return self.tags.get(runs.CONFIG_HASH_TAG) or runs.config_hash(config)
+
+    def existing_outcome(self, config: Mapping[str, Any]) -> runs.Outcome | None:
+        """Status of this configuration's run before starting: None, or FINISHED/RESUMED-able."""
+        found = runs.find_runs(
+            self.tracking_uri, self.experiment_id, runs.CONFIG_HASH_TAG, self.config_hash(config)
+        )
+        if not found:
+            return None
+        finished = found[0].info.status == "FINISHED"
+        return runs.Outcome.FINISHED if finished else runs.Outcome.RESUMED
+
+    # -- TrainingObserver -------------------------------------------------------------
+
+    def on_start(self, config: Mapping[str, Any], run_dir: Path) -> None:
+        """Find or create the run, then log params, tags, config and label artifacts."""
+        run_dir = Path(run_dir).resolve()
+        digest = self.config_hash(config)
+        tags: dict[str, Any] = {
+            **git_tags(),
+            **slurm_tags(),
+            runs.KIND_TAG: runs.RunKind.CONFIG.value,
+            f"{PREFIX}run_dir": str(run_dir),
+            f"{PREFIX}checkpoint": str(run_dir / "checkpoint.pt"),
+        }
+        if self.label_sidecar:
+            tags.update(label_tags(self.label_sidecar))
+        if self.slam_run_json:
+            tags.update(slam_tags(self.slam_run_json))
+        tags.update(self.tags)
+        if self.parent_run_id:
+            tags[runs.PARENT_TAG] = self.parent_run_id
+        name = self.run_name or "-".join(
+            p for p in (self.tags.get(f"{PREFIX}hypothesis"), digest[:8]) if p
+        )
+        handle = runs.find_or_create_run(
+            self.tracking_uri,
+            self.experiment_id,
+            runs.CONFIG_HASH_TAG,
+            digest,
+            run_name=name,
+            tags=tags,
+        )
+        self.run_id, self.outcome = handle.run_id, handle.outcome
+        if self.skipped:
+            log.warning("run %s (config %s) is FINISHED; not logging again", self.run_id, digest)
+            return
+        if self.outcome is runs.Outcome.RESUMED:
+            log.info("resuming run %s (config %s)", self.run_id, digest)
+            self._load_logged()
+        self._log_params(config)
+        self.client.log_dict(self.run_id, dict(config), "config.resolved.json")
+        self._log_labels()
+
+    def on_epoch_end(
+        self,
+        epoch: int,
+        metrics: Mapping[str, float],
+        matrices: Mapping[str, list[list[float]]],
+    ) -> None:
+        """Metrics at step ``epoch`` (once per key and step) and this epoch's matrices."""
+        if self._inactive():
+            return
+        self._log_metrics(metrics, int(epoch))
+        for name, matrix in matrices.items():
+            self.client.log_dict(
+                self.run_id,
+                {"name": name, "epoch": int(epoch), "matrix": matrix},
+                f"matrices/epoch_{int(epoch):04d}/{name}.json",
+            )
+        if matrices:
+            self._last_matrices = {name: [list(r) for r in m] for name, m in matrices.items()}
+        self._last_step = max(self._last_step, int(epoch))
+
+    def on_end(self, result: Mapping[str, Any], model: Any, input_example: Any) -> None:
+        """Final metrics/baselines, final matrices and figures, the model; then FINISHED."""
+        if self._inactive():
+            return
+        self._log_metrics(numeric_items(result), self._last_step)
+        self.client.log_dict(
+            self.run_id, json.loads(json.dumps(result, default=str)), "result.json"
+        )
+        matrices = self._last_matrices or self._logged_matrices()
+        for name, matrix in matrices.items():
+            self.client.log_dict(
+                self.run_id,
+                {"name": name, "epoch": self._last_step, "matrix": matrix},
+                f"{FINAL_MATRICES}/{name}.json",
+            )
+            fig = matrix_figure(matrix, name, fmt=".0f" if name.endswith("confusion") else ".2f")
+            self.client.log_figure(self.run_id, fig, f"figures/{name}.png")
+        if self.log_model and model is not None:
+            self._log_model(model, input_example)
+        self.client.set_terminated(self.run_id, status="FINISHED")
+
+    # -- helpers ----------------------------------------------------------------------
+
+    def _inactive(self) -> bool:
+        if self.run_id is None:
+            raise TrackingError("MlflowObserver: on_start must be called before other hooks")
+        return self.skipped
+
+    def _load_logged(self) -> None:
+        """Remember (key, step) pairs already in the run so a resume does not repeat them."""
+        run = self.client.get_run(self.run_id)
+        for key in run.data.metrics:
+            for metric in self.client.get_metric_history(self.run_id, key):
+                self._logged.add((key, metric.step))
+                self._last_step = max(self._last_step, metric.step)
+
+    def _log_params(self, config: Mapping[str, Any]) -> None:
+        from mlflow.entities import Param
+
+        existing = self.client.get_run(self.run_id).data.params
+        wanted = config_params(config)
+        for key, value in wanted.items():
+            if key in existing and existing[key] != value:
+                raise TrackingError(
+                    f"run {self.run_id}: param {key} was {existing[key]!r}, now {value!r}; "
+                    "a resumed run must have the same configuration"
+                )
+        todo = [Param(k, v) for k, v in wanted.items() if k not in existing]
+        for chunk in _chunks(todo, _BATCH):
+            self.client.log_batch(self.run_id, params=list(chunk))
+
+    def _log_metrics(self, metrics: Mapping[str, float], step: int) -> None:
+        from mlflow.entities import Metric
+
+        stamp = _now_ms()
+        todo = []
+        for key, value in metrics.items():
+            if (key, step) in self._logged:
+                continue
+            number = float(value)
+            todo.append(Metric(key, number, stamp, step))
+            self._logged.add((key, step))
+            if math.isnan(number):
+                log.warning("run %s: metric %s is NaN at step %d", self.run_id, key, step)
+        for chunk in _chunks(todo, 1000):
+            self.client.log_batch(self.run_id, metrics=list(chunk))
+
+    def _log_labels(self) -> None:
+        if self.label_sidecar:
+            data = json.loads(self.label_sidecar.read_text())
+            edges = {k: v for k, v in flatten(data).items() if "edges" in k}
+            self.client.log_artifact(self.run_id, str(self.label_sidecar), "labels")
+            if edges:
+                self.client.log_dict(
+                    self.run_id,
+                    {k: json.loads(v) for k, v in edges.items()},
+                    "labels/quantile_edges.json",
+                )
+        for plot in self.label_plots:
+            if not plot.is_file():
+                raise TrackingError(f"{plot}: label plot not found")
+            self.client.log_artifact(self.run_id, str(plot), "labels")
+
+    def _logged_matrices(self) -> dict[str, list[list[float]]]:
+        """The last epoch's matrices from the run's artifacts (a resume after the last epoch)."""
+        epochs = [f.path for f in self.client.list_artifacts(self.run_id, "matrices") if f.is_dir]
+        epochs = sorted(p for p in epochs if Path(p).name.startswith("epoch_"))
+        if not epochs:
+            return {}
+        with tempfile.TemporaryDirectory() as tmp:
+            local = Path(self.client.download_artifacts(self.run_id, epochs[-1], tmp))
+            return {
+                p.stem: json.loads(p.read_text())["matrix"] for p in sorted(local.glob("*.json"))
+            }
+
+    def _log_model(self, model: Any, input_example: Any) -> None:
+        import mlflow
+        import mlflow.pytorch
+        import torch
+
+        previous = mlflow.get_tracking_uri()
+        mlflow.set_tracking_uri(self.tracking_uri)
+        try:
+            with mlflow.start_run(run_id=self.run_id):
+                mlflow.pytorch.log_model(
+                    model,
+                    name=MODEL_NAME,
+                    input_example=input_example,
+                    serialization_format="pickle",
+                    # Explicit requirements: inference would start a subprocess per model.
+                    pip_requirements=[f"torch=={torch.__version__.split('+')[0]}"],
+                )
+        finally:
+            mlflow.set_tracking_uri(previous)

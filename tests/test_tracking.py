@@ -1,0 +1,308 @@
+"""Store creation, run logging, resume/skip, merge and the CLI, on real SQLite stores."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from mlflow import MlflowClient
+from test_tracking_support import (
+    K,
+    migrated_template,
+    simulate_training,
+    store_copy,
+    write_sidecar,
+)
+
+from slamperf.cli import main
+from slamperf.errors import TrackingError
+from slamperf.tracking import params, tags
+from slamperf.tracking.merge import MERGE_COMPLETE_TAG, MERGED_FROM_TAG, merge
+from slamperf.tracking.observer import MlflowObserver
+from slamperf.tracking.offline import OFFLINE_ENV
+from slamperf.tracking.runs import (
+    CONFIG_HASH_TAG,
+    PARENT_TAG,
+    Outcome,
+    config_hash,
+    start_launch_run,
+)
+from slamperf.tracking.store import experiment_id, init_store, sqlite_uri
+
+CONFIG = {
+    "study": {"name": "demo", "seed": 3},
+    "train": {"loss": "emd2", "freeze": "fc", "lrs": [1e-3, 1e-4], "epochs": 3, "none": None},
+    "labels": {"delta": 1, "K": K, "notes": "x" * 7000},
+}
+
+
+@pytest.fixture(scope="session")
+def migrated_db(tmp_path_factory):
+    return migrated_template(tmp_path_factory)
+
+
+@pytest.fixture
+def store(tmp_path, migrated_db):
+    return init_store(store_copy(migrated_db, tmp_path / "store" / "mlflow.db"), "study")
+
+
+def _history(client, run_id, key):
+    return [(m.step, m.value) for m in client.get_metric_history(run_id, key)]
+
+
+def test_offline_environment_is_set():
+    for key, value in OFFLINE_ENV.items():
+        assert os.environ[key] == value
+
+
+def test_flatten_dotted_keys_json_lists_and_length_limit():
+    flat = params.flatten(CONFIG)
+    assert flat["train.lrs"] == "[0.001,0.0001]"
+    assert flat["train.none"] == "null"
+    assert flat["labels.K"] == "5"
+    limited = params.config_params(CONFIG)
+    assert len(limited["labels.notes"]) == params.MAX_PARAM_VALUE
+    assert limited["labels.notes"].endswith(params.TRUNCATED_MARK)
+    assert params.flatten({"a": {}}) == {"a": "{}"}
+
+
+def test_config_hash_ignores_key_order():
+    assert config_hash({"a": 1, "b": {"c": 2, "d": 3}}) == config_hash(
+        {"b": {"d": 3, "c": 2}, "a": 1}
+    )
+    assert config_hash({"a": 1}) != config_hash({"a": 2})
+
+
+def test_slurm_and_label_tags(tmp_path):
+    env = {
+        "SLURM_JOB_ID": "17",
+        "SLURM_ARRAY_JOB_ID": "16",
+        "SLURM_ARRAY_TASK_ID": "1",
+        "SLURMD_NODENAME": "n01",
+    }
+    assert tags.slurm_tags(env) == {
+        "slamperf.slurm_job_id": "17",
+        "slamperf.slurm_array_job_id": "16",
+        "slamperf.slurm_array_task_id": "1",
+        "slamperf.node": "n01",
+    }
+    found = tags.label_tags(write_sidecar(tmp_path / "labels.json"))
+    assert found["slamperf.dataset_sha256"] == "ab" * 32
+    assert len(found["slamperf.labels_sha256"]) == 64
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"provenance": ')
+    with pytest.raises(TrackingError, match=r"bad.json: line 1: label sidecar is not valid JSON"):
+        tags.label_tags(bad)
+
+
+def test_init_is_idempotent_and_uses_absolute_artifacts(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    uri = sqlite_uri(tmp_path / "results" / "mlflow.db")
+    first = init_store(uri, "my study")
+    again = init_store(uri, "my study")
+    assert first.created and not again.created
+    assert first.experiment_id == again.experiment_id == experiment_id(uri, "my study")
+    assert first.artifact_location == (tmp_path / "results" / "artifacts" / "my_study").as_uri()
+    with pytest.raises(TrackingError, match="no experiment named 'other'.*slamperf mlflow init"):
+        experiment_id(uri, "other")
+
+
+def test_observer_logs_a_full_run(store, tmp_path):
+    client = MlflowClient(store.tracking_uri)
+    parent = start_launch_run(store.tracking_uri, store.experiment_id, {"grid": [1, 2]}, name="g")
+    sidecar = write_sidecar(tmp_path / "labels.json")
+    plot = tmp_path / "labels_hist.png"
+    plot.write_bytes(b"\x89PNG fake plot bytes")
+    observer = MlflowObserver(
+        store.tracking_uri,
+        store.experiment_id,
+        parent.run_id,
+        {"slamperf.hypothesis": "h1", "slamperf.freeze": "fc"},
+        label_sidecar=sidecar,
+        label_plots=[plot],
+    )
+    model = torch.nn.Sequential(torch.nn.Flatten(), torch.nn.Linear(6 * 4 * 4, 2 * K))
+    example = np.zeros((1, 6, 4, 4), dtype=np.float32)
+    logged = simulate_training(
+        observer, CONFIG, tmp_path / "run", seed=1, model=model, input_example=example
+    )
+    run = client.get_run(logged.run_id)
+    assert run.info.status == "FINISHED"
+    assert run.info.experiment_id == store.experiment_id
+    assert run.data.tags[PARENT_TAG] == parent.run_id
+    assert run.data.tags[CONFIG_HASH_TAG] == config_hash(CONFIG)
+    assert run.data.tags["slamperf.hypothesis"] == "h1"
+    assert run.data.tags["slamperf.checkpoint"] == str(tmp_path / "run" / "checkpoint.pt")
+    assert run.data.tags["slamperf.dataset_sha256"] == "ab" * 32
+    assert len(run.data.tags["slamperf.git_commit"]) in (40, 7)  # a hash or "unknown"
+    assert run.data.tags["slamperf.git_dirty"] in {"true", "false", "unknown"}
+    assert run.data.params["train.loss"] == "emd2"
+    assert run.data.params["labels.K"] == "5"
+    for key in ("val.t.kappa", "train.r.loss", "val.loss"):
+        assert _history(client, logged.run_id, key) == [
+            (e, logged.metrics[e][key]) for e in range(3)
+        ]
+    assert run.data.metrics["baseline.prior.val.r.accuracy"] == pytest.approx(0.21)
+    names = {a.path for a in client.list_artifacts(logged.run_id, "matrices/final")}
+    assert "matrices/final/val.t.aggregated_probs.json" in names
+    local = client.download_artifacts(logged.run_id, "matrices/epoch_0001/val.r.confusion.json")
+    assert json.loads(Path(local).read_text())["matrix"] == logged.matrices[1]["val.r.confusion"]
+    figures = {a.path for a in client.list_artifacts(logged.run_id, "figures")}
+    assert "figures/train.t.aggregated_probs.png" in figures
+    labels = {a.path for a in client.list_artifacts(logged.run_id, "labels")}
+    assert labels == {"labels/labels.json", "labels/labels_hist.png", "labels/quantile_edges.json"}
+    edges = json.loads(
+        Path(client.download_artifacts(logged.run_id, "labels/quantile_edges.json")).read_text()
+    )
+    assert edges["quantile_edges.t"] == [0.0, 0.1, 0.2, 0.3, 0.4, 9.0]
+    # the model loads back as the original module and gives the same output
+    import mlflow.pytorch
+
+    (logged_model,) = client.search_logged_models([store.experiment_id])
+    assert logged_model.source_run_id == logged.run_id
+    loaded = mlflow.pytorch.load_model(logged_model.artifact_location)
+    x = torch.randn(2, 6, 4, 4)
+    assert torch.equal(loaded(x), model(x))
+
+
+def test_retry_resumes_without_duplicates_and_finished_run_is_skipped(store, tmp_path):
+    client = MlflowClient(store.tracking_uri)
+    uri, exp = store.tracking_uri, store.experiment_id
+    first = simulate_training(
+        MlflowObserver(uri, exp, tags={"slamperf.slurm_job_id": "1"}),
+        CONFIG,
+        tmp_path / "run",
+        seed=2,
+        crash_after=1,
+    )
+    assert client.get_run(first.run_id).info.status == "RUNNING"
+    # the requeued task re-runs epoch 1 (its checkpoint was from epoch 0) with other numbers
+    retry = MlflowObserver(uri, exp, tags={"slamperf.slurm_job_id": "2"})
+    assert retry.existing_outcome(CONFIG) is Outcome.RESUMED
+    second = simulate_training(retry, CONFIG, tmp_path / "run", seed=3, start_epoch=1)
+    assert retry.outcome is Outcome.RESUMED and second.run_id == first.run_id
+    runs = client.search_runs([exp])
+    assert len(runs) == 1
+    run = runs[0]
+    assert run.info.status == "FINISHED"
+    assert run.data.tags["slamperf.slurm_job_id"] == "2"
+    # one value per epoch: epochs 0-1 from the first try, epoch 2 from the retry
+    expected = [
+        (0, first.metrics[0]["val.t.mae"]),
+        (1, first.metrics[1]["val.t.mae"]),
+        (2, second.metrics[2]["val.t.mae"]),
+    ]
+    assert _history(client, run.info.run_id, "val.t.mae") == expected
+    # a third try of a FINISHED run logs nothing
+    third = MlflowObserver(uri, exp)
+    assert third.existing_outcome(CONFIG) is Outcome.FINISHED
+    simulate_training(third, CONFIG, tmp_path / "run", seed=4)
+    assert third.skipped
+    assert len(client.search_runs([exp])) == 1
+    assert _history(client, run.info.run_id, "val.t.mae") == expected
+
+
+def test_resume_with_a_changed_config_is_refused(store, tmp_path):
+    uri, exp = store.tracking_uri, store.experiment_id
+    hashed = {"slamperf.config_hash": "fixed"}
+    simulate_training(
+        MlflowObserver(uri, exp, tags=hashed), CONFIG, tmp_path, seed=1, crash_after=0
+    )
+    changed = {**CONFIG, "study": {"name": "other", "seed": 3}}
+    with pytest.raises(TrackingError, match="param study.name was 'demo', now 'other'"):
+        MlflowObserver(uri, exp, tags=hashed).on_start(changed, tmp_path)
+
+
+def test_observer_needs_on_start_first(store):
+    with pytest.raises(TrackingError, match="on_start must be called"):
+        MlflowObserver(store.tracking_uri, store.experiment_id).on_epoch_end(0, {}, {})
+
+
+def test_merge_copies_everything_once(tmp_path, migrated_db):
+    target = init_store(store_copy(migrated_db, tmp_path / "main.db"), "study")
+    parent = start_launch_run(target.tracking_uri, target.experiment_id, {"grid": 1})
+    sources, logged = [], []
+    for i in range(2):
+        src = init_store(store_copy(migrated_db, tmp_path / f"task{i}.db"), "study")
+        obs = MlflowObserver(src.tracking_uri, src.experiment_id, parent.run_id)
+        cfg = {**CONFIG, "task": i}
+        model = torch.nn.Linear(3, 2) if i == 0 else None
+        logged.append(
+            simulate_training(
+                obs,
+                cfg,
+                tmp_path / f"r{i}",
+                seed=i,
+                model=model,
+                input_example=np.zeros((1, 3), np.float32),
+            )
+        )
+        sources.append(str(tmp_path / f"task{i}.db"))
+    # a store with its own parent and child, to check the parent link is rewritten
+    own = init_store(store_copy(migrated_db, tmp_path / "own.db"), "study")
+    own_parent = start_launch_run(own.tracking_uri, own.experiment_id, {"grid": 2})
+    own_child = simulate_training(
+        MlflowObserver(own.tracking_uri, own.experiment_id, own_parent.run_id),
+        CONFIG,
+        tmp_path,
+        seed=9,
+    )
+    sources.append(own.tracking_uri)
+
+    report = merge(sources, str(tmp_path / "main.db"))
+    assert (report.copied, report.skipped, report.models) == (4, 0, 1)
+    client = MlflowClient(target.tracking_uri)
+    runs = {r.data.tags.get(MERGED_FROM_TAG): r for r in client.search_runs([target.experiment_id])}
+    assert len(runs) == 5  # 4 copies + the target's own parent (no merged_from tag)
+    for item in logged:
+        copy = runs[item.run_id]
+        assert copy.data.tags[PARENT_TAG] == parent.run_id
+        assert copy.data.tags[MERGE_COMPLETE_TAG] == "true"
+        assert copy.info.status == "FINISHED"
+        assert _history(client, copy.info.run_id, "train.loss") == [
+            (e, item.metrics[e]["train.loss"]) for e in range(3)
+        ]
+        assert client.list_artifacts(copy.info.run_id, "matrices/final")
+    assert runs[own_child.run_id].data.tags[PARENT_TAG] == runs[own_parent.run_id].info.run_id
+    (model,) = client.search_logged_models([target.experiment_id])
+    assert model.source_run_id == runs[logged[0].run_id].info.run_id
+
+    again = merge(sources, str(tmp_path / "main.db"))
+    assert (again.copied, again.skipped, again.models) == (0, 4, 0)
+    assert len(client.search_runs([target.experiment_id])) == 5
+    with pytest.raises(TrackingError, match="no such store file"):
+        merge([str(tmp_path / "missing.db")], str(tmp_path / "main.db"))
+
+
+def test_cli_init_and_launch(tmp_path, capsys, migrated_db):
+    uri = store_copy(migrated_db, tmp_path / "cli.db")
+    assert main(["mlflow", "init", "--uri", uri, "--experiment", "s"]) == 0
+    exp = capsys.readouterr().out.strip()
+    assert exp == experiment_id(uri, "s")
+    grid = tmp_path / "grid.yaml"
+    grid.write_text("freeze: [frozen, fc]\n")
+    args = ["mlflow", "launch", "--uri", uri, "--experiment-id", exp, "--grid-file", str(grid)]
+    assert main(args) == 0
+    first = capsys.readouterr().out.strip()
+    assert main(args) == 0
+    assert capsys.readouterr().out.strip() == first  # a relaunch finds the same parent
+    assert (
+        main(
+            [
+                "mlflow",
+                "launch",
+                "--uri",
+                uri,
+                "--experiment-id",
+                exp,
+                "--grid-file",
+                str(tmp_path / "nope.yaml"),
+            ]
+        )
+        == 2
+    )
+    assert "nope.yaml: cannot read the grid" in capsys.readouterr().err
