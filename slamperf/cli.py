@@ -19,7 +19,12 @@ from slamperf.errors import SlamperfError
 
 # Explicit registry of stage modules, in pipeline order. A stage that is not built
 # yet is simply not listed.
-STAGES: tuple[str, ...] = ("slamperf.labels.cli", "slamperf.tracking.cli", "slamperf.grid.cli")
+STAGES: tuple[str, ...] = (
+    "slamperf.labels.cli",
+    "slamperf.learn.cli",
+    "slamperf.tracking.cli",
+    "slamperf.grid.cli",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

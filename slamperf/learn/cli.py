@@ -1,0 +1,69 @@
+"""CLI: ``slamperf train`` and ``slamperf weights fetch|path`` (thin wrappers).
+
+``slamperf train`` exits 0 when the run finished, 75 when a stop signal checkpointed it
+(requeue and rerun with ``--resume``), 2 on bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+
+from slamperf.learn import weights
+from slamperf.learn.config import Arch, load_yaml
+from slamperf.learn.train import TrainingInterrupted, train
+
+log = logging.getLogger(__name__)
+
+
+def _train(args: argparse.Namespace) -> int:
+    config = load_yaml(args.config) if args.config else {}
+    section = dict(config.get("train", config) or {})
+    if args.table:
+        section["table"] = args.table
+    try:
+        result = train(section, args.out, resume=args.resume)
+    except TrainingInterrupted as err:
+        log.warning("%s", err)
+        return err.exit_code
+    summary = {k: v for k, v in result["metrics"].items() if k.endswith((".kappa", ".loss"))}
+    print(json.dumps({"run_dir": result["run_dir"], **summary}, indent=1, sort_keys=True))
+    return 0
+
+
+def _weights_fetch(args: argparse.Namespace) -> int:
+    print(weights.fetch(Arch(args.arch)))
+    return 0
+
+
+def _weights_path(args: argparse.Namespace) -> int:
+    path = weights.cache_path(Arch(args.arch))
+    print(path)
+    return 0 if path.is_file() else 1
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "train",
+        help="train the stereo model on a label table",
+        description="Train per the config's train section; exit 75 = checkpointed on "
+        "SIGTERM/SIGUSR1, rerun with --resume.",
+    )
+    p.add_argument(
+        "--config", help="YAML: a study config (its train section is used) or a train section"
+    )
+    p.add_argument("--table", help="label table (.parquet/.csv); overrides train.table")
+    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
+    p.set_defaults(func=_train)
+
+    w = subparsers.add_parser("weights", help="pretrained ImageNet weights (torch hub cache)")
+    wsub = w.add_subparsers(dest="weights_command", required=True)
+    for name, func, text in (
+        ("fetch", _weights_fetch, "download into $TORCH_HOME/hub/checkpoints (needs internet)"),
+        ("path", _weights_path, "print where training looks for them; exit 1 if absent"),
+    ):
+        sp = wsub.add_parser(name, help=text)
+        sp.add_argument("--arch", choices=[a.value for a in Arch], default=Arch.ALEXNET.value)
+        sp.set_defaults(func=func)

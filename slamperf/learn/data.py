@@ -1,0 +1,172 @@
+"""The label table (written by ``slamperf label``) as checked splits and a stereo Dataset.
+
+Everything that can be wrong with the table is found here, before any training starts:
+missing columns, image files that do not exist, classes outside 0..K-1, non-finite
+errors, an empty training or validation split. Each DatasetError names the file, the row
+(0-based data row) or column, the value and what was expected.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+import torch
+from torch.utils.data import Dataset
+
+from slamperf.errors import DatasetError
+
+COLUMNS: tuple[str, ...] = (
+    "sequence",
+    "frame",
+    "timestamp",
+    "image_0",
+    "image_1",
+    "velodyne",
+    "rpe_t",
+    "rpe_r",
+    "class_t",
+    "class_r",
+    "split",
+)
+NAMED_SPLITS = ("train", "val", "test")
+
+
+def read_table(path: Path) -> pd.DataFrame:
+    """Read a .parquet or .csv label table and check its columns; ``split`` becomes str."""
+    if not path.is_file():
+        raise DatasetError(f"{path}: label table not found")
+    try:
+        if path.suffix == ".parquet":
+            table = pd.read_parquet(path)
+        elif path.suffix == ".csv":
+            table = pd.read_csv(path, dtype={"sequence": str, "split": str})
+        else:
+            raise DatasetError(f"{path}: expected a .parquet or .csv label table")
+    except (OSError, ValueError) as err:
+        raise DatasetError(f"{path}: cannot read label table: {err}") from err
+    missing = [c for c in COLUMNS if c not in table.columns]
+    if missing:
+        raise DatasetError(
+            f"{path}: missing column(s) {missing}; a label table has columns {list(COLUMNS)}"
+        )
+    table = table.reset_index(drop=True)
+    table["split"] = table["split"].astype(str)
+    table["sequence"] = table["sequence"].astype(str)
+    return table
+
+
+def _check_classes(path: Path, table: pd.DataFrame, K: int) -> None:
+    for column in ("class_t", "class_r"):
+        values = pd.to_numeric(table[column], errors="coerce")
+        bad = ~values.isin(range(K))
+        if bad.any():
+            row = int(np.flatnonzero(bad.to_numpy())[0])
+            raise DatasetError(
+                f"{path}: row {row}, column {column}: class {table[column].tolist()[row]!r} "
+                f"outside 0..{K - 1} (K={K}); {int(bad.sum())} row(s) affected"
+            )
+
+
+def _check_errors(path: Path, table: pd.DataFrame) -> None:
+    for column in ("rpe_t", "rpe_r"):
+        values = pd.to_numeric(table[column], errors="coerce").to_numpy(dtype=float)
+        bad = ~np.isfinite(values)
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0])
+            raise DatasetError(
+                f"{path}: row {row}, column {column}: {table[column].tolist()[row]!r} is not a "
+                "finite number (metres or degrees expected)"
+            )
+
+
+def _check_images(path: Path, table: pd.DataFrame) -> None:
+    for column in ("image_0", "image_1"):
+        exists = np.fromiter((os.path.isfile(p) for p in table[column]), bool, len(table))
+        if not exists.all():
+            rows = np.flatnonzero(~exists)
+            raise DatasetError(
+                f"{path}: row {int(rows[0])}, column {column}: image {table[column].iloc[rows[0]]!r} "
+                f"does not exist; {len(rows)} missing in {column} (absolute paths expected)"
+            )
+
+
+@dataclass(frozen=True)
+class Splits:
+    """Row subsets of the table (each with a fresh 0..n-1 index)."""
+
+    train: pd.DataFrame
+    val: pd.DataFrame
+    test: pd.DataFrame
+
+    def items(self) -> list[tuple[str, pd.DataFrame]]:
+        """Non-empty splits in the order train, val, test."""
+        out = [("train", self.train), ("val", self.val), ("test", self.test)]
+        return [(name, frame) for name, frame in out if len(frame)]
+
+
+def load_splits(path: Path, K: int, fold: int | None = None) -> Splits:
+    """Read and check the table; split by name, or by fold number when ``fold`` is given."""
+    table = read_table(path)
+    _check_classes(path, table, K)
+    _check_errors(path, table)
+    _check_images(path, table)
+    split = table["split"]
+    if fold is None:
+        unknown = sorted(set(split) - set(NAMED_SPLITS))
+        if unknown:
+            raise DatasetError(
+                f"{path}: column split has {unknown[:5]}; expected {list(NAMED_SPLITS)} "
+                "(a fold-numbered table needs train.fold)"
+            )
+        parts = {name: table[split == name] for name in NAMED_SPLITS}
+    else:
+        is_val = split == str(fold)
+        parts = {"train": table[~is_val], "val": table[is_val], "test": table.iloc[:0]}
+    for name in ("train", "val"):
+        if parts[name].empty:
+            where = f"fold {fold}" if fold is not None else f"split == {name!r}"
+            raise DatasetError(f"{path}: the {name} split is empty ({where} has no rows)")
+    return Splits(**{k: v.reset_index(drop=True) for k, v in parts.items()})
+
+
+def load_pair(left: str, right: str, size: tuple[int, int]) -> np.ndarray:
+    """Read both grey images and resize to ``size`` = (H, W) -> (2, H, W) uint8 (left, right).
+
+    INTER_AREA averages source pixels, which is the right filter when shrinking KITTI's
+    1241x376 frames several times.
+    """
+    height, width = size
+    out = np.empty((2, height, width), np.uint8)
+    for i, p in enumerate((left, right)):
+        img = cv2.imread(p, cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            raise DatasetError(f"{p}: cannot decode image")
+        out[i] = cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA)
+    return out
+
+
+class StereoDataset(Dataset):
+    """Item i: ``(pair (2, H, W) uint8, classes (2,) int64, errors (2,) float32)``.
+
+    classes and errors are ordered (t, r): translational (m) and rotational (deg) RPE.
+    """
+
+    def __init__(self, frame: pd.DataFrame, size: tuple[int, int]) -> None:
+        self.left: Sequence[str] = frame["image_0"].tolist()
+        self.right: Sequence[str] = frame["image_1"].tolist()
+        self.classes = torch.tensor(frame[["class_t", "class_r"]].to_numpy(np.int64))
+        self.errors = torch.tensor(frame[["rpe_t", "rpe_r"]].to_numpy(np.float32))
+        self.size = size
+
+    def __len__(self) -> int:
+        return len(self.left)
+
+    def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        pair = torch.from_numpy(load_pair(self.left[index], self.right[index], self.size))
+        return pair, self.classes[index], self.errors[index]

@@ -1,0 +1,463 @@
+"""Training loop: ``train(config, run_dir, observers=()) -> result`` (docs/design.md contract).
+
+Layout as in torchvision's reference script: :func:`train_one_epoch`, :func:`evaluate`,
+:func:`train`. A run directory holds ``config.resolved.yaml`` (written first),
+``checkpoint.pt`` (after every epoch, and on SIGTERM/SIGUSR1 mid-epoch), ``history.jsonl``
+(one JSON object of metrics per finished epoch) and ``result.json`` (written last).
+
+Exactness: the batch order of epoch e is a permutation drawn from a generator seeded by
+(seed, e), augmentation draws from one seeded by (seed, e, step), and the checkpoint keeps
+the global RNG (dropout), so a run resumed from any checkpoint, even mid-epoch, ends with
+the same weights as an uninterrupted one on CPU (deterministic algorithms are switched on
+there).
+
+Requeue: SIGTERM and SIGUSR1 (what SLURM sends before a time limit or preemption, see
+``--signal``) make the loop finish the current batch, write a checkpoint and raise
+:class:`TrainingInterrupted`; the CLI exits with :data:`REQUEUE_EXIT_CODE` (75,
+``EX_TEMPFAIL`` of sysexits.h: "temporary failure, try again"), and running the same
+command with ``--resume`` continues.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import signal
+import threading
+import time
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import yaml
+from torch.utils.data import DataLoader
+from tqdm import tqdm
+
+from slamperf.atomic import write_text
+from slamperf.errors import TrainingError
+from slamperf.learn import checkpoint, freezing, weights
+from slamperf.learn.augment import augment
+from slamperf.learn.baselines import HEADS, run_baselines
+from slamperf.learn.config import Device, Formulation, TrainConfig, parse_train_config
+from slamperf.learn.data import Splits, StereoDataset, load_splits
+from slamperf.learn.losses import total_loss
+from slamperf.learn.metrics import bin_values, class_metrics, inner_edges
+from slamperf.learn.model import StereoNet, build_model
+from slamperf.learn.observer import TrainingObserver
+from slamperf.learn.optim import build_optimizer, build_scheduler
+
+log = logging.getLogger(__name__)
+
+REQUEUE_EXIT_CODE = 75
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGUSR1)
+
+
+class TrainingInterrupted(TrainingError):
+    """A stop signal arrived; the checkpoint is written and ``--resume`` continues the run."""
+
+    exit_code = REQUEUE_EXIT_CODE
+
+
+class _StopFlag:
+    """Set by SIGTERM/SIGUSR1 while installed; checked between batches."""
+
+    def __init__(self) -> None:
+        self.signal: int | None = None
+
+    @contextlib.contextmanager
+    def installed(self) -> Iterator[_StopFlag]:
+        if threading.current_thread() is not threading.main_thread():
+            yield self  # signals are delivered to the main thread only; nothing to catch
+            return
+        previous = {s: signal.signal(s, self._handle) for s in STOP_SIGNALS}
+        try:
+            yield self
+        finally:
+            for s, handler in previous.items():
+                signal.signal(s, handler)
+
+    def _handle(self, signum: int, _frame: object) -> None:
+        log.warning("received %s: checkpointing after this batch", signal.Signals(signum).name)
+        self.signal = signum
+
+
+@dataclass
+class _Targets:
+    """Turns table rows into training targets and model outputs into class distributions.
+
+    Regression regresses z = (log1p(error) - mean) / std per head (train-split statistics:
+    RPE is heavy-tailed, so its log is closer to normal); its outputs are read as classes
+    with cut points recovered from the training split.
+    """
+
+    formulation: Formulation
+    K: int
+    mean: np.ndarray  # (2,), log1p-error mean per head (regression)
+    std: np.ndarray  # (2,)
+    edges: np.ndarray  # (2, K-1) raw-error class boundaries per head (regression)
+
+    @classmethod
+    def fit(cls, formulation: Formulation, K: int, train: Any) -> _Targets:
+        errors = train[["rpe_t", "rpe_r"]].to_numpy(np.float64)
+        classes = train[["class_t", "class_r"]].to_numpy(np.int64)
+        logs = np.log1p(errors)
+        edges = np.stack([inner_edges(errors[:, h], classes[:, h], K) for h in range(2)])
+        return cls(formulation, K, logs.mean(0), logs.std(0) + 1e-12, edges)
+
+    def target(self, classes: torch.Tensor, errors: torch.Tensor) -> torch.Tensor:
+        if self.formulation == Formulation.CLASSIFICATION:
+            return classes
+        z = (torch.log1p(errors.double()) - torch.from_numpy(self.mean)) / torch.from_numpy(
+            self.std
+        )
+        return z.float()
+
+    def probabilities(self, outputs: torch.Tensor) -> np.ndarray:
+        """outputs (B, 2, n) -> (B, 2, K) predicted distributions."""
+        if self.formulation == Formulation.CLASSIFICATION:
+            return torch.softmax(outputs.float(), dim=2).cpu().numpy()
+        z = outputs.float().squeeze(2).cpu().numpy().astype(np.float64)
+        errors = np.expm1(z * self.std + self.mean)
+        classes = np.stack([bin_values(errors[:, h], self.edges[h]) for h in range(2)], axis=1)
+        return np.eye(self.K)[classes]
+
+
+def _seed_for(*parts: int) -> int:
+    """A 63-bit seed from integers, stable across runs and platforms."""
+    value = 0
+    for p in parts:
+        value = (value * 1_000_003 + int(p) + 1) % (2**63 - 1)
+    return value
+
+
+def _device(cfg: TrainConfig) -> torch.device:
+    if cfg.device == Device.CUDA and not torch.cuda.is_available():
+        raise TrainingError("train.device: 'cuda' requested but no CUDA device is available")
+    if cfg.device == Device.AUTO:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(cfg.device.value)
+
+
+def _loader(
+    dataset: StereoDataset, batches: Sequence[list[int]], cfg: TrainConfig, device: torch.device
+) -> DataLoader:
+    # An explicit generator keeps the DataLoader from drawing on the global RNG (dropout's).
+    return DataLoader(
+        dataset,
+        batch_sampler=batches,
+        num_workers=cfg.workers,
+        pin_memory=device.type == "cuda",
+        generator=torch.Generator().manual_seed(cfg.seed),
+    )
+
+
+def epoch_batches(n: int, batch_size: int, seed: int, epoch: int) -> list[list[int]]:
+    """The shuffled batches of ``epoch``: a function of (seed, epoch) only."""
+    order = torch.randperm(n, generator=torch.Generator().manual_seed(_seed_for(seed, epoch)))
+    return [order[i : i + batch_size].tolist() for i in range(0, n, batch_size)]
+
+
+def train_one_epoch(
+    model: StereoNet,
+    dataset: StereoDataset,
+    optimizer: torch.optim.Optimizer,
+    scaler: torch.amp.GradScaler,
+    cfg: TrainConfig,
+    targets: _Targets,
+    device: torch.device,
+    epoch: int,
+    start_step: int,
+    stop: _StopFlag,
+    running: list[float],
+) -> int | None:
+    """Train batches ``start_step..`` of ``epoch``; None when done, else the next step to run.
+
+    ``running`` = [sum of batch losses x batch size, samples] is updated in place so a
+    stopped epoch's running loss survives in the checkpoint.
+    """
+    model.train()
+    batches = epoch_batches(len(dataset), cfg.batch_size, cfg.seed, epoch)
+    use_amp = device.type == "cuda" and cfg.amp
+    weights_ = (cfg.loss.weight_t, cfg.loss.weight_r)
+    loader = _loader(dataset, batches[start_step:], cfg, device)
+    bar = tqdm(loader, desc=f"epoch {epoch}", initial=start_step, total=len(batches), disable=None)
+    for step, (pair, classes, errors) in enumerate(bar, start=start_step):
+        pair = pair.to(device, non_blocking=True).float()
+        if cfg.augment.enabled:
+            gen = torch.Generator().manual_seed(_seed_for(cfg.seed, epoch, step, 7))
+            pair = augment(pair, cfg.augment, gen)
+        target = targets.target(classes, errors).to(device, non_blocking=True)
+        with torch.autocast(device_type=device.type, enabled=use_amp):
+            loss, _ = total_loss(cfg.loss.kind, model(pair), target, weights_)
+        optimizer.zero_grad(set_to_none=True)
+        scaler.scale(loss).backward()
+        scaler.step(optimizer)
+        scaler.update()
+        value = loss.item()
+        running[0] += value * len(pair)
+        running[1] += len(pair)
+        log.debug("epoch %d step %d loss %.5f", epoch, step, value)
+        if stop.signal is not None and step + 1 < len(batches):
+            return step + 1
+    return None
+
+
+@torch.no_grad()
+def evaluate(
+    model: StereoNet,
+    dataset: StereoDataset,
+    cfg: TrainConfig,
+    targets: _Targets,
+    device: torch.device,
+    split: str,
+) -> tuple[dict[str, float], dict[str, list[list[float]]]]:
+    """Metrics ``{split}.{head}.*`` and ``{split}.loss`` of ``dataset`` in eval mode."""
+    model.eval()
+    n = len(dataset)
+    batches = [list(range(i, min(i + cfg.batch_size, n))) for i in range(0, n, cfg.batch_size)]
+    use_amp = device.type == "cuda" and cfg.amp
+    weights_ = (cfg.loss.weight_t, cfg.loss.weight_r)
+    probs, truth, head_loss = [], [], np.zeros(2)
+    for pair, classes, errors in _loader(dataset, batches, cfg, device):
+        target = targets.target(classes, errors).to(device)
+        with torch.autocast(device_type=device.type, enabled=use_amp):
+            out = model(pair.to(device).float())
+            _, (loss_t, loss_r) = total_loss(cfg.loss.kind, out, target, weights_)
+        head_loss += np.array([float(loss_t), float(loss_r)]) * len(pair)
+        probs.append(targets.probabilities(out))
+        truth.append(classes.numpy())
+    all_probs, all_truth = np.concatenate(probs), np.concatenate(truth)
+    head_loss /= n
+    metrics: dict[str, float] = {f"{split}.loss": float(np.dot(weights_, head_loss))}
+    matrices: dict[str, list[list[float]]] = {}
+    for h, head in enumerate(HEADS):
+        values, mats = class_metrics(all_truth[:, h], all_probs[:, h], cfg.K)
+        metrics[f"{split}.{head}.loss"] = float(head_loss[h])
+        metrics.update({f"{split}.{head}.{k}": v for k, v in values.items()})
+        matrices.update({f"{split}.{head}.{k}": v for k, v in mats.items()})
+    return metrics, matrices
+
+
+def _identity(cfg: TrainConfig) -> dict[str, Any]:
+    m = cfg.model
+    return {
+        "arch": m.arch.value,
+        "K": cfg.K,
+        "formulation": m.formulation.value,
+        "input_size": list(m.input_size),
+    }
+
+
+@contextlib.contextmanager
+def _torch_settings(cfg: TrainConfig, device: torch.device) -> Iterator[None]:
+    """Threads and determinism for this run only; the caller's settings come back after."""
+    threads, deterministic = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    torch.use_deterministic_algorithms(device.type == "cpu" or deterministic)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+        torch.use_deterministic_algorithms(deterministic)
+
+
+def _read_history(path: Path, before_epoch: int) -> list[dict[str, Any]]:
+    if not path.exists():
+        return []
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return [r for r in rows if r["epoch"] < before_epoch]
+
+
+def _write_history(path: Path, rows: list[dict[str, Any]]) -> None:
+    write_text(path, "".join(json.dumps(r, sort_keys=True) + "\n" for r in rows))
+
+
+def train(
+    config: Mapping[str, Any],
+    run_dir: str | Path,
+    observers: Sequence[TrainingObserver] = (),
+    *,
+    resume: bool = False,
+) -> dict[str, Any]:
+    """Train per the ``train`` config section (or a study config holding one) into ``run_dir``.
+
+    Checks everything (config, table, images, weights, checkpoint) before the first step.
+    ``resume``: continue from ``run_dir/checkpoint.pt`` if there is one (a fresh start if
+    not, so a requeued job can always pass it); a finished run returns its result.json.
+    Raises TrainingInterrupted (exit code 75) after checkpointing on SIGTERM/SIGUSR1.
+    """
+    cfg = parse_train_config(config)
+    run_dir = Path(run_dir)
+    ckpt_path, result_path = run_dir / "checkpoint.pt", run_dir / "result.json"
+    if result_path.exists():
+        if resume:
+            log.info("%s: run already finished; returning its result", run_dir)
+            return json.loads(result_path.read_text())
+        raise TrainingError(f"{run_dir}: holds a finished run (result.json); use a new directory")
+    if ckpt_path.exists() and not resume:
+        raise TrainingError(
+            f"{run_dir}: holds a checkpoint; pass --resume to continue it or use a new directory"
+        )
+    splits = load_splits(cfg.table, cfg.K, cfg.fold)
+    device = _device(cfg)
+    identity = _identity(cfg)
+    ckpt = checkpoint.load(ckpt_path, identity) if ckpt_path.exists() else None
+    pretrained = (
+        weights.load_state(cfg.model.arch, cfg.model.weights) if cfg.model.pretrained else None
+    )
+    with _torch_settings(cfg, device):
+        torch.manual_seed(cfg.seed)
+        np.random.seed(cfg.seed % 2**32)
+        model = build_model(
+            cfg.model.arch, cfg.K, cfg.model.formulation, cfg.model.conv1_init, pretrained
+        ).to(device)
+        optimizer = build_optimizer(model, cfg.optim)
+        scheduler = build_scheduler(optimizer, cfg.optim, cfg.epochs)
+        scaler = torch.amp.GradScaler(device.type, enabled=device.type == "cuda" and cfg.amp)
+        return _run(cfg, run_dir, observers, splits, device, identity, ckpt, model, optimizer,
+                    scheduler, scaler)  # fmt: skip
+
+
+def _run(
+    cfg: TrainConfig,
+    run_dir: Path,
+    observers: Sequence[TrainingObserver],
+    splits: Splits,
+    device: torch.device,
+    identity: dict[str, Any],
+    ckpt: dict[str, Any] | None,
+    model: StereoNet,
+    optimizer: torch.optim.Optimizer,
+    scheduler: torch.optim.lr_scheduler.LRScheduler,
+    scaler: torch.amp.GradScaler,
+) -> dict[str, Any]:
+    ckpt_path, history_path = run_dir / "checkpoint.pt", run_dir / "history.jsonl"
+    resolved = {**cfg.resolved, "table": str(cfg.table)}
+    write_text(run_dir / "config.resolved.yaml", yaml.safe_dump(resolved, sort_keys=True))
+    targets = _Targets.fit(cfg.model.formulation, cfg.K, splits.train)
+    datasets = {name: StereoDataset(frame, cfg.model.input_size) for name, frame in splits.items()}
+    first_epoch, step, running, spent = 0, 0, [0.0, 0.0], [0.0, 0.0]
+    if ckpt is not None:
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        scheduler.load_state_dict(ckpt["scheduler"])
+        scaler.load_state_dict(ckpt["scaler"])
+        first_epoch, step = ckpt["epoch"], ckpt["step"]
+        running, spent = ckpt["running"], ckpt["spent"]
+        checkpoint.set_rng_state(ckpt["rng"])
+        log.info("resuming %s at epoch %d step %d", run_dir, first_epoch, step)
+    history = _read_history(history_path, first_epoch)
+    for obs in observers:
+        obs.on_start(resolved, run_dir)
+    started = (time.process_time(), time.perf_counter())
+
+    def save(epoch_: int, step_: int) -> None:
+        now = (
+            time.process_time() - started[0] + spent[0],
+            time.perf_counter() - started[1] + spent[1],
+        )
+        checkpoint.save(ckpt_path, {
+            "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+            "scheduler": scheduler.state_dict(), "scaler": scaler.state_dict(),
+            "epoch": epoch_, "step": step_, "running": list(running), "spent": list(now),
+            "config": resolved, "identity": identity,
+        })  # fmt: skip
+
+    stop = _StopFlag()
+    metrics: dict[str, float] = {}
+    matrices: dict[str, list[list[float]]] = {}
+    with stop.installed():
+        for epoch in range(first_epoch, cfg.epochs):
+            trainable = freezing.trainable_groups(cfg.freeze.schedule, epoch, cfg.freeze.every)
+            count = freezing.apply(model, trainable)
+            log.info("epoch %d: training %s (%d parameters)", epoch, sorted(trainable), count)
+            next_step = train_one_epoch(model, datasets["train"], optimizer, scaler, cfg, targets,
+                                        device, epoch, step, stop, running)  # fmt: skip
+            if next_step is not None:
+                save(epoch, next_step)
+                raise TrainingInterrupted(
+                    f"stopped by signal {stop.signal} in epoch {epoch} before step {next_step}; "
+                    f"checkpoint {ckpt_path}; rerun with --resume"
+                )
+            scheduler.step()
+            metrics, matrices = {}, {}
+            for name in ("train", "val"):
+                m, mats = evaluate(model, datasets[name], cfg, targets, device, name)
+                metrics.update(m)
+                matrices.update(mats)
+            metrics["train.running_loss"] = running[0] / max(running[1], 1)
+            step, running = 0, [0.0, 0.0]
+            save(epoch + 1, 0)
+            history.append({"epoch": epoch, "stage": freezing.stage_name(
+                cfg.freeze.schedule, epoch, cfg.freeze.every), **metrics})  # fmt: skip
+            _write_history(history_path, history)
+            log.info(
+                "epoch %d: train.loss %.4f val.loss %.4f val.t.kappa %.3f val.r.kappa %.3f",
+                epoch, metrics["train.loss"], metrics["val.loss"], metrics["val.t.kappa"],
+                metrics["val.r.kappa"],
+            )  # fmt: skip
+            for obs in observers:
+                obs.on_epoch_end(epoch, metrics, matrices)
+            if stop.signal is not None:
+                raise TrainingInterrupted(
+                    f"stopped by signal {stop.signal} after epoch {epoch}; checkpoint "
+                    f"{ckpt_path}; rerun with --resume"
+                )
+    if not metrics:  # resumed a checkpoint written after the last epoch
+        for name in ("train", "val"):
+            m, mats = evaluate(model, datasets[name], cfg, targets, device, name)
+            metrics.update(m)
+            matrices.update(mats)
+    return _finish(cfg, run_dir, observers, splits, datasets, model, targets, device,
+                   metrics, matrices, started, spent, identity)  # fmt: skip
+
+
+def _finish(
+    cfg: TrainConfig,
+    run_dir: Path,
+    observers: Sequence[TrainingObserver],
+    splits: Splits,
+    datasets: Mapping[str, StereoDataset],
+    model: StereoNet,
+    targets: _Targets,
+    device: torch.device,
+    metrics: dict[str, float],
+    matrices: dict[str, list[list[float]]],
+    started: tuple[float, float],
+    spent: list[float],
+    identity: dict[str, Any],
+) -> dict[str, Any]:
+    """Test split, baselines, result.json (last), then the observers' on_end."""
+    metrics, matrices = dict(metrics), dict(matrices)
+    if "test" in datasets:
+        m, mats = evaluate(model, datasets["test"], cfg, targets, device, "test")
+        metrics.update(m)
+        matrices.update(mats)
+    train_time = {
+        "cpu_s": time.process_time() - started[0] + spent[0],
+        "wall_s": time.perf_counter() - started[1] + spent[1],
+    }
+    if cfg.baselines:
+        m, mats = run_baselines(splits, cfg.K, cfg.model.input_size, cfg.seed)
+        metrics.update(m)
+        matrices.update(mats)
+    result = {
+        "metrics": metrics,
+        "matrices": matrices,
+        "model": identity,
+        "epochs": cfg.epochs,
+        "counts": {name: len(frame) for name, frame in splits.items()},
+        "time": train_time,
+        "config": {**cfg.resolved, "table": str(cfg.table)},
+        "run_dir": str(run_dir),
+    }
+    write_text(run_dir / "result.json", json.dumps(result, indent=1, sort_keys=True) + "\n")
+    example = datasets["val"][0][0].unsqueeze(0).numpy()
+    for obs in observers:
+        obs.on_end(result, model, example)
+    return result
