@@ -29,10 +29,13 @@ help:
 
 venv: install
 
-# Skipped when the stamp holds the hash of what was installed from; python3-venv is the
+# Skipped when the stamp holds the hash of what was installed from. A lock per checkout,
+# since several `make test` at once must not run pip over each other. python3-venv is the
 # one Debian package a fresh Debian 12 lacks for `python3 -m venv`.
 install:
 	@want="$$(cat $(STAMP_INPUTS) | sha256sum | cut -d' ' -f1)"; \
+	exec 8>"$${TMPDIR:-/tmp}/slamperf-install-$$(printf %s "$(CURDIR)" | sha256sum | cut -c1-12).lock"; \
+	flock -w 1800 8 || { echo "install: another install holds the lock" >&2; exit 1; }; \
 	if [[ -f $(STAMP) && "$$(cat $(STAMP))" == "$$want" ]]; then \
 		echo "install: $(VENV) is up to date"; exit 0; fi; \
 	start=$$SECONDS; \

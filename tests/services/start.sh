@@ -54,7 +54,8 @@ if ((${#missing[@]})); then
         own_policy=1
     fi
     apt-get update -q >"$STATE/log/apt.log" 2>&1 || die_log "apt-get update failed" "$STATE/log/apt.log"
-    DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends \
+    # With Recommends, as a standard install has them (podman's netavark, catatonit, ...).
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -q \
         "${missing[@]}" >>"$STATE/log/apt.log" 2>&1 ||
         die_log "apt-get install ${missing[*]} failed" "$STATE/log/apt.log"
     ((own_policy)) && rm -f /usr/sbin/policy-rc.d
