@@ -20,6 +20,8 @@ from slamperf.errors import SlamperfError
 # Explicit registry of stage modules, in pipeline order. A stage that is not built
 # yet is simply not listed.
 STAGES: tuple[str, ...] = (
+    "slamperf.synth.cli",
+    "slamperf.slam.cli",
     "slamperf.labels.cli",
     "slamperf.learn.cli",
     "slamperf.tracking.cli",

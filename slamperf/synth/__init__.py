@@ -1,0 +1,1 @@
+"""Synthetic KITTI-odometry-format sequences of a procedural street (``slamperf synth``)."""

@@ -1,0 +1,128 @@
+"""Conditions that make SLAM harder, scheduled along a sequence and recorded per frame.
+
+A sequence gets non-overlapping *events* after a clean warm-up (SLAM systems need a few
+good frames to initialise). Each event has one :class:`Condition`, a frame span, and a
+strength in [0, 1] drawn from the seed; its per-frame strength ramps in and out over a few
+frames. Image and motion conditions act on the frames of the event; world conditions
+(:data:`WORLD_CONDITIONS`) change the world along the stretch of road the event covers, and
+their recorded per-frame strength is the mean strength over the next
+:data:`LOOK_AHEAD_M` metres of road, which is what the sensors see.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+
+WARMUP_FRAMES = 30
+RAMP_FRAMES = 5
+LOOK_AHEAD_M = 30.0
+#: A world stretch is at least this long, so an event during a stop still changes the world.
+MIN_STRETCH_M = 40.0
+
+
+class Condition(enum.Enum):
+    """One column of ``conditions.csv``; the value is the column name."""
+
+    TEXTURE_POOR = "texture_poor"  # blank walls, smooth road (world)
+    FOG = "fog"
+    LOW_LIGHT = "low_light"
+    OVER_EXPOSURE = "over_exposure"
+    UNDER_EXPOSURE = "under_exposure"
+    MOTION_BLUR = "motion_blur"
+    SENSOR_NOISE = "sensor_noise"
+    FAST_ROTATION = "fast_rotation"  # camera shake / swerving (trajectory)
+    MOVING_OBJECTS = "moving_objects"  # a truck and a bus filling the view (world, dynamic)
+    LIDAR_CORRIDOR = "lidar_corridor"  # long unbroken parallel walls (world)
+    LIDAR_OPEN_FIELD = "lidar_open_field"  # no buildings or objects, just ground (world)
+
+
+WORLD_CONDITIONS = frozenset(
+    {Condition.TEXTURE_POOR, Condition.LIDAR_CORRIDOR, Condition.LIDAR_OPEN_FIELD}
+)
+
+
+@dataclass(frozen=True)
+class Event:
+    """``condition`` on frames ``start`` ≤ f < ``end`` at peak ``strength``."""
+
+    condition: Condition
+    start: int
+    end: int
+    strength: float
+
+    def profile(self, n_frames: int) -> np.ndarray:
+        """(n_frames,) trapezoid: 0 outside, ``strength`` inside, linear ramps at the ends."""
+        f = np.arange(n_frames, dtype=np.float64)
+        ramp = np.minimum(f - self.start + 1, self.end - f) / RAMP_FRAMES
+        return np.clip(ramp, 0.0, 1.0) * self.strength
+
+
+def schedule(n_frames: int, rng: np.random.Generator, order: list[Condition]) -> list[Event]:
+    """Events for one sequence, conditions taken from ``order`` cyclically.
+
+    Gaps of 15–40 frames and spans of 25–50 frames; no event in the warm-up or the last
+    5 frames. A short sequence (tests) may get none.
+    """
+    events: list[Event] = []
+    t = WARMUP_FRAMES
+    i = 0
+    while True:
+        gap = int(rng.integers(15, 41))
+        span = int(rng.integers(25, 51))
+        if t + gap + span > n_frames - 5:
+            return events
+        strength = float(np.round(rng.uniform(0.4, 1.0), 3))
+        events.append(Event(order[i % len(order)], t + gap, t + gap + span, strength))
+        t += gap + span
+        i += 1
+
+
+def frame_strengths(events: list[Event], n_frames: int) -> dict[Condition, np.ndarray]:
+    """Per-frame strength of every image/motion condition (world ones are left at 0 here)."""
+    out = {c: np.zeros(n_frames) for c in Condition}
+    for ev in events:
+        if ev.condition not in WORLD_CONDITIONS:
+            out[ev.condition] = np.maximum(out[ev.condition], ev.profile(n_frames))
+    return out
+
+
+@dataclass(frozen=True)
+class Stretch:
+    """A world condition over arclength ``s0`` ≤ s < ``s1`` (metres) at ``strength``."""
+
+    condition: Condition
+    s0: float
+    s1: float
+    strength: float
+
+
+def stretches(events: list[Event], arclength: np.ndarray) -> list[Stretch]:
+    """World stretches of the world events; ``arclength`` (N,) metres travelled per frame."""
+    out = []
+    for ev in events:
+        if ev.condition in WORLD_CONDITIONS:
+            s0 = float(arclength[ev.start])
+            s1 = max(float(arclength[ev.end - 1]), s0 + MIN_STRETCH_M)
+            out.append(Stretch(ev.condition, s0, s1, ev.strength))
+    return out
+
+
+def stretch_strength(items: list[Stretch], condition: Condition, s: np.ndarray) -> np.ndarray:
+    """Strength of ``condition`` at arclengths ``s`` (any shape)."""
+    out = np.zeros(np.shape(s))
+    for st in items:
+        if st.condition is condition:
+            inside = (s >= st.s0) & (s < st.s1)
+            out = np.where(inside, np.maximum(out, st.strength), out)
+    return out
+
+
+def world_frame_strengths(
+    items: list[Stretch], arclength: np.ndarray
+) -> dict[Condition, np.ndarray]:
+    """Recorded per-frame strength of each world condition: mean over the look-ahead."""
+    ahead = arclength[:, None] + np.linspace(0.0, LOOK_AHEAD_M, 31)[None, :]
+    return {c: stretch_strength(items, c, ahead).mean(axis=1) for c in WORLD_CONDITIONS}
