@@ -3,5 +3,6 @@
 Modules: :mod:`.rpe` (vectorised RPE), :mod:`.status` (SLAM run status files),
 :mod:`.segments` (KITTI devkit 100–800 m errors), :mod:`.quantiles` (train-only class edges),
 :mod:`.splits` and :mod:`.leakage` (frame/sequence/fold/block splits and their neighbour
-leakage), :mod:`.table` (the dataset table + sidecar), :mod:`.plots`, :mod:`.cli`.
+leakage), :mod:`.labelset` (split + classes + leakage applied to a table of raw errors),
+:mod:`.table` (the dataset table + sidecar), :mod:`.plots`, :mod:`.cli`.
 """

@@ -80,11 +80,13 @@ def plot_histograms(table: pd.DataFrame, sidecar: dict[str, Any], stem: Path) ->
     """Histogram per component and split part on log-spaced bins, log counts, edges dashed."""
     fig, axes = plt.subplots(1, 2, figsize=(12, 4), layout="constrained")
     splits = table["split"].astype(str)
+    loso = sidecar["split"]["config"]["split"]["kind"] == "loso"
     for ax, (component, label) in zip(axes, PANELS, strict=True):
         values = _positive(table[component].to_numpy(dtype=np.float64))
         bins = np.geomspace(values.min(), values.max() * 1.0001, 60)
         for name in sorted(splits.unique()):
-            ax.hist(values[splits == name], bins=bins, histtype="step", label=f"split {name}")
+            label_of = f"fold {name} (held out)" if loso else f"split {name}"
+            ax.hist(values[splits == name], bins=bins, histtype="step", label=label_of)
         first = sidecar["split"]["folds"][0]
         for edge in first["edges"][component]["edges"]:
             if edge > 0:
@@ -93,6 +95,7 @@ def plot_histograms(table: pd.DataFrame, sidecar: dict[str, Any], stem: Path) ->
         ax.set_yscale("log")
         ax.set_xlabel(label)
         ax.set_ylabel("frames")
+        ax.set_title("class edges dashed" + (" (fold 0)" if loso else ""), fontsize=9)
         ax.legend(fontsize=7)
     return _save(fig, stem)
 
