@@ -28,6 +28,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -59,9 +60,9 @@ class FrameErrors:
     anchor: Anchor
     n_pairs: int
 
-    def summary(self) -> dict[str, dict[str, float] | int]:
+    def summary(self) -> dict[str, Any]:
         """Count and mean/median/max of each component (metres, degrees)."""
-        out: dict[str, dict[str, float] | int] = {
+        out: dict[str, Any] = {
             "count": len(self.frames),
             "unlabelled": self.n_pairs - len(self.frames),
         }
