@@ -81,6 +81,7 @@ stop_pidfile() {
         sleep 0.2
     done
     rm -f "$file"
+    log "$name stopped after $((SECONDS + 30 - deadline)) s"
 }
 
 # True when something accepts TCP connections on 127.0.0.1:PORT (bash's /dev/tcp, no tools).
