@@ -53,12 +53,12 @@ if ((${#missing[@]})); then
         chmod 755 /usr/sbin/policy-rc.d
         own_policy=1
     fi
-    apt-get update -q >"$STATE/log/apt.log" 2>&1 || die_log "apt-get update failed" "$STATE/log/apt.log"
     # With Recommends, as a standard install has them (podman's netavark, catatonit, ...).
-    DEBIAN_FRONTEND=noninteractive apt-get install -y -q \
-        "${missing[@]}" >>"$STATE/log/apt.log" 2>&1 ||
-        die_log "apt-get install ${missing[*]} failed" "$STATE/log/apt.log"
-    ((own_policy)) && rm -f /usr/sbin/policy-rc.d
+    apt_rc=0
+    { apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q "${missing[@]}"; } \
+        >"$STATE/log/apt.log" 2>&1 || apt_rc=$?
+    if ((own_policy)); then rm -f /usr/sbin/policy-rc.d; fi
+    ((apt_rc == 0)) || die_log "apt-get install ${missing[*]} failed" "$STATE/log/apt.log"
     log "packages installed after $((SECONDS - started_at)) s"
 fi
 PGBIN="$(find /usr/lib/postgresql -maxdepth 2 -name bin -type d | sort -V | tail -n 1)"
@@ -107,7 +107,7 @@ GRANT ALL ON slurm_acct_db.* TO 'slurm'@'localhost';
 SQL
 
 # ---------------------------------------------------------------- SLURM
-mkdir -p "$SLURM_DIR/ctld" "$SLURM_DIR/d" "$SLURM_DIR/jobs"
+mkdir -p "$SLURM_DIR/ctld" "$SLURM_DIR/d"
 # The node's real figures from `slurmd -C`; leave ~10 % (at least 1 GiB) of memory to the OS.
 read -r CPUS BOARDS SOCKETS CORES THREADS MEM < <(
     slurmd -C | awk '/^NodeName/ {
