@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -10,7 +12,7 @@ from learn_tables import TEST_SIZE, make_table
 
 from slamperf.errors import DatasetError
 from slamperf.learn.augment import augment
-from slamperf.learn.config import AugmentConfig
+from slamperf.learn.config import AugmentConfig, parse_train_config
 from slamperf.learn.data import StereoDataset, load_splits
 
 
@@ -98,3 +100,29 @@ def test_mirroring_swaps_left_and_right() -> None:
     )
     assert torch.all(is_mirrored ^ is_same)
     assert 10 < int(is_mirrored.sum()) < 54  # about half
+
+
+def test_loso_tables_use_the_folds_own_classes(tmp_path) -> None:
+    path = make_table(tmp_path, {"0": 6, "1": 4})
+    columns = {"class_t_f0": 0, "class_r_f0": 1, "class_t_f1": 4, "class_r_f1": 3}
+    _rewrite(path, lambda t: [t.__setitem__(c, v) for c, v in columns.items()])
+    splits = load_splits(path, K=5, fold=1)
+    assert set(splits.train.class_t) == {4} and set(splits.val.class_r) == {3}
+    with pytest.raises(DatasetError, match=r"no fold 2 in this table"):
+        load_splits(path, K=5, fold=2)
+
+
+def test_sidecar_class_count_must_match_k(tmp_path) -> None:
+    path = make_table(tmp_path)
+    path.with_suffix(".json").write_text(json.dumps({"config": {"classes": 5}}))
+    assert len(load_splits(path, K=5).train) == 16
+    with pytest.raises(
+        DatasetError, match=r"labels.json: labels were cut into 5 classes but train.K is 6"
+    ):
+        load_splits(path, K=6)
+
+
+def test_study_config_labels_classes_sets_k() -> None:
+    study = {"labels": {"classes": 3}, "train": {"table": "t.csv", "epochs": 2}}
+    assert parse_train_config(study).K == 3
+    assert parse_train_config({**study, "train": {**study["train"], "K": 4}}).K == 4

@@ -189,7 +189,7 @@ def test_bad_input_fails_before_anything_is_written(reference, tmp_path, monkeyp
         train({**config, "K": 4}, tmp_path / "b")
     with pytest.raises(ConfigError, match=r"train.freeze.schedule: 'sometimes' is not one of"):
         train({**config, "freeze": {"schedule": "sometimes"}}, tmp_path / "c")
-    with pytest.raises(ConfigError, match=r"train: Additional properties are not allowed \('lr'"):
+    with pytest.raises(ConfigError, match=r"train.lr: unknown key; did you mean 'lrs'\?"):
         train({**config, "lr": 0.1}, tmp_path / "d")
     with pytest.raises(ConfigError, match=r"mse goes with regression"):
         train({**config, "loss": {"kind": "mse"}}, tmp_path / "e")
@@ -208,8 +208,20 @@ def test_regression_formulation_trains_and_reports_class_metrics(tmp_path) -> No
         loss={"kind": "mse", "head_weights": {"t": 1.0, "r": 0.5}},
         freeze={"schedule": "all"},
         optimizer={"name": "adam", "weight_decay": 0.0},
+        workers=2,
     )  # fmt: skip
     metrics = train(config, tmp_path / "run")["metrics"]
     assert metrics["val.loss"] == pytest.approx(metrics["val.t.loss"] + 0.5 * metrics["val.r.loss"])
     assert 0 <= metrics["val.t.accuracy"] <= 1 and np.isfinite(metrics["val.t.kappa"])
     assert os.path.getsize(tmp_path / "run" / "checkpoint.pt") > 0
+
+
+@pytest.mark.gpu
+def test_cuda_with_mixed_precision_trains_and_resumes(tmp_path) -> None:
+    table = make_table(tmp_path / "data")
+    config = tiny_config(table, device="cuda", amp=True, epochs=2, freeze={"schedule": "all"})
+    result = train(config, tmp_path / "run")
+    assert np.isfinite(result["metrics"]["val.loss"])
+    assert train(config, tmp_path / "run", resume=True) == result
+    ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", map_location="cpu", weights_only=False)
+    assert ckpt["scaler"]["scale"] > 0  # the AMP scaler state is checkpointed

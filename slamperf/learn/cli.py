@@ -10,15 +10,16 @@ import argparse
 import json
 import logging
 
+from slamperf.config import read_yaml
 from slamperf.learn import weights
-from slamperf.learn.config import Arch, load_yaml
+from slamperf.learn.config import Arch
 from slamperf.learn.train import TrainingInterrupted, train
 
 log = logging.getLogger(__name__)
 
 
 def _train(args: argparse.Namespace) -> int:
-    config = load_yaml(args.config) if args.config else {}
+    config = read_yaml(args.config) if args.config else {}
     section = dict(config.get("train", config) or {})
     if args.table:
         section["table"] = args.table

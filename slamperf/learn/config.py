@@ -1,7 +1,7 @@
 """The ``train`` config section as small typed objects.
 
-The section is validated once against ``slamperf/schemas/train.schema.json`` (unknown keys
-are errors, defaults filled in), then turned into frozen dataclasses; the training code
+The section is validated once against ``slamperf/schemas/train.schema.json`` through
+:mod:`slamperf.config` (unknown keys are errors, defaults filled in), then turned into frozen dataclasses; the training code
 never looks at the raw mapping again. A full study config (with a top-level ``train``
 key) is accepted too: only its ``train`` section is read here, the other sections belong
 to other stages.
@@ -9,18 +9,13 @@ to other stages.
 
 from __future__ import annotations
 
-import copy
 import enum
-import json
 from collections.abc import Mapping
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
-import jsonschema
-import yaml
-
+from slamperf.config import load_study
 from slamperf.errors import ConfigError
 
 
@@ -130,45 +125,22 @@ class TrainConfig:
     resolved: Mapping[str, Any]  # the validated section with defaults, for saving
 
 
-def _schema() -> dict[str, Any]:
-    text = resources.files("slamperf").joinpath("schemas/train.schema.json").read_text()
-    return json.loads(text)
-
-
-def _fill_defaults(schema: Mapping[str, Any], value: Any) -> Any:
-    """Return a copy of ``value`` with every schema default filled in (objects recursively)."""
-    if schema.get("type") != "object" or not isinstance(value, Mapping):
-        return copy.deepcopy(value)
-    out = {key: copy.deepcopy(v) for key, v in value.items()}
-    for key, sub in schema.get("properties", {}).items():
-        if key not in out:
-            if "default" in sub:
-                out[key] = copy.deepcopy(sub["default"])
-            elif sub.get("type") == "object":
-                out[key] = {}
-        if key in out:
-            out[key] = _fill_defaults(sub, out[key])
-    return out
-
-
 def resolve_section(config: Mapping[str, Any]) -> dict[str, Any]:
     """Validate the train section (or a study config's ``train`` key); return it with defaults.
 
-    Raises ConfigError naming the offending field path and what the schema expected.
+    Validation goes through :func:`slamperf.config.load_study`, so messages name the key
+    path (``train.freeze.schedule: ...``) as for every other section. Raises ConfigError.
     """
     section = config.get("train", config)
     if section is None:
         section = {}
     if not isinstance(section, Mapping):
         raise ConfigError(f"train: expected a mapping, got {type(section).__name__}")
-    schema = _schema()
-    validator = jsonschema.Draft202012Validator(schema)
-    errors = sorted(validator.iter_errors(dict(section)), key=lambda e: list(e.absolute_path))
-    if errors:
-        err = errors[0]
-        where = "".join(f".{p}" for p in err.absolute_path)
-        raise ConfigError(f"train{where}: {err.message}")
-    resolved = _fill_defaults(schema, section)
+    section = dict(section)
+    labels = config.get("labels") if "train" in config else None
+    if isinstance(labels, Mapping) and "classes" in labels and "K" not in section:
+        section["K"] = labels["classes"]  # a study's labels decide the class count
+    resolved = load_study({"train": section})["train"]
     if "table" not in resolved:
         raise ConfigError("train.table: missing; give the label table (CLI: --table)")
     kind, form = resolved["loss"]["kind"], resolved["model"]["formulation"]
@@ -235,19 +207,3 @@ def parse_train_config(config: Mapping[str, Any]) -> TrainConfig:
         baselines=r["baselines"],
         resolved=r,
     )
-
-
-def load_yaml(path: str | Path) -> dict[str, Any]:
-    """Read a YAML config file into a plain dict (ConfigError on a missing file or bad YAML)."""
-    path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text())
-    except FileNotFoundError as err:
-        raise ConfigError(f"{path}: config file not found") from err
-    except yaml.YAMLError as err:
-        raise ConfigError(f"{path}: not valid YAML: {err}") from err
-    if data is None:
-        return {}
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: expected a mapping at top level, got {type(data).__name__}")
-    return data

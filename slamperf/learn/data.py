@@ -8,6 +8,7 @@ errors, an empty training or validation split. Each DatasetError names the file,
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -110,9 +111,42 @@ class Splits:
         return [(name, frame) for name, frame in out if len(frame)]
 
 
+def _check_sidecar(path: Path, K: int) -> None:
+    """The sidecar (same stem, .json) names the labels' class count; it must be K."""
+    sidecar = path.with_suffix(".json")
+    if not sidecar.is_file():
+        return
+    try:
+        classes = json.loads(sidecar.read_text()).get("config", {}).get("classes")
+    except (OSError, ValueError, AttributeError) as err:
+        raise DatasetError(f"{sidecar}: unreadable label sidecar: {err}") from err
+    if classes is not None and classes != K:
+        raise DatasetError(
+            f"{sidecar}: labels were cut into {classes} classes but train.K is {K}; "
+            "set train.K to match (or relabel)"
+        )
+
+
+def _fold_classes(path: Path, table: pd.DataFrame, fold: int) -> pd.DataFrame:
+    """A loso table carries classes per fold (``class_t_f{i}``): take fold ``fold``'s."""
+    columns = {f"class_{h}": f"class_{h}_f{fold}" for h in ("t", "r")}
+    if not any(c.startswith("class_t_f") for c in table.columns):
+        return table
+    missing = [c for c in columns.values() if c not in table.columns]
+    if missing:
+        raise DatasetError(f"{path}: no fold {fold} in this table (no column(s) {missing})")
+    return table.assign(**{ours: table[theirs] for ours, theirs in columns.items()})
+
+
 def load_splits(path: Path, K: int, fold: int | None = None) -> Splits:
-    """Read and check the table; split by name, or by fold number when ``fold`` is given."""
+    """Read and check the table; split by name, or by fold number when ``fold`` is given.
+
+    For a fold, every row takes that fold's classes (edges fitted on its training part).
+    """
+    _check_sidecar(path, K)
     table = read_table(path)
+    if fold is not None:
+        table = _fold_classes(path, table, fold)
     _check_classes(path, table, K)
     _check_errors(path, table)
     _check_images(path, table)

@@ -27,7 +27,6 @@ import signal
 import threading
 import time
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -42,13 +41,14 @@ from slamperf.errors import TrainingError
 from slamperf.learn import checkpoint, freezing, weights
 from slamperf.learn.augment import augment
 from slamperf.learn.baselines import HEADS, run_baselines
-from slamperf.learn.config import Device, Formulation, TrainConfig, parse_train_config
+from slamperf.learn.config import Device, TrainConfig, parse_train_config
 from slamperf.learn.data import Splits, StereoDataset, load_splits
 from slamperf.learn.losses import total_loss
-from slamperf.learn.metrics import bin_values, class_metrics, inner_edges
+from slamperf.learn.metrics import class_metrics
 from slamperf.learn.model import StereoNet, build_model
 from slamperf.learn.observer import TrainingObserver
 from slamperf.learn.optim import build_optimizer, build_scheduler
+from slamperf.learn.targets import Targets
 
 log = logging.getLogger(__name__)
 
@@ -83,47 +83,6 @@ class _StopFlag:
     def _handle(self, signum: int, _frame: object) -> None:
         log.warning("received %s: checkpointing after this batch", signal.Signals(signum).name)
         self.signal = signum
-
-
-@dataclass
-class _Targets:
-    """Turns table rows into training targets and model outputs into class distributions.
-
-    Regression regresses z = (log1p(error) - mean) / std per head (train-split statistics:
-    RPE is heavy-tailed, so its log is closer to normal); its outputs are read as classes
-    with cut points recovered from the training split.
-    """
-
-    formulation: Formulation
-    K: int
-    mean: np.ndarray  # (2,), log1p-error mean per head (regression)
-    std: np.ndarray  # (2,)
-    edges: np.ndarray  # (2, K-1) raw-error class boundaries per head (regression)
-
-    @classmethod
-    def fit(cls, formulation: Formulation, K: int, train: Any) -> _Targets:
-        errors = train[["rpe_t", "rpe_r"]].to_numpy(np.float64)
-        classes = train[["class_t", "class_r"]].to_numpy(np.int64)
-        logs = np.log1p(errors)
-        edges = np.stack([inner_edges(errors[:, h], classes[:, h], K) for h in range(2)])
-        return cls(formulation, K, logs.mean(0), logs.std(0) + 1e-12, edges)
-
-    def target(self, classes: torch.Tensor, errors: torch.Tensor) -> torch.Tensor:
-        if self.formulation == Formulation.CLASSIFICATION:
-            return classes
-        z = (torch.log1p(errors.double()) - torch.from_numpy(self.mean)) / torch.from_numpy(
-            self.std
-        )
-        return z.float()
-
-    def probabilities(self, outputs: torch.Tensor) -> np.ndarray:
-        """outputs (B, 2, n) -> (B, 2, K) predicted distributions."""
-        if self.formulation == Formulation.CLASSIFICATION:
-            return torch.softmax(outputs.float(), dim=2).cpu().numpy()
-        z = outputs.float().squeeze(2).cpu().numpy().astype(np.float64)
-        errors = np.expm1(z * self.std + self.mean)
-        classes = np.stack([bin_values(errors[:, h], self.edges[h]) for h in range(2)], axis=1)
-        return np.eye(self.K)[classes]
 
 
 def _seed_for(*parts: int) -> int:
@@ -167,7 +126,7 @@ def train_one_epoch(
     optimizer: torch.optim.Optimizer,
     scaler: torch.amp.GradScaler,
     cfg: TrainConfig,
-    targets: _Targets,
+    targets: Targets,
     device: torch.device,
     epoch: int,
     start_step: int,
@@ -211,7 +170,7 @@ def evaluate(
     model: StereoNet,
     dataset: StereoDataset,
     cfg: TrainConfig,
-    targets: _Targets,
+    targets: Targets,
     device: torch.device,
     split: str,
 ) -> tuple[dict[str, float], dict[str, list[list[float]]]]:
@@ -339,7 +298,7 @@ def _run(
     ckpt_path, history_path = run_dir / "checkpoint.pt", run_dir / "history.jsonl"
     resolved = {**cfg.resolved, "table": str(cfg.table)}
     write_text(run_dir / "config.resolved.yaml", yaml.safe_dump(resolved, sort_keys=True))
-    targets = _Targets.fit(cfg.model.formulation, cfg.K, splits.train)
+    targets = Targets.fit(cfg.model.formulation, cfg.K, splits.train)
     datasets = {name: StereoDataset(frame, cfg.model.input_size) for name, frame in splits.items()}
     first_epoch, step, running, spent = 0, 0, [0.0, 0.0], [0.0, 0.0]
     if ckpt is not None:
@@ -365,7 +324,7 @@ def _run(
             "model": model.state_dict(), "optimizer": optimizer.state_dict(),
             "scheduler": scheduler.state_dict(), "scaler": scaler.state_dict(),
             "epoch": epoch_, "step": step_, "running": list(running), "spent": list(now),
-            "config": resolved, "identity": identity,
+            "config": resolved, "identity": identity, "targets": targets.as_dict(),
         })  # fmt: skip
 
     stop = _StopFlag()
@@ -375,7 +334,12 @@ def _run(
         for epoch in range(first_epoch, cfg.epochs):
             trainable = freezing.trainable_groups(cfg.freeze.schedule, epoch, cfg.freeze.every)
             count = freezing.apply(model, trainable)
-            log.info("epoch %d: training %s (%d parameters)", epoch, sorted(trainable), count)
+            log.info(
+                "epoch %d: training %s (%d parameters)",
+                epoch,
+                sorted(g.value for g in trainable),
+                count,
+            )
             next_step = train_one_epoch(model, datasets["train"], optimizer, scaler, cfg, targets,
                                         device, epoch, step, stop, running)  # fmt: skip
             if next_step is not None:
@@ -424,7 +388,7 @@ def _finish(
     splits: Splits,
     datasets: Mapping[str, StereoDataset],
     model: StereoNet,
-    targets: _Targets,
+    targets: Targets,
     device: torch.device,
     metrics: dict[str, float],
     matrices: dict[str, list[list[float]]],

@@ -12,6 +12,7 @@ import logging
 from pathlib import Path
 
 import torch
+import torchvision
 
 from slamperf.errors import TrainingError
 from slamperf.learn.config import Arch
@@ -20,7 +21,7 @@ from slamperf.learn.model import BACKBONES
 log = logging.getLogger(__name__)
 
 
-def _default_weights(arch: Arch) -> torch.nn.Module:
+def _default_weights(arch: Arch) -> torchvision.models.WeightsEnum:
     return BACKBONES[arch].weights_enum.DEFAULT
 
 
