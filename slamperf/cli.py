@@ -21,6 +21,7 @@ from slamperf.errors import SlamperfError
 # yet is simply not listed.
 STAGES: tuple[str, ...] = (
     "slamperf.synth.cli",
+    "slamperf.slam.cli",
     "slamperf.labels.cli",
     "slamperf.learn.cli",
     "slamperf.tracking.cli",

@@ -1,0 +1,86 @@
+"""What every SLAM backend provides, and how a run of it is launched.
+
+A run has two halves. The *job* runs the system, natively in a child process or inside a
+container, reading the sequence and writing the system's raw output into a raw directory; a
+crash there cannot take the caller down, and its stdout/stderr become ``log.txt``. Then
+``collect`` (always on the host) parses that raw output and aligns it to frame indices.
+Inside containers the sequence is mounted read-only at :data:`CONTAINER_SEQUENCE`, the raw
+directory at :data:`CONTAINER_OUT` (the only writable mount), and extra input files (a
+vocabulary) read-only under :data:`CONTAINER_INPUTS`.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar, Protocol
+
+from slamperf.kitti import KittiSequence
+from slamperf.slam.contract import Estimate
+
+CONTAINER_SEQUENCE = "/data/sequence"
+CONTAINER_OUT = "/out"
+CONTAINER_INPUTS = "/data/inputs"
+JOB_JSON = "job.json"  # written into the raw directory before the job starts
+
+
+class Modality(enum.Enum):
+    """What a backend reads from the sequence."""
+
+    STEREO = "stereo"
+    LIDAR = "lidar"
+    FILE = "file"
+
+
+@dataclass(frozen=True)
+class JobPaths:
+    """Where the job sees its inputs: host paths natively, mount points in a container."""
+
+    sequence: str
+    out: str
+    inputs: Mapping[str, str] = field(default_factory=dict)
+    python: str = "python3"
+
+
+@dataclass(frozen=True)
+class Job:
+    """A command for the runtime. ``argv`` empty means: run the image's own entrypoint."""
+
+    argv: tuple[str, ...]
+    env: Mapping[str, str] = field(default_factory=dict)
+
+
+class Backend(Protocol):
+    """A SLAM system behind the run contract (see :mod:`slamperf.slam.contract`)."""
+
+    name: ClassVar[str]
+    modality: ClassVar[Modality]
+    native: ClassVar[bool]  # can run without a container on this machine
+
+    def __init__(self, options: Mapping[str, Any]) -> None: ...
+
+    def settings(self) -> dict[str, Any]:
+        """Full resolved options, stored in ``run.json``."""
+        ...
+
+    def version(self) -> str:
+        """Version of the system (package version, or what the image declares)."""
+        ...
+
+    def check(self, seq: KittiSequence) -> None:
+        """Refuse unusable input before anything is started (raises SlamperfError)."""
+        ...
+
+    def inputs(self) -> dict[str, Path]:
+        """Extra host files the job reads (mounted read-only in containers)."""
+        ...
+
+    def job(self, seq: KittiSequence, raw: Path, paths: JobPaths) -> Job:
+        """Prepare files in the host raw directory ``raw`` and return the command to run."""
+        ...
+
+    def collect(self, raw: Path, seq: KittiSequence) -> Estimate:
+        """Parse the job's raw output and align it to the sequence's frames."""
+        ...

@@ -1,0 +1,110 @@
+"""LiDAR odometry with KISS-ICP through its Python API (its CLI pipeline breaks on numpy 2.4).
+
+KISS-ICP estimates the velodyne pose of every scan relative to the first scan. The contract
+wants camera 0, so each pose is conjugated with the calibration's ``Tr`` (velodyne → camera 0):
+``T_cam = Tr · T_velo · Tr⁻¹``. Deskewing is off: KITTI scans come already motion-compensated
+and without per-point times (zero times with deskew on give NaN poses).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Mapping
+from importlib import metadata
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+from tqdm import tqdm
+
+from slamperf import kitti
+from slamperf.errors import SlamError
+from slamperf.kitti import KittiSequence
+from slamperf.slam.backends.base import Job, JobPaths, Modality
+from slamperf.slam.contract import Estimate, states_from_mask
+from slamperf.slam.settings import KissIcpOptions, parse_options
+
+POSES = "kissicp_velodyne_poses.txt"  # 12-column, velodyne frame, one row per scan
+
+
+class KissIcp:
+    """``kiss-icp``: LiDAR odometry; the project's own LOAM-class lidar backend."""
+
+    name: ClassVar[str] = "kiss-icp"
+    modality: ClassVar[Modality] = Modality.LIDAR
+    native: ClassVar[bool] = True
+
+    def __init__(self, options: Mapping[str, Any]) -> None:
+        self.options = parse_options(KissIcpOptions, options, "slam.kiss-icp")
+
+    def settings(self) -> dict[str, Any]:
+        return dataclasses.asdict(self.options) | {"deskew": False}
+
+    def version(self) -> str:
+        return f"kiss-icp {metadata.version('kiss-icp')}"
+
+    def check(self, seq: KittiSequence) -> None:
+        if not seq.velodyne:
+            raise SlamError(f"{seq.path}: no velodyne folder; kiss-icp needs lidar scans")
+        if seq.calib.Tr is None:
+            raise SlamError(
+                f"{seq.path / 'calib.txt'}: no Tr line (velodyne → camera 0); a lidar backend "
+                "needs it to express poses in the camera-0 frame"
+            )
+
+    def inputs(self) -> dict[str, Path]:
+        return {}
+
+    def job(self, seq: KittiSequence, raw: Path, paths: JobPaths) -> Job:
+        options = [
+            f"--{k.replace('_', '-')}={v}" for k, v in dataclasses.asdict(self.options).items()
+        ]
+        argv = (
+            paths.python,
+            "-m",
+            "slamperf.slam.worker",
+            self.name,
+            "--sequence",
+            paths.sequence,
+            "--out",
+            paths.out,
+            *options,
+        )
+        return Job(argv)
+
+    def collect(self, raw: Path, seq: KittiSequence) -> Estimate:
+        poses_velo = kitti.read_poses(raw / POSES)
+        if len(poses_velo) != len(seq):
+            raise SlamError(f"{raw / POSES}: {len(poses_velo)} poses for {len(seq)} scans")
+        tr = seq.calib.Tr
+        assert tr is not None  # checked before the job
+        poses = tr @ poses_velo @ np.linalg.inv(tr)
+        frames = np.arange(len(seq), dtype=np.int64)
+        return Estimate(frames, poses, states_from_mask(np.ones(len(seq), dtype=bool)))
+
+
+def register(seq_dir: Path, out: Path, options: KissIcpOptions) -> None:
+    """The job: register every scan with KISS-ICP; write velodyne-frame poses into ``out``."""
+    from kiss_icp.config import KISSConfig
+    from kiss_icp.kiss_icp import KissICP
+
+    seq = kitti.open_sequence(seq_dir)
+    config = KISSConfig()
+    config.data.deskew = False
+    config.data.max_range = options.max_range
+    config.data.min_range = options.min_range
+    config.mapping.voxel_size = options.voxel_size
+    config.mapping.max_points_per_voxel = options.max_points_per_voxel
+    odometry = KissICP(config)
+    poses = []
+    start = time.perf_counter()
+    for path in tqdm(seq.velodyne, desc="kiss-icp", unit="scan", mininterval=2.0):
+        points = kitti.load_velodyne(path)[:, :3].astype(np.float64)
+        odometry.register_frame(points, np.zeros(len(points)))
+        pose = np.array(odometry.last_pose, dtype=np.float64)
+        if not np.isfinite(pose).all():
+            raise SlamError(f"{path}: KISS-ICP returned a non-finite pose")
+        poses.append(pose)
+    print(f"kiss-icp: registered {len(poses)} scans in {time.perf_counter() - start:.2f} s")
+    kitti.write_poses(out / POSES, np.stack(poses))

@@ -1,0 +1,171 @@
+"""Stereo ORB-SLAM3 through ``pyorbslam3`` (the C++ core bundled in the PyPI wheel).
+
+The job tracks every stereo pair with the frame's timestamp, records ORB-SLAM3's tracking
+state after each frame, and at the end saves the trajectory twice: TUM (with timestamps, used
+to align rows to frames, since the KITTI saver drops frames after a reset without saying
+which) and KITTI (kept in the raw directory for reference). Frames whose state is not OK get
+no pose: ORB-SLAM's saver fills lost frames with a pose relative to the last reference
+keyframe, which is a guess, not an estimate.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import logging
+import os
+import time
+from collections.abc import Mapping
+from importlib import metadata
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from slamperf import kitti
+from slamperf.errors import SlamError
+from slamperf.kitti import KittiSequence
+from slamperf.slam.backends.base import Job, JobPaths, Modality
+from slamperf.slam.contract import Estimate, FrameState, align_by_timestamp
+from slamperf.slam.settings import OrbSlam3Options, parse_options, write_orbslam_settings
+from slamperf.slam.vocabulary import check_vocabulary
+
+log = logging.getLogger(__name__)
+
+SETTINGS_YAML = "orbslam3.yaml"
+STATES_CSV = "orbslam3_states.csv"
+TUM = "orbslam3_tum.txt"
+KITTI = "orbslam3_kitti.txt"
+_OK = ("OK", "OK_KLT")
+
+
+class OrbSlam3:
+    """``orbslam3``: stereo ORB-SLAM3, runs natively or in the project's image."""
+
+    name: ClassVar[str] = "orbslam3"
+    modality: ClassVar[Modality] = Modality.STEREO
+    native: ClassVar[bool] = True
+
+    def __init__(self, options: Mapping[str, Any]) -> None:
+        self.options = parse_options(OrbSlam3Options, options, "slam.orbslam3")
+
+    def vocabulary(self) -> Path:
+        """The vocabulary file: the option, else ``$PYORBSLAM3_VOCAB`` (never a download)."""
+        path = self.options.vocabulary or os.environ.get("PYORBSLAM3_VOCAB", "")
+        if not path:
+            raise SlamError(
+                "orbslam3: no vocabulary; set slam.orbslam3.vocabulary or PYORBSLAM3_VOCAB to an "
+                "ORBvoc.txt, or build one with `slamperf slam vocabulary --images DIR --out voc.txt`"
+            )
+        return Path(path)
+
+    def settings(self) -> dict[str, Any]:
+        return dataclasses.asdict(self.options) | {"vocabulary": str(self.vocabulary())}
+
+    def version(self) -> str:
+        return f"pyorbslam3 {metadata.version('pyorbslam3')}"
+
+    def check(self, seq: KittiSequence) -> None:
+        if not seq.image_1:
+            raise SlamError(f"{seq.path}: no image_1 folder; orbslam3 needs stereo pairs")
+        check_vocabulary(self.vocabulary())
+
+    def inputs(self) -> dict[str, Path]:
+        return {"vocabulary.txt": self.vocabulary()}
+
+    def job(self, seq: KittiSequence, raw: Path, paths: JobPaths) -> Job:
+        height, width = kitti.load_image(seq.image_0[0]).shape
+        fps = 1.0 / float(np.median(np.diff(seq.times))) if len(seq.times) > 1 else 10.0
+        write_orbslam_settings(raw / SETTINGS_YAML, seq.calib, width, height, fps, self.options)
+        argv = (
+            paths.python,
+            "-m",
+            "slamperf.slam.worker",
+            self.name,
+            "--sequence",
+            paths.sequence,
+            "--out",
+            paths.out,
+            "--vocabulary",
+            paths.inputs["vocabulary.txt"],
+        )
+        return Job(argv)
+
+    def collect(self, raw: Path, seq: KittiSequence) -> Estimate:
+        states = _read_states(raw / STATES_CSV, len(seq))
+        stamps, poses = _read_tum(raw / TUM)
+        # The saver writes one row per frame since initialisation; a lost frame repeats the
+        # previous row's timestamp (and a guessed pose), so only first occurrences are estimates.
+        _, first = np.unique(stamps, return_index=True)
+        first.sort()
+        stamps, poses = stamps[first], poses[first]
+        frames, poses = align_by_timestamp(stamps, poses, seq.times, str(raw / TUM))
+        ok = np.array([s is not FrameState.LOST for s in states])
+        keep = ok[frames]
+        return Estimate(frames[keep], poses[keep], states)
+
+
+def _read_states(path: Path, n: int) -> tuple[FrameState, ...]:
+    """Map ORB-SLAM3 tracking states per frame to contract states.
+
+    OK after a non-OK frame that followed an earlier OK frame is a re-initialisation (new map
+    or relocalisation); the frames before the very first OK are the wait for initialisation.
+    """
+    try:
+        rows = list(csv.DictReader(path.open()))
+    except OSError as err:
+        raise SlamError(f"{path}: cannot read ORB-SLAM3 states: {err}") from err
+    if len(rows) != n:
+        raise SlamError(f"{path}: {len(rows)} frame states, expected {n} (the job stopped early?)")
+    out, seen_ok, prev_ok = [], False, False
+    for row in rows:
+        ok = row["state"] in _OK
+        if not ok:
+            out.append(FrameState.LOST)
+        elif seen_ok and not prev_ok:
+            out.append(FrameState.REINITIALISED)
+        else:
+            out.append(FrameState.TRACKED)
+        seen_ok |= ok
+        prev_ok = ok
+    return tuple(out)
+
+
+def _read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """TUM rows ``t tx ty tz qx qy qz qw`` → (stamps (M,) s, poses (M, 4, 4))."""
+    try:
+        table = np.loadtxt(path, ndmin=2)
+    except (OSError, ValueError) as err:
+        raise SlamError(f"{path}: not a TUM trajectory (t tx ty tz qx qy qz qw): {err}") from err
+    if table.size == 0:
+        return np.zeros(0), np.zeros((0, 4, 4))
+    if table.shape[1] != 8:
+        raise SlamError(f"{path}: {table.shape[1]} columns, expected 8 (t tx ty tz qx qy qz qw)")
+    poses = np.tile(np.eye(4), (len(table), 1, 1))
+    poses[:, :3, :3] = Rotation.from_quat(table[:, 4:8]).as_matrix()
+    poses[:, :3, 3] = table[:, 1:4]
+    return table[:, 0], poses
+
+
+def track(seq_dir: Path, out: Path, vocabulary: Path) -> None:
+    """The job: track the sequence with ORB-SLAM3 and write the raw files into ``out``."""
+    import pyorbslam3
+
+    seq = kitti.open_sequence(seq_dir)
+    states = []
+    slam = pyorbslam3.Slam(str(vocabulary), str(out / SETTINGS_YAML), pyorbslam3.Sensor.STEREO)
+    start = time.perf_counter()
+    try:
+        for i, (left, right, t) in enumerate(zip(seq.image_0, seq.image_1, seq.times, strict=True)):
+            slam.track_stereo(kitti.load_image(left), kitti.load_image(right), float(t))
+            states.append((i, slam.tracking_state().name))
+    finally:
+        slam.shutdown()
+    log.info("tracked %d frames in %.2f s", len(states), time.perf_counter() - start)
+    slam.save_trajectory_tum(str(out / TUM))
+    slam.save_trajectory_kitti(str(out / KITTI))
+    with (out / STATES_CSV).open("w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(("frame", "state"))
+        writer.writerows(states)

@@ -1,0 +1,263 @@
+"""Where a job runs: a child process, or a container (docker / podman SDK, apptainer CLI).
+
+Every runtime streams the job's stdout and stderr into ``log.txt`` as they come, enforces a
+wall-clock timeout, and cleans up on every exit path (timeout, error, Ctrl-C): the child's
+process group is killed, a container is removed. Containers get no network, the sequence and
+extra inputs read-only, the raw output directory as the only writable mount, a non-root user
+unless told otherwise, and CPU/memory limits.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import enum
+import hashlib
+import os
+import shutil
+import signal
+import subprocess
+import threading
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+from slamperf.errors import SlamError
+from slamperf.slam.backends.base import Job
+from slamperf.slam.contract import log_tail
+
+NOBODY = "65534:65534"
+
+
+class Runtime(enum.Enum):
+    """How a job is run."""
+
+    NATIVE = "native"
+    DOCKER = "docker"
+    PODMAN = "podman"
+    APPTAINER = "apptainer"
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Resource limits of one job. ``cpus``/``memory`` 0 or "" mean: no limit."""
+
+    timeout_s: float = 3600.0
+    cpus: float = 2.0
+    memory: str = "8g"
+    user: str = "auto"  # "auto": the caller's uid:gid (nobody when root); "image"; or "UID:GID"
+
+
+@dataclass(frozen=True)
+class Mount:
+    """A bind mount: ``host`` path seen at ``target`` in the container."""
+
+    host: Path
+    target: str
+    read_only: bool = True
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """How a job ended (exit code 0: success) and what ran it."""
+
+    exit_code: int
+    wall_s: float
+    image: str | None = None
+    image_digest: str | None = None
+
+
+class JobTimeout(SlamError):
+    """The job ran past its timeout and was stopped."""
+
+
+def _timeout_error(what: str, limits: Limits, log_path: Path) -> JobTimeout:
+    return JobTimeout(
+        f"{what}: stopped after the timeout of {limits.timeout_s:g} s; log tail:\n"
+        f"{log_tail(log_path)}"
+    )
+
+
+# ------------------------------------------------------------------------------ native
+def run_native(job: Job, log_path: Path, limits: Limits) -> Outcome:
+    """Run ``job.argv`` as a child process in its own process group."""
+    if not job.argv:
+        raise SlamError("native runtime: the backend has no native command (needs an image)")
+    env = os.environ | dict(job.env)
+    start = time.perf_counter()
+    with log_path.open("ab") as log:
+        proc = subprocess.Popen(
+            list(job.argv),
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=env,
+            start_new_session=True,
+        )
+        try:
+            code = proc.wait(timeout=limits.timeout_s)
+        except subprocess.TimeoutExpired as err:
+            _kill_group(proc)
+            raise _timeout_error(f"native job {job.argv[:4]}", limits, log_path) from err
+        except BaseException:
+            _kill_group(proc)
+            raise
+    return Outcome(code, time.perf_counter() - start)
+
+
+def _kill_group(proc: subprocess.Popen[Any]) -> None:
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+
+
+# ------------------------------------------------------------------- docker / podman SDK
+def docker_client(runtime: Runtime) -> Any:
+    """A ``docker.DockerClient`` for the runtime: ``DOCKER_HOST`` (podman's socket here)."""
+    import docker
+
+    host = os.environ.get("DOCKER_HOST", "")
+    if not host and runtime is Runtime.PODMAN:
+        host = "unix:///run/podman/podman.sock"
+    try:
+        client = docker.DockerClient(base_url=host) if host else docker.from_env()
+        client.version()
+    except Exception as err:
+        raise SlamError(
+            f"{runtime.value}: no container engine at {host or 'the default socket'} ({err}); "
+            "set DOCKER_HOST (tests: tests/services/start.sh writes it to .services/env)"
+        ) from err
+    return client
+
+
+def _user(limits: Limits) -> str | None:
+    if limits.user == "image":
+        return None
+    if limits.user != "auto":
+        return limits.user
+    return NOBODY if os.getuid() == 0 else f"{os.getuid()}:{os.getgid()}"
+
+
+@contextlib.contextmanager
+def _writable_for(path: Path, user: str | None) -> Iterator[None]:
+    """Let the container's user write ``path``; afterwards give the files back to us."""
+    if user is None or os.getuid() != 0:
+        yield
+        return
+    os.chmod(path, 0o777)
+    try:
+        yield
+    finally:
+        os.chmod(path, 0o755)
+        for root, dirs, files in os.walk(path):
+            for name in dirs + files:
+                with contextlib.suppress(OSError):
+                    os.lchown(os.path.join(root, name), 0, 0)
+
+
+def _pump(stream: Iterator[bytes], log: IO[bytes]) -> None:
+    with contextlib.suppress(Exception):
+        for chunk in stream:
+            log.write(chunk)
+            log.flush()
+
+
+def run_docker(
+    runtime: Runtime, image: str, job: Job, mounts: Sequence[Mount], log_path: Path, limits: Limits
+) -> Outcome:
+    """Run the job in a container through the docker SDK; the container is always removed."""
+    import docker.errors
+    import requests
+
+    client = docker_client(runtime)
+    try:
+        img = client.images.get(image)
+    except docker.errors.ImageNotFound as err:
+        raise SlamError(
+            f"{runtime.value}: image {image!r} not found (build or pull it first)"
+        ) from err
+    digest = (img.attrs.get("RepoDigests") or [img.id])[0]
+    user = _user(limits)
+    writable = [m.host for m in mounts if not m.read_only]
+    kwargs: dict[str, Any] = {
+        "command": list(job.argv) or None,
+        "environment": dict(job.env),
+        "volumes": {
+            str(m.host.resolve()): {"bind": m.target, "mode": "ro" if m.read_only else "rw"}
+            for m in mounts
+        },
+        "network_mode": "none",
+        "read_only": True,
+        "tmpfs": {"/tmp": "rw,size=1g"},
+        "labels": {"slamperf": "slam"},
+        "detach": True,
+    }
+    if user:
+        kwargs["user"] = user
+    if limits.cpus:
+        kwargs["nano_cpus"] = int(limits.cpus * 1e9)
+    if limits.memory:
+        kwargs["mem_limit"] = limits.memory
+    start = time.perf_counter()
+    container = None
+    with contextlib.ExitStack() as stack:
+        for path in writable:
+            stack.enter_context(_writable_for(path, user))
+        try:
+            container = client.containers.create(image, **kwargs)
+            container.start()
+            with log_path.open("ab") as log:
+                pump = threading.Thread(
+                    target=_pump, args=(container.logs(stream=True, follow=True), log), daemon=True
+                )
+                pump.start()
+                try:
+                    result = container.wait(timeout=limits.timeout_s)
+                except (
+                    requests.exceptions.ReadTimeout,
+                    requests.exceptions.ConnectionError,
+                ) as err:
+                    raise _timeout_error(f"{runtime.value} {image}", limits, log_path) from err
+                pump.join(timeout=10)
+            code = int(result.get("StatusCode", -1))
+        except docker.errors.APIError as err:
+            raise SlamError(f"{runtime.value}: running {image!r} failed: {err}") from err
+        finally:
+            if container is not None:
+                with contextlib.suppress(Exception):
+                    container.remove(force=True)
+    return Outcome(code, time.perf_counter() - start, image, digest)
+
+
+# --------------------------------------------------------------------------- apptainer
+def run_apptainer(
+    image: str, job: Job, mounts: Sequence[Mount], log_path: Path, limits: Limits
+) -> Outcome:
+    """Run the job with ``apptainer exec`` (or ``run`` for the image's own entrypoint)."""
+    exe = shutil.which("apptainer")
+    if exe is None:
+        raise SlamError(
+            "apptainer: not found on PATH; install Apptainer, or use --runtime podman|docker"
+        )
+    binds = [f"{m.host.resolve()}:{m.target}:{'ro' if m.read_only else 'rw'}" for m in mounts]
+    argv = [
+        exe,
+        "exec" if job.argv else "run",
+        "--containall",
+        "--cleanenv",
+        "--no-home",
+        "--net",
+        "--network",
+        "none",
+    ]
+    for bind in binds:
+        argv += ["--bind", bind]
+    for key, value in job.env.items():
+        argv += ["--env", f"{key}={value}"]
+    argv += [image, *job.argv]
+    digest = None
+    if Path(image).is_file():
+        digest = "sha256:" + hashlib.sha256(Path(image).read_bytes()).hexdigest()
+    outcome = run_native(Job(tuple(argv)), log_path, limits)
+    return Outcome(outcome.exit_code, outcome.wall_s, image, digest)
