@@ -1,0 +1,202 @@
+"""The run contract: alignment to frames, recorded ORB-SLAM2 / LOAM outputs, replay, files."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from slamperf import kitti
+from slamperf.errors import SlamError
+from slamperf.slam.backends.loam import LoamFrame, align_loam
+from slamperf.slam.backends.orbslam2 import align_suffix, settings_file
+from slamperf.slam.contract import (
+    Estimate,
+    FrameState,
+    align_by_timestamp,
+    read_estimate,
+    read_status,
+    states_from_mask,
+    write_run,
+)
+from slamperf.slam.run import run_slam
+
+T, L, R = FrameState.TRACKED, FrameState.LOST, FrameState.REINITIALISED
+
+
+def make_sequence(root: Path, kitti_root: Path, n: int | None = None) -> Path:
+    """KITTI 00's times and calib, with one tiny image linked per frame (n: first n frames)."""
+    seq = root / "sequences" / "00"
+    (seq / "image_0").mkdir(parents=True)
+    times = kitti.read_times(kitti_root / "sequences" / "00" / "times.txt")[:n]
+    kitti.write_times(seq / "times.txt", times)
+    shutil.copyfile(kitti_root / "sequences" / "00" / "calib.txt", seq / "calib.txt")
+    png = root / "blank.png"
+    cv2.imwrite(str(png), np.zeros((2, 2), np.uint8))
+    for i in range(len(times)):
+        os.link(png, seq / "image_0" / f"{i:06d}.png")
+    return seq
+
+
+@pytest.fixture(scope="module")
+def seq00(kitti_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return make_sequence(tmp_path_factory.mktemp("seq00"), kitti_root)
+
+
+def test_states_from_mask() -> None:
+    has = np.array([0, 0, 1, 1, 0, 0, 1, 1, 0], dtype=bool)
+    assert states_from_mask(has) == (L, L, T, T, L, L, R, T, L)
+
+
+def test_align_by_timestamp_matches_nearest_frame_and_refuses_strays() -> None:
+    times = np.arange(10) * 0.1
+    poses = np.tile(np.eye(4), (3, 1, 1))
+    poses[:, 0, 3] = [7, 2, 5]
+    frames, out = align_by_timestamp(np.array([0.7001, 0.2, 0.4999]), poses, times, "x.tum")
+    np.testing.assert_array_equal(frames, [2, 5, 7])
+    np.testing.assert_array_equal(out[:, 0, 3], [2, 5, 7])
+    with pytest.raises(SlamError, match=r"x.tum: row 2: timestamp 0.350000 s matches no frame"):
+        align_by_timestamp(np.array([0.1, 0.35]), poses[:2], times, "x.tum")
+    with pytest.raises(SlamError, match=r"two estimates for frame 3"):
+        align_by_timestamp(np.array([0.3, 0.31]), poses[:2], times, "x.tum")
+
+
+def test_write_run_and_read_back(tmp_path: Path) -> None:
+    poses = np.tile(np.eye(4), (2, 1, 1))
+    poses[1, 2, 3] = 1.5
+    est = Estimate(np.array([1, 3]), poses, (L, T, L, R))
+    write_run(tmp_path, est, np.array([0.0, 0.1, 0.2, 0.3]), {"backend": "x"})
+    assert (tmp_path / "status.csv").read_text().splitlines() == [
+        "frame,timestamp,state,has_pose",
+        "0,0.0,lost,0",
+        "1,0.1,tracked,1",
+        "2,0.2,lost,0",
+        "3,0.3,reinitialised,1",
+    ]
+    assert (tmp_path / "trajectory.txt").read_text().split("\n")[1].split()[0] == "3"
+    back = read_estimate(tmp_path)
+    assert back.states == est.states
+    np.testing.assert_array_equal(back.poses, poses)
+    assert json.loads((tmp_path / "run.json").read_text()) == {"backend": "x"}
+    (tmp_path / "status.csv").write_text("frame,timestamp,state,has_pose\n0,0.0,drifting,1\n")
+    with pytest.raises(SlamError, match=r"status.csv:2: row .*tracked\|lost\|reinitialised"):
+        read_status(tmp_path / "status.csv")
+
+
+def test_estimate_refuses_frames_outside_the_sequence() -> None:
+    with pytest.raises(SlamError, match=r"increasing within 0..2"):
+        Estimate(np.array([1, 3]), np.tile(np.eye(4), (2, 1, 1)), (T, T, T))
+
+
+def test_orbslam2_full_recorded_output_aligns_by_index(kitti_root: Path) -> None:
+    path = kitti_root / "estimates" / "00_orbslam2_stereo.txt"
+    est = align_suffix(path, 4541)
+    assert len(est.frames) == 4541 and set(est.states) == {T}
+    np.testing.assert_array_equal(est.poses, kitti.read_poses(path))
+
+
+def test_orbslam2_output_after_a_reset_aligns_to_the_end(kitti_root: Path, tmp_path: Path) -> None:
+    # ORB-SLAM2's saver after a reset: only the frames since re-initialisation (the last rows).
+    rows = (kitti_root / "estimates" / "00_orbslam2_stereo.txt").read_text().splitlines()
+    (tmp_path / "CameraTrajectory.txt").write_text("\n".join(rows[120:]) + "\n")
+    est = align_suffix(tmp_path / "CameraTrajectory.txt", 4541)
+    np.testing.assert_array_equal(est.frames, np.arange(120, 4541))
+    assert est.states[:120] == (L,) * 120 and est.states[120] is R and est.states[121] is T
+    (tmp_path / "CameraTrajectory.txt").write_text("\n".join(rows + rows[:3]) + "\n")
+    with pytest.raises(SlamError, match=r"4544 rows for a sequence of 4541 frames"):
+        align_suffix(tmp_path / "CameraTrajectory.txt", 4541)
+
+
+def test_orbslam2_settings_by_sequence() -> None:
+    assert [settings_file(s) for s in ("00", "02", "03", "04", "12", "13", "synth")] == [
+        "KITTI00-02.yaml", "KITTI00-02.yaml", "KITTI03.yaml", "KITTI04-12.yaml",
+        "KITTI04-12.yaml", None, None,
+    ]  # fmt: skip
+
+
+def _tum_rows(stamps: np.ndarray, poses: np.ndarray) -> str:
+    from scipy.spatial.transform import Rotation
+
+    quats = Rotation.from_matrix(poses[:, :3, :3]).as_quat()
+    return "".join(
+        f"{t:.9f} {' '.join(f'{x:.9f}' for x in p[:3, 3])} {' '.join(f'{q:.9f}' for q in qs)}\n"
+        for t, p, qs in zip(stamps, poses, quats, strict=True)
+    )
+
+
+@pytest.mark.parametrize("frame", list(LoamFrame))
+def test_loam_output_with_fewer_poses_aligns_by_timestamp(
+    kitti_root: Path, tmp_path: Path, frame: LoamFrame
+) -> None:
+    # A LOAM-style recording made from KITTI 00's real ground truth: poses in the LOAM world
+    # frame, every third scan dropped, stamps with a little ROS jitter.
+    n = 300
+    seq = kitti.open_sequence(make_sequence(tmp_path, kitti_root, n))
+    gt = kitti.read_poses(kitti_root / "poses" / "00.txt")[:n]
+    tr = seq.calib.Tr
+    velo = np.linalg.inv(tr) @ gt @ tr
+    if frame is LoamFrame.LOAM_CAMERA:
+        from slamperf.slam.backends.loam import LOAM_CAMERA_TO_VELO as M
+
+        velo = np.linalg.inv(M) @ velo @ M
+    keep = np.flatnonzero(np.arange(n) % 3 != 2)
+    stamps = seq.times[keep] + np.random.default_rng(0).uniform(-0.004, 0.004, len(keep))
+    (tmp_path / "odometry.tum").write_text(_tum_rows(stamps, velo[keep]))
+    est = align_loam(tmp_path / "odometry.tum", seq, frame)
+    np.testing.assert_array_equal(est.frames, keep)
+    np.testing.assert_allclose(est.poses, gt[keep], atol=1e-6)
+    assert est.states[:4] == (T, T, L, R)
+
+
+def test_replay_of_the_real_orbslam2_run(seq00: Path, kitti_root: Path, tmp_path: Path) -> None:
+    src = kitti_root / "estimates" / "00_orbslam2_stereo.txt"
+    record = run_slam("replay", seq00, tmp_path / "run", options={"trajectory": str(src)})
+    assert record["frames_with_pose"] == 4541 and record["frames"] == 4541
+    est = read_estimate(tmp_path / "run")
+    np.testing.assert_array_equal(est.poses, kitti.read_poses(src))
+    assert (tmp_path / "run" / "raw" / "replayed_trajectory.txt").read_bytes() == src.read_bytes()
+
+
+def test_replay_13_column_subset_and_coverage(
+    seq00: Path, kitti_root: Path, tmp_path: Path
+) -> None:
+    poses = kitti.read_poses(kitti_root / "estimates" / "00_orbslam2_stereo.txt")
+    frames = np.arange(0, 4541, 2)
+    kitti.write_poses(tmp_path / "sub.txt", poses[frames], frames=frames)
+    run_slam("replay", seq00, tmp_path / "run", options={"trajectory": str(tmp_path / "sub.txt")})
+    est = read_estimate(tmp_path / "run")
+    np.testing.assert_array_equal(est.frames, frames)
+    assert est.states[:3] == (T, L, R)
+    # a trajectory that does not cover the sequence is refused and leaves nothing behind
+    with pytest.raises(
+        SlamError, match=r"covers 2271 of 4541 frames \(50%\), expected at least 90%"
+    ):
+        run_slam(
+            "replay",
+            seq00,
+            tmp_path / "run2",
+            options={"trajectory": str(tmp_path / "sub.txt")},
+            min_coverage=0.9,
+        )
+    assert not (tmp_path / "run2").exists()
+
+
+def test_replay_refuses_a_12_column_file_of_the_wrong_length(
+    seq00: Path, kitti_root: Path, tmp_path: Path
+) -> None:
+    rows = (kitti_root / "estimates" / "00_orbslam2_stereo.txt").read_text().splitlines()
+    (tmp_path / "short.txt").write_text("\n".join(rows[:4000]) + "\n")
+    with pytest.raises(SlamError, match=r"12-column trajectory with 4000 rows for 4541 frames"):
+        run_slam(
+            "replay", seq00, tmp_path / "run", options={"trajectory": str(tmp_path / "short.txt")}
+        )
+    with pytest.raises(SlamError, match=r"nope.txt: trajectory file to replay not found"):
+        run_slam(
+            "replay", seq00, tmp_path / "run", options={"trajectory": str(tmp_path / "nope.txt")}
+        )
+    assert not (tmp_path / "run").exists()
