@@ -22,7 +22,7 @@ from slamperf.cli import main
 from slamperf.errors import TrackingError
 from slamperf.tracking import params, tags
 from slamperf.tracking.merge import MERGE_COMPLETE_TAG, MERGED_FROM_TAG, merge
-from slamperf.tracking.observer import MlflowObserver
+from slamperf.tracking.observer import FINAL_MATRICES, MlflowObserver
 from slamperf.tracking.offline import OFFLINE_ENV
 from slamperf.tracking.runs import (
     CONFIG_HASH_TAG,
@@ -147,12 +147,12 @@ def test_observer_logs_a_full_run(store, tmp_path):
             (e, logged.metrics[e][key]) for e in range(3)
         ]
     assert run.data.metrics["baseline.prior.val.r.accuracy"] == pytest.approx(0.21)
-    names = {a.path for a in client.list_artifacts(logged.run_id, "matrices/final")}
-    assert "matrices/final/val.t.aggregated_probs.json" in names
-    local = client.download_artifacts(logged.run_id, "matrices/epoch_0001/val.r.confusion.json")
-    assert json.loads(Path(local).read_text())["matrix"] == logged.matrices[1]["val.r.confusion"]
+    local = client.download_artifacts(logged.run_id, "matrices/epoch_0001.json")
+    assert json.loads(Path(local).read_text())["matrices"] == logged.matrices[1]
+    final = json.loads(Path(client.download_artifacts(logged.run_id, FINAL_MATRICES)).read_text())
+    assert final == {"epoch": 2, "matrices": logged.matrices[2]}
     figures = {a.path for a in client.list_artifacts(logged.run_id, "figures")}
-    assert "figures/train.t.aggregated_probs.png" in figures
+    assert figures == {"figures/train.matrices.png", "figures/val.matrices.png"}
     labels = {a.path for a in client.list_artifacts(logged.run_id, "labels")}
     assert labels == {"labels/labels.json", "labels/labels_hist.png", "labels/quantile_edges.json"}
     edges = json.loads(
@@ -266,7 +266,8 @@ def test_merge_copies_everything_once(tmp_path, migrated_db):
         assert _history(client, copy.info.run_id, "train.loss") == [
             (e, item.metrics[e]["train.loss"]) for e in range(3)
         ]
-        assert client.list_artifacts(copy.info.run_id, "matrices/final")
+        final = Path(client.download_artifacts(copy.info.run_id, FINAL_MATRICES, str(tmp_path)))
+        assert json.loads(final.read_text())["matrices"] == item.matrices[2]
     assert runs[own_child.run_id].data.tags[PARENT_TAG] == runs[own_parent.run_id].info.run_id
     (model,) = client.search_logged_models([target.experiment_id])
     assert model.source_run_id == runs[logged[0].run_id].info.run_id
@@ -306,3 +307,15 @@ def test_cli_init_and_launch(tmp_path, capsys, migrated_db):
         == 2
     )
     assert "nope.yaml: cannot read the grid" in capsys.readouterr().err
+
+
+def test_resume_after_the_last_epoch_takes_final_matrices_from_the_store(store, tmp_path):
+    uri, exp = store.tracking_uri, store.experiment_id
+    first = simulate_training(MlflowObserver(uri, exp), CONFIG, tmp_path, seed=5, crash_after=2)
+    retry = MlflowObserver(uri, exp)
+    simulate_training(retry, CONFIG, tmp_path, seed=5, start_epoch=3)  # only on_end is left
+    client = MlflowClient(uri)
+    final = json.loads(Path(client.download_artifacts(retry.run_id, FINAL_MATRICES)).read_text())
+    assert retry.run_id == first.run_id
+    assert final["matrices"] == first.matrices[2]
+    assert client.get_run(retry.run_id).info.status == "FINISHED"

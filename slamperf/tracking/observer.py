@@ -10,9 +10,12 @@ learning package). What lands in the run:
   and ``mlflow.parentRunId`` when a parent is given.
 - metrics per epoch (step = epoch) named ``{split}.{head}.{metric}`` / ``{split}.loss``;
   at the end the numeric entries of ``result`` (including ``baseline.*``) at the last epoch.
-- matrices (``{split}.{head}.confusion``, ``{split}.{head}.aggregated_probs``) as JSON
-  ``matrices/epoch_NNNN/NAME.json`` each epoch and ``matrices/final/NAME.json`` plus a PNG
-  ``figures/NAME.png`` at the end; label sidecar (quantile edges) and label plots under
+- matrices (``{split}.{head}.confusion``, ``{split}.{head}.aggregated_probs``, K×K) as one
+  JSON ``{"epoch": e, "matrices": {NAME: matrix}}`` per epoch (``matrices/epoch_NNNN.json``)
+  and at the end (``matrices/final.json``), plus one PNG per split
+  (``figures/{split}.matrices.png``: rows = heads, columns = confusion, aggregated
+  probabilities). One file per epoch, not per matrix: 16 tasks logging through one server
+  spend their time on uploads otherwise. Label sidecar (quantile edges) and label plots under
   ``labels/``; the model as an MLflow PyTorch model named ``model`` with an input example.
 
 Retries: on start the run is looked up by config hash (:func:`runs.find_or_create_run`). A
@@ -37,13 +40,13 @@ import slamperf.tracking  # noqa: F401  (offline environment before mlflow is im
 from slamperf.errors import TrackingError
 from slamperf.tracking import runs
 from slamperf.tracking.params import config_params, flatten
-from slamperf.tracking.plots import matrix_figure
+from slamperf.tracking.plots import split_figures
 from slamperf.tracking.tags import PREFIX, git_tags, label_tags, slam_tags, slurm_tags
 
 log = logging.getLogger(__name__)
 
 MODEL_NAME = "model"
-FINAL_MATRICES = "matrices/final"
+FINAL_MATRICES = "matrices/final.json"
 _BATCH = 100  # MLflow accepts at most 100 params/tags and 1000 metrics per log_batch
 
 
@@ -181,14 +184,13 @@ class MlflowObserver:
         if self._inactive():
             return
         self._log_metrics(metrics, int(epoch))
-        for name, matrix in matrices.items():
-            self.client.log_dict(
-                self.run_id,
-                {"name": name, "epoch": int(epoch), "matrix": matrix},
-                f"matrices/epoch_{int(epoch):04d}/{name}.json",
-            )
         if matrices:
             self._last_matrices = {name: [list(r) for r in m] for name, m in matrices.items()}
+            self.client.log_dict(
+                self.run_id,
+                {"epoch": int(epoch), "matrices": self._last_matrices},
+                f"matrices/epoch_{int(epoch):04d}.json",
+            )
         self._last_step = max(self._last_step, int(epoch))
 
     def on_end(self, result: Mapping[str, Any], model: Any, input_example: Any) -> None:
@@ -200,14 +202,12 @@ class MlflowObserver:
             self.run_id, json.loads(json.dumps(result, default=str)), "result.json"
         )
         matrices = self._last_matrices or self._logged_matrices()
-        for name, matrix in matrices.items():
+        if matrices:
             self.client.log_dict(
-                self.run_id,
-                {"name": name, "epoch": self._last_step, "matrix": matrix},
-                f"{FINAL_MATRICES}/{name}.json",
+                self.run_id, {"epoch": self._last_step, "matrices": matrices}, FINAL_MATRICES
             )
-            fig = matrix_figure(matrix, name, fmt=".0f" if name.endswith("confusion") else ".2f")
-            self.client.log_figure(self.run_id, fig, f"figures/{name}.png")
+            for split, fig in split_figures(matrices).items():
+                self.client.log_figure(self.run_id, fig, f"figures/{split}.matrices.png")
         if self.log_model and model is not None:
             self._log_model(model, input_example)
         self.client.set_terminated(self.run_id, status="FINISHED")
@@ -276,15 +276,13 @@ class MlflowObserver:
 
     def _logged_matrices(self) -> dict[str, list[list[float]]]:
         """The last epoch's matrices from the run's artifacts (a resume after the last epoch)."""
-        epochs = [f.path for f in self.client.list_artifacts(self.run_id, "matrices") if f.is_dir]
-        epochs = sorted(p for p in epochs if Path(p).name.startswith("epoch_"))
+        files = [f.path for f in self.client.list_artifacts(self.run_id, "matrices")]
+        epochs = sorted(p for p in files if Path(p).name.startswith("epoch_"))
         if not epochs:
             return {}
         with tempfile.TemporaryDirectory() as tmp:
             local = Path(self.client.download_artifacts(self.run_id, epochs[-1], tmp))
-            return {
-                p.stem: json.loads(p.read_text())["matrix"] for p in sorted(local.glob("*.json"))
-            }
+            return json.loads(local.read_text())["matrices"]
 
     def _log_model(self, model: Any, input_example: Any) -> None:
         import mlflow

@@ -7,7 +7,8 @@ and no hash salt that changes between processes.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import itertools
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import matplotlib
@@ -65,11 +66,30 @@ def draw_matrix(
         return image
 
 
-def matrix_figure(matrix: Sequence[Sequence[float]], title: str, *, fmt: str = ".2f") -> Figure:
-    """One matrix on its own figure, for ``log_figure`` of a run."""
-    fig = new_figure(3.6, 3.2)
-    draw_matrix(fig.add_subplot(), matrix, title, fmt=fmt)
-    return fig
+def split_figures(matrices: Mapping[str, Sequence[Sequence[float]]]) -> dict[str, Figure]:
+    """One figure per split from ``{split}.{head}.{kind}`` matrices, for a run's ``log_figure``.
+
+    Rows: heads in name order; columns: ``confusion`` (counts), ``aggregated_probs``.
+    """
+    by_split: dict[str, dict[tuple[str, str], Sequence[Sequence[float]]]] = {}
+    for name, matrix in matrices.items():
+        split, head, kind = name.split(".", 2)
+        by_split.setdefault(split, {})[(head, kind)] = matrix
+    figures = {}
+    for split, cells in sorted(by_split.items()):
+        heads = sorted({head for head, _ in cells})
+        kinds = sorted({kind for _, kind in cells}, key=lambda k: k != "confusion")
+        fig = new_figure(3.4 * len(kinds), 3.0 * len(heads))
+        axes = np.atleast_2d(fig.subplots(len(heads), len(kinds), squeeze=False))
+        for (row, head), (col, kind) in itertools.product(enumerate(heads), enumerate(kinds)):
+            ax = axes[row, col]
+            if (head, kind) not in cells:
+                ax.set_axis_off()
+                continue
+            fmt = ".0f" if kind == "confusion" else ".2f"
+            draw_matrix(ax, cells[(head, kind)], f"{split}.{head}.{kind}", fmt=fmt)
+        figures[split] = fig
+    return figures
 
 
 def save_figure(fig: Figure, stem: Path) -> list[Path]:

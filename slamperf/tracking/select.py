@@ -95,22 +95,26 @@ def one_run(client, experiment_id: str, tags: Mapping[str, str], figure: str):
 
 
 def final_matrix(client, run, name: str, figure: str) -> np.ndarray:
-    """The K×K matrix ``name`` logged at the end of ``run`` (``matrices/final/NAME.json``)."""
+    """The K×K matrix ``name`` logged at the end of ``run`` (in ``matrices/final.json``)."""
     from mlflow.exceptions import MlflowException
 
-    path = f"{FINAL_MATRICES}/{name}.json"
     with tempfile.TemporaryDirectory() as tmp:
         try:
-            local = Path(client.download_artifacts(run.info.run_id, path, tmp))
-            data = json.loads(local.read_text())
-        except (MlflowException, OSError) as err:
+            local = Path(client.download_artifacts(run.info.run_id, FINAL_MATRICES, tmp))
+            data = json.loads(local.read_text())["matrices"]
+        except (MlflowException, OSError, KeyError) as err:
             raise TrackingError(
-                f"{figure}: run {run.info.run_id} has no artifact {path}: {err}"
+                f"{figure}: run {run.info.run_id} has no artifact {FINAL_MATRICES}: {err}"
             ) from err
-    matrix = np.asarray(data.get("matrix"), dtype=float)
+    if name not in data:
+        raise TrackingError(
+            f"{figure}: run {run.info.run_id} artifact {FINAL_MATRICES} has no matrix {name} "
+            f"(has {sorted(data)})"
+        )
+    matrix = np.asarray(data[name], dtype=float)
     if matrix.ndim != 2 or matrix.shape[0] != matrix.shape[1]:
         raise TrackingError(
-            f"{figure}: run {run.info.run_id} artifact {path}: matrix of shape {matrix.shape}; "
+            f"{figure}: run {run.info.run_id} {FINAL_MATRICES} {name}: shape {matrix.shape}; "
             "expected K×K"
         )
     return matrix
