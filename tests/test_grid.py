@@ -18,7 +18,6 @@ from slamperf.grid.expand import (
     GridSpec,
     expand_grid,
     identity,
-    labels_id,
     load_spec,
     set_dotted,
 )
@@ -223,14 +222,3 @@ def test_cli_expand(tmp_path: Path) -> None:
     assert done.returncode == 2
     assert "duplicate configuration" in done.stderr
     assert not (tmp_path / "d.csv").exists()
-
-
-def test_tables_follow_the_labels_section(tmp_path: Path) -> None:
-    grid = {"product": {"labels.split.kind": ["random", "sequence"], "study.seed": [1, 2]}}
-    points = expand_grid(GridSpec.from_dict(grid), load_study(BASE), tables_dir=tmp_path / "t")
-    tables = [p.config["train"]["table"] for p in points]
-    assert len(set(tables)) == 2 and len(points) == 4
-    for point, table in zip(points, tables, strict=True):
-        assert table == str(tmp_path / "t" / labels_id(point.config) / "table.parquet")
-        assert point.id == config_hash(point.config)
-    assert labels_id(points[0].config) == config_hash(points[0].config["labels"])

@@ -8,6 +8,8 @@ import os
 import shlex
 from pathlib import Path
 
+import yaml
+
 from slamperf.atomic import write_text
 from slamperf.errors import WorkflowError
 
@@ -23,11 +25,18 @@ RESOURCE_FLAGS = {
 
 
 def _expand(args: argparse.Namespace) -> int:
-    from slamperf.config import load_study
-    from slamperf.grid.expand import GridSpec, expand_grid, load_spec
+    from slamperf.config import read_yaml
+    from slamperf.grid.expand import GridSpec, expand_grid, load_spec, set_dotted
     from slamperf.grid.manifest import write_manifest
+    from slamperf.grid.workflow import study_config
 
-    base = load_study(args.base)
+    raw = read_yaml(args.base)
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise WorkflowError(f"--set {item!r}: expected KEY=VALUE")
+        set_dotted(raw, key, yaml.safe_load(value), "--set")
+    base = study_config(raw, str(args.base), required=("study",))
     if args.grid is not None:
         spec, source = load_spec(args.grid), str(args.grid)
     else:
@@ -89,6 +98,22 @@ def _task(args: argparse.Namespace) -> int:
     return REQUEUE_EXIT_CODE if outcome is TaskOutcome.REQUEUED else 0
 
 
+def _summary(args: argparse.Namespace) -> int:
+    figures = sorted(p for p in args.figures.rglob("*") if p.suffix in {".png", ".pdf", ".md"})
+    lines = [
+        f"study {args.study}: done",
+        f"MLflow store: {args.uri}",
+        f"open the UI:  mlflow ui --backend-store-uri {args.uri} --host 127.0.0.1 --port 5000",
+        "              then browse http://127.0.0.1:5000 (from a cluster: ssh -L 5000:127.0.0.1:5000)",
+        f"figures ({len(figures)} files in {args.figures}):",
+        *(f"  {p}" for p in figures),
+    ]
+    text = "\n".join(lines) + "\n"
+    write_text(args.out, text)
+    print(text, end="")
+    return 0
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``grid`` with its ``expand``, ``submit`` and ``task`` subcommands."""
     grid = subparsers.add_parser("grid", help="training grids as SLURM array jobs")
@@ -102,6 +127,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--runs", type=Path, help="folder of the runs (default: OUT's folder/runs)")
     p.add_argument("--tables", type=Path,
                    help="set train.table to TABLES/<labels hash>/table.parquet per point")  # fmt: skip
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a base config value (YAML), e.g. data.kitti_root=/data")  # fmt: skip
     p.set_defaults(func=_expand)
 
     p = sub.add_parser("submit", help="submit unfinished rows as ONE sbatch --array and wait")
@@ -127,3 +154,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--experiment-id", help="default: $SLAMPERF_MLFLOW_EXPERIMENT_ID")
     p.add_argument("--parent-run-id", help="default: $SLAMPERF_MLFLOW_PARENT_RUN_ID")
     p.set_defaults(func=_task)
+
+    p = sub.add_parser("summary", help="print where the store, the UI and the figures are")
+    p.add_argument("--study", required=True)
+    p.add_argument("--uri", required=True, help="MLflow tracking URI")
+    p.add_argument("--figures", type=Path, required=True, help="figures folder")
+    p.add_argument("--out", type=Path, required=True, help="text file, also printed")
+    p.set_defaults(func=_summary)

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from slamperf.config import config_hash, load_study
+from slamperf.config import canonical_json, config_hash, load_study
 from slamperf.errors import ConfigError, WorkflowError
 
 #: Sections of a study config that say how/where to run, not what to train.
@@ -117,12 +117,25 @@ def identity(config: Mapping[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in config.items() if k not in NON_IDENTITY_SECTIONS}
 
 
-def _validated(config: dict[str, Any], where: str) -> dict[str, Any]:
-    """The point's config checked against the study schemas (a grid key may be a typo)."""
-    try:
-        return load_study(config)
-    except ConfigError as err:
-        raise ConfigError(str(err).replace("<mapping>", where, 1)) from err
+def _validated(
+    config: dict[str, Any], where: str, cache: dict[tuple[str, str], Any]
+) -> dict[str, Any]:
+    """The point's config checked against the study schemas (a grid key may be a typo).
+
+    Each distinct section value is validated once per grid (``cache``): an 18-point grid
+    has a handful of distinct ``train`` and ``labels`` sections, and a schema check costs
+    far more than a dictionary lookup (this runs at snakemake parse time).
+    """
+    keys = {name: (name, canonical_json(value)) for name, value in config.items()}
+    todo = {name: config[name] for name, key in keys.items() if key not in cache}
+    if todo:
+        try:
+            checked = load_study(todo)
+        except ConfigError as err:
+            raise ConfigError(str(err).replace("<mapping>", where, 1)) from err
+        for name, value in checked.items():
+            cache[keys[name]] = value
+    return {name: copy.deepcopy(cache[key]) for name, key in keys.items()}
 
 
 def _product(axes: Mapping[str, list[Any]]) -> list[dict[str, Any]]:
@@ -130,14 +143,25 @@ def _product(axes: Mapping[str, list[Any]]) -> list[dict[str, Any]]:
     return [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*axes.values())]
 
 
-def labels_id(config: Mapping[str, Any]) -> str:
-    """Hash of a resolved config's ``labels`` section: names the label table it trains on."""
-    return config_hash(dict(config.get("labels") or {}))
+def split_id(config: Mapping[str, Any]) -> str:
+    """``split-<hash>`` of a resolved config's ``labels.split``: names its re-split table."""
+    return f"split-{config_hash(dict(config['labels']['split']))}"
 
 
 def table_path(tables_dir: str | Path, config: Mapping[str, Any]) -> str:
-    """``TABLES/<labels id>/table.parquet``: one label table per distinct labels section."""
-    return str(Path(tables_dir) / labels_id(config) / "table.parquet")
+    """``TABLES/<primary backend>/split-<hash>/table.parquet`` of a resolved config.
+
+    The primary backend is the first of ``slam.backends``: the SLAM system whose errors
+    are the labels. One table per (backend, split) among the points of a grid.
+    """
+    try:
+        backend = config["slam"]["backends"][0]
+        split = split_id(config)
+    except (KeyError, IndexError, TypeError) as err:
+        raise WorkflowError(
+            f"label table of a grid point: needs slam.backends and labels.split ({err!r} missing)"
+        ) from None
+    return str(Path(tables_dir) / backend / split / "table.parquet")
 
 
 def expand_grid(
@@ -150,12 +174,13 @@ def expand_grid(
 
     Points are numbered 0..N-1 in hypothesis order, then product order (last axis fastest);
     that index is the SLURM array task id. With ``tables_dir``, each point's ``train.table``
-    is set to :func:`table_path` of its ``labels`` section, so a grid axis over
-    ``labels.split.*`` (random 80/20 vs sequence-held-out) trains on the matching table.
+    is set to :func:`table_path`, so a grid axis over ``labels.split.*`` (random 80/20 vs
+    sequence-held-out) or ``slam.backends`` trains on the matching table.
     """
     base_row = identity(base)
     points: list[GridPoint] = []
     seen: dict[str, GridPoint] = {}
+    cache: dict[tuple[str, str], Any] = {}
     for hyp in spec.hypotheses:
         for shared in _product(spec.product):
             for own in _product(hyp.product):
@@ -163,7 +188,7 @@ def expand_grid(
                 config = copy.deepcopy(base_row)
                 for key, value in overrides.items():
                     set_dotted(config, key, value, source)
-                config = _validated(config, f"{source}: point {len(points)} ({hyp.name})")
+                config = _validated(config, f"{source}: point {len(points)} ({hyp.name})", cache)
                 if tables_dir is not None:
                     config.setdefault("train", {})["table"] = table_path(tables_dir, config)
                 point_id = config_hash(config)

@@ -1,0 +1,59 @@
+# Parse-time facts of the study; the logic lives in slamperf.grid.workflow (tested there).
+import os
+
+from slamperf.grid import workflow as wf
+
+
+CONFIGFILE = (workflow.overwrite_configfiles or workflow.configfiles)[-1]
+# Schema validation of every section (key path named on error), kitti_root folded into data.
+CFG = wf.study_config(config, str(CONFIGFILE))
+PLAN = wf.plan(CFG, str(CONFIGFILE))
+STUDY = PLAN.study
+ROOT = PLAN.root
+SEQS = PLAN.sequences
+LOGS = f"results/logs/{STUDY}"
+BENCH = f"results/benchmarks/{STUDY}"
+MANIFEST = f"results/grid/{STUDY}/manifest.csv"
+GRID_DONE = f"results/grid/{STUDY}/done.json"
+FIGURES = f"results/figures/{STUDY}"
+SUMMARY = f"results/summary/{STUDY}.txt"
+MLFLOW_URI = "sqlite:///" + os.path.abspath("results/mlflow/mlflow.db")
+SET_ROOT = f"--set data.kitti_root={ROOT}" if "kitti_root" in CFG["data"] else ""
+SCALE = CFG.get("resources", {}).get("attempt_scale", 1.5)
+
+
+wildcard_constraints:
+    seq=r"\d\d+",
+    backend="|".join(PLAN.backends),
+    split=r"split-[0-9a-f]+",
+
+
+def res(group, key):
+    """Resources of a rule group; mem_mb and runtime grow with each retry attempt."""
+    value = wf.rule_resources(CFG, group)[key]
+    if key in wf.SCALED:
+        return lambda wildcards, attempt: wf.scaled(value, SCALE, attempt)
+    return value
+
+
+def seq_dir(seq):
+    return f"{ROOT}/sequences/{seq}"
+
+
+# slam rules: orbslam3 needs a vocabulary; build one from the sequences unless one is given.
+VOCAB = CFG["slam"].get("orbslam3", {}).get("vocabulary")
+BUILD_VOCAB = "orbslam3" in PLAN.backends and not VOCAB and not os.environ.get("PYORBSLAM3_VOCAB")
+
+
+def slam_inputs(wildcards):
+    inputs = {"times": f"{seq_dir(wildcards.seq)}/times.txt"}
+    if wildcards.backend == "orbslam3" and BUILD_VOCAB:
+        inputs["vocabulary"] = f"results/slam/{STUDY}/vocabulary.txt"
+    return inputs
+
+
+def slam_flags(wildcards, input):
+    flags = wf.slam_args(CFG, wildcards.backend)
+    if "vocabulary" in input.keys():
+        flags += f" --vocabulary {input.vocabulary}"
+    return flags

@@ -1,0 +1,26 @@
+# The paper's figures and results table, rebuilt from MLflow alone.
+rule figures:
+    input:
+        GRID_DONE,
+    output:
+        report(
+            directory(FIGURES),
+            patterns=["{name}.png"],
+            category="Figures",
+        ),
+    log:
+        f"{LOGS}/figures.log",
+    benchmark:
+        f"{BENCH}/figures.tsv"
+    params:
+        study=STUDY,
+        uri=MLFLOW_URI,
+        only=" ".join(["--only", *wf.figures_for(PLAN.points)]) if wf.figures_for(PLAN.points) else "",
+    threads: res("figures", "cpus_per_task")
+    resources:
+        mem_mb=res("figures", "mem_mb"),
+        runtime=res("figures", "runtime"),
+        cpus_per_task=res("figures", "cpus_per_task"),
+    shell:
+        "slamperf figures --experiment {params.study} --uri {params.uri} --out {output}"
+        " {params.only} > {log} 2>&1"

@@ -1,0 +1,51 @@
+# Per-frame RPE labels per backend, then one re-split table per split the grid trains on.
+rule label:
+    input:
+        runs=expand(f"results/slam/{STUDY}/{{{{backend}}}}/{{seq}}", seq=SEQS),
+        poses=expand(f"{ROOT}/poses/{{seq}}.txt", seq=SEQS),
+    output:
+        table=f"results/labels/{STUDY}/{{backend}}/table.parquet",
+        plots=report(
+            directory(f"results/labels/{STUDY}/{{backend}}/plots"),
+            patterns=["{name}.png"],
+            category="Labels",
+        ),
+    log:
+        f"{LOGS}/label/{{backend}}.log",
+    benchmark:
+        f"{BENCH}/label/{{backend}}.tsv"
+    params:
+        root=lambda wildcards, input: os.path.dirname(os.path.dirname(input.poses[0])),
+        config=CONFIGFILE,
+        runs=lambda wildcards, input: " ".join(
+            f"--run {seq}={run}" for seq, run in zip(SEQS, input.runs)
+        ),
+    threads: res("label", "cpus_per_task")
+    resources:
+        mem_mb=res("label", "mem_mb"),
+        runtime=res("label", "runtime"),
+        cpus_per_task=res("label", "cpus_per_task"),
+    shell:
+        "slamperf label build --root {params.root} {params.runs} --config {params.config}"
+        " --out {output.table} --plots {output.plots} > {log} 2>&1"
+
+
+rule split:
+    input:
+        table=f"results/labels/{STUDY}/{{backend}}/table.parquet",
+        config=lambda wildcards: PLAN.table_config(
+            f"results/labels/{STUDY}/{wildcards.backend}/{wildcards.split}/table.parquet"
+        ),
+    output:
+        f"results/labels/{STUDY}/{{backend}}/{{split}}/table.parquet",
+    log:
+        f"{LOGS}/split/{{backend}}/{{split}}.log",
+    benchmark:
+        f"{BENCH}/split/{{backend}}/{{split}}.tsv"
+    threads: res("split", "cpus_per_task")
+    resources:
+        mem_mb=res("split", "mem_mb"),
+        runtime=res("split", "runtime"),
+        cpus_per_task=res("split", "cpus_per_task"),
+    shell:
+        "slamperf split {input.table} --config {input.config} --out {output} > {log} 2>&1"

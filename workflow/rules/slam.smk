@@ -1,0 +1,45 @@
+# One SLAM run per backend x sequence (in the backend's container when slam.runtime says so).
+if BUILD_VOCAB:
+
+    rule vocabulary:
+        input:
+            expand(f"{ROOT}/sequences/{{seq}}/times.txt", seq=SEQS),
+        output:
+            f"results/slam/{STUDY}/vocabulary.txt",
+        log:
+            f"{LOGS}/slam/vocabulary.log",
+        benchmark:
+            f"{BENCH}/slam/vocabulary.tsv"
+        params:
+            images=" ".join(f"{seq_dir(s)}/image_0" for s in SEQS),
+            seed=CFG["study"]["seed"],
+        threads: res("slam", "cpus_per_task")
+        resources:
+            mem_mb=res("slam", "mem_mb"),
+            runtime=res("slam", "runtime"),
+            cpus_per_task=res("slam", "cpus_per_task"),
+        shell:
+            "slamperf slam vocabulary --images {params.images} --out {output}"
+            " --seed {params.seed} > {log} 2>&1"
+
+
+rule slam:
+    input:
+        unpack(slam_inputs),
+    output:
+        directory(f"results/slam/{STUDY}/{{backend}}/{{seq}}"),
+    log:
+        f"{LOGS}/slam/{{backend}}/{{seq}}.log",
+    benchmark:
+        f"{BENCH}/slam/{{backend}}/{{seq}}.tsv"
+    params:
+        sequence=lambda wildcards: seq_dir(wildcards.seq),
+        flags=slam_flags,
+    threads: res("slam", "cpus_per_task")
+    resources:
+        mem_mb=res("slam", "mem_mb"),
+        runtime=res("slam", "runtime"),
+        cpus_per_task=res("slam", "cpus_per_task"),
+    shell:
+        "slamperf slam run --backend {wildcards.backend} --sequence {params.sequence}"
+        " --out {output} {params.flags} > {log} 2>&1"
