@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from matplotlib.ticker import MaxNLocator
+
 import slamperf.tracking  # noqa: F401  (offline environment before mlflow is imported)
 from slamperf.atomic import write_text
 from slamperf.errors import TrackingError
@@ -88,6 +90,7 @@ def _loss_figure(client, exp_id: str, split: str, number: int):
     ax = fig.add_subplot()
     for freeze in sorted(curves):
         ax.plot(curves[freeze]["epochs"], curves[freeze]["loss"], marker="o", ms=3, label=freeze)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel("epoch")
     ax.set_ylabel(f"{split}.loss")
     ax.set_title(label)

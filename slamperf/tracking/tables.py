@@ -1,7 +1,8 @@
 """The results table: every final metric and baseline of every configuration, per split.
 
 Rows: one per (FINISHED configuration run, split). Columns: the run's identity (run id and
-name, ``experiment_group``, ``hypothesis``, ``freeze``, ``loss``, ``config_hash``), then one
+name, ``experiment_group``, ``hypothesis``, ``freeze``, ``loss_fn`` (tag ``slamperf.loss``),
+``config_hash``), then one
 column per metric: ``{head}.{metric}`` and ``loss`` from ``{split}.{head}.{metric}`` /
 ``{split}.loss``, and ``baseline.{name}.{head}.{metric}`` from
 ``baseline.{name}.{split}.{head}.{metric}``. Values are the runs' latest logged values.
@@ -20,16 +21,16 @@ from slamperf.tracking import select
 from slamperf.tracking.tags import PREFIX
 
 SPLITS = ("train", "val", "test")
-ID_COLUMNS = [
-    "run_id",
-    "run_name",
-    "experiment_group",
-    "hypothesis",
-    "freeze",
-    "loss",
-    "config_hash",
-    "split",
-]
+# Identity columns and the slamperf.* tag each comes from ("loss_fn": the metric ``loss`` is
+# the total loss, so the loss-function tag needs another name).
+TAG_COLUMNS = {
+    "experiment_group": "experiment_group",
+    "hypothesis": "hypothesis",
+    "freeze": "freeze",
+    "loss_fn": "loss",
+    "config_hash": "config_hash",
+}
+ID_COLUMNS = ["run_id", "run_name", *TAG_COLUMNS, "split"]
 
 
 def split_key(key: str) -> tuple[str, str]:
@@ -51,7 +52,7 @@ def results_table(client, experiment_id: str) -> pd.DataFrame:
         ident = {
             "run_id": run.info.run_id,
             "run_name": run.info.run_name,
-            **{name: tags.get(f"{PREFIX}{name}", "") for name in ID_COLUMNS[2:7]},
+            **{col: tags.get(f"{PREFIX}{tag}", "") for col, tag in TAG_COLUMNS.items()},
         }
         for key, value in run.data.metrics.items():
             split, column = split_key(key)
@@ -62,7 +63,7 @@ def results_table(client, experiment_id: str) -> pd.DataFrame:
         return pd.DataFrame(columns=ID_COLUMNS)
     metrics = sorted(c for c in frame.columns if c not in ID_COLUMNS)
     frame = frame[ID_COLUMNS + metrics]
-    order = ["experiment_group", "freeze", "loss", "run_name", "run_id", "split"]
+    order = ["experiment_group", "freeze", "loss_fn", "run_name", "run_id", "split"]
     return frame.sort_values(order, kind="stable").reset_index(drop=True)
 
 
