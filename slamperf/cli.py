@@ -25,6 +25,7 @@ STAGES: tuple[str, ...] = (
     "slamperf.labels.cli",
     "slamperf.learn.cli",
     "slamperf.tracking.cli",
+    "slamperf.infer.cli",
     "slamperf.grid.cli",
 )
 

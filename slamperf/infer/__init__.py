@@ -1,0 +1,1 @@
+"""Speed: a preprocessing cache for training input, an online predictor, model export."""

@@ -1,0 +1,94 @@
+"""CLI: ``slamperf cache build``, ``slamperf predict``, ``slamperf export`` (thin wrappers)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from slamperf.infer.cache import Interpolation, PreprocessParams, build_cache, parse_size
+from slamperf.infer.export import ExportFormat
+from slamperf.infer.predictor import Backend, Precision, Predictor
+from slamperf.infer.release import ExportPrecision, export_release
+from slamperf.infer.stream import predict_sequence
+
+
+def _cache_build(args: argparse.Namespace) -> int:
+    params = PreprocessParams(parse_size(args.size), Interpolation(args.interpolation))
+    builds = build_cache(Path(args.table), Path(args.out), params, args.workers)
+    for b in builds:
+        print(f"{b.sequence}: {b.decoded} decoded, {b.reused} reused -> {b.array}")
+    return 0
+
+
+def _predict(args: argparse.Namespace) -> int:
+    predictor = Predictor.load(
+        args.model, Backend(args.backend), Precision(args.precision), threads=args.threads
+    )
+    table = predict_sequence(predictor, Path(args.sequence), Path(args.out))
+    latency = table["latency_ms"].to_numpy()
+    summary = {
+        "out": args.out,
+        "frames": len(table),
+        "backend": args.backend,
+        "precision": predictor.info.precision,
+        "latency_ms_median": float(np.median(latency)),
+        "latency_ms_p99": float(np.percentile(latency, 99)),
+    }
+    print(json.dumps(summary, indent=1))
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    summary = export_release(
+        Path(args.model),
+        ExportFormat(args.format),
+        Path(args.out),
+        ExportPrecision(args.precision),
+        Path(args.table) if args.table else None,
+        Path(args.cache) if args.cache else None,
+    )
+    print(json.dumps(summary, indent=1, sort_keys=True))
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    c = subparsers.add_parser("cache", help="preprocessing cache of resized stereo pairs")
+    csub = c.add_subparsers(dest="cache_command", required=True)
+    b = csub.add_parser(
+        "build",
+        help="decode and resize every pair of a label table once (only changed frames again)",
+    )
+    b.add_argument("--table", required=True, help="label table (.parquet/.csv)")
+    b.add_argument("--out", required=True, help="cache directory (one folder per sequence)")
+    b.add_argument("--size", required=True, help="model input HEIGHTxWIDTH, e.g. 128x416")
+    b.add_argument("--interpolation", choices=[i.value for i in Interpolation], default="area")
+    b.add_argument("--workers", type=int, default=None, help="decoding threads")
+    b.set_defaults(func=_cache_build)
+
+    p = subparsers.add_parser(
+        "predict", help="stream a sequence's stereo frames through the online predictor"
+    )
+    p.add_argument("--model", required=True, help="training run directory, checkpoint or export")
+    p.add_argument("--sequence", required=True, help="KITTI-layout sequence folder")
+    p.add_argument("--out", required=True, help="per-frame table (.csv or .parquet)")
+    p.add_argument("--backend", choices=[v.value for v in Backend], default="onnxruntime")
+    p.add_argument("--precision", choices=[v.value for v in Precision], default="fp32")
+    p.add_argument("--threads", type=int, default=1, help="CPU threads for inference")
+    p.set_defaults(func=_predict)
+
+    e = subparsers.add_parser("export", help="export a trained model to TorchScript or ONNX")
+    e.add_argument("--model", required=True, help="training run directory or checkpoint")
+    e.add_argument("--format", required=True, choices=[v.value for v in ExportFormat])
+    e.add_argument("--out", required=True, help="output file (.onnx for ONNX)")
+    e.add_argument(
+        "--precision",
+        choices=[v.value for v in ExportPrecision],
+        default="fp32",
+        help="auto: int8 linear layers only if the validation metric change is negligible",
+    )
+    e.add_argument("--table", help="label table whose val split measures int8 vs fp32")
+    e.add_argument("--cache", help="preprocessing cache of that table (faster)")
+    e.set_defaults(func=_export)

@@ -1,0 +1,183 @@
+"""The online predictor: two uint8 camera images in, per-head class probabilities out.
+
+``Predictor.load(model).predict(left, right)`` is what a robot's process embeds: ``left``
+and ``right`` are the raw grey frames of camera 0 and camera 1 ((H, W) uint8, equal
+sizes); they are resized to the model's input size with the same filter as training
+(cv2 INTER_AREA, :mod:`slamperf.infer.cache`) and the result is ``(2, K)`` float32, row 0
+the translational head, row 1 the rotational head, each row summing to 1.
+
+Backends (:class:`Backend`): PyTorch eager, TorchScript, ONNX Runtime (CPU, full graph
+optimisation). ``model`` is a training run directory / checkpoint (any backend, exported in
+memory) or a file written by ``slamperf export`` (its own backend).
+"""
+
+from __future__ import annotations
+
+import enum
+import warnings
+import zipfile
+from collections.abc import Callable
+from pathlib import Path
+
+import cv2
+import numpy as np
+import onnx
+import onnxruntime as ort
+import torch
+
+from slamperf.infer import export as export_mod
+from slamperf.infer import quantize
+from slamperf.infer.errors import InferenceError
+from slamperf.infer.model_io import ModelInfo, ProbabilityNet, load_trained
+
+Runner = Callable[[np.ndarray], np.ndarray]  # (B, 2, H, W) uint8 -> (B, 2, K) float32
+
+
+class Backend(enum.StrEnum):
+    EAGER = "eager"
+    TORCHSCRIPT = "torchscript"
+    ONNXRUNTIME = "onnxruntime"
+
+
+class Precision(enum.StrEnum):
+    FP32 = "fp32"
+    INT8 = "int8"  # dynamic int8 linear layers (see slamperf.infer.quantize)
+
+
+def torch_runner(module: torch.nn.Module) -> Runner:
+    def run(pairs: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            return module(torch.from_numpy(pairs)).numpy()
+
+    return run
+
+
+def ort_session(model: onnx.ModelProto | Path, threads: int | None) -> ort.InferenceSession:
+    """CPU session with every graph optimisation; ``threads`` intra-op threads (None: ORT's)."""
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.intra_op_num_threads = threads or 0
+    opts.inter_op_num_threads = 1
+    source = str(model) if isinstance(model, Path) else model.SerializeToString()
+    return ort.InferenceSession(source, opts, providers=["CPUExecutionProvider"])
+
+
+def ort_runner(session: ort.InferenceSession) -> Runner:
+    def run(pairs: np.ndarray) -> np.ndarray:
+        return session.run(None, {"pair": pairs})[0]
+
+    return run
+
+
+def _is_torchscript(path: Path) -> bool:
+    if not zipfile.is_zipfile(path):
+        return False
+    with zipfile.ZipFile(path) as z:
+        return any(n.endswith(f"extra/{export_mod.META_KEY}.json") for n in z.namelist())
+
+
+class Predictor:
+    """Per-frame stereo-pair classifier; see the module docstring for shapes."""
+
+    def __init__(self, runner: Runner, info: ModelInfo, backend: Backend) -> None:
+        self.runner = runner
+        self.info = info
+        self.backend = backend
+        self._batch = np.empty((1, 2, *info.input_size), np.uint8)
+
+    @classmethod
+    def load(
+        cls,
+        model: str | Path,
+        backend: Backend = Backend.ONNXRUNTIME,
+        precision: Precision = Precision.FP32,
+        threads: int | None = None,
+    ) -> Predictor:
+        """Load ``model`` for ``backend``; ``threads`` (eager/TorchScript: process-wide torch
+        threads; ONNX Runtime: the session's intra-op threads); None keeps the default."""
+        path = Path(model)
+        if threads and backend != Backend.ONNXRUNTIME:
+            torch.set_num_threads(threads)
+        if path.is_file() and path.suffix == ".onnx":
+            _, info = export_mod.read_info(path)
+            cls._check_file_backend(path, backend, Backend.ONNXRUNTIME, precision, info)
+            return cls(ort_runner(ort_session(path, threads)), info, backend)
+        if path.is_file() and _is_torchscript(path):
+            _, info = export_mod.read_info(path)
+            cls._check_file_backend(path, backend, Backend.TORCHSCRIPT, precision, info)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", FutureWarning)
+                module = torch.jit.load(str(path), map_location="cpu")
+            return cls(torch_runner(module.eval()), info, backend)
+        net, info = load_trained(path)
+        info = ModelInfo(info.arch, info.K, info.input_size, precision.value)
+        if backend == Backend.ONNXRUNTIME:
+            graph = export_mod.onnx_model(net, info)
+            if precision == Precision.INT8:
+                graph = quantize.quantize_onnx(graph)
+            return cls(ort_runner(ort_session(graph, threads)), info, backend)
+        if precision == Precision.INT8:
+            net = quantize.quantize_torch(net)
+        if backend == Backend.TORCHSCRIPT:
+            return cls(torch_runner(export_mod.torchscript_module(net, info)), info, backend)
+        return cls(torch_runner(ProbabilityNet(net).eval()), info, backend)
+
+    @staticmethod
+    def _check_file_backend(
+        path: Path, asked: Backend, own: Backend, precision: Precision, info: ModelInfo
+    ) -> None:
+        if asked != own:
+            raise InferenceError(
+                f"{path}: an exported {own} file runs on backend {own}, not {asked}"
+            )
+        if precision.value != info.precision:
+            raise InferenceError(
+                f"{path}: exported as {info.precision}; precision {precision} was asked for "
+                "(quantisation happens at export: slamperf export --precision)"
+            )
+
+    @staticmethod
+    def _check_image(name: str, image: object) -> np.ndarray:
+        if not isinstance(image, np.ndarray):
+            raise InferenceError(f"{name}: expected a numpy array, got {type(image).__name__}")
+        if image.ndim == 3 and image.shape[2] == 1:
+            image = image[:, :, 0]
+        if image.dtype != np.uint8 or image.ndim != 2 or image.size == 0:
+            raise InferenceError(
+                f"{name}: expected a grey (H, W) uint8 image, got {image.dtype} {image.shape}"
+            )
+        return image
+
+    def predict(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        """left, right: (H, W) uint8 frames of camera 0 / 1 -> (2, K) float32 probabilities."""
+        left = self._check_image("left", left)
+        right = self._check_image("right", right)
+        if left.shape != right.shape:
+            raise InferenceError(
+                f"left image is {left.shape[1]}x{left.shape[0]} but right is "
+                f"{right.shape[1]}x{right.shape[0]} (WxH): a stereo pair needs equal sizes"
+            )
+        height, width = self.info.input_size
+        for i, image in enumerate((left, right)):
+            if image.shape == (height, width):
+                self._batch[0, i] = image
+            else:
+                cv2.resize(image, (width, height), dst=self._batch[0, i],
+                           interpolation=cv2.INTER_AREA)  # fmt: skip
+        return self.runner(self._batch)[0].copy()
+
+    def predict_pairs(self, pairs: np.ndarray) -> np.ndarray:
+        """pairs: (B, 2, H, W) uint8 already at the input size -> (B, 2, K) float32."""
+        want = (2, *self.info.input_size)
+        if pairs.dtype != np.uint8 or pairs.ndim != 4 or pairs.shape[1:] != want:
+            raise InferenceError(
+                f"pairs: expected (B, {want[0]}, {want[1]}, {want[2]}) uint8 at the model's input "
+                f"size, got {pairs.dtype} {pairs.shape}"
+            )
+        return self.runner(np.ascontiguousarray(pairs))
+
+
+def expected_class(probs: np.ndarray) -> np.ndarray:
+    """(..., K) probabilities -> (...) expected class sum_k k p_k (an ordinal score in [0, K-1])."""
+    return probs @ np.arange(probs.shape[-1], dtype=probs.dtype)

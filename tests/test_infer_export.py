@@ -1,0 +1,121 @@
+"""``slamperf export`` and ``slamperf cache build`` from the command line; int8 vs fp32 report."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+import torch
+from infer_tables import make_table
+
+from slamperf.cli import main
+from slamperf.infer.export import read_info
+from slamperf.infer.predictor import Backend, Precision, Predictor
+from slamperf.infer.quantize import NEGLIGIBLE, compare
+from slamperf.learn import checkpoint
+from slamperf.learn.config import Arch, Conv1Init, Formulation
+from slamperf.learn.model import build_model
+
+SIZE = (64, 192)
+
+
+def _save_run(run: Path, arch: Arch, gain: float = 400) -> Path:
+    torch.manual_seed(2)
+    net = build_model(arch, 5, Formulation.CLASSIFICATION, Conv1Init.RANDOM, None)
+    with torch.no_grad():  # confident heads, as after training
+        net.head_t.weight.mul_(gain)
+        net.head_r.weight.mul_(gain)
+    identity = {"arch": arch.value, "K": 5, "formulation": "classification",
+                "input_size": list(SIZE)}  # fmt: skip
+    checkpoint.save(run / "checkpoint.pt", {"model": net.state_dict(), "identity": identity})
+    return run
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("export")
+    table = make_table(root / "data", {"00": 6, "01": 10}, shape=(70, 210))
+    return {"root": root, "table": table, "run": _save_run(root / "run", Arch.ALEXNET)}
+
+
+def test_cache_build_cli(world: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    out = world["root"] / "cache"
+    args = ["cache", "build", "--table", str(world["table"]), "--out", str(out), "--size", "64x192"]
+    assert main(args) == 0
+    assert "00: 6 decoded, 0 reused" in capsys.readouterr().out
+    assert main(args) == 0
+    assert "01: 0 decoded, 10 reused" in capsys.readouterr().out
+    assert main([*args[:-1], "64"]) == 2
+    assert "expected HEIGHTxWIDTH" in capsys.readouterr().err
+
+
+def test_export_auto_int8_reports_the_metric_change(
+    world: dict[str, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = world["root"] / "auto.ts"
+    code = main(["export", "--model", str(world["run"]), "--format", "torchscript", "--out",
+                 str(out), "--precision", "auto", "--table", str(world["table"])])  # fmt: skip
+    assert code == 0
+    summary = json.loads((world["root"] / "auto.json").read_text())
+    report = summary["quantization"]
+    assert report["frames"] == 10 and report["threshold_abs_delta"] == NEGLIGIBLE
+    deltas = [abs(v) for v in report["delta"].values()]
+    assert len(deltas) == 6  # accuracy, macro_f1, kappa for each head
+    assert report["negligible"] == (max(deltas) <= NEGLIGIBLE)
+    assert summary["precision"] == ("int8" if report["negligible"] else "fp32")
+    assert read_info(out)[1].precision == summary["precision"]
+    assert 0 < report["max_abs_prob_diff"] < 0.5
+
+
+def test_export_onnx_int8_from_cache(world: dict[str, Path]) -> None:
+    cache = world["root"] / "cache64"
+    assert main(["cache", "build", "--table", str(world["table"]), "--out", str(cache),
+                 "--size", "64x192"]) == 0  # fmt: skip
+    # ResNet-18 keeps this fast: quantising AlexNet's 9216x4096 layer takes ~30 s here
+    run = _save_run(world["root"] / "resnet", Arch.RESNET18, gain=3)
+    out = world["root"] / "int8.onnx"
+    assert main(["export", "--model", str(run), "--format", "onnx", "--out", str(out),
+                 "--precision", "int8", "--table", str(world["table"]), "--cache", str(cache)]) == 0  # fmt: skip
+    summary = json.loads(out.with_suffix(".json").read_text())
+    assert summary["precision"] == "int8" and read_info(out)[1].precision == "int8"
+    ops = {node.op_type for node in onnx.load(str(out)).graph.node}
+    assert {"DynamicQuantizeLinear", "MatMulInteger"} <= ops
+    int8 = Predictor.load(out, Backend.ONNXRUNTIME, Precision.INT8, threads=1)
+    fp32 = Predictor.load(run, Backend.EAGER)
+    rng = np.random.default_rng(0)
+    pairs = rng.integers(0, 256, (3, 2, *SIZE), dtype=np.uint8)
+    diff = np.abs(int8.predict_pairs(pairs) - fp32.predict_pairs(pairs)).max()
+    assert 0 < diff < 0.2  # quantised: close, but not the fp32 numbers
+
+
+def test_export_refuses_a_cache_of_another_size(
+    world: dict[str, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    cache = world["root"] / "cache32"
+    assert main(["cache", "build", "--table", str(world["table"]), "--out", str(cache),
+                 "--size", "32x96"]) == 0  # fmt: skip
+    code = main(["export", "--model", str(world["run"]), "--format", "torchscript", "--out",
+                 str(world["root"] / "x.ts"), "--precision", "int8", "--table",
+                 str(world["table"]), "--cache", str(cache)])  # fmt: skip
+    assert code == 2
+    assert "cache built with size=[32, 96], [64, 192] wanted" in capsys.readouterr().err
+    assert not (world["root"] / "x.ts").exists()
+    assert main(["export", "--model", str(world["run"]), "--format", "onnx", "--out",
+                 str(world["root"] / "y.onnx"), "--precision", "auto"]) == 2  # fmt: skip
+    assert "--precision auto needs --table" in capsys.readouterr().err
+
+
+def test_compare_counts_metric_changes() -> None:
+    truth = np.array([[0, 0], [1, 1], [2, 2], [3, 3]])
+    exact = np.eye(4)[truth]  # (4, 2, 4): perfect predictions
+    same = compare(truth, exact, exact, K=4)
+    assert same.negligible and same.argmax_agreement == 1.0
+    worse = exact.copy()
+    worse[0, 0] = np.eye(4)[1]  # one translational prediction moves to the neighbour class
+    report = compare(truth, exact, worse, K=4)
+    assert report.deltas["t.accuracy"] == pytest.approx(-0.25)
+    assert report.deltas["r.accuracy"] == 0.0
+    assert not report.negligible and report.argmax_agreement == pytest.approx(7 / 8)
