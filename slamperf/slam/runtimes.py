@@ -4,7 +4,7 @@ Every runtime streams the job's stdout and stderr into ``log.txt`` as they come,
 wall-clock timeout, and cleans up on every exit path (timeout, error, Ctrl-C): the child's
 process group is killed, a container is removed. Containers get no network, the sequence and
 extra inputs read-only, the raw output directory as the only writable mount, a non-root user
-unless told otherwise, and CPU/memory limits.
+(the caller's) unless told otherwise, and CPU/memory limits.
 """
 
 from __future__ import annotations
@@ -27,8 +27,6 @@ from slamperf.errors import SlamError
 from slamperf.slam.backends.base import Job
 from slamperf.slam.contract import log_tail
 
-NOBODY = "65534:65534"
-
 
 class Runtime(enum.Enum):
     """How a job is run."""
@@ -46,7 +44,10 @@ class Limits:
     timeout_s: float = 3600.0
     cpus: float = 2.0
     memory: str = "8g"
-    user: str = "auto"  # "auto": the caller's uid:gid (nobody when root); "image"; or "UID:GID"
+    # "auto": the caller's uid:gid, so the job reads what the caller can read (a dataset
+    # written with mode 0600 included) and its files belong to the caller; "image": the
+    # image's USER; or "UID:GID".
+    user: str = "auto"
 
 
 @dataclass(frozen=True)
@@ -136,13 +137,13 @@ def _user(limits: Limits) -> str | None:
         return None
     if limits.user != "auto":
         return limits.user
-    return NOBODY if os.getuid() == 0 else f"{os.getuid()}:{os.getgid()}"
+    return f"{os.getuid()}:{os.getgid()}"
 
 
 @contextlib.contextmanager
 def _writable_for(path: Path, user: str | None) -> Iterator[None]:
-    """Let the container's user write ``path``; afterwards give the files back to us."""
-    if user is None or os.getuid() != 0:
+    """Let another container user write ``path``; afterwards give the files back to us (root)."""
+    if user in (None, "0:0", "0") or os.getuid() != 0:
         yield
         return
     os.chmod(path, 0o777)
