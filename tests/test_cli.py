@@ -1,0 +1,57 @@
+"""The top-level CLI: every registered subcommand answers --help, lazily."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from slamperf.cli import COMMANDS, build_parser, main
+
+
+@pytest.mark.parametrize("command", sorted(COMMANDS))
+def test_every_subcommand_help(command: str, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main([command, "--help"])
+    assert exc.value.code == 0
+    assert f"usage: slamperf {command}" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("command", sorted(COMMANDS))
+def test_registry_names_the_module_that_registers_the_command(command: str) -> None:
+    parser = build_parser([command])
+    sub = next(a for a in parser._actions if a.dest == "command")
+    # The stage module replaced the empty help-only placeholder with its real parser.
+    assert sub.choices[command].add_help
+    assert len(sub.choices[command]._actions) > 1
+
+
+def test_top_level_help_lists_all_commands_without_loading_stages() -> None:
+    code = (
+        "import sys, contextlib, io\n"
+        "from slamperf.cli import main\n"
+        "buf = io.StringIO()\n"
+        "with contextlib.redirect_stdout(buf):\n"
+        "    try:\n"
+        "        main(['--help'])\n"
+        "    except SystemExit:\n"
+        "        pass\n"
+        "print(buf.getvalue())\n"
+        "print('LOADED', sorted(m for m in sys.modules if m in ('torch', 'mlflow', 'cv2')))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout
+    for command in COMMANDS:
+        assert command in out
+    assert "LOADED []" in out
+
+
+def test_known_error_is_one_line_and_exit_2(tmp_path, capsys) -> None:
+    missing = tmp_path / "nope.txt"
+    code = main(["label", "rpe", str(missing), str(missing), "--out", str(tmp_path / "o.csv")])
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("slamperf label: error:")
+    assert "nope.txt" in err[0]
