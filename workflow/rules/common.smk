@@ -40,13 +40,26 @@ def seq_dir(seq):
     return f"{ROOT}/sequences/{seq}"
 
 
+SYNTH = "synth" in CFG["data"]
+
+
+def data_files(*relative):
+    """Inputs on the data: the synth root (one directory output) or the KITTI files."""
+    return [ROOT] if SYNTH else [f"{ROOT}/{r}" for r in relative]
+
+
+def data_root(files):
+    """ROOT back from :func:`data_files` of ``poses/XX.txt`` (a path derived from inputs)."""
+    return files[0] if SYNTH else os.path.dirname(os.path.dirname(files[0]))
+
+
 # slam rules: orbslam3 needs a vocabulary; build one from the sequences unless one is given.
 VOCAB = CFG["slam"].get("orbslam3", {}).get("vocabulary")
 BUILD_VOCAB = "orbslam3" in PLAN.backends and not VOCAB and not os.environ.get("PYORBSLAM3_VOCAB")
 
 
 def slam_inputs(wildcards):
-    inputs = {"times": f"{seq_dir(wildcards.seq)}/times.txt"}
+    inputs = {"data": data_files(f"sequences/{wildcards.seq}/times.txt")}
     if wildcards.backend == "orbslam3" and BUILD_VOCAB:
         inputs["vocabulary"] = f"results/slam/{STUDY}/vocabulary.txt"
     return inputs

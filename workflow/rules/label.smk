@@ -2,7 +2,7 @@
 rule label:
     input:
         runs=expand(f"results/slam/{STUDY}/{{{{backend}}}}/{{seq}}", seq=SEQS),
-        poses=expand(f"{ROOT}/poses/{{seq}}.txt", seq=SEQS),
+        data=data_files(*(f"poses/{s}.txt" for s in SEQS)),
     output:
         table=f"results/labels/{STUDY}/{{backend}}/table.parquet",
         plots=report(
@@ -15,7 +15,7 @@ rule label:
     benchmark:
         f"{BENCH}/label/{{backend}}.tsv"
     params:
-        root=lambda wildcards, input: os.path.dirname(os.path.dirname(input.poses[0])),
+        root=lambda wildcards, input: data_root(input.data),
         config=CONFIGFILE,
         runs=lambda wildcards, input: " ".join(
             f"--run {seq}={run}" for seq, run in zip(SEQS, input.runs)

@@ -3,7 +3,7 @@ if BUILD_VOCAB:
 
     rule vocabulary:
         input:
-            expand(f"{ROOT}/sequences/{{seq}}/times.txt", seq=SEQS),
+            data_files(*(f"sequences/{s}/times.txt" for s in SEQS)),
         output:
             f"results/slam/{STUDY}/vocabulary.txt",
         log:
