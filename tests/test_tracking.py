@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -319,3 +320,19 @@ def test_resume_after_the_last_epoch_takes_final_matrices_from_the_store(store, 
     assert retry.run_id == first.run_id
     assert final["matrices"] == first.matrices[2]
     assert client.get_run(retry.run_id).info.status == "FINISHED"
+
+
+def test_mlflow_section_schema(tmp_path):
+    from slamperf.config import SCHEMA_DIR, load_study
+    from slamperf.errors import ConfigError
+
+    # only the schemas this section needs, so that other sections' edits cannot interfere
+    for name in ("common", "study", "mlflow"):
+        shutil.copy(Path(SCHEMA_DIR) / f"{name}.schema.json", tmp_path)
+    good = {
+        "study": {"name": "s"},
+        "mlflow": {"tracking_uri": "sqlite:////a.db", "experiment": "s"},
+    }
+    assert load_study(good, schema_dir=tmp_path)["mlflow"]["experiment"] == "s"
+    with pytest.raises(ConfigError, match="uri"):
+        load_study({"study": {"name": "s"}, "mlflow": {"uri": "x"}}, schema_dir=tmp_path)

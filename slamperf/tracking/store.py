@@ -18,6 +18,10 @@ from slamperf.errors import TrackingError
 
 log = logging.getLogger(__name__)
 
+# Makes the MLflow 3 UI open the experiment on its runs table ("Model training") instead of
+# the GenAI tracing overview.
+EXPERIMENT_TAGS = {"mlflow.experimentKind": "custom_model_development"}
+
 DEFAULT_STORE = Path("results") / "mlflow" / "mlflow.db"
 DEFAULT_ARTIFACTS = Path("results") / "mlflow" / "artifacts"
 
@@ -115,7 +119,9 @@ def init_store(uri: str, experiment: str, artifact_location: str | Path | None =
         created = False
         if found is None:
             try:
-                client.create_experiment(experiment, artifact_location=artifact)
+                client.create_experiment(
+                    experiment, artifact_location=artifact, tags=EXPERIMENT_TAGS
+                )
                 created = True
             except MlflowException as err:
                 # Another launcher won the creation race: take theirs.
@@ -131,6 +137,9 @@ def init_store(uri: str, experiment: str, artifact_location: str | Path | None =
             f"{uri}: experiment {experiment!r} ({found.experiment_id}) is deleted; restore it "
             "with `mlflow experiments restore` or choose another name"
         )
+    for key, value in EXPERIMENT_TAGS.items():
+        if key not in found.tags:
+            client.set_experiment_tag(found.experiment_id, key, value)
     if artifact and not created and found.artifact_location != artifact:
         log.warning(
             "experiment %r keeps its artifact location %s (asked for %s)",

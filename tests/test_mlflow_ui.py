@@ -1,0 +1,108 @@
+"""The MLflow UI, in a real headless Chromium, lists a grid's parent and child runs.
+
+``mlflow ui`` serves a React app: the page is only filled after its scripts fetch the runs,
+so Chromium runs with a virtual-time budget before dumping the DOM. The runs table nests
+children under their (collapsed) parent, so the experiment page shows the parent and the
+count of matching runs, and a child's own page shows its parent link. The screenshots are
+kept under ``results/test-artifacts/mlflow_ui/`` for people to look at.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+import urllib.request
+from pathlib import Path
+
+import pytest
+from test_tracking_support import migrated_template, simulate_training, store_copy
+
+from slamperf.tracking.observer import MlflowObserver
+from slamperf.tracking.runs import PARENT_TAG, start_launch_run
+from slamperf.tracking.serve import ServerSpec, running
+from slamperf.tracking.store import init_store
+
+ARTIFACTS = Path(__file__).resolve().parents[1] / "results" / "test-artifacts" / "mlflow_ui"
+CHROMIUM = "/usr/bin/chromium"
+
+
+def _page(url: str, profile: Path, screenshot: Path) -> str:
+    """The DOM of ``url`` after its scripts ran; also a screenshot of it."""
+    done = subprocess.run(
+        [
+            CHROMIUM,
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            "--no-first-run",
+            f"--user-data-dir={profile}",
+            "--window-size=1400,900",
+            "--virtual-time-budget=20000",
+            f"--screenshot={screenshot}",
+            "--dump-dom",
+            url,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    text = re.sub(r"<script.*?</script>|<style.*?</style>", " ", done.stdout, flags=re.S)
+    return " ".join(re.sub(r"<[^>]+>", " ", text).split())
+
+
+def _search(url: str, experiment_id: str) -> list[dict]:
+    """The runs as the page fetches them (``/ajax-api/2.0/mlflow/runs/search``)."""
+    body = json.dumps({"experiment_ids": [experiment_id], "max_results": 100}).encode()
+    request = urllib.request.Request(
+        f"{url}/ajax-api/2.0/mlflow/runs/search", body, {"Content-Type": "application/json"}
+    )
+    with urllib.request.urlopen(request, timeout=30) as reply:
+        return json.loads(reply.read())["runs"]
+
+
+@pytest.mark.browser
+def test_ui_lists_parent_and_child_runs(tmp_path, tmp_path_factory):
+    uri = store_copy(migrated_template(tmp_path_factory), tmp_path / "mlflow.db")
+    info = init_store(uri, "ui-study")
+    parent = start_launch_run(uri, info.experiment_id, {"grid": "ui"}, name="grid-launch").run_id
+    children = {}
+    for i in range(2):
+        observer = MlflowObserver(
+            uri, info.experiment_id, parent, log_model=False, run_name=f"config-{i}"
+        )
+        children[f"config-{i}"] = simulate_training(observer, {"i": i}, tmp_path, seed=i).run_id
+
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    with running(ServerSpec(uri, tmp_path / "artifacts", port=0, ui_only=True)) as url:
+        runs = _search(url, info.experiment_id)
+        tags = {
+            r["info"]["run_name"]: {t["key"]: t["value"] for t in r["data"]["tags"]} for r in runs
+        }
+        assert sorted(tags) == ["config-0", "config-1", "grid-launch"]
+        assert all(tags[name][PARENT_TAG] == parent for name in children)
+
+        experiment = _page(
+            f"{url}/#/experiments/{info.experiment_id}/runs",
+            tmp_path / "p",
+            tmp_path / "experiment.png",
+        )
+        assert "ui-study" in experiment
+        assert "grid-launch" in experiment
+        assert "3 matching runs" in experiment
+
+        child = _page(
+            f"{url}/#/experiments/{info.experiment_id}/runs/{children['config-1']}",
+            tmp_path / "p",
+            tmp_path / "child.png",
+        )
+        assert "config-1" in child
+        assert re.search(r"Parent run\s+grid-launch", child)
+    for shot in ("experiment.png", "child.png"):
+        assert (tmp_path / shot).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        shutil.copyfile(tmp_path / shot, ARTIFACTS / shot)
