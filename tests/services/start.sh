@@ -184,6 +184,14 @@ JobCompType=jobcomp/none
 NodeName=localhost NodeAddr=127.0.0.1 CPUs=$CPUS Boards=$BOARDS SocketsPerBoard=$SOCKETS CoresPerSocket=$CORES ThreadsPerCore=$THREADS RealMemory=$REAL_MEM State=UNKNOWN
 PartitionName=$SLURM_PARTITION_NAME Nodes=localhost Default=YES MaxTime=INFINITE State=UP
 EOF
+# Clients find the cluster without SLURM_CONF too, as on a real cluster: the default
+# path links to this config unless it is a real file (the machine's own SLURM).
+if [[ ! -e /etc/slurm/slurm.conf || -L /etc/slurm/slurm.conf ]]; then
+    mkdir -p /etc/slurm
+    ln -sfn "$SLURM_CONF" /etc/slurm/slurm.conf
+else
+    log "/etc/slurm/slurm.conf is the machine's own; shells need SLURM_CONF=$SLURM_CONF"
+fi
 if ((slurm_changed)); then
     # A changed node or accounting definition needs fresh daemons, not a reconfigure.
     stop_pidfile slurmd "$STATE/run/slurmd.pid"

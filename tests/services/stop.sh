@@ -33,5 +33,8 @@ if [[ -f "$STATE/run/munge.ours" ]]; then
     rm -f "$STATE/run/munge.ours"
 fi
 
+if [[ "$(readlink /etc/slurm/slurm.conf 2>/dev/null)" == "$SLURM_CONF" ]]; then
+    rm -f /etc/slurm/slurm.conf
+fi
 rm -f "$STATE/env"
 log "all services stopped in $((SECONDS - started_at)) s"
