@@ -69,6 +69,8 @@ def test_orbslam3_tracks_the_rendered_scene(scene: Path, vocabulary: Path, tmp_p
     run = json.loads((out / "run.json").read_text())
     assert run["backend"] == "orbslam3" and run["version"].startswith("pyorbslam3 ")
     assert run["exit_code"] == 0 and run["frames"] == N_FRAMES and run["frames_per_s"] > 0
+    assert run["processing_frames_per_s"] > run["frames_per_s"]  # start-up excluded
+    assert run["settings"]["pace"] and "--pace" in run["command"]
     assert run["settings"]["n_features"] == 1200 and run["settings"]["vocabulary"] == str(
         vocabulary
     )

@@ -9,6 +9,7 @@ for diagnosis (a name no later stage reads).
 from __future__ import annotations
 
 import datetime as dt
+import json
 import logging
 import platform
 import shutil
@@ -26,6 +27,7 @@ from slamperf.slam.backends.base import (
     CONTAINER_INPUTS,
     CONTAINER_OUT,
     CONTAINER_SEQUENCE,
+    TIMING_JSON,
     JobPaths,
 )
 from slamperf.slam.contract import LOG, check_coverage, log_tail, write_run
@@ -126,6 +128,7 @@ def run_slam(
             "frames_with_pose": int(len(estimate.frames)),
             "wall_s": round(outcome.wall_s, 3),
             "frames_per_s": round(len(seq) / outcome.wall_s, 3) if outcome.wall_s > 0 else None,
+            "processing_frames_per_s": _processing_rate(raw),
             "exit_code": outcome.exit_code,
             "host": platform.node(),
             "python": platform.python_version(),
@@ -144,6 +147,15 @@ def run_slam(
         out,
     )
     return record
+
+
+def _processing_rate(raw: Path) -> float | None:
+    """Frames/s of the job's own processing loop, when the job timed it (else None)."""
+    path = raw / TIMING_JSON
+    if not path.is_file():
+        return None
+    timing = json.loads(path.read_text())
+    return round(timing["frames"] / timing["seconds"], 3) if timing["seconds"] > 0 else None
 
 
 def _launch(

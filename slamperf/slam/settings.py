@@ -51,6 +51,7 @@ class OrbSlam3Options:
     ini_th_fast: int = 20
     min_th_fast: int = 7
     th_depth: float = 35.0  # close/far point threshold, in baselines
+    pace: bool = True  # feed frames no faster than their timestamps (as ORB-SLAM's examples)
 
 
 @dataclasses.dataclass(frozen=True)

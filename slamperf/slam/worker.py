@@ -26,6 +26,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         p.add_argument("--out", type=Path, required=True)
         if name == "orbslam3":
             p.add_argument("--vocabulary", type=Path, required=True)
+            p.add_argument("--pace", action="store_true", help="no faster than the timestamps")
         elif name == "kiss-icp":
             for opt in ("voxel-size", "max-range", "min-range"):
                 p.add_argument(f"--{opt}", type=float, required=True)
@@ -38,7 +39,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.backend == "orbslam3":
             from slamperf.slam.backends import orbslam3
 
-            orbslam3.track(args.sequence, args.out, args.vocabulary)
+            orbslam3.track(args.sequence, args.out, args.vocabulary, args.pace)
         elif args.backend == "kiss-icp":
             from slamperf.slam.backends import kissicp
             from slamperf.slam.settings import KissIcpOptions

@@ -12,6 +12,7 @@ vocabulary) read-only under :data:`CONTAINER_INPUTS`.
 from __future__ import annotations
 
 import enum
+import json
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +25,12 @@ CONTAINER_SEQUENCE = "/data/sequence"
 CONTAINER_OUT = "/out"
 CONTAINER_INPUTS = "/data/inputs"
 JOB_JSON = "job.json"  # written into the raw directory before the job starts
+TIMING_JSON = "timing.json"  # written by a job that can time its own processing loop
+
+
+def write_timing(out: Path, frames: int, seconds: float) -> None:
+    """Record how long the processing loop took (without start-up, vocabulary loading)."""
+    (out / TIMING_JSON).write_text(json.dumps({"frames": frames, "seconds": seconds}) + "\n")
 
 
 class Modality(enum.Enum):

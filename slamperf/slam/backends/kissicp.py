@@ -21,7 +21,7 @@ from tqdm import tqdm
 from slamperf import kitti
 from slamperf.errors import SlamError
 from slamperf.kitti import KittiSequence
-from slamperf.slam.backends.base import Job, JobPaths, Modality
+from slamperf.slam.backends.base import Job, JobPaths, Modality, write_timing
 from slamperf.slam.contract import Estimate, states_from_mask
 from slamperf.slam.settings import KissIcpOptions, parse_options
 
@@ -106,5 +106,7 @@ def register(seq_dir: Path, out: Path, options: KissIcpOptions) -> None:
         if not np.isfinite(pose).all():
             raise SlamError(f"{path}: KISS-ICP returned a non-finite pose")
         poses.append(pose)
-    print(f"kiss-icp: registered {len(poses)} scans in {time.perf_counter() - start:.2f} s")
+    elapsed = time.perf_counter() - start
+    print(f"kiss-icp: registered {len(poses)} scans in {elapsed:.2f} s")
+    write_timing(out, len(poses), elapsed)
     kitti.write_poses(out / POSES, np.stack(poses))

@@ -26,7 +26,7 @@ from scipy.spatial.transform import Rotation
 from slamperf import kitti
 from slamperf.errors import SlamError
 from slamperf.kitti import KittiSequence
-from slamperf.slam.backends.base import Job, JobPaths, Modality
+from slamperf.slam.backends.base import Job, JobPaths, Modality, write_timing
 from slamperf.slam.contract import Estimate, FrameState, align_by_timestamp
 from slamperf.slam.settings import OrbSlam3Options, parse_options, write_orbslam_settings
 from slamperf.slam.vocabulary import check_vocabulary
@@ -90,6 +90,8 @@ class OrbSlam3:
             "--vocabulary",
             paths.inputs["vocabulary.txt"],
         )
+        if self.options.pace:
+            argv += ("--pace",)
         return Job(argv)
 
     def collect(self, raw: Path, seq: KittiSequence) -> Estimate:
@@ -148,21 +150,34 @@ def _read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return table[:, 0], poses
 
 
-def track(seq_dir: Path, out: Path, vocabulary: Path) -> None:
-    """The job: track the sequence with ORB-SLAM3 and write the raw files into ``out``."""
+def track(seq_dir: Path, out: Path, vocabulary: Path, pace: bool) -> None:
+    """The job: track the sequence with ORB-SLAM3 and write the raw files into ``out``.
+
+    With ``pace``, frames are fed no faster than their timestamps, as ORB-SLAM's own KITTI
+    examples do: tracking does not wait for the local-mapping thread, so on a busy machine an
+    unpaced feed outruns the map and loses track. The recorded processing time is the time
+    spent in ``track_stereo`` (image loading and pacing excluded).
+    """
     import pyorbslam3
 
     seq = kitti.open_sequence(seq_dir)
     states = []
+    busy = 0.0
     slam = pyorbslam3.Slam(str(vocabulary), str(out / SETTINGS_YAML), pyorbslam3.Sensor.STEREO)
-    start = time.perf_counter()
     try:
         for i, (left, right, t) in enumerate(zip(seq.image_0, seq.image_1, seq.times, strict=True)):
-            slam.track_stereo(kitti.load_image(left), kitti.load_image(right), float(t))
+            pair = kitti.load_image(left), kitti.load_image(right)
+            start = time.perf_counter()
+            slam.track_stereo(*pair, float(t))
+            took = time.perf_counter() - start
+            busy += took
             states.append((i, slam.tracking_state().name))
+            if pace and i + 1 < len(seq):
+                time.sleep(max(0.0, float(seq.times[i + 1] - t) - took))
     finally:
         slam.shutdown()
-    log.info("tracked %d frames in %.2f s", len(states), time.perf_counter() - start)
+    log.info("tracked %d frames, %.2f s in track_stereo", len(states), busy)
+    write_timing(out, len(states), busy)
     slam.save_trajectory_tum(str(out / TUM))
     slam.save_trajectory_kitti(str(out / KITTI))
     with (out / STATES_CSV).open("w", newline="") as fh:
