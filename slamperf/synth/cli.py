@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 from slamperf.synth.rig import LidarModel, Resolution
@@ -37,6 +38,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--lidar-azimuth-step", type=float, default=LidarModel.azimuth_step_deg,
         help="lidar azimuth step in degrees (default 0.4, decimated; KITTI's HDL-64E: 0.09)",
     )  # fmt: skip
+    p.add_argument(
+        "--workers", type=int, default=min(2, os.cpu_count() or 1),
+        help="processes rendering frames (default 2, 1 on one core); the output does not change",
+    )  # fmt: skip
     p.add_argument("--preview", action="store_true", help="also write preview/XX.png sheets")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -54,6 +59,9 @@ def run(args: argparse.Namespace) -> int:
         poses_dir=args.poses_dir,
         azimuth_step_deg=args.lidar_azimuth_step,
     )
-    for seq_dir in synthesize(args.out, spec, preview=args.preview, progress=not args.no_progress):
+    done = synthesize(
+        args.out, spec, preview=args.preview, progress=not args.no_progress, workers=args.workers
+    )
+    for seq_dir in done:
         print(seq_dir)
     return 0

@@ -5,8 +5,8 @@ good frames to initialise). Each event has one :class:`Condition`, a frame span,
 strength in [0, 1] drawn from the seed; its per-frame strength ramps in and out over a few
 frames. Image and motion conditions act on the frames of the event; world conditions
 (:data:`WORLD_CONDITIONS`) change the world along the stretch of road the event covers, and
-their recorded per-frame strength is the mean strength over the next
-:data:`LOOK_AHEAD_M` metres of road, which is what the sensors see.
+their recorded per-frame strength is the mean strength over the road the sensors see
+(:data:`WINDOW_M`).
 """
 
 from __future__ import annotations
@@ -18,7 +18,6 @@ import numpy as np
 
 WARMUP_FRAMES = 30
 RAMP_FRAMES = 5
-LOOK_AHEAD_M = 30.0
 #: A world stretch is at least this long, so an event during a stop still changes the world.
 MIN_STRETCH_M = 40.0
 
@@ -42,6 +41,17 @@ class Condition(enum.Enum):
 WORLD_CONDITIONS = frozenset(
     {Condition.TEXTURE_POOR, Condition.LIDAR_CORRIDOR, Condition.LIDAR_OPEN_FIELD}
 )
+#: Road (metres relative to the camera, along the path) whose world condition a frame's
+#: sensors are exposed to: the cameras look ahead; the lidar sees all around, so a lidar
+#: stretch also reaches that far beyond the event's first and last frame.
+WINDOW_M = {
+    Condition.TEXTURE_POOR: (0.0, 30.0),
+    Condition.LIDAR_CORRIDOR: (-20.0, 20.0),
+    Condition.LIDAR_OPEN_FIELD: (-20.0, 20.0),
+}
+#: Lidar odometry needs a few seconds of ordinary street to converge first, and a lidar
+#: stretch reaches back before its first frame, so lidar events start no earlier than this.
+LIDAR_EARLIEST = 80
 
 
 @dataclass(frozen=True)
@@ -63,19 +73,28 @@ class Event:
 def schedule(n_frames: int, rng: np.random.Generator, order: list[Condition]) -> list[Event]:
     """Events for one sequence, conditions taken from ``order`` cyclically.
 
-    Gaps of 15–40 frames and spans of 25–50 frames; no event in the warm-up or the last
-    5 frames. A short sequence (tests) may get none.
+    Gaps of 15–40 frames and spans of 25–50 frames (half that, and a shorter warm-up, in
+    sequences under 300 frames so a short demo still shows several conditions); no event
+    in the warm-up or the last 5 frames. A very short sequence (tests) may get none.
     """
+    short = n_frames < 300
+    gaps, spans = ((6, 16), (12, 26)) if short else ((15, 41), (25, 51))
+    earliest = LIDAR_EARLIEST // 2 if short else LIDAR_EARLIEST
     events: list[Event] = []
-    t = WARMUP_FRAMES
+    t = WARMUP_FRAMES * 2 // 3 if short else WARMUP_FRAMES
     i = 0
     while True:
-        gap = int(rng.integers(15, 41))
-        span = int(rng.integers(25, 51))
+        gap = int(rng.integers(*gaps))
+        span = int(rng.integers(*spans))
         if t + gap + span > n_frames - 5:
             return events
         strength = float(np.round(rng.uniform(0.4, 1.0), 3))
-        events.append(Event(order[i % len(order)], t + gap, t + gap + span, strength))
+        condition = order[i % len(order)]
+        if WINDOW_M.get(condition, (0.0, 0.0))[0] < 0:
+            gap = max(gap, earliest - t)
+            if t + gap + span > n_frames - 5:
+                return events
+        events.append(Event(condition, t + gap, t + gap + span, strength))
         t += gap + span
         i += 1
 
@@ -106,7 +125,8 @@ def stretches(events: list[Event], arclength: np.ndarray) -> list[Stretch]:
         if ev.condition in WORLD_CONDITIONS:
             s0 = float(arclength[ev.start])
             s1 = max(float(arclength[ev.end - 1]), s0 + MIN_STRETCH_M)
-            out.append(Stretch(ev.condition, s0, s1, ev.strength))
+            back, ahead = WINDOW_M[ev.condition]
+            out.append(Stretch(ev.condition, s0 + back, s1 + max(ahead, -back), ev.strength))
     return out
 
 
@@ -123,6 +143,9 @@ def stretch_strength(items: list[Stretch], condition: Condition, s: np.ndarray) 
 def world_frame_strengths(
     items: list[Stretch], arclength: np.ndarray
 ) -> dict[Condition, np.ndarray]:
-    """Recorded per-frame strength of each world condition: mean over the look-ahead."""
-    ahead = arclength[:, None] + np.linspace(0.0, LOOK_AHEAD_M, 31)[None, :]
-    return {c: stretch_strength(items, c, ahead).mean(axis=1) for c in WORLD_CONDITIONS}
+    """Recorded per-frame strength of each world condition: mean over its window."""
+    out = {}
+    for c in WORLD_CONDITIONS:
+        seen = arclength[:, None] + np.linspace(*WINDOW_M[c], 31)[None, :]
+        out[c] = stretch_strength(items, c, seen).mean(axis=1)
+    return out

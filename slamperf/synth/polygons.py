@@ -18,6 +18,8 @@ from slamperf.synth.textures import N_PARAMS, Material
 #: Direction of the sun in the world frame (y down, so the sun is above: negative y).
 SUN = np.array([0.45, -0.8, 0.4]) / np.linalg.norm([0.45, -0.8, 0.4])
 UP = np.array([0.0, -1.0, 0.0])
+#: Boxes at least this tall (m) get no top face: no sensor (≤ 1.73 m up) can see it.
+TOP_VISIBLE_BELOW = 2.5
 
 
 @dataclass(frozen=True)
@@ -135,7 +137,8 @@ class PolygonBuilder:
         material: Material,
         params: tuple[float, ...],
     ) -> None:
-        """Add the four sides and the top of a box standing on ``base`` (centre of its bottom).
+        """Add the four sides and (when it can be seen) the top of a box standing on ``base``
+        (the centre of its bottom).
 
         ``forward`` is a horizontal unit vector along the box's length; ``size`` is
         (length, width, height) in metres. Side textures run along the length (u) and up (v,
@@ -152,8 +155,9 @@ class PolygonBuilder:
             axis = (b - a) / np.linalg.norm(b - a)
             # The ring's order makes every side's and the top's normal point out of the box.
             self.quad(np.array([a, b, b + up, a + up]), material, params, a, axis, UP, True)
-        top = np.array([p + up for p in c])
-        self.quad(top, material, params, top[0], forward, right, True)
+        if height < TOP_VISIBLE_BELOW:
+            top = np.array([p + up for p in c])
+            self.quad(top, material, params, top[0], forward, right, True)
 
     def build(self) -> Polygons:
         """Arrays of everything added so far (an empty set has Q = 0)."""

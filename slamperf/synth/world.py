@@ -27,7 +27,7 @@ from slamperf.synth.textures import Material
 
 STEP = 8.0  # metres between path samples (one street segment)
 MARGIN = 100.0  # street built beyond the first/last pose, metres
-VIEW_RADIUS = 90.0  # polygons whose centre is this close (plus their size) are drawn
+VIEW_RADIUS = 75.0  # polygons whose centre is this close (plus their size) are drawn
 ROAD = (-7.2, 4.5)  # road edges, lateral metres
 CENTRE_LINE = -1.75
 SIDEWALK = 2.5
@@ -134,15 +134,18 @@ class World:
                 )
         m = float(self.moving[frame])
         if m > 0:
-            # A truck closing in ahead in our lane, and at high strength a bus alongside.
-            g, tan, right = self.path.at(s_cam + 4.5 + 28.0 * (1.0 - m) + 4.0)
+            # A convoy boxing the car in, moving with it: a truck closing in ahead in our
+            # lane, from strength 0.3 a bus alongside, from 0.6 a truck close behind.
+            g, tan, _ = self.path.at(s_cam + 3.0 + 20.0 * (1.0 - m) + 4.0)
             b.box(g, tan, (8.0, 2.5, 3.6), Material.TRUCK, (150.0, 1.0))
-            if m > 0.5:
-                lag = 10.0 * np.cos(np.pi * (m - 0.5) / 0.5 * 0.5)
-                g, tan, right = self.path.at(s_cam + 2.0 - lag)
+            if m > 0.3:
+                g, tan, right = self.path.at(s_cam + 1.0 + 3.0 * np.sin(frame / 15.0))
                 b.box(
                     g + right * ONCOMING_LANE, tan, (12.0, 2.5, 3.2), Material.TRUCK, (110.0, 1.0)
                 )
+            if m > 0.6:
+                g, tan, _ = self.path.at(s_cam - 4.0 - 6.0 * (1.0 - m) - 4.0)
+                b.box(g, tan, (8.0, 2.5, 3.6), Material.TRUCK, (175.0, 1.0))
         return Polygons.concat([self.static.take(idx), b.build()])
 
 
@@ -243,7 +246,7 @@ class _Builder:
                 while k1 < n and self.corridor[k1] > 0:
                     k1 += 1
                 st = self.style()
-                self._block(k, k1, walk, side, 14.0, st, prev, sidewalk=True)
+                self._block(k, k1, walk, side, 14.0, st, prev, relief=0.0)
                 prev = (walk, 14.0, st)
                 k = k1
                 continue
@@ -270,12 +273,14 @@ class _Builder:
                 height = float(r.uniform(7, 22))
                 st = self.style()
                 lat = walk + side * setback
-                self._block(k, k1, lat, side, height, st, prev, sidewalk=True)
+                self._block(k, k1, lat, side, height, st, prev)
                 prev = (lat, height, st)
             k = k1
         self._furniture(side, edge, walk)
 
-    def _block(self, k0, k1, lat, side, height, st, prev, sidewalk: bool) -> None:
+    def _block(self, k0, k1, lat, side, height, st, prev, relief: float = 0.6) -> None:
+        """Building frontage over segments k0..k1 at ``lateral`` with pilasters standing
+        ``relief`` metres out of the wall (none below 5 cm)."""
         edge = ROAD[1] if side > 0 else ROAD[0]
         walk = edge + side * SIDEWALK
         for j in range(k0, k1):
@@ -289,6 +294,19 @@ class _Builder:
         if prev is None or abs(prev[0] - lat) > 0.05 or prev[1] != height:
             self.side_wall(k0, lat, side, height, st)
         self.side_wall(k1, lat, side, height, st)
+        if relief < 0.05:
+            return
+        # Pilasters every two window bays: relief across the direction of travel, without
+        # which a street of flat walls over flat ground is a lidar corridor everywhere
+        # (every scan ring looks the same after moving along it).
+        p = self.path
+        bay = 2.0 * st[2]
+        s = float(p.s[k0]) + bay * float(self.rng.uniform(0.2, 0.8))
+        while s < float(p.s[min(k1, len(p.s) - 1)]) - 0.5:
+            k = min(int((s - p.s[0]) // STEP), len(self.poor) - 1)
+            col = (st[0] - 20.0, 1.0 - 0.85 * self.poor[k])
+            self.object(s, lat - side * relief / 2, (0.7, relief, height), Material.PLAZA, col)
+            s += bay
 
     def _furniture(self, side: int, edge: float, walk: float) -> None:
         r, p = self.rng, self.path

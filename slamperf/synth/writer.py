@@ -15,6 +15,7 @@ import enum
 import hashlib
 import json
 import logging
+import multiprocessing
 import os
 import shutil
 from dataclasses import dataclass
@@ -22,6 +23,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import threadpoolctl
 from tqdm import tqdm
 
 from slamperf import __version__
@@ -40,7 +42,6 @@ SYNTH_FORMAT = 1
 #: Frames per sequence of KITTI odometry 00–10 (their ground-truth lengths).
 KITTI_LENGTHS = (4541, 1101, 4661, 801, 271, 2761, 1101, 1101, 4071, 1591, 1201)
 _PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1]
-_EVENTS_PER_SEQUENCE = 5  # how far the condition cycle advances per sequence
 
 
 class Preset(enum.Enum):
@@ -145,12 +146,14 @@ def sequence_spec(spec: SynthSpec, p: SequencePlan) -> dict:
     }  # fmt: skip
 
 
-def condition_order(seed: int, index: int) -> list[Condition]:
+def condition_order(seed: int, index: int, frames: int) -> list[Condition]:
     """Conditions in the order sequence ``index`` uses them: one seeded permutation for the
-    run, rotated per sequence so a few short sequences together still cover every condition."""
+    run, rotated per sequence by about the number of events a sequence of ``frames`` gets,
+    so a few short sequences together still cover many conditions."""
     perm = np.random.default_rng([seed, 0xC0FFEE]).permutation(len(Condition))
     order = [list(Condition)[int(k)] for k in perm]
-    shift = (index * _EVENTS_PER_SEQUENCE) % len(order)
+    per_sequence = max(1, frames // (40 if frames < 300 else 60))
+    shift = (index * per_sequence) % len(order)
     return order[shift:] + order[:shift]
 
 
@@ -185,7 +188,57 @@ def _frame_name(sensor: Sensor, frame: int) -> str:
     return f"{sensor.value}/{frame:06d}{sensor.suffix}"
 
 
-def write_sequence(root: Path, spec: SynthSpec, p: SequencePlan, progress: bool = True) -> Path:
+# The sequence being written (set in this process, or in each worker by _init_worker).
+_SIM: SequenceSim | None = None
+
+
+def _write_frame(job: tuple[Path, int]) -> int:
+    """Render frame ``f`` of :data:`_SIM` and write its PNGs and scan under ``folder``."""
+    folder, f = job
+    assert _SIM is not None
+    frame = _SIM.render(f)
+    for sensor, image in ((Sensor.IMAGE_0, frame.image_0), (Sensor.IMAGE_1, frame.image_1)):
+        path = folder / _frame_name(sensor, f)
+        if not cv2.imwrite(str(path), image, _PNG):
+            raise SynthError(f"{path}: could not write the PNG")
+    write_velodyne(folder / _frame_name(Sensor.VELODYNE, f), frame.scan.points)
+    return f
+
+
+def _init_worker(sim: SequenceSim) -> None:
+    """Worker set-up: the sequence to render, and one thread each (the processes already
+    use the cores; nested BLAS/OpenCV threads only contend)."""
+    global _SIM
+    _SIM = sim
+    cv2.setNumThreads(1)
+    threadpoolctl.threadpool_limits(1)
+
+
+def _write_frames(sim: SequenceSim, folder: Path, bar: tqdm, workers: int) -> None:
+    """All frames of ``sim`` into ``folder``, in ``workers`` processes (frames are
+    independent: each has its own seeded random stream, so the files do not depend on it)."""
+    global _SIM
+    _SIM = sim
+    try:
+        jobs = [(folder, f) for f in range(sim.n_frames)]
+        if workers <= 1:
+            for job in jobs:
+                _write_frame(job)
+                bar.update()
+            return
+        # spawn, not fork: a forked child of a process whose OpenCV/BLAS thread pools have
+        # run can deadlock on a lock some other thread held at the fork.
+        ctx = multiprocessing.get_context("spawn")
+        with ctx.Pool(workers, initializer=_init_worker, initargs=(sim,)) as pool:
+            for _ in pool.imap_unordered(_write_frame, jobs, chunksize=4):
+                bar.update()
+    finally:
+        _SIM = None
+
+
+def write_sequence(
+    root: Path, spec: SynthSpec, p: SequencePlan, progress: bool = True, workers: int = 1
+) -> Path:
     """Render and write one sequence under ``root``; returns ``root/sequences/XX``."""
     seq_root = root / "sequences"
     seq_dir = seq_root / p.sequence_id
@@ -197,22 +250,17 @@ def write_sequence(root: Path, spec: SynthSpec, p: SequencePlan, progress: bool 
         shutil.rmtree(stale, ignore_errors=True)
     lidar = LidarModel(azimuth_step_deg=spec.azimuth_step_deg)
     sim = SequenceSim(
-        spec.seed, p.index, p.frames, spec.resolution, lidar, condition_order(spec.seed, p.index),
+        spec.seed, p.index, p.frames, spec.resolution, lidar,
+        condition_order(spec.seed, p.index, p.frames),
         p.trajectory,
     )  # fmt: skip
     with atomic_dir(seq_dir) as tmp:
         for sensor in Sensor:
             (tmp / sensor.value).mkdir()
-        bar = tqdm(
-            range(p.frames), desc=f"synth {p.sequence_id}", unit="frame", disable=not progress
-        )
-        for f in bar:
-            frame = sim.render(f)
-            for sensor, image in ((Sensor.IMAGE_0, frame.image_0), (Sensor.IMAGE_1, frame.image_1)):
-                path = tmp / _frame_name(sensor, f)
-                if not cv2.imwrite(str(path), image, _PNG):
-                    raise SynthError(f"{path}: could not write the PNG")
-            write_velodyne(tmp / _frame_name(Sensor.VELODYNE, f), frame.scan.points)
+        with tqdm(
+            total=p.frames, desc=f"synth {p.sequence_id}", unit="frame", disable=not progress
+        ) as bar:
+            _write_frames(sim, tmp, bar, workers)
         write_calib(tmp / "calib.txt", sim.rig.calib)
         write_times(tmp / "times.txt", np.round(np.arange(p.frames) * DT, 6))
         table = sim.condition_table()
@@ -252,19 +300,23 @@ def write_sequence(root: Path, spec: SynthSpec, p: SequencePlan, progress: bool 
 
 
 def synthesize(
-    out: str | os.PathLike[str], spec: SynthSpec, preview: bool = False, progress: bool = True
-) -> list[Path]:
+    out: str | os.PathLike[str], spec: SynthSpec, preview: bool = False, progress: bool = True,
+    workers: int = 1,
+) -> list[Path]:  # fmt: skip
     """Write every sequence of ``spec`` under ``out`` (KITTI layout); returns their folders.
 
-    With ``preview`` also writes ``out/preview/XX.png`` contact sheets.
+    With ``preview`` also writes ``out/preview/XX.png`` contact sheets. ``workers`` > 1
+    renders frames in that many worker processes (same files, faster on several cores).
     """
+    if workers < 1:
+        raise SynthError(f"--workers {workers}: expected at least 1")
     root = Path(out)
     plans = plan(spec)
     if root.exists() and not root.is_dir():
         raise SynthError(f"--out {root}: exists and is not a directory")
     done = []
     for p in plans:
-        seq_dir = write_sequence(root, spec, p, progress)
+        seq_dir = write_sequence(root, spec, p, progress, workers)
         if preview:
             from slamperf.synth.preview import write_preview
 
