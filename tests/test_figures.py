@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pandas as pd
 import pytest
+from mlflow import MlflowClient
 from test_tracking_support import migrated_template, simulate_training, store_copy
 
 from slamperf.cli import main
@@ -15,7 +16,7 @@ from slamperf.tracking.figures import build_figures
 from slamperf.tracking.observer import MlflowObserver
 from slamperf.tracking.store import init_store
 
-FREEZES = ("all", "conv5", "fc", "frozen")
+FREEZES = ("+conv5", "+fc-all", "+fc-last", "new-only")
 EPOCHS = 3
 
 
@@ -31,16 +32,23 @@ def _log(info, tmp, seed, group, freeze, loss):
     return simulate_training(observer, config, tmp / f"run{seed}", seed=seed, epochs=EPOCHS)
 
 
+def _run_id(info, hypothesis):
+    (run,) = MlflowClient(info.tracking_uri).search_runs(
+        [info.experiment_id], f"tags.`slamperf.hypothesis` = '{hypothesis}'"
+    )
+    return run.info.run_id
+
+
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
     """A store with every run the figures need: exp1 frozen, exp2 × 4 freezes, exp3 ce/emd2."""
     tmp = tmp_path_factory.mktemp("figures")
     info = init_store(store_copy(migrated_template(tmp_path_factory), tmp / "mlflow.db"), "paper")
-    logged = {"exp1": _log(info, tmp, 1, "exp1", "frozen", "emd2")}
+    logged = {"exp1": _log(info, tmp, 1, "exp1", "new-only", "emd2")}
     for i, freeze in enumerate(FREEZES):
         logged[f"exp2-{freeze}"] = _log(info, tmp, 10 + i, "exp2", freeze, "emd2")
-    logged["exp3-emd2"] = _log(info, tmp, 20, "exp3", "conv5", "emd2")
-    logged["exp3-ce"] = _log(info, tmp, 21, "exp3", "conv5", "ce")
+    logged["exp3-emd2"] = _log(info, tmp, 20, "exp3", "+conv5", "emd2")
+    logged["exp3-ce"] = _log(info, tmp, 21, "exp3", "+conv5", "ce")
     return info, logged
 
 
@@ -82,7 +90,7 @@ def test_results_table_has_every_metric_and_baseline(study, tmp_path):
     assert row["baseline.majority.r.accuracy"] == pytest.approx(
         final["baseline.majority.val.r.accuracy"]
     )
-    assert (row["experiment_group"], row["freeze"], row["loss_fn"]) == ("exp3", "conv5", "ce")
+    assert (row["experiment_group"], row["freeze"], row["loss_fn"]) == ("exp3", "+conv5", "ce")
     markdown = (tmp_path / "results.md").read_text().splitlines()
     assert markdown[0].startswith("| run_id | run_name | experiment_group |")
     assert len(markdown) == 2 + len(table)
@@ -104,15 +112,44 @@ def test_same_store_gives_byte_identical_pngs(study, tmp_path):
 
 def test_missing_or_ambiguous_runs_are_refused(tmp_path, tmp_path_factory):
     info = init_store(store_copy(migrated_template(tmp_path_factory), tmp_path / "m.db"), "part")
-    _log(info, tmp_path, 30, "exp2", "fc", "emd2")
-    with pytest.raises(TrackingError, match=r"Figure 2.*no FINISHED run.*slamperf.freeze=frozen"):
+    _log(info, tmp_path, 30, "exp2", "+fc-last", "emd2")
+    with pytest.raises(TrackingError, match=r"Figure 2.*no FINISHED run.*slamperf.freeze=new-only"):
         build_figures(info.tracking_uri, "part", tmp_path / "out", only=["fig2"])
     assert not (tmp_path / "out" / "fig2.png").exists()
     build_figures(info.tracking_uri, "part", tmp_path / "out", only=["fig3"])  # exp2 is there
-    _log(info, tmp_path, 31, "exp3", "fc", "ce")
-    _log(info, tmp_path, 32, "exp3", "all", "ce")
+    _log(info, tmp_path, 31, "exp3", "+fc-last", "ce")
+    _log(info, tmp_path, 32, "exp3", "+conv5", "ce")
     with pytest.raises(TrackingError, match=r"Figure 6.*2 FINISHED runs with .*slamperf.loss=ce"):
         build_figures(info.tracking_uri, "part", tmp_path / "out", only=["fig6"])
+    # a --where tag narrows the selection to one run
+    narrowed = build_figures(
+        info.tracking_uri,
+        "part",
+        tmp_path / "out",
+        only=["fig6"],
+        where={"slamperf.freeze": "+conv5"},
+    )
+    assert narrowed.data["fig6"]["run_id"] == _run_id(info, "exp3-+conv5-ce")
+    cli = [
+        "figures",
+        "--experiment",
+        "part",
+        "--out",
+        str(tmp_path / "cli"),
+        "--uri",
+        info.tracking_uri,
+        "--only",
+        "fig6",
+        "--where",
+        "slamperf.freeze=+conv5",
+    ]
+    assert main(cli) == 0
+    assert (tmp_path / "cli" / "fig6.pdf").is_file()
+    _log(info, tmp_path, 33, "exp2", "+fc-last", "ce")
+    with pytest.raises(
+        TrackingError, match=r"Figure 3: training loss: two FINISHED exp2 runs.*--where"
+    ):
+        build_figures(info.tracking_uri, "part", tmp_path / "out", only=["fig3"])
     with pytest.raises(TrackingError, match="no experiment named 'nope'"):
         build_figures(info.tracking_uri, "nope", tmp_path / "out")
     code = main(

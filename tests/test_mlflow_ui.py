@@ -3,16 +3,21 @@
 ``mlflow ui`` serves a React app: the page is only filled after its scripts fetch the runs,
 so Chromium runs with a virtual-time budget before dumping the DOM. The runs table nests
 children under their (collapsed) parent, so the experiment page shows the parent and the
-count of matching runs, and a child's own page shows its parent link. The screenshots are
+count of matching runs, and a child's own page shows its parent link. The UI is started
+through ``slamperf mlflow serve --ui``, bound to 127.0.0.1. The screenshots are
 kept under ``results/test-artifacts/mlflow_ui/`` for people to look at.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import re
 import shutil
+import signal
 import subprocess
+import sys
 import urllib.request
 from pathlib import Path
 
@@ -21,7 +26,7 @@ from test_tracking_support import migrated_template, simulate_training, store_co
 
 from slamperf.tracking.observer import MlflowObserver
 from slamperf.tracking.runs import PARENT_TAG, start_launch_run
-from slamperf.tracking.serve import ServerSpec, running
+from slamperf.tracking.serve import free_port, wait_healthy
 from slamperf.tracking.store import init_store
 
 ARTIFACTS = Path(__file__).resolve().parents[1] / "results" / "test-artifacts" / "mlflow_ui"
@@ -66,6 +71,37 @@ def _search(url: str, experiment_id: str) -> list[dict]:
         return json.loads(reply.read())["runs"]
 
 
+@contextlib.contextmanager
+def _cli_ui(uri: str, artifacts: Path):
+    """``slamperf mlflow serve --ui`` in the background; its URL once it answers."""
+    port = free_port()
+    cmd = [
+        sys.executable,
+        "-m",
+        "slamperf",
+        "mlflow",
+        "serve",
+        "--ui",
+        "--backend-store-uri",
+        uri,
+        "--artifacts",
+        str(artifacts),
+        "--port",
+        str(port),
+    ]
+    proc = subprocess.Popen(
+        cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        wait_healthy(url, 180, proc)
+        yield url
+    finally:
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(timeout=30)
+
+
+@pytest.mark.slow
 @pytest.mark.browser
 def test_ui_lists_parent_and_child_runs(tmp_path, tmp_path_factory):
     uri = store_copy(migrated_template(tmp_path_factory), tmp_path / "mlflow.db")
@@ -79,7 +115,7 @@ def test_ui_lists_parent_and_child_runs(tmp_path, tmp_path_factory):
         children[f"config-{i}"] = simulate_training(observer, {"i": i}, tmp_path, seed=i).run_id
 
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
-    with running(ServerSpec(uri, tmp_path / "artifacts", port=0, ui_only=True)) as url:
+    with _cli_ui(uri, tmp_path / "artifacts") as url:
         runs = _search(url, info.experiment_id)
         tags = {
             r["info"]["run_name"]: {t["key"]: t["value"] for t in r["data"]["tags"]} for r in runs

@@ -111,6 +111,7 @@ def postgres_schema_uri():
         conn.execute(f"DROP SCHEMA {schema} CASCADE")
 
 
+@pytest.mark.slow
 @pytest.mark.postgres
 def test_sixteen_processes_through_a_server_on_postgresql(tmp_path, postgres_schema_uri):
     import psycopg

@@ -79,6 +79,7 @@ def _figures(args: argparse.Namespace) -> int:
         Path(args.out),
         split=args.split,
         only=args.only,
+        where=dict(tag.split("=", 1) for tag in args.where),
     )
     for path in result.files:
         print(path)
@@ -130,4 +131,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--uri", help="tracking URI")
     p.add_argument("--split", default="val", choices=["train", "val"], help="matrices' split")
     p.add_argument("--only", nargs="+", metavar="FIG", help="subset, e.g. fig2 fig5")
+    p.add_argument(
+        "--where",
+        nargs="+",
+        default=[],
+        type=_tag,
+        metavar="TAG=VALUE",
+        help="tags every figure's runs must have, e.g. slamperf.split=random",
+    )
     p.set_defaults(func=_figures)

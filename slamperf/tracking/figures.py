@@ -1,7 +1,7 @@
 """Rebuild the paper's figures from MLflow alone.
 
 - Figure 2: aggregated probability matrices (translation, rotation) of Experiment 1's frozen
-  baseline (``experiment_group=exp1``, ``freeze=frozen``).
+  baseline (``experiment_group=exp1``, ``freeze=new-only``).
 - Figures 3 and 4: training and validation loss (``train.loss``, ``val.loss``) per epoch,
   one line per freezing configuration of Experiment 2 (``experiment_group=exp2``).
 - Figures 5 and 6: aggregated probability matrices of Experiment 3's final configuration
@@ -16,7 +16,7 @@ figures go to ``figures.json`` so they can be checked against the store.
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -56,18 +56,32 @@ def _matrices_figure(client, exp_id: str, tags: dict[str, str], split: str, labe
     return fig, data
 
 
-def figure2(client, exp_id: str, split: str):
+@dataclass(frozen=True)
+class Selection:
+    """What every figure shares: the matrices' split and extra tags all its runs must have."""
+
+    split: str = "val"
+    where: Mapping[str, str] = field(default_factory=dict)
+
+    def tags(self, **tags: str) -> dict[str, str]:
+        return {**tags, **self.where}
+
+
+def figure2(client, exp_id: str, sel: Selection):
     """Experiment 1, frozen baseline: aggregated probabilities per RPE component."""
-    tags = {GROUP_TAG: Group.EXP1.value, FREEZE_TAG: select.FROZEN}
-    return _matrices_figure(client, exp_id, tags, split, f"Figure 2: frozen baseline ({split})")
+    tags = sel.tags(**{GROUP_TAG: Group.EXP1.value, FREEZE_TAG: select.FROZEN})
+    label = f"Figure 2: frozen baseline ({sel.split})"
+    return _matrices_figure(client, exp_id, tags, sel.split, label)
 
 
-def _loss_figure(client, exp_id: str, split: str, number: int):
+def _loss_figure(client, exp_id: str, sel: Selection, split: str, number: int):
     label = f"Figure {number}: {'training' if split == 'train' else 'validation'} loss"
-    runs = select.finished_runs(client, exp_id, {GROUP_TAG: Group.EXP2.value})
+    tags = sel.tags(**{GROUP_TAG: Group.EXP2.value})
+    runs = select.finished_runs(client, exp_id, tags)
     if not runs:
+        described = ", ".join(f"{k}={v}" for k, v in tags.items())
         raise TrackingError(
-            f"{label}: no FINISHED run in experiment {exp_id} with {GROUP_TAG}={Group.EXP2}; "
+            f"{label}: no FINISHED run in experiment {exp_id} with {described}; "
             "run Experiment 2 of the grid first"
         )
     curves: dict[str, dict[str, Any]] = {}
@@ -78,7 +92,8 @@ def _loss_figure(client, exp_id: str, split: str, number: int):
         if freeze in curves:
             raise TrackingError(
                 f"{label}: two FINISHED exp2 runs with {FREEZE_TAG}={freeze} "
-                f"({curves[freeze]['run_id']}, {run.info.run_id}); expected one per configuration"
+                f"({curves[freeze]['run_id']}, {run.info.run_id}); expected one per configuration "
+                "— narrow the selection, e.g. --where slamperf.loss=emd2 slamperf.split=random"
             )
         steps, values = select.history(client, run, f"{split}.loss", label)
         curves[freeze] = {
@@ -99,18 +114,17 @@ def _loss_figure(client, exp_id: str, split: str, number: int):
     return fig, {"curves": {k: curves[k] for k in sorted(curves)}}
 
 
-def _final_figure(client, exp_id: str, split: str, loss: select.Loss, number: int):
-    tags = {GROUP_TAG: Group.EXP3.value, LOSS_TAG: loss.value}
+def _final_figure(client, exp_id: str, sel: Selection, loss: select.Loss, number: int):
+    tags = sel.tags(**{GROUP_TAG: Group.EXP3.value, LOSS_TAG: loss.value})
     name = "EMD²" if loss is select.Loss.EMD2 else "CE"
-    return _matrices_figure(
-        client, exp_id, tags, split, f"Figure {number}: final configuration, {name} ({split})"
-    )
+    label = f"Figure {number}: final configuration, {name} ({sel.split})"
+    return _matrices_figure(client, exp_id, tags, sel.split, label)
 
 
-FIGURES: dict[str, Callable[[Any, str, str], tuple[Any, dict]]] = {
+FIGURES: dict[str, Callable[[Any, str, Selection], tuple[Any, dict]]] = {
     "fig2": figure2,
-    "fig3": lambda c, e, s: _loss_figure(c, e, "train", 3),
-    "fig4": lambda c, e, s: _loss_figure(c, e, "val", 4),
+    "fig3": lambda c, e, s: _loss_figure(c, e, s, "train", 3),
+    "fig4": lambda c, e, s: _loss_figure(c, e, s, "val", 4),
     "fig5": lambda c, e, s: _final_figure(c, e, s, select.Loss.EMD2, 5),
     "fig6": lambda c, e, s: _final_figure(c, e, s, select.Loss.CE, 6),
 }
@@ -123,10 +137,12 @@ def build_figures(
     *,
     split: str = "val",
     only: list[str] | None = None,
+    where: Mapping[str, str] | None = None,
 ) -> FigureSet:
     """Write the figures (``only`` a subset of :data:`FIGURES`) and the results table to ``out``.
 
-    ``split``: whose matrices Figures 2, 5 and 6 show (``val`` by default). Every figure
+    ``split``: whose matrices Figures 2, 5 and 6 show (``val`` by default). ``where``: tags
+    every figure's runs must also have (the results table lists all runs). Every figure
     needs its runs: a missing or ambiguous run raises :class:`TrackingError` before anything
     of that figure is written.
     """
@@ -141,8 +157,9 @@ def build_figures(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     result = FigureSet()
+    sel = Selection(split, dict(where or {}))
     for name in names:
-        fig, data = FIGURES[name](client, exp_id, split)
+        fig, data = FIGURES[name](client, exp_id, sel)
         result.files += save_figure(fig, out / name)
         result.data[name] = data
     table = results_table(client, exp_id)

@@ -2,7 +2,10 @@
 
 Tags the grid sets on every configuration run (see :mod:`slamperf.tracking.tags`):
 ``slamperf.experiment_group`` (:class:`Group`), ``slamperf.freeze`` (freezing configuration
-name; :data:`FROZEN` marks Experiment 1's frozen baseline), ``slamperf.loss`` (:class:`Loss`).
+name from ``slamperf.learn.freezing``; :data:`FROZEN` = ``new-only``, only the new layers
+train, is Experiment 1's frozen baseline), ``slamperf.loss`` (:class:`Loss`). Extra
+``where`` tags (e.g. ``slamperf.split=random``) narrow every selection when a grid holds
+several runs per figure slot.
 Only FINISHED runs of kind ``config`` count.
 """
 
@@ -25,7 +28,7 @@ from slamperf.tracking.tags import PREFIX
 GROUP_TAG = f"{PREFIX}experiment_group"
 FREEZE_TAG = f"{PREFIX}freeze"
 LOSS_TAG = f"{PREFIX}loss"
-FROZEN = "frozen"
+FROZEN = "new-only"
 
 
 class Group(StrEnum):
