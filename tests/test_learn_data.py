@@ -33,6 +33,12 @@ def test_splits_and_dataset_items(tmp_path) -> None:
     assert errors.tolist() == pytest.approx([row.rpe_t, row.rpe_r])
 
 
+def test_guard_rows_of_block_splits_are_left_out(tmp_path) -> None:
+    path = make_table(tmp_path, {"train": 8, "guard": 3, "val": 4})
+    splits = load_splits(path, K=5)
+    assert (len(splits.train), len(splits.val), len(splits.test)) == (8, 4, 0)
+
+
 def test_fold_numbered_tables_split_by_fold(tmp_path) -> None:
     path = make_table(tmp_path, {"0": 6, "1": 4, "2": 5})
     splits = load_splits(path, K=5, fold=1)

@@ -225,3 +225,14 @@ def test_cuda_with_mixed_precision_trains_and_resumes(tmp_path) -> None:
     assert train(config, tmp_path / "run", resume=True) == result
     ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", map_location="cpu", weights_only=False)
     assert ckpt["scaler"]["scale"] > 0  # the AMP scaler state is checkpointed
+
+
+def test_the_default_network_learns_a_learnable_table(tmp_path) -> None:
+    """From scratch (He init), SGD: training loss falls and validation beats chance."""
+    table = make_table(tmp_path / "data", {"train": 16, "val": 8})
+    lrs = dict.fromkeys(("new", "classifier", "conv5", "conv"), 1e-2)
+    config = tiny_config(table, epochs=3, batch_size=8, freeze={"schedule": "all"}, lrs=lrs)
+    train(config, tmp_path / "run")
+    history = [json.loads(x) for x in (tmp_path / "run" / "history.jsonl").read_text().splitlines()]
+    assert history[-1]["train.loss"] < history[0]["train.loss"] - 0.1
+    assert max(h["val.t.kappa"] for h in history) > 0.3

@@ -36,6 +36,7 @@ COLUMNS: tuple[str, ...] = (
     "split",
 )
 NAMED_SPLITS = ("train", "val", "test")
+UNUSED_SPLITS = ("guard",)  # block splits: frames too close to validation to train on
 
 
 def read_table(path: Path) -> pd.DataFrame:
@@ -150,6 +151,7 @@ def load_splits(path: Path, K: int, fold: int | None = None) -> Splits:
     _check_classes(path, table, K)
     _check_errors(path, table)
     _check_images(path, table)
+    table = table[~table["split"].isin(UNUSED_SPLITS)]
     split = table["split"]
     if fold is None:
         unknown = sorted(set(split) - set(NAMED_SPLITS))

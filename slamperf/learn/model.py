@@ -60,6 +60,29 @@ class Backbone(Protocol):
         """Parameter-name prefix (within the backbone) -> group; conv1 is always ``new``."""
 
 
+def init_layer(module: nn.Module) -> None:
+    """He initialisation for conv/hidden linear layers (ReLU follows), bias 0.
+
+    torchvision's AlexNet keeps PyTorch's default init, which shrinks the activation
+    variance several-fold per layer: trained from scratch, its logits start (and stay for
+    many epochs) at zero. Used for every layer that does not come from pretrained weights.
+    """
+    if isinstance(module, nn.Conv2d):
+        nn.init.kaiming_normal_(module.weight, mode="fan_out", nonlinearity="relu")
+    elif isinstance(module, nn.Linear):
+        nn.init.kaiming_normal_(module.weight, mode="fan_in", nonlinearity="relu")
+    else:
+        return
+    if module.bias is not None:
+        nn.init.zeros_(module.bias)
+
+
+def _init_head(head: nn.Linear) -> None:
+    """Small logits at the start: every class equally likely, no head dominates the loss."""
+    nn.init.normal_(head.weight, std=0.01)
+    nn.init.zeros_(head.bias)
+
+
 def _six_channel(conv: nn.Conv2d, from_rgb: bool) -> nn.Conv2d:
     """A copy of ``conv`` taking 6 channels; optionally its RGB filters on both images, halved.
 
@@ -74,6 +97,7 @@ def _six_channel(conv: nn.Conv2d, from_rgb: bool) -> nn.Conv2d:
         padding=conv.padding,
         bias=conv.bias is not None,
     )
+    init_layer(new)
     if from_rgb:
         with torch.no_grad():
             new.weight.copy_(torch.cat([conv.weight, conv.weight], dim=1) / 2)
@@ -147,6 +171,8 @@ class StereoNet(nn.Module):
         self.backbone = backbone
         self.head_t = nn.Linear(width, outputs)
         self.head_r = nn.Linear(width, outputs)
+        _init_head(self.head_t)
+        _init_head(self.head_r)
         mean = torch.tensor(IMAGENET_MEAN * 2).view(1, 6, 1, 1) * 255.0
         std = torch.tensor(IMAGENET_STD * 2).view(1, 6, 1, 1) * 255.0
         self.register_buffer("mean", mean, persistent=False)
@@ -183,7 +209,9 @@ def build_model(
     """
     spec = BACKBONES[arch]
     net = spec.build()
-    if pretrained_state is not None:
+    if pretrained_state is None:
+        net.apply(init_layer)
+    else:
         try:
             net.load_state_dict(pretrained_state)
         except RuntimeError as err:
