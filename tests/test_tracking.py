@@ -308,6 +308,23 @@ def test_cli_init_and_launch(tmp_path, capsys, migrated_db):
         == 2
     )
     assert "nope.yaml: cannot read the grid" in capsys.readouterr().err
+    target = store_copy(migrated_db, tmp_path / "merged.db")
+    assert main(["mlflow", "merge", str(tmp_path / "cli.db"), "--into", target]) == 0
+    assert "1 runs copied (0 redone), 0 already present" in capsys.readouterr().out
+
+
+def test_cli_init_defaults_to_results_under_the_working_directory(
+    tmp_path, capsys, monkeypatch, migrated_db
+):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    store_copy(migrated_db, tmp_path / "results" / "mlflow" / "mlflow.db")
+    assert main(["mlflow", "init", "--experiment", "s"]) == 0
+    exp = capsys.readouterr().out.strip()
+    uri = sqlite_uri(tmp_path / "results" / "mlflow" / "mlflow.db")
+    assert experiment_id(uri, "s") == exp
+    artifacts = MlflowClient(uri).get_experiment(exp).artifact_location
+    assert artifacts == (tmp_path / "results" / "mlflow" / "artifacts" / "s").as_uri()
 
 
 def test_resume_after_the_last_epoch_takes_final_matrices_from_the_store(store, tmp_path):
