@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import time
 from pathlib import Path
@@ -176,3 +177,22 @@ def test_project_image_runs_orbslam3_and_kiss_icp(project_image, scene, tmp_path
     inside, native = read_estimate(tmp_path / "kiss"), read_estimate(tmp_path / "kiss-native")
     np.testing.assert_array_equal(inside.frames, np.arange(N))
     np.testing.assert_allclose(inside.poses, native.poses, atol=1e-6)
+
+
+def test_ctrl_c_removes_the_container(client, standins, scene, tmp_path) -> None:
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGALRM, interrupt)
+    signal.setitimer(signal.ITIMER_REAL, 4.0)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            run_slam(
+                "orbslam2", scene, tmp_path / "run", runtime=Runtime.PODMAN,
+                image=standins["orbslam2"], options={"env": {"STANDIN_SLEEP_S": "120"}},
+            )  # fmt: skip
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+    assert leftover_containers(client) == []
+    assert not (tmp_path / "run").exists()

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import signal
 from pathlib import Path
 
 import numpy as np
@@ -13,9 +15,10 @@ from slam_scene import write_sequence
 from slamperf import kitti
 from slamperf.cli import main
 from slamperf.errors import KittiFormatError, SlamError
+from slamperf.slam.backends.base import Job
 from slamperf.slam.contract import FrameState, read_estimate, read_status
 from slamperf.slam.run import run_slam
-from slamperf.slam.runtimes import JobTimeout, Limits
+from slamperf.slam.runtimes import JobTimeout, Limits, run_native
 from slamperf.slam.vocabulary import build_vocabulary, orb_descriptors
 
 N_FRAMES = 24
@@ -261,3 +264,22 @@ def test_cli_run_backends_vocabulary(
     assert has.all() and len(states) == N_FRAMES
     assert main(args[:-2] + ["--option", "voxel"]) == 2
     assert "--option 'voxel': expected KEY=VALUE" in capsys.readouterr().err
+
+
+def test_ctrl_c_kills_the_native_job(tmp_path: Path) -> None:
+    pidfile = tmp_path / "pid"
+    job = Job(("bash", "-c", f"echo $$ > {pidfile}; sleep 60"))
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGALRM, interrupt)
+    signal.setitimer(signal.ITIMER_REAL, 1.0)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            run_native(job, tmp_path / "log.txt", Limits(timeout_s=30))
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+    with pytest.raises(ProcessLookupError):
+        os.kill(int(pidfile.read_text()), 0)
