@@ -35,6 +35,8 @@ show-failed-logs: true
 # soon after submission so short test jobs are noticed quickly.
 slurm-init-seconds-before-status-checks: 5
 slurm-logdir: results/logs/slurm
+# keep the per-job logs of successful jobs too (results/logs/slurm/rule_<name>/<jobid>.log)
+slurm-keep-successful-logs: true
 slurm-requeue: true
 default-resources:
   # slurm_account: def-yourpi

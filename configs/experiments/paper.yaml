@@ -4,6 +4,9 @@
 # Learning rates (the paper's): 1e-3 new/modified layers, 1e-4 pretrained classifier,
 # 1e-5 last conv layer: set in configs/kitti.yaml train.lrs.
 # 4 x 2 + 1 = 9 configurations x 2 splits = 18 array tasks.
+# Tags: the freezing runs are Experiment 2 (Figures 3-4, on the random split); the paper's
+# Figure 2 (exp1 frozen baseline) and Figures 5-6 (exp3 final CE vs EMD²) need runs tagged
+# exp1/exp3, which in this grid would duplicate freezing points (new-only/CE, +conv5/CE|EMD²).
 product:
   labels.split:
     - {kind: random, val_fraction: 0.2, seed: 0}
@@ -19,4 +22,3 @@ hypotheses:
       train.freeze.schedule: +conv5
       train.loss.kind: mse
       train.model.formulation: regression
-    tags: {experiment_group: exp3}

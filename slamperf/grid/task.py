@@ -62,7 +62,12 @@ def run_tags(row: ManifestRow, config: Mapping[str, Any]) -> dict[str, str]:
         "slamperf.hypothesis": row.hypothesis,
         "slamperf.grid_index": str(row.index),
     }
-    for tag, key in (("freeze", "train.freeze.schedule"), ("loss", "train.loss.kind")):
+    derived = (
+        ("freeze", "train.freeze.schedule"),
+        ("loss", "train.loss.kind"),
+        ("split", "labels.split.kind"),
+    )
+    for tag, key in derived:
         value = _get(config, key)
         if value is not None:
             tags[f"slamperf.{tag}"] = str(value)

@@ -186,3 +186,19 @@ def figures_for(points: list[GridPoint]) -> list[str]:
     """The figures the grid's runs can feed (by their ``experiment_group`` tags)."""
     groups = {p.tags.get("experiment_group") for p in points}
     return [f for g, figs in FIGURES_BY_GROUP.items() if g in groups for f in figs]
+
+
+def figures_args(config: Mapping[str, Any], points: list[GridPoint]) -> str:
+    """``slamperf figures`` flags: the figures the grid feeds, on one split.
+
+    When the grid trains on several splits (random 80/20 and sequence-held-out), the figures
+    show the runs of the study's own ``labels.split.kind``; the results table has them all.
+    """
+    args = []
+    figures = figures_for(points)
+    if figures:
+        args.append("--only " + " ".join(figures))
+    kinds = {p.config["labels"]["split"]["kind"] for p in points}
+    if len(kinds) > 1:
+        args.append(f"--where slamperf.split={config['labels']['split']['kind']}")
+    return " ".join(args)

@@ -15,7 +15,7 @@ rule figures:
     params:
         study=STUDY,
         uri=MLFLOW_URI,
-        only=" ".join(["--only", *wf.figures_for(PLAN.points)]) if wf.figures_for(PLAN.points) else "",
+        flags=wf.figures_args(CFG, PLAN.points),
     threads: res("figures", "cpus_per_task")
     resources:
         mem_mb=res("figures", "mem_mb"),
@@ -23,4 +23,4 @@ rule figures:
         cpus_per_task=res("figures", "cpus_per_task"),
     shell:
         "slamperf figures --experiment {params.study} --uri {params.uri} --out {output}"
-        " {params.only} > {log} 2>&1"
+        " {params.flags} > {log} 2>&1"

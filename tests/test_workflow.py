@@ -1,0 +1,178 @@
+"""The Snakemake DAG: dry runs of the demo and the paper config, lint, refusals of bad input.
+
+Dry runs go through the real ``snakemake`` on the real Snakefile; the KITTI root is a
+fake one with the folder layout and empty files only, so a dry run that succeeds shows
+that planning reads no image.
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from slamperf.config import read_yaml
+from slamperf.errors import KittiFormatError, WorkflowError
+from slamperf.grid import workflow as wf
+
+REPO = Path(__file__).resolve().parents[1]
+SNAKEMAKE = Path(sys.executable).with_name("snakemake")
+PAPER_SEQS = [f"{i:02d}" for i in range(11)]
+
+
+def _fake_kitti(root: Path, seqs: list[str] = PAPER_SEQS) -> Path:
+    for seq in seqs:
+        folder = root / "sequences" / seq
+        for sub in ("image_0", "image_1", "velodyne"):
+            (folder / sub).mkdir(parents=True)
+        (folder / "calib.txt").touch()
+        (folder / "times.txt").touch()
+        (root / "poses").mkdir(exist_ok=True)
+        (root / "poses" / f"{seq}.txt").touch()
+    return root
+
+
+def _snakemake(*args: str) -> subprocess.CompletedProcess[str]:
+    cmd = [str(SNAKEMAKE), "--nolock", *args]
+    return subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
+
+
+def _job_counts(output: str) -> dict[str, int]:
+    table = output.split("Job stats:")[1].split("\n\n")[0]
+    counts = {}
+    for line in table.splitlines():
+        m = re.match(r"^(\w+)\s+(\d+)$", line.strip())
+        if m and m.group(1) != "total":
+            counts[m.group(1)] = int(m.group(2))
+    return counts
+
+
+def test_paper_dry_run_lists_every_job(tmp_path: Path) -> None:
+    root = _fake_kitti(tmp_path / "kitti")
+    done = _snakemake("-n", "--configfile", "configs/kitti.yaml", "--config", f"kitti_root={root}")
+    assert done.returncode == 0, done.stderr + done.stdout
+    # 11 sequences x {orbslam2, loam}; labels per backend; the grid trains on orbslam2's
+    # labels re-split two ways (random 80/20, sequence-held-out); one array submission.
+    assert _job_counts(done.stdout) == {
+        "slam": 22, "label": 2, "split": 2, "grid_expand": 1, "train_grid": 1,
+        "figures": 1, "summary": 1, "all": 1}  # fmt: skip
+    assert f"--sequence {root}/sequences/10" in done.stdout or "sequences/10" in done.stdout
+
+
+def test_paper_grid_plan() -> None:
+    config = wf.study_config({**read_yaml(REPO / "configs/kitti.yaml"), "kitti_root": "/x"})
+    spec = wf.grid_spec(config)
+    from slamperf.grid.expand import expand_grid
+
+    points = expand_grid(spec, config, tables_dir="results/labels/kitti-paper")
+    assert len(points) == 18  # (4 freezing x {CE, EMD2} + MSE regression) x 2 splits
+    losses = sorted({p.config["train"]["loss"]["kind"] for p in points})
+    assert losses == ["ce", "emd2", "mse"]
+    freezes = {p.config["train"]["freeze"]["schedule"] for p in points}
+    assert freezes == {"new-only", "+fc-last", "+fc-all", "+conv5"}
+    lrs = points[0].config["train"]["lrs"]
+    assert (lrs["new"], lrs["classifier"], lrs["conv5"]) == (1e-3, 1e-4, 1e-5)
+    kinds = sorted({p.config["labels"]["split"]["kind"] for p in points})
+    assert kinds == ["random", "sequence"]
+    tables = {p.config["train"]["table"] for p in points}
+    assert len(tables) == 2 and all("/orbslam2/split-" in t for t in tables)
+    assert sum(p.config["train"]["model"]["formulation"] == "regression" for p in points) == 2
+
+
+def test_demo_dry_run_jobs_and_array_executor() -> None:
+    done = _snakemake("-n")
+    assert done.returncode == 0, done.stderr + done.stdout
+    assert _job_counts(done.stdout) == {
+        "synth": 1, "vocabulary": 1, "slam": 6, "label": 2, "split": 1, "grid_expand": 1,
+        "mlflow_init": 1, "train": 2, "train_grid": 1, "figures": 1, "summary": 1, "all": 1}  # fmt: skip
+    array = _snakemake("-n", "--config", "grid={executor: array}")
+    assert array.returncode == 0, array.stderr + array.stdout
+    counts = _job_counts(array.stdout)
+    assert counts["train_grid"] == 1 and "train" not in counts and "mlflow_init" not in counts
+    assert "slamperf grid submit" in _snakemake("-n", "-p", "--config", "grid={executor: array}",
+                                                "--forcerun", "train_grid").stdout  # fmt: skip
+
+
+def test_lint_clean() -> None:
+    done = _snakemake("--lint")
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "Lints for" not in done.stdout + done.stderr
+
+
+def test_missing_kitti_sequences_refused(tmp_path: Path) -> None:
+    root = _fake_kitti(tmp_path / "kitti")
+    shutil.rmtree(root / "sequences" / "05")
+    (root / "poses" / "07.txt").unlink()
+    done = _snakemake("-n", "--configfile", "configs/kitti.yaml", "--config", f"kitti_root={root}")
+    assert done.returncode != 0
+    out = done.stdout + done.stderr
+    assert f"{root}/sequences/05/calib.txt" in out and f"{root}/poses/07.txt" in out
+    assert "Job stats" not in out
+    with pytest.raises(KittiFormatError, match="no sequences/ folder"):
+        wf.check_kitti_root(tmp_path, ["00"])
+
+
+def _demo_variant(tmp_path: Path, change) -> Path:
+    data = read_yaml(REPO / "configs/demo.yaml")
+    change(data)
+    path = tmp_path / "study.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def test_bad_config_names_the_key_path(tmp_path: Path) -> None:
+    path = _demo_variant(tmp_path, lambda d: d["train"].update(epochs=0))
+    done = _snakemake("-n", "--configfile", str(path))
+    assert done.returncode != 0
+    assert f"{path}: train.epochs: 0 is less than the minimum of 1" in done.stdout + done.stderr
+    path = _demo_variant(tmp_path, lambda d: d["slam"].update(backend=["orbslam3"]))
+    done = _snakemake("-n", "--configfile", str(path))
+    assert "slam.backend: unknown key" in done.stdout + done.stderr
+
+
+def test_grid_duplicates_refused(tmp_path: Path) -> None:
+    path = _demo_variant(
+        tmp_path, lambda d: d["grid"]["hypotheses"][0]["product"].update({"train.epochs": [1, 1]})
+    )
+    done = _snakemake("-n", "--configfile", str(path))
+    assert done.returncode != 0
+    assert re.search(r"duplicate configuration: point 2 .* same config as point 0",
+                     done.stdout + done.stderr)  # fmt: skip
+
+
+def test_grid_may_vary_only_the_split_of_labels(tmp_path: Path) -> None:
+    config = wf.study_config(read_yaml(REPO / "configs/demo.yaml"))
+    config["grid"] = {"product": {"labels.delta": [1, 2]}}
+    with pytest.raises(WorkflowError, match="vary only labels.split"):
+        wf.plan(config)
+
+
+def test_resources_scale_per_attempt() -> None:
+    config = {"resources": {"default": {"mem_mb": 1000, "runtime": 10},
+                            "train": {"mem_mb": 3000, "gpus": 1}}}  # fmt: skip
+    train = wf.rule_resources(config, "train")
+    assert train == {"mem_mb": 3000, "runtime": 10, "cpus_per_task": 1, "gpus": 1}
+    assert wf.rule_resources({}, "slam") == wf.FALLBACK_RESOURCES
+    assert [wf.scaled(3000, 1.5, a) for a in (1, 2, 3)] == [3000, 4500, 6750]
+    assert wf.scaled(10, 1.5, 2) == 15 and wf.scaled(7, 1.5, 2) == 11
+
+
+def test_slam_args_and_figures(tmp_path: Path) -> None:
+    config = wf.study_config({**read_yaml(REPO / "configs/kitti.yaml"), "kitti_root": "/x"})
+    args = wf.slam_args(config, "orbslam2")
+    assert "--runtime podman" in args and "--image localhost/slamperf-orbslam2:latest" in args
+    assert "--timeout 14400" in args
+    demo = wf.study_config(read_yaml(REPO / "configs/demo.yaml"))
+    assert "--option voxel_size=1.0" in wf.slam_args(demo, "kiss-icp")
+    assert wf.synth_args(demo) == "--sequences 3 --seed 0 --frames 80"
+    points = wf.plan(demo).points
+    assert wf.figures_for(points) == ["fig5", "fig6"]
+    assert wf.figures_args(demo, points) == "--only fig5 fig6"
+    root = str(_fake_kitti(tmp_path / "kitti"))
+    paper = wf.plan({**config, "data": {**config["data"], "kitti_root": root}}, "kitti")
+    assert wf.figures_args(config, paper.points) == "--only fig3 fig4 --where slamperf.split=random"
