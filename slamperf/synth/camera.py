@@ -59,15 +59,14 @@ def render_view(polys: Polygons, cam_from_world: np.ndarray, cam: Pinhole) -> Vi
         tv = z * (c[4] * xs + c[5] * ys + c[6]) + c[7]
         cos = np.abs(c[8] * xs + c[9] * ys + c[10]) / np.sqrt(xs * xs + ys * ys + 1)
         footprint = z / (np.float32(cam.fx) * np.maximum(cos, np.float32(0.1)))
-        params = polys.params.T.astype(np.float32)[:, q]
-        surface = shade_materials(polys.material[q], tu, tv, footprint, params) * c[11]
+        image = shade_materials(q, polys.material, polys.params, tu, tv, footprint) * c[11]
     else:
-        surface = np.zeros((cam.height, cam.width), np.float32)
-    # Sky: world direction of each pixel's ray (rows of rot are the camera axes in world).
-    dx = xs * rot[0, 0] + ys * rot[1, 0] + rot[2, 0]
-    dy = xs * rot[0, 1] + ys * rot[1, 1] + rot[2, 1]
-    dz = xs * rot[0, 2] + ys * rot[1, 2] + rot[2, 2]
-    norm = np.sqrt(dx * dx + dy * dy + dz * dz)
-    background = sky((-dy / norm).astype(np.float32), np.arctan2(dx, dz).astype(np.float32))
-    image = np.where(hit, surface, background).astype(np.float32)
-    return View(image, depth, np.where(hit, shown[q], -1).astype(np.int32))
+        image = np.zeros((cam.height, cam.width), np.float32)
+    # Sky: world direction of each background pixel's ray (rows of rot: camera axes in world).
+    rows, cols = np.nonzero(~hit)
+    if len(rows):
+        x, y = xs[0, cols], ys[rows, 0]
+        d = np.stack([x, y, np.ones_like(x)], axis=1) @ rot.astype(np.float32)
+        norm = np.sqrt((d * d).sum(axis=1))
+        image[rows, cols] = sky(-d[:, 1] / norm, np.arctan2(d[:, 0], d[:, 2]))
+    return View(image.astype(np.float32), depth, np.where(hit, shown[q], -1).astype(np.int32))

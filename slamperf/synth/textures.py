@@ -157,29 +157,34 @@ _PATTERNS = {
 
 
 def shade_materials(
-    material: np.ndarray, u: np.ndarray, v: np.ndarray, footprint: np.ndarray, params: np.ndarray
-) -> np.ndarray:
+    poly: np.ndarray, material: np.ndarray, params: np.ndarray,
+    u: np.ndarray, v: np.ndarray, footprint: np.ndarray,
+) -> np.ndarray:  # fmt: skip
     """Intensity (0–255 scale, unclipped) of surface points, same shape as ``u``.
 
-    ``material`` ints, ``u``/``v`` texture coordinates in metres, ``footprint`` metres seen
-    by one pixel there (all float32 of one shape, 1-D or an image), ``params``
-    (N_PARAMS, ...) with the same trailing shape.
-    The noise layers are evaluated for every point at once (cheap on an image grid); the
-    material patterns (markings, tiles, windows…) only on their own points.
+    ``poly``: index of each point's polygon; ``material`` (Q,) and ``params``
+    (Q, N_PARAMS) per polygon; ``u``/``v`` texture coordinates in metres and ``footprint``
+    metres seen by one pixel there (float32, the shape of ``poly``: 1-D or an image). The
+    noise layers are evaluated for every point at once (cheap on an image grid), with their
+    per-polygon contrast gathered in one go; the material patterns (markings, tiles,
+    windows…) only on their own points.
     """
-    w = _LAYERS.T[:, material]
-    val = params[0] + params[1] * (
-        w[0] * noise(u * np.float32(1 / 0.3), v * np.float32(1 / 0.3)) * fade(footprint, 0.3)
-        + w[1] * noise(u * np.float32(20.0) + 37, v * np.float32(20.0)) * fade(footprint, 0.05)
-        + w[2] * noise(u * np.float32(0.5) + 11, v * np.float32(0.5))
+    layers = params[:, 1:2] * _LAYERS[material]  # detail × per-material contrast, (Q, 3)
+    coef = np.concatenate([params[:, :1], layers], axis=1).T.astype(np.float32)[:, poly]
+    val = (
+        coef[0]
+        + coef[1] * noise(u * np.float32(1 / 0.3), v * np.float32(1 / 0.3)) * fade(footprint, 0.3)
+        + coef[2] * noise(u * np.float32(20.0) + 37, v * np.float32(20.0)) * fade(footprint, 0.05)
+        + coef[3] * noise(u * np.float32(0.5) + 11, v * np.float32(0.5))
     )
-    flat_m, flat_u, flat_v = material.reshape(-1), u.reshape(-1), v.reshape(-1)
-    flat_val = val.reshape(-1)
-    flat_p = params.reshape(N_PARAMS, -1)
+    flat_q = poly.reshape(-1)
+    flat_m = material[flat_q]
+    flat_u, flat_v, flat_val = u.reshape(-1), v.reshape(-1), val.reshape(-1)
     for mat, pattern in _PATTERNS.items():
         sel = np.flatnonzero(flat_m == mat)
         if len(sel):
-            flat_val[sel] = pattern(flat_u[sel], flat_v[sel], flat_p[:, sel], flat_val[sel])
+            prm = params[flat_q[sel]].T.astype(np.float32)
+            flat_val[sel] = pattern(flat_u[sel], flat_v[sel], prm, flat_val[sel])
     return val
 
 
