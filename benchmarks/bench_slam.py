@@ -2,8 +2,8 @@
 
 For each native backend (orbslam3, kiss-icp) on one synthetic demo sequence: frames/s end to
 end (child process start-up and vocabulary loading included) and of the processing loop
-alone (orbslam3 unpaced: as fast as it goes), against KITTI's 10 Hz (target: >= 10 frames/s). When podman's socket and the
-project image are there, the same runs inside the container give the overhead per run
+alone (orbslam3 unpaced: as fast as it goes), against KITTI's 10 Hz (target: >= 10
+frames/s). When podman's socket and the project image are there, the same runs inside the container give the overhead per run
 (seconds, and the wall-time ratio to the native run measured in this process). With ground
 truth, the per-frame errors of the relative pose to the next frame (translation m,
 rotation deg); with ``conditions.csv``, the median error on hard frames (any condition of the

@@ -67,13 +67,18 @@ def test_orbslam2_standin_plumbing_and_reset_alignment(client, standins, scene, 
     out = tmp_path / "run"
     record = run_slam(
         "orbslam2", scene, out, runtime=Runtime.PODMAN, image=standins["orbslam2"],
-        options={"env": {"STANDIN_DROP_FIRST": "4"}}, limits=Limits(user="65534:65534"),
+        options={"env": {"STANDIN_DROP_FIRST": "4"}},
+        limits=Limits(user="65534:65534", cpus=1.5, memory="256m"),
     )  # fmt: skip
     log = (out / "log.txt").read_text()
     assert "this is a stand-in, not ORB-SLAM2" in log
     assert f"n_frames={N} settings=KITTI00-02.yaml image_0={N} image_1={N} uid=65534" in log
     assert "sequence is read-only" in log
     assert "network interfaces: lo \n" in log  # network_mode none: loopback only
+    assert (
+        "limits cpu.max=150000 100000 memory.max=268435456" in log
+        or "limits cpu.cfs_quota_us=150000 memory.limit_in_bytes=268435456" in log
+    )
     est = read_estimate(out)
     np.testing.assert_array_equal(est.frames, np.arange(4, N))
     assert est.states[:5] == (FrameState.LOST,) * 4 + (FrameState.REINITIALISED,)

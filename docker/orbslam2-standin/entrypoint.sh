@@ -17,6 +17,13 @@ echo "orbslam2-standin: job n_frames=$n settings=$settings image_0=$left image_1
 if touch "$seq/.probe" 2>/dev/null; then echo "orbslam2-standin: sequence is WRITABLE"; else echo "orbslam2-standin: sequence is read-only"; fi
 ifaces=$(awk -F: 'NR > 2 {gsub(/ /, "", $1); printf "%s ", $1}' /proc/net/dev)
 echo "orbslam2-standin: network interfaces: ${ifaces}"
+if [[ -r /sys/fs/cgroup/cpu.max ]]; then  # cgroup v2
+    limits="cpu.max=$(cat /sys/fs/cgroup/cpu.max) memory.max=$(cat /sys/fs/cgroup/memory.max)"
+else  # cgroup v1
+    limits="cpu.cfs_quota_us=$(cat /sys/fs/cgroup/cpu/cpu.cfs_quota_us 2>/dev/null)"
+    limits+=" memory.limit_in_bytes=$(cat /sys/fs/cgroup/memory/memory.limit_in_bytes 2>/dev/null)"
+fi
+echo "orbslam2-standin: limits $limits"
 sleep "${STANDIN_SLEEP_S:-0}"
 if [[ -n ${STANDIN_EXIT_CODE:-} ]]; then
     echo "orbslam2-standin: failing with exit code $STANDIN_EXIT_CODE as asked" >&2
