@@ -200,3 +200,23 @@ def test_replay_refuses_a_12_column_file_of_the_wrong_length(
             "replay", seq00, tmp_path / "run", options={"trajectory": str(tmp_path / "nope.txt")}
         )
     assert not (tmp_path / "run").exists()
+
+
+def test_slam_config_section_schema() -> None:
+    from slamperf.config import load_config
+    from slamperf.errors import ConfigError
+    from slamperf.slam.settings import KissIcpOptions, OrbSlam3Options, parse_options
+
+    section = load_config(
+        {"backends": ["orbslam3", "kiss-icp"], "orbslam3": {"n_features": 900}}, "slam"
+    )
+    assert section["runtime"] == "native" and section["timeout_s"] == 3600
+    assert section["min_coverage"] == 0.5 and section["orbslam3"]["pace"] is True
+    # the schema's backend sections are exactly the backends' typed options
+    assert parse_options(OrbSlam3Options, section["orbslam3"], "slam.orbslam3").n_features == 900
+    kiss = load_config({"backends": ["kiss-icp"], "kiss-icp": {"voxel_size": 0.5}}, "slam")
+    assert parse_options(KissIcpOptions, kiss["kiss-icp"], "slam.kiss-icp").voxel_size == 0.5
+    with pytest.raises(ConfigError, match="backends"):
+        load_config({"backends": ["orbslam9"]}, "slam")
+    with pytest.raises(ConfigError, match="voxel"):
+        load_config({"backends": ["kiss-icp"], "kiss-icp": {"voxel": 1}}, "slam")
