@@ -54,6 +54,7 @@ VARIANTS = (
     (Backend.TORCHSCRIPT, Precision.FP32),
     (Backend.ONNXRUNTIME, Precision.FP32),
     (Backend.ONNXRUNTIME, Precision.INT8),
+    (Backend.ONNXRUNTIME, Precision.INT8_STATIC),  # needs calibration frames (a table)
 )
 
 
@@ -122,16 +123,20 @@ def time_round_robin(predictors: dict[str, Predictor], frames, rounds: int) -> d
     }
 
 
-def quant_reports(model: Path, val: CachedStereoDataset) -> dict[str, dict]:
+def quant_reports(
+    model: Path, val: CachedStereoDataset, calibration: np.ndarray
+) -> dict[str, dict]:
     out = {}
-    for backend in (Backend.EAGER, Backend.ONNXRUNTIME):
+    for backend, precision in VARIANTS:
+        if precision == Precision.FP32:
+            continue
         fp32 = Predictor.load(model, backend, Precision.FP32)
-        int8 = Predictor.load(model, backend, Precision.INT8)
+        int8 = Predictor.load(model, backend, precision, calibration=calibration)
         truth, p32 = quantize.split_probabilities(fp32.predict_pairs, val)
         _, p8 = quantize.split_probabilities(int8.predict_pairs, val)
         report = quantize.compare(truth, p32, p8, fp32.info.K).as_dict()
-        out[backend.value] = {k: report[k] for k in ("frames", "fp32", "delta", "negligible",
-                                                     "argmax_agreement", "max_abs_prob_diff")}  # fmt: skip
+        out[f"{backend}_{precision}"] = {k: report[k] for k in ("frames", "fp32", "delta",
+            "negligible", "argmax_agreement", "max_abs_prob_diff")}  # fmt: skip
     return out
 
 
@@ -141,7 +146,8 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=200)
     parser.add_argument("--model", help="training run directory (else a fitted stand-in)")
     parser.add_argument("--table", help="label table whose val split measures int8 (with --model)")
-    parser.add_argument("--also-sizes", default="", help="comma-separated HxW, ONNX Runtime only")
+    parser.add_argument("--also-sizes", default="", help="comma-separated HxW, ONNX Runtime only "
+                        "(random weights: latency only)")  # fmt: skip
     args = parser.parse_args()
     torch.set_num_threads(1)
     size = parse_size(args.size)
@@ -159,23 +165,29 @@ def main() -> None:
             figures["model"] = (
                 "AlexNet, random convs, classifier+heads fitted on 150 synthetic frames"
             )
-        val = None
+        val = calibration = None
         if table is not None:
             build_cache(table, tmp / "cache", PreprocessParams(size))
             splits = load_splits(table, 5)
             val = CachedStereoDataset(splits.val, tmp / "cache", size, 5)
+            train = CachedStereoDataset(splits.train, tmp / "cache", size, 5)
+            calibration = quantize.calibration_pairs(train)
             if model is None:
-                net = fitted_model(CachedStereoDataset(splits.train, tmp / "cache", size, 5))
+                net = fitted_model(train)
                 identity = {"arch": "alexnet", "K": 5, "formulation": "classification",
                             "input_size": list(size)}  # fmt: skip
                 checkpoint.save(tmp / "run" / "checkpoint.pt",
                                 {"model": net.state_dict(), "identity": identity})  # fmt: skip
                 model = tmp / "run"
-        predictors = {f"{b}_{p}": Predictor.load(model, b, p, threads=1) for b, p in VARIANTS}
+        predictors = {
+            f"{b}_{p}": Predictor.load(model, b, p, threads=1, calibration=calibration)
+            for b, p in VARIANTS
+            if calibration is not None or p != Precision.INT8_STATIC
+        }
         figures[f"latency_{size[0]}x{size[1]}"] = time_round_robin(predictors, frames, args.rounds)
         del predictors
         if val is not None:
-            figures["int8_vs_fp32_on_val"] = quant_reports(model, val)
+            figures["int8_vs_fp32_on_val"] = quant_reports(model, val, calibration)
             figures["negligible_threshold_abs"] = quantize.NEGLIGIBLE
         for other in filter(None, args.also_sizes.split(",")):
             osize = parse_size(other)
@@ -187,8 +199,15 @@ def main() -> None:
             checkpoint.save(
                 run / "checkpoint.pt", {"model": net.state_dict(), "identity": identity}
             )
-            preds = {f"onnxruntime_{p}": Predictor.load(run, Backend.ONNXRUNTIME, p, threads=1)
-                     for p in Precision}  # fmt: skip
+            cal = None
+            if table is not None:
+                build_cache(table, tmp / f"cache{other}", PreprocessParams(osize))
+                train = CachedStereoDataset(load_splits(table, 5).train, tmp / f"cache{other}",
+                                            osize, 5)  # fmt: skip
+                cal = quantize.calibration_pairs(train)
+            preds = {f"onnxruntime_{p}": Predictor.load(run, Backend.ONNXRUNTIME, p, threads=1,
+                                                        calibration=cal)
+                     for p in Precision if cal is not None or p != Precision.INT8_STATIC}  # fmt: skip
             figures[f"latency_{other}"] = time_round_robin(preds, frames, args.rounds)
     write_result("latency", figures)
 

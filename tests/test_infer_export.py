@@ -17,6 +17,7 @@ from slamperf.infer.predictor import Backend, Precision, Predictor
 from slamperf.infer.quantize import NEGLIGIBLE, compare
 from slamperf.learn import checkpoint
 from slamperf.learn.config import Arch, Conv1Init, Formulation
+from slamperf.learn.data import load_pair, read_table
 from slamperf.learn.model import build_model
 
 SIZE = (64, 192)
@@ -60,7 +61,8 @@ def test_export_auto_int8_reports_the_metric_change(
                  str(out), "--precision", "auto", "--table", str(world["table"])])  # fmt: skip
     assert code == 0
     summary = json.loads((world["root"] / "auto.json").read_text())
-    report = summary["quantization"]
+    assert list(summary["quantization"]) == ["int8"]  # TorchScript's only int8 variant
+    report = summary["quantization"]["int8"]
     assert report["frames"] == 10 and report["threshold_abs_delta"] == NEGLIGIBLE
     deltas = [abs(v) for v in report["delta"].values()]
     assert len(deltas) == 6  # accuracy, macro_f1, kappa for each head
@@ -91,6 +93,32 @@ def test_export_onnx_int8_from_cache(world: dict[str, Path]) -> None:
     assert 0 < diff < 0.2  # quantised: close, but not the fp32 numbers
 
 
+def test_export_onnx_auto_tries_static_int8_first(world: dict[str, Path]) -> None:
+    run = world["root"] / "resnet"
+    if not run.exists():
+        _save_run(run, Arch.RESNET18, gain=3)
+    out = world["root"] / "auto.onnx"
+    assert main(["export", "--model", str(run), "--format", "onnx", "--out", str(out),
+                 "--precision", "auto", "--table", str(world["table"])]) == 0  # fmt: skip
+    summary = json.loads(out.with_suffix(".json").read_text())
+    tried = summary["quantization"]
+    assert next(iter(tried)) == "int8-static" and summary["calibration_frames"] == 6
+    first_ok = tried["int8-static"]["negligible"]
+    assert summary["precision"] == "int8-static" if first_ok else "int8" in tried
+    loaded = Predictor.load(out, Backend.ONNXRUNTIME)  # runs at the file's own precision
+    assert loaded.info.precision == summary["precision"]
+    if summary["precision"] == "int8-static":
+        ops = [node.op_type for node in onnx.load(str(out)).graph.node]
+        assert "QuantizeLinear" in ops and "DequantizeLinear" in ops
+    frame = read_table(world["table"])
+    pairs = np.stack([load_pair(frame["image_0"][i], frame["image_1"][i], SIZE) for i in (7, 12)])
+    fp32 = Predictor.load(run, Backend.EAGER).predict_pairs(pairs)
+    got = loaded.predict_pairs(pairs)
+    assert np.abs(got - fp32).max() < 0.2
+    levels = np.unique(np.round(got * 255, 3))  # probabilities are not rounded to 1/255 steps
+    assert not np.allclose(levels, np.round(levels))
+
+
 def test_export_refuses_a_cache_of_another_size(
     world: dict[str, Path], capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -106,6 +134,10 @@ def test_export_refuses_a_cache_of_another_size(
     assert main(["export", "--model", str(world["run"]), "--format", "onnx", "--out",
                  str(world["root"] / "y.onnx"), "--precision", "auto"]) == 2  # fmt: skip
     assert "--precision auto needs --table" in capsys.readouterr().err
+    assert main(["export", "--model", str(world["run"]), "--format", "torchscript", "--out",
+                 str(world["root"] / "y.ts"), "--precision", "int8-static", "--table",
+                 str(world["table"])]) == 2  # fmt: skip
+    assert "int8-static is an ONNX Runtime variant" in capsys.readouterr().err
 
 
 def test_compare_counts_metric_changes() -> None:

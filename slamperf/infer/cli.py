@@ -25,7 +25,10 @@ def _cache_build(args: argparse.Namespace) -> int:
 
 def _predict(args: argparse.Namespace) -> int:
     predictor = Predictor.load(
-        args.model, Backend(args.backend), Precision(args.precision), threads=args.threads
+        args.model,
+        Backend(args.backend),
+        Precision(args.precision) if args.precision else None,
+        threads=args.threads,
     )
     table = predict_sequence(predictor, Path(args.sequence), Path(args.out))
     latency = table["latency_ms"].to_numpy()
@@ -75,7 +78,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--sequence", required=True, help="KITTI-layout sequence folder")
     p.add_argument("--out", required=True, help="per-frame table (.csv or .parquet)")
     p.add_argument("--backend", choices=[v.value for v in Backend], default="onnxruntime")
-    p.add_argument("--precision", choices=[v.value for v in Precision], default="fp32")
+    p.add_argument(
+        "--precision",
+        choices=[v.value for v in Precision if v != Precision.INT8_STATIC],
+        help="of a run: fp32 (default) or int8; an exported file runs at its own precision "
+        "(int8-static comes from slamperf export)",
+    )
     p.add_argument("--threads", type=int, default=1, help="CPU threads for inference")
     p.set_defaults(func=_predict)
 
@@ -87,8 +95,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--precision",
         choices=[v.value for v in ExportPrecision],
         default="fp32",
-        help="auto: int8 linear layers only if the validation metric change is negligible",
+        help="auto: the fastest int8 variant whose validation metric change is negligible",
     )
-    e.add_argument("--table", help="label table whose val split measures int8 vs fp32")
+    e.add_argument(
+        "--table", help="label table: val split measures int8 vs fp32, train split calibrates"
+    )
     e.add_argument("--cache", help="preprocessing cache of that table (faster)")
     e.set_defaults(func=_export)

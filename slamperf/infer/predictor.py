@@ -42,6 +42,7 @@ class Backend(enum.StrEnum):
 class Precision(enum.StrEnum):
     FP32 = "fp32"
     INT8 = "int8"  # dynamic int8 linear layers (see slamperf.infer.quantize)
+    INT8_STATIC = "int8-static"  # calibrated int8 convolutions + linear layers, ONNX Runtime
 
 
 def torch_runner(module: torch.nn.Module) -> Runner:
@@ -91,11 +92,16 @@ class Predictor:
         cls,
         model: str | Path,
         backend: Backend = Backend.ONNXRUNTIME,
-        precision: Precision = Precision.FP32,
+        precision: Precision | None = None,
         threads: int | None = None,
+        calibration: np.ndarray | None = None,
     ) -> Predictor:
         """Load ``model`` for ``backend``; ``threads`` (eager/TorchScript: process-wide torch
-        threads; ONNX Runtime: the session's intra-op threads); None keeps the default."""
+        threads; ONNX Runtime: the session's intra-op threads); None keeps the default.
+
+        ``precision``: None = an exported file's own, fp32 for a run; ``calibration``:
+        (N, 2, H, W) uint8 training pairs, needed for ``int8-static`` of a run.
+        """
         path = Path(model)
         if threads and backend != Backend.ONNXRUNTIME:
             torch.set_num_threads(threads)
@@ -111,11 +117,22 @@ class Predictor:
                 module = torch.jit.load(str(path), map_location="cpu")
             return cls(torch_runner(module.eval()), info, backend)
         net, info = load_trained(path)
+        precision = precision or Precision.FP32
         info = ModelInfo(info.arch, info.K, info.input_size, precision.value)
+        if precision == Precision.INT8_STATIC and (
+            backend != Backend.ONNXRUNTIME or calibration is None
+        ):
+            raise InferenceError(
+                f"{path}: int8-static runs on onnxruntime and needs calibration pairs "
+                "(or export it once: slamperf export --format onnx --precision int8-static "
+                "--table TABLE)"
+            )
         if backend == Backend.ONNXRUNTIME:
             graph = export_mod.onnx_model(net, info)
             if precision == Precision.INT8:
                 graph = quantize.quantize_onnx(graph)
+            elif precision == Precision.INT8_STATIC:
+                graph = quantize.quantize_onnx_static(graph, calibration)
             return cls(ort_runner(ort_session(graph, threads)), info, backend)
         if precision == Precision.INT8:
             net = quantize.quantize_torch(net)
@@ -125,13 +142,13 @@ class Predictor:
 
     @staticmethod
     def _check_file_backend(
-        path: Path, asked: Backend, own: Backend, precision: Precision, info: ModelInfo
+        path: Path, asked: Backend, own: Backend, precision: Precision | None, info: ModelInfo
     ) -> None:
         if asked != own:
             raise InferenceError(
                 f"{path}: an exported {own} file runs on backend {own}, not {asked}"
             )
-        if precision.value != info.precision:
+        if precision is not None and precision.value != info.precision:
             raise InferenceError(
                 f"{path}: exported as {info.precision}; precision {precision} was asked for "
                 "(quantisation happens at export: slamperf export --precision)"

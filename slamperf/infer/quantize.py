@@ -1,11 +1,17 @@
-"""Dynamic int8 quantisation of the linear layers, and its price in validation metrics.
+"""int8 quantisation, and its price in validation metrics.
 
 At batch 1 the two 4096-wide fully connected layers of AlexNet read ~220 MB of fp32
-weights per stereo pair, which dominates single-thread latency; int8 weights (activations
-quantised on the fly) read a quarter of that. Convolutions stay fp32: dynamically quantised
-convolutions were slower under ONNX Runtime here. A quantised model is only a default when
-its metric change against fp32 on the same validation frames is negligible:
-:data:`NEGLIGIBLE` (absolute change of accuracy, macro-F1 and quadratic kappa, each head).
+weights per stereo pair, and the convolutions do the rest of the work. Two variants:
+
+- ``int8`` (dynamic): int8 weights of the linear layers (MatMul/Gemm), activations
+  quantised on the fly; convolutions stay fp32. Needs no data.
+- ``int8-static`` (ONNX Runtime only): QDQ int8 for convolutions and linear layers with
+  per-channel weights and activation ranges calibrated on training frames (min/max), which
+  lets ONNX Runtime run the convolutions on the CPU's int8 units (VNNI/AMX).
+
+A quantised model is only a default when its metric change against fp32 on the same
+validation frames is negligible: :data:`NEGLIGIBLE` (absolute change of accuracy, macro-F1
+and quadratic kappa, each head).
 """
 
 from __future__ import annotations
@@ -19,7 +25,13 @@ from typing import Any
 import numpy as np
 import onnx
 import torch
-from onnxruntime.quantization import QuantType, quantize_dynamic
+from onnxruntime.quantization import (
+    CalibrationDataReader,
+    QuantFormat,
+    QuantType,
+    quantize_dynamic,
+    quantize_static,
+)
 from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
@@ -42,6 +54,57 @@ def quantize_onnx(model: onnx.ModelProto) -> onnx.ModelProto:
     del out.metadata_props[:]
     out.metadata_props.extend(model.metadata_props)
     return out
+
+
+class _Frames(CalibrationDataReader):
+    """Feeds calibration pairs one at a time, as the deployed model sees them (batch 1)."""
+
+    def __init__(self, pairs: np.ndarray) -> None:
+        self._it = iter(pairs)
+
+    def get_next(self) -> dict[str, np.ndarray] | None:
+        pair = next(self._it, None)
+        return None if pair is None else {"pair": np.ascontiguousarray(pair[None])}
+
+
+def quantize_onnx_static(model: onnx.ModelProto, calibration: np.ndarray) -> onnx.ModelProto:
+    """QDQ int8 convolutions and backbone linear layers; ``calibration`` (N, 2, H, W) uint8.
+
+    The two heads and the softmax stay fp32: quantising them would round the logits and
+    the probabilities themselves to 256 levels.
+    """
+    if calibration.ndim != 4 or calibration.dtype != np.uint8 or len(calibration) == 0:
+        raise ValueError(f"calibration: expected (N, 2, H, W) uint8, got {calibration.shape}")
+    heads = [
+        n.name for n in model.graph.node if n.name.startswith(("/net/head_t/", "/net/head_r/"))
+    ]
+    if len(heads) != 2:
+        raise ValueError(f"expected the two head nodes /net/head_[tr]/..., found {heads}")
+    with tempfile.TemporaryDirectory() as tmp:
+        src, dst = Path(tmp) / "fp32.onnx", Path(tmp) / "int8.onnx"
+        onnx.save(model, str(src))
+        quantize_static(
+            str(src),
+            str(dst),
+            _Frames(calibration),
+            quant_format=QuantFormat.QDQ,
+            per_channel=True,
+            activation_type=QuantType.QUInt8,
+            weight_type=QuantType.QInt8,
+            op_types_to_quantize=["Conv", "Gemm"],
+            nodes_to_exclude=heads,
+        )
+        out = onnx.load(str(dst))
+    del out.metadata_props[:]
+    out.metadata_props.extend(model.metadata_props)
+    return out
+
+
+def calibration_pairs(dataset: Dataset, count: int = 32) -> np.ndarray:
+    """``count`` evenly spaced pairs of ``dataset`` -> (count, 2, H, W) uint8."""
+    n = len(dataset)
+    index = np.unique(np.linspace(0, n - 1, min(count, n)).round().astype(int))
+    return np.stack([dataset[int(i)][0].numpy() for i in index])
 
 
 def quantize_torch(net: nn.Module) -> nn.Module:
