@@ -186,3 +186,25 @@ def test_predict_cli_streams_a_sequence(world: dict[str, Path], eager: Predictor
     assert summary["latency_ms_median"] == pytest.approx(np.median(table["latency_ms"]), rel=1e-3)
     assert main(["predict", "--model", str(world["root"] / "missing"), "--sequence",
                  str(world["seq"]), "--out", str(out)]) == 2  # fmt: skip
+
+
+def test_predict_refuses_an_incomplete_real_sequence(
+    world: dict[str, Path], kitti_root: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """KITTI 07's sample: 60 of 1101 frames, left images only; a clear error, no output."""
+    out = world["root"] / "mono.csv"
+    code = main(["predict", "--model", str(world["run"]), "--sequence",
+                 str(kitti_root / "sequences" / "07"), "--out", str(out), "--backend", "eager"])  # fmt: skip
+    assert code == 2
+    assert "image_0: 60 entries but" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_predict_on_real_kitti_frames(eager: Predictor, kitti_root: Path) -> None:
+    """Real 1226x370 frames (frame i+1 standing in for the right image) give distributions."""
+    frames = sorted((kitti_root / "sequences" / "07" / "image_0").glob("*.png"))[:3]
+    left, right = load_image(frames[0]), load_image(frames[1])
+    assert left.shape == (370, 1226)
+    probs = eager.predict(left, right)
+    np.testing.assert_allclose(probs.sum(axis=1), 1.0, atol=1e-5)
+    assert not np.allclose(probs, eager.predict(right, load_image(frames[2])))
