@@ -87,6 +87,7 @@ def _check_store(uri: str, experiment_id: str, parent: str, tmp: Path) -> None:
     assert not client.search_runs(["0"])
 
 
+@pytest.mark.slow
 def test_sixteen_processes_on_the_default_sqlite_store(tmp_path, tmp_path_factory):
     uri = store_copy(migrated_template(tmp_path_factory), tmp_path / "results" / "mlflow.db")
     info = init_store(uri, "concurrency")
