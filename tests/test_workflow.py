@@ -59,7 +59,7 @@ def test_paper_dry_run_lists_every_job(tmp_path: Path) -> None:
     # 11 sequences x {orbslam2, loam}; labels per backend; the grid trains on orbslam2's
     # labels re-split two ways (random 80/20, sequence-held-out); one array submission.
     assert _job_counts(done.stdout) == {
-        "slam": 22, "label": 2, "split": 2, "grid_expand": 1, "train_grid": 1,
+        "slam_images": 1, "slam": 22, "label": 2, "split": 2, "grid_expand": 1, "train_grid": 1,
         "figures": 1, "summary": 1, "all": 1}  # fmt: skip
     assert f"--sequence {root}/sequences/10" in done.stdout or "sequences/10" in done.stdout
 
@@ -88,7 +88,7 @@ def test_demo_dry_run_jobs_and_array_executor() -> None:
     done = _snakemake("-n")
     assert done.returncode == 0, done.stderr + done.stdout
     assert _job_counts(done.stdout) == {
-        "synth": 1, "vocabulary": 1, "slam": 6, "label": 2, "split": 1, "grid_expand": 1,
+        "synth": 1, "vocabulary": 1, "slam_images": 1, "slam": 6, "label": 2, "split": 1, "grid_expand": 1,
         "mlflow_init": 1, "train": 2, "train_grid": 1, "figures": 1, "summary": 1, "all": 1}  # fmt: skip
     array = _snakemake("-n", "--config", "grid={executor: array}")
     assert array.returncode == 0, array.stderr + array.stdout
@@ -176,3 +176,35 @@ def test_slam_args_and_figures(tmp_path: Path) -> None:
     root = str(_fake_kitti(tmp_path / "kitti"))
     paper = wf.plan({**config, "data": {**config["data"], "kitti_root": root}}, "kitti")
     assert wf.figures_args(config, paper.points) == "--only fig3 fig4 --where slamperf.split=random"
+
+
+def test_slam_images_checked_before_any_slam_job(tmp_path: Path) -> None:
+    from slamperf.errors import SlamError
+    from slamperf.grid.images import check_images
+    from slamperf.slam.runtimes import Runtime
+
+    assert check_images(Runtime.NATIVE, {"orbslam2": "whatever"}) == {}
+    sif = tmp_path / "orbslam2.sif"
+    sif.write_bytes(b"sif")
+    assert check_images(Runtime.APPTAINER, {"orbslam2": str(sif)}) == {"orbslam2": str(sif)}
+    with pytest.raises(SlamError, match=r"loam: .*missing.sif \(no such .sif file\)"):
+        check_images(
+            Runtime.APPTAINER, {"orbslam2": str(sif), "loam": str(tmp_path / "missing.sif")}
+        )
+
+
+@pytest.mark.containers
+def test_missing_container_image_refused() -> None:
+    import os
+
+    from slamperf.errors import SlamError
+    from slamperf.grid.images import check_images
+    from slamperf.slam.runtimes import Runtime
+
+    base = os.environ["SLAMPERF_BASE_IMAGE"]
+    found = check_images(Runtime.PODMAN, {"orbslam2": base})
+    assert found["orbslam2"].startswith("sha256:") or len(found["orbslam2"]) >= 12
+    with pytest.raises(SlamError, match=r"loam: localhost/slamperf-no-such-image:0"):
+        check_images(
+            Runtime.PODMAN, {"orbslam2": base, "loam": "localhost/slamperf-no-such-image:0"}
+        )

@@ -114,6 +114,16 @@ def _summary(args: argparse.Namespace) -> int:
     return 0
 
 
+def _images(args: argparse.Namespace) -> int:
+    from slamperf.grid.images import check_images
+    from slamperf.slam.runtimes import Runtime
+
+    images = dict(item.split("=", 1) for item in args.image)
+    found = check_images(Runtime(args.runtime), images)
+    write_text(args.out, json.dumps(found, indent=2, sort_keys=True) + "\n")
+    return 0
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``grid`` with its ``expand``, ``submit`` and ``task`` subcommands."""
     grid = subparsers.add_parser("grid", help="training grids as SLURM array jobs")
@@ -154,6 +164,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--experiment-id", help="default: $SLAMPERF_MLFLOW_EXPERIMENT_ID")
     p.add_argument("--parent-run-id", help="default: $SLAMPERF_MLFLOW_PARENT_RUN_ID")
     p.set_defaults(func=_task)
+
+    p = sub.add_parser("images", help="check the SLAM backends' container images exist")
+    p.add_argument("--runtime", required=True, help="native | docker | podman | apptainer")
+    p.add_argument("--image", action="append", default=[], metavar="BACKEND=IMAGE")
+    p.add_argument("--out", type=Path, required=True, help="JSON: backend -> image id / .sif")
+    p.set_defaults(func=_images)
 
     p = sub.add_parser("summary", help="print where the store, the UI and the figures are")
     p.add_argument("--study", required=True)

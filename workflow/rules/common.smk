@@ -59,7 +59,10 @@ BUILD_VOCAB = "orbslam3" in PLAN.backends and not VOCAB and not os.environ.get("
 
 
 def slam_inputs(wildcards):
-    inputs = {"data": data_files(f"sequences/{wildcards.seq}/times.txt")}
+    inputs = {
+        "data": data_files(f"sequences/{wildcards.seq}/times.txt"),
+        "images": f"results/slam/{STUDY}/images.json",
+    }
     if wildcards.backend == "orbslam3" and BUILD_VOCAB:
         inputs["vocabulary"] = f"results/slam/{STUDY}/vocabulary.txt"
     return inputs

@@ -23,6 +23,23 @@ if BUILD_VOCAB:
             " --seed {params.seed} > {log} 2>&1"
 
 
+rule slam_images:
+    localrule: True
+    output:
+        f"results/slam/{STUDY}/images.json",
+    log:
+        f"{LOGS}/slam/images.log",
+    benchmark:
+        f"{BENCH}/slam/images.tsv"
+    params:
+        runtime=CFG["slam"]["runtime"],
+        images=" ".join(
+            f"--image {b}={i}" for b, i in (CFG["slam"].get("image") or {}).items() if b in PLAN.backends
+        ),
+    shell:
+        "slamperf grid images --runtime {params.runtime} {params.images} --out {output} > {log} 2>&1"
+
+
 rule slam:
     input:
         unpack(slam_inputs),
