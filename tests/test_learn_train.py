@@ -96,14 +96,16 @@ def test_observer_and_result_follow_the_contract(reference) -> None:
     assert on_disk == json.loads(json.dumps(result)) == json.loads(json.dumps(result_))
     history = [json.loads(x) for x in (root / "run" / "history.jsonl").read_text().splitlines()]
     assert [h["stage"] for h in history] == ["new-only", "+fc-last"]
-    assert history[-1]["val.t.kappa"] == result["metrics"]["val.t.kappa"]
-    assert yaml.safe_load((root / "run" / "config.resolved.yaml").read_text())["epochs"] == 2
+    assert history[-1]["val.t.kappa"] == result["val.t.kappa"]
+    resolved = yaml.safe_load((root / "run" / "config.resolved.yaml").read_text())
+    assert resolved["train"]["epochs"] == 2 and resolved["train"]["lrs"]["conv5"] == 1e-5
+    assert recorder.calls[0][1][0] == resolved
     assert result["time"]["cpu_s"] > 0 and result["counts"] == {"train": 16, "val": 8}
 
 
 def test_baselines_are_in_the_result(reference) -> None:
     _, _, _, result, _ = reference
-    metrics = result["metrics"]
+    metrics = result
     for name in ("majority", "prior", "features"):
         for split in ("train", "val"):
             for head in ("t", "r"):
@@ -155,7 +157,7 @@ def test_sigterm_checkpoints_and_resume_ends_with_the_same_weights(reference, tm
         train({**config, "baselines": False}, run)
     result = train({**config, "baselines": False}, run, resume=True)
     _assert_same(_weights(root / "run"), _weights(run))
-    assert result["metrics"]["val.t.kappa"] == reference[3]["metrics"]["val.t.kappa"]
+    assert result["val.t.kappa"] == reference[3]["val.t.kappa"]
     lines = history.read_text().splitlines()
     assert [json.loads(x)["epoch"] for x in lines] == [0, 1]
     # a finished run answers --resume with its result
@@ -210,7 +212,7 @@ def test_regression_formulation_trains_and_reports_class_metrics(tmp_path) -> No
         optimizer={"name": "adam", "weight_decay": 0.0},
         workers=2,
     )  # fmt: skip
-    metrics = train(config, tmp_path / "run")["metrics"]
+    metrics = train(config, tmp_path / "run")
     assert metrics["val.loss"] == pytest.approx(metrics["val.t.loss"] + 0.5 * metrics["val.r.loss"])
     assert 0 <= metrics["val.t.accuracy"] <= 1 and np.isfinite(metrics["val.t.kappa"])
     assert os.path.getsize(tmp_path / "run" / "checkpoint.pt") > 0
@@ -221,7 +223,7 @@ def test_cuda_with_mixed_precision_trains_and_resumes(tmp_path) -> None:
     table = make_table(tmp_path / "data")
     config = tiny_config(table, device="cuda", amp=True, epochs=2, freeze={"schedule": "all"})
     result = train(config, tmp_path / "run")
-    assert np.isfinite(result["metrics"]["val.loss"])
+    assert np.isfinite(result["val.loss"])
     assert train(config, tmp_path / "run", resume=True) == result
     ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", map_location="cpu", weights_only=False)
     assert ckpt["scaler"]["scale"] > 0  # the AMP scaler state is checkpointed

@@ -28,7 +28,7 @@ def _train(args: argparse.Namespace) -> int:
     except TrainingInterrupted as err:
         log.warning("%s", err)
         return err.exit_code
-    summary = {k: v for k, v in result["metrics"].items() if k.endswith((".kappa", ".loss"))}
+    summary = {k: v for k, v in result.items() if k.endswith((".kappa", ".loss"))}
     print(json.dumps({"run_dir": result["run_dir"], **summary}, indent=1, sort_keys=True))
     return 0
 

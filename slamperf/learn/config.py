@@ -122,7 +122,9 @@ class TrainConfig:
     workers: int
     threads: int | None
     baselines: bool
-    resolved: Mapping[str, Any]  # the validated section with defaults, for saving
+    # what observers and config.resolved.yaml get: the study config as given, its train
+    # section validated and with defaults (``{"train": ...}`` when only a section was given)
+    resolved: Mapping[str, Any]
 
 
 def resolve_section(config: Mapping[str, Any]) -> dict[str, Any]:
@@ -132,6 +134,8 @@ def resolve_section(config: Mapping[str, Any]) -> dict[str, Any]:
     path (``train.freeze.schedule: ...``) as for every other section. Raises ConfigError.
     """
     section = config.get("train", config)
+    if isinstance(section, Mapping) and "table" in section:
+        section = {**section, "table": str(section["table"])}  # a Path is fine too
     if section is None:
         section = {}
     if not isinstance(section, Mapping):
@@ -143,6 +147,7 @@ def resolve_section(config: Mapping[str, Any]) -> dict[str, Any]:
     resolved = load_study({"train": section})["train"]
     if "table" not in resolved:
         raise ConfigError("train.table: missing; give the label table (CLI: --table)")
+    resolved["table"] = str(resolved["table"])
     kind, form = resolved["loss"]["kind"], resolved["model"]["formulation"]
     if (kind == LossKind.MSE) != (form == Formulation.REGRESSION):
         raise ConfigError(
@@ -163,6 +168,7 @@ def resolve_section(config: Mapping[str, Any]) -> dict[str, Any]:
 def parse_train_config(config: Mapping[str, Any]) -> TrainConfig:
     """Validate and type the train section; see :func:`resolve_section`."""
     r = resolve_section(config)
+    others = {k: v for k, v in config.items() if k != "train"} if "train" in config else {}
     m, loss, opt, sch, aug = r["model"], r["loss"], r["optimizer"], r["scheduler"], r["augment"]
     return TrainConfig(
         table=Path(r["table"]),
@@ -205,5 +211,5 @@ def parse_train_config(config: Mapping[str, Any]) -> TrainConfig:
         workers=r["workers"],
         threads=r["threads"],
         baselines=r["baselines"],
-        resolved=r,
+        resolved={**others, "train": r},
     )

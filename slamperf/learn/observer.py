@@ -19,7 +19,11 @@ import torch
 @runtime_checkable
 class TrainingObserver(Protocol):
     def on_start(self, config: Mapping[str, Any], run_dir: Path) -> None:
-        """Before the first epoch (also on resume); ``config`` is the resolved train section."""
+        """Before the first epoch (also on resume).
+
+        ``config``: the study config given to ``train`` (or ``{"train": section}``) with the
+        train section validated and its defaults filled in; stable across resumes.
+        """
 
     def on_epoch_end(
         self,

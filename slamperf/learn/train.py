@@ -296,7 +296,7 @@ def _run(
     scaler: torch.amp.GradScaler,
 ) -> dict[str, Any]:
     ckpt_path, history_path = run_dir / "checkpoint.pt", run_dir / "history.jsonl"
-    resolved = {**cfg.resolved, "table": str(cfg.table)}
+    resolved = cfg.resolved
     write_text(run_dir / "config.resolved.yaml", yaml.safe_dump(resolved, sort_keys=True))
     targets = Targets.fit(cfg.model.formulation, cfg.K, splits.train)
     datasets = {name: StereoDataset(frame, cfg.model.input_size) for name, frame in splits.items()}
@@ -410,14 +410,15 @@ def _finish(
         m, mats = run_baselines(splits, cfg.K, cfg.model.input_size, cfg.seed)
         metrics.update(m)
         matrices.update(mats)
+    # flat metric names at the top level (what MLflow logs); config is in config.resolved.yaml
     result = {
-        "metrics": metrics,
+        **metrics,
         "matrices": matrices,
         "model": identity,
         "epochs": cfg.epochs,
         "counts": {name: len(frame) for name, frame in splits.items()},
         "time": train_time,
-        "config": {**cfg.resolved, "table": str(cfg.table)},
+        "table": str(cfg.table),
         "run_dir": str(run_dir),
     }
     write_text(run_dir / "result.json", json.dumps(result, indent=1, sort_keys=True) + "\n")
