@@ -1,0 +1,137 @@
+"""The shortened demo DAG end to end on the real SLURM cluster, and interruption recovery.
+
+``snakemake --profile slurm`` (the project's profile, partition and sizes given on the
+command line) runs every non-local rule as a SLURM job; the training grid is one array
+job submitted by ``slamperf grid submit``. Slow on a shared 2-core machine: marked slow.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+pytestmark = [pytest.mark.slow]
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+
+
+def _config(tmp_path: Path, executor: str) -> Path:
+    config = {
+        "study": {"name": f"e2e{executor}", "seed": 0},
+        "data": {"sequences": ["00", "01"], "synth": {"frames": 16}},
+        "slam": {"backends": ["kiss-icp"], "runtime": "native", "timeout_s": 300},
+        "labels": {"split": {"kind": "random", "val_fraction": 0.25}},
+        "train": {
+            "epochs": 1, "batch_size": 4, "device": "cpu", "threads": 1, "baselines": False,
+            "model": {"pretrained": False, "input_size": [64, 192]},
+            "freeze": {"schedule": "+conv5"},
+        },
+        "grid": {
+            "executor": executor, "template": str(REPO / "slurm/array.sbatch"),
+            "max_parallel": 2, "poll_seconds": 2,
+            "hypotheses": [{"name": "final", "product": {"train.loss.kind": ["ce", "emd2"]},
+                            "tags": {"experiment_group": "exp3"}}],
+        },
+        "resources": {"default": {"mem_mb": 1000, "runtime": 15, "cpus_per_task": 1},
+                      "train": {"mem_mb": 2500, "runtime": 20}},
+    }  # fmt: skip
+    path = tmp_path / "study.yaml"
+    path.write_text(yaml.safe_dump(config))
+    return path
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "PATH": f"{BIN}:{os.environ['PATH']}", "MLFLOW_DISABLE_TELEMETRY": "true"}
+
+
+@pytest.mark.slurm
+def test_short_demo_through_the_slurm_profile(tmp_path: Path) -> None:
+    config = _config(tmp_path, "array")
+    partition = os.environ.get("SLURM_PARTITION", "debug")
+    cmd = [str(BIN / "snakemake"), "-s", str(REPO / "Snakefile"), "-d", str(tmp_path),
+           "--profile", str(REPO / "slurm"), "--configfile", str(config), "--jobs", "2",
+           "--default-resources", f"slurm_partition={partition}", "mem_mb=1000", "runtime=15",
+           "cpus_per_task=1"]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, env=_env(), timeout=3000)
+    assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-4000:]
+    summary = (tmp_path / "results/summary/e2earray.txt").read_text()
+    assert "MLflow store: sqlite:///" in summary and "fig5.png" in summary
+    # every non-local rule ran as a SLURM job (synth, 2 x slam, label, split, figures), its
+    # log kept per rule by the profile; all of one snakemake run, all COMPLETED in sacct
+    logs = tmp_path / "results/logs/slurm"
+    by_rule = {d.name: sorted(p.stem for p in d.rglob("*.log")) for d in logs.iterdir()}
+    assert {k: len(v) for k, v in by_rule.items()} == {
+        "rule_synth": 1, "rule_slam": 2, "rule_label": 1, "rule_split": 1, "rule_figures": 1}  # fmt: skip
+    jobs = [j for ids in by_rule.values() for j in ids]
+    states = _sacct(*jobs)
+    assert sorted(states) == sorted(jobs), states
+    assert {state for _, state in states.values()} == {"COMPLETED"}
+    assert len({name for name, _ in states.values()}) == 1
+    # the grid: ONE array job with two tasks, both completed
+    array = json.loads((tmp_path / "results/grid/e2earray/done.json").read_text())["job_id"]
+    tasks = _sacct(array)
+    assert sorted(tasks) == [f"{array}_0", f"{array}_1"], tasks
+    assert {state for _, state in tasks.values()} == {"COMPLETED"}
+    assert {name for name, _ in tasks.values()} == {"e2earray-grid"}
+
+
+def _sacct(*jobs: str) -> dict[str, tuple[str, str]]:
+    """JobID → (JobName, State) in accounting."""
+    out = subprocess.run(
+        ["sacct", "-X", "-n", "-P", "-j", ",".join(jobs), "-o", "JobID,JobName,State"],
+        capture_output=True, text=True, check=True,
+    ).stdout  # fmt: skip
+    rows = [line.split("|") for line in out.splitlines()]
+    return {r[0]: (r[1], r[2].split()[0]) for r in rows}
+
+
+def _finished_slam(log: str) -> list[str]:
+    """Outputs of the slam jobs snakemake reported finished (so recorded as complete)."""
+    outputs = dict(
+        re.findall(
+            r"rule slam:\n(?:    .*\n)*?    output: (\S+)\n(?:    .*\n)*?    jobid: (\d+)", log
+        )
+    )
+    by_job = {job: out for out, job in outputs.items()}
+    return [by_job[j] for j in re.findall(r"Finished jobid: (\d+) \(Rule: slam\)", log)]
+
+
+def test_interrupted_run_resumes_without_redoing_finished_slam(tmp_path: Path) -> None:
+    config = _config(tmp_path, "jobs")
+    cmd = [str(BIN / "snakemake"), "-s", str(REPO / "Snakefile"), "-d", str(tmp_path),
+           "--configfile", str(config), "--cores", "1"]  # fmt: skip
+    log = tmp_path / "first.log"
+    with log.open("w") as fh:
+        proc = subprocess.Popen([*cmd, "--until", "label"], env=_env(), stdout=fh, stderr=fh,
+                                start_new_session=True)  # fmt: skip
+        deadline = time.monotonic() + 900
+        while time.monotonic() < deadline and not _finished_slam(log.read_text()):
+            assert proc.poll() is None, log.read_text()[-3000:]
+            time.sleep(0.5)
+        os.killpg(proc.pid, signal.SIGINT)
+        proc.wait(timeout=120)
+    finished = _finished_slam(log.read_text())
+    assert finished, "no SLAM run finished before the interruption"
+    stamps = {out: (tmp_path / out / "run.json").stat().st_mtime_ns for out in finished}
+    dry = subprocess.run([*cmd, "-n", "--rerun-incomplete"], capture_output=True, text=True,
+                         env=_env())  # fmt: skip
+    assert dry.returncode == 0, dry.stderr
+    for out in finished:
+        assert f"output: {out}\n" not in dry.stdout
+    again = subprocess.run([*cmd, "--rerun-incomplete", "--until", "label"], capture_output=True,
+                           text=True, env=_env(), timeout=1800)  # fmt: skip
+    assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
+    assert {out: (tmp_path / out / "run.json").stat().st_mtime_ns for out in finished} == stamps
+    assert (tmp_path / "results/labels/e2ejobs/kiss-icp/table.parquet").is_file()
+    for out in finished:
+        assert f"output: {out}\n" not in again.stdout + again.stderr
