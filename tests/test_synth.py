@@ -235,3 +235,44 @@ def test_cli_writes_sequences_and_preview(tmp_path):
     sheet = cv2.imread(str(tmp_path / "preview" / "00.png"))
     assert sheet is not None and sheet.shape[0] > 400 and sheet.std() > 10
     assert (tmp_path / "preview" / "00.pdf").stat().st_size > 1000
+
+
+def test_schedule_covers_conditions_with_seeded_strengths():
+    from slamperf.synth.conditions import frame_strengths, schedule
+
+    order = writer.condition_order(0, 0, 2000)
+    events = schedule(2000, np.random.default_rng(0), order)
+    assert {e.condition for e in events} == set(Condition)
+    assert all(0.4 <= e.strength <= 1.0 and e.start >= 30 for e in events)
+    assert all(a.end <= b.start for a, b in zip(events, events[1:], strict=False))
+    fog = next(e for e in events if e.condition is Condition.FOG)
+    s = frame_strengths(events, 2000)[Condition.FOG]
+    assert s[(fog.start + fog.end) // 2] == pytest.approx(fog.strength)
+    assert s[fog.start - 1] == 0.0 and s[fog.end] == 0.0
+    # Another seed, another schedule; the same seed, the same one.
+    assert schedule(2000, np.random.default_rng(1), order) != events
+    assert schedule(2000, np.random.default_rng(0), order) == events
+
+
+def test_world_stretches_remove_structure():
+    from slamperf.synth import trajectory
+    from slamperf.synth.conditions import Stretch
+    from slamperf.synth.textures import Material
+    from slamperf.synth.world import build_world
+
+    poses = trajectory.procedural(400, np.random.default_rng(3))
+    s = trajectory.arclength(poses)
+    zero = np.zeros(len(poses))
+    stretch = [Stretch(Condition.LIDAR_OPEN_FIELD, 100.0, 200.0, 1.0)]
+    plain = build_world(poses, s, [], zero, np.random.default_rng(0))
+    field = build_world(poses, s, stretch, zero, np.random.default_rng(0))
+
+    def structure_near(world, s0, s1) -> int:
+        pts = np.stack([world.path.at(x)[0] for x in np.arange(s0, s1, 4.0)])
+        c = world.static.verts.mean(axis=1)
+        d = np.min(np.linalg.norm(c[:, None, [0, 2]] - pts[None, :, [0, 2]], axis=2), axis=1)
+        built = ~np.isin(world.static.material, [Material.ROAD, Material.GRASS])
+        return int((built & (d < 20)).sum())
+
+    assert structure_near(plain, 130, 170) > 50
+    assert structure_near(field, 130, 170) == 0

@@ -46,12 +46,14 @@ WORLD_CONDITIONS = frozenset(
 #: stretch also reaches that far beyond the event's first and last frame.
 WINDOW_M = {
     Condition.TEXTURE_POOR: (0.0, 30.0),
-    Condition.LIDAR_CORRIDOR: (-20.0, 20.0),
-    Condition.LIDAR_OPEN_FIELD: (-20.0, 20.0),
+    Condition.LIDAR_CORRIDOR: (-25.0, 25.0),
+    Condition.LIDAR_OPEN_FIELD: (-25.0, 25.0),
 }
-#: Lidar odometry needs a few seconds of ordinary street to converge first, and a lidar
-#: stretch reaches back before its first frame, so lidar events start no earlier than this.
-LIDAR_EARLIEST = 80
+#: Lidar odometry needs some ordinary street to converge first, and a lidar stretch reaches
+#: back before its first frame: a lidar event starts this far (metres) into the drive ...
+LIDAR_START_M = 90.0
+#: ... and this much road away from the previous/next event, so windows do not overlap.
+LIDAR_CLEAR_M = 40.0
 
 
 @dataclass(frozen=True)
@@ -70,32 +72,48 @@ class Event:
         return np.clip(ramp, 0.0, 1.0) * self.strength
 
 
-def schedule(n_frames: int, rng: np.random.Generator, order: list[Condition]) -> list[Event]:
+def schedule(
+    n_frames: int, rng: np.random.Generator, order: list[Condition],
+    arclength: np.ndarray | None = None,
+) -> list[Event]:  # fmt: skip
     """Events for one sequence, conditions taken from ``order`` cyclically.
 
     Gaps of 15–40 frames and spans of 25–50 frames (half that, and a shorter warm-up, in
     sequences under 300 frames so a short demo still shows several conditions); no event
     in the warm-up or the last 5 frames. A very short sequence (tests) may get none.
+    With ``arclength`` (N,) metres travelled per frame (default: 1 m a frame), a lidar
+    event starts :data:`LIDAR_START_M` into the drive and :data:`LIDAR_CLEAR_M` of road
+    from its neighbours, because its stretch reaches beyond its frames (:data:`WINDOW_M`).
     """
     short = n_frames < 300
     gaps, spans = ((6, 16), (12, 26)) if short else ((15, 41), (25, 51))
-    earliest = LIDAR_EARLIEST // 2 if short else LIDAR_EARLIEST
+    s = np.arange(n_frames, dtype=np.float64) if arclength is None else arclength
+
+    def frame_at(metres: float) -> int:
+        return int(np.searchsorted(s, metres))
+
     events: list[Event] = []
     t = WARMUP_FRAMES * 2 // 3 if short else WARMUP_FRAMES
     i = 0
+    prev_lidar = False
     while True:
         gap = int(rng.integers(*gaps))
         span = int(rng.integers(*spans))
-        if t + gap + span > n_frames - 5:
-            return events
         strength = float(np.round(rng.uniform(0.4, 1.0), 3))
         condition = order[i % len(order)]
-        if WINDOW_M.get(condition, (0.0, 0.0))[0] < 0:
-            gap = max(gap, earliest - t)
-            if t + gap + span > n_frames - 5:
-                return events
-        events.append(Event(condition, t + gap, t + gap + span, strength))
-        t += gap + span
+        lidar = WINDOW_M.get(condition, (0.0, 0.0))[0] < 0
+        start = t + gap
+        if lidar:
+            start = max(
+                start, frame_at(LIDAR_START_M), frame_at(s[min(t, n_frames) - 1] + LIDAR_CLEAR_M)
+            )
+        elif prev_lidar:
+            start = max(start, frame_at(s[min(t, n_frames) - 1] + LIDAR_CLEAR_M))
+        if start + span > n_frames - 5:
+            return events
+        events.append(Event(condition, start, start + span, strength))
+        t = start + span
+        prev_lidar = lidar
         i += 1
 
 

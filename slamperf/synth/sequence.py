@@ -68,7 +68,9 @@ class SequenceSim:
             base = traj.procedural(n_frames, _rng(seed, index, _TRAJECTORY))
         else:
             base = traj.from_file(trajectory, n_frames)
-        self.events: list[Event] = schedule(n_frames, _rng(seed, index, _EVENTS), order)
+        self.events: list[Event] = schedule(
+            n_frames, _rng(seed, index, _EVENTS), order, traj.arclength(base)
+        )
         strengths = frame_strengths(self.events, n_frames)
         self.poses = traj.shake(base, strengths[Condition.FAST_ROTATION])
         self.arclength = traj.arclength(self.poses)
@@ -103,8 +105,13 @@ class SequenceSim:
         view_1 = render_view(polys, self.cam1_from_cam0 @ cam0_from_world, self.cam)
         rng = _rng(self.seed, self.index, _FRAME, frame)
         angle = 0.35 * np.sin(frame / 9.0)
-        img0 = expose(view_0.image, view_0.depth, s, rng, self.pixel_scale, angle)
-        img1 = expose(view_1.image, view_1.depth, s, rng, self.pixel_scale, angle)
+        # A fast swing also smears the image sideways, in proportion to the yaw rate.
+        swing = s[Condition.FAST_ROTATION] * abs(np.cos(2 * np.pi * frame / traj.SHAKE_PERIOD))
+        optics = dict(s)
+        if 0.5 * swing > s[Condition.MOTION_BLUR]:
+            optics[Condition.MOTION_BLUR], angle = 0.5 * swing, 0.0
+        img0 = expose(view_0.image, view_0.depth, optics, rng, self.pixel_scale, angle)
+        img1 = expose(view_1.image, view_1.depth, optics, rng, self.pixel_scale, angle)
         scan = self.lidar.scan(
             polys, self.velo_from_cam0 @ cam0_from_world, rng,
             range_noise=self.lidar.model.range_noise + 0.12 * s[Condition.SENSOR_NOISE],

@@ -101,7 +101,8 @@ _LAYERS[Material.PLAZA] = (12, 14, 8)
 
 def _road(u, v, p, val):
     d = p[1]
-    dash = (np.abs(u - p[2]) < 0.08) & (np.mod(v, 9.0) < 3.0)
+    # Dashes (strong corners) only where the road is not blanked; edge lines stay.
+    dash = (np.abs(u - p[2]) < 0.08) & (np.mod(v, 9.0) < 3.0) & (d > 0.5)
     edge = (np.abs(u - 4.3) < 0.08) | (np.abs(u + 7.0) < 0.08)
     return np.where(dash | edge, 190 + 25 * d, val)
 
@@ -138,9 +139,10 @@ def _facade(u, v, p, val):
 
 
 def _vehicle(u, v, p, val):
-    height = p[2]
+    base, d, height = p[0], p[1], p[2]
     band = (v > 0.6 * height) & (v < 0.92 * height)
-    return np.where(band, 35 + 0.5 * (val - p[0]), np.where(v < 0.3, 28, val))
+    glass = base - d * (base - 35) + 0.5 * (val - base)  # windows fade into the body when blank
+    return np.where(band, glass, np.where(v < 0.3, base - d * (base - 28), val))
 
 
 def _truck(u, v, p, val):

@@ -17,6 +17,7 @@ from slamperf.errors import KittiFormatError, SynthError
 from slamperf.kitti import read_poses
 
 DT = 0.1  # seconds between frames (KITTI's 10 Hz)
+SHAKE_PERIOD = 7.0  # frames per yaw swing of a fast-rotation event
 ACCEL, DECEL = 1.8, 3.0  # m/s²
 
 
@@ -42,7 +43,9 @@ def procedural(n_frames: int, rng: np.random.Generator) -> np.ndarray:
     """(n_frames, 4, 4) poses of a procedural drive starting at the identity."""
     speeds = np.empty(n_frames)
     yaw_rates = np.empty(n_frames)
-    speed = float(rng.uniform(4.0, 9.0))
+    # Start slowly, as a drive from a parked car does: odometry that starts from zero velocity
+    # (KISS-ICP's constant-velocity model) would otherwise begin a metre per frame off.
+    speed = float(rng.uniform(0.5, 2.5))
     f = 0
     while f < n_frames:
         kind = rng.choice(["cruise", "cruise", "turn", "stop"]) if f > 30 else "cruise"
@@ -97,11 +100,11 @@ def from_file(path: str | os.PathLike[str], n_frames: int | None) -> np.ndarray:
 def shake(poses: np.ndarray, strength: np.ndarray) -> np.ndarray:
     """Add a fast yaw/pitch oscillation of amplitude ∝ ``strength`` (N,) in the camera frame.
 
-    At strength 1 the yaw swings ±12° with a 0.7 s period (up to ~10° between frames),
+    At strength 1 the yaw swings ±15° with a 0.7 s period (up to ~13° between frames),
     far beyond the ≤ 2°/frame of ordinary driving.
     """
     f = np.arange(len(poses))
-    yaw = np.deg2rad(12.0) * strength * np.sin(2 * np.pi * f / 7.0)
+    yaw = np.deg2rad(15.0) * strength * np.sin(2 * np.pi * f / SHAKE_PERIOD)
     pitch = np.deg2rad(4.0) * strength * np.sin(2 * np.pi * f / 5.3 + 1.0)
     out = poses.copy()
     out[:, :3, :3] = poses[:, :3, :3] @ rot_y(yaw) @ rot_x(pitch)

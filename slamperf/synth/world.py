@@ -7,10 +7,12 @@ background). Across the street's cross-section, lateral offsets are metres to th
 the camera path (camera 0 drives in the centre of the right lane).
 
 World stretches (:mod:`slamperf.synth.conditions`) change it: texture-poor stretches blank
-walls and smooth the road; lidar corridors are long unbroken walls with nothing in front;
-open fields have no buildings or objects. Structure that would stand on any part of the
-path (crossings, loops, the inside of sharp turns) is left out, so the camera never drives
-through a wall.
+the walls, road, cars and trees and thin the clutter a little (0.3 × strength); lidar
+corridors are long unbroken flat walls and open fields grass without buildings, both with
+clutter thinned by their strength. Ordinary frontages carry pilasters: without relief across
+the direction of travel, flat walls over a flat road make every street a lidar corridor.
+Structure that would stand on any part of the path (crossings, loops, the inside of sharp
+turns) is left out, so the camera never drives through a wall.
 """
 
 from __future__ import annotations
@@ -252,7 +254,7 @@ class _Builder:
                 continue
             length = int(r.integers(1, 4))
             k1 = min(k + length, n)
-            if open_ and r.random() < 0.6 + 0.4 * self.open[k]:
+            if open_:
                 for j in range(k, k1):
                     self.strip(j, min(edge, edge + side * 40.0), max(edge, edge + side * 40.0),
                                Material.GRASS, (95.0, 1.0))  # fmt: skip
@@ -311,23 +313,27 @@ class _Builder:
     def _furniture(self, side: int, edge: float, walk: float) -> None:
         r, p = self.rng, self.path
         for k in range((len(p.s) - 1) * 2):  # two 4 m slots per segment
-            calm = max(self.corridor[k // 2], self.open[k // 2])
+            # Corridors and open fields are empty of clutter; blank stretches thin it a little
+            # and blank what is left (removing it all would make them lidar corridors too).
+            poor = float(self.poor[k // 2])
+            calm = max(self.corridor[k // 2], self.open[k // 2], 0.3 * poor)
+            d = 1.0 - 0.9 * poor
             s = float(p.s[k // 2]) + (k % 2) * STEP / 2
             if r.random() < 0.4 and r.random() >= calm:
                 size = (float(r.uniform(3.9, 4.8)), 1.8, float(r.uniform(1.4, 1.6)))
                 lateral = PARKING[0] if side > 0 else PARKING[1]
                 self.object(s + float(r.uniform(0, STEP / 2)), lateral, size, Material.VEHICLE,
-                            (float(r.uniform(50, 210)), 1.0, size[2]))  # fmt: skip
+                            (float(r.uniform(50, 210)), d, size[2]))  # fmt: skip
             if r.random() < 0.18 and r.random() >= calm:
                 s_obj = s + float(r.uniform(0, STEP / 2))
                 lateral = edge + side * 0.8
                 if r.random() < 0.6:
-                    self.object(s_obj, lateral, (0.35, 0.35, 3.0), Material.BARK, (70.0, 1.0))
+                    self.object(s_obj, lateral, (0.35, 0.35, 3.0), Material.BARK, (70.0, d))
                     crown = float(r.uniform(2.4, 3.6))
                     g, tan, right = p.at(s_obj)
                     base = g + right * (lateral + side * 0.3) + UP * 2.6
                     if self.clear(base[None], CLEARANCE_OBJECT + crown / 2 - 0.9):
-                        self.b.box(base, tan, (crown, crown, crown), Material.FOLIAGE, (80.0, 1.0))
+                        self.b.box(base, tan, (crown, crown, crown), Material.FOLIAGE, (80.0, d))
                 else:
                     self.object(s_obj, lateral, (0.2, 0.2, 6.5), Material.BARK, (120.0, 1.0))
 
