@@ -19,7 +19,7 @@ from learn_tables import TEST_SIZE, make_table, tiny_config
 
 from slamperf.cli import main
 from slamperf.errors import ConfigError, DatasetError, TrainingError
-from slamperf.learn.train import REQUEUE_EXIT_CODE, train
+from slamperf.learn.train import REQUEUE_EXIT_CODE, _StopFlag, train
 
 REPO = Path(__file__).resolve().parents[1]
 HEAD_METRICS = ["loss", "accuracy", "macro_f1", "kappa", "mae", "spearman"]
@@ -238,3 +238,14 @@ def test_the_default_network_learns_a_learnable_table(tmp_path) -> None:
     history = [json.loads(x) for x in (tmp_path / "run" / "history.jsonl").read_text().splitlines()]
     assert history[-1]["train.loss"] < history[0]["train.loss"] - 0.1
     assert max(h["val.t.kappa"] for h in history) > 0.3
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGUSR1])
+def test_stop_signals_set_the_flag_and_handlers_come_back(signum) -> None:
+    before = signal.getsignal(signum)
+    flag = _StopFlag()
+    with flag.installed():
+        os.kill(os.getpid(), signum)
+        time.sleep(0.01)  # the handler runs between bytecodes of the main thread
+        assert flag.signal == signum
+    assert signal.getsignal(signum) is before

@@ -8,6 +8,13 @@ channels, so training, the online predictor and exported models share one prepro
 Output: ``(B, 2, n)`` with ``[:, 0]`` the translational head and ``[:, 1]`` the rotational
 head; ``n = K`` logits for classification, ``n = 1`` for regression.
 
+Input size (``train.model.input_size``, default 128x416): KITTI frames are 1241x376
+(aspect 3.3); 128x416 scales both axes by about 0.34 (aspect kept within 2 %), holds about
+as many pixels as the classic 224x224 (53k vs 50k, so the convolutions cost about the same)
+and leaves AlexNet a 3x12 conv5 map that its adaptive pooling turns into the 6x6 the
+pretrained classifier expects; the fully connected layers cost the same at any input size.
+Smaller sizes (e.g. 96x320) cut the convolution time further for the online predictor.
+
 Backbones are registered in :data:`BACKBONES` (name -> :class:`Backbone`). Each names the
 parameter groups that freezing schedules and per-group learning rates refer to:
 ``new`` (the modified conv1 and the heads), ``fc_last``/``fc_rest`` (pretrained classifier
