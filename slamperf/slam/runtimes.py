@@ -108,9 +108,18 @@ def run_native(job: Job, log_path: Path, limits: Limits) -> Outcome:
 
 
 def _kill_group(proc: subprocess.Popen[Any]) -> None:
+    """Kill the job's whole process group and reap the child.
+
+    A Ctrl-C that lands inside ``Popen.wait`` can leave Popen's internal wait lock taken, so a
+    plain ``wait()`` here could block forever: wait with a timeout, then reap directly.
+    """
     with contextlib.suppress(ProcessLookupError):
         os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        with contextlib.suppress(ChildProcessError):
+            os.waitpid(proc.pid, 0)
 
 
 # ------------------------------------------------------------------- docker / podman SDK
