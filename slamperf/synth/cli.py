@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
 from slamperf.synth.rig import LidarModel, Resolution
@@ -39,8 +38,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="lidar azimuth step in degrees (default 0.4, decimated; KITTI's HDL-64E: 0.09)",
     )  # fmt: skip
     p.add_argument(
-        "--workers", type=int, default=min(2, os.cpu_count() or 1),
-        help="processes rendering frames (default 2, 1 on one core); the output does not change",
+        "--workers", type=int, default=1,
+        help="processes rendering frames (default 1; output does not depend on it)",
     )  # fmt: skip
     p.add_argument("--preview", action="store_true", help="also write preview/XX.png sheets")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -80,7 +80,8 @@ def schedule(
 
     Gaps of 15–40 frames and spans of 25–50 frames (half that, and a shorter warm-up, in
     sequences under 300 frames so a short demo still shows several conditions); no event
-    in the warm-up or the last 5 frames. A very short sequence (tests) may get none.
+    in the warm-up or the last 5 frames. A very short sequence (tests) may get none, and a
+    lidar condition that does not fit is passed over for the next one.
     With ``arclength`` (N,) metres travelled per frame (default: 1 m a frame), a lidar
     event starts :data:`LIDAR_START_M` into the drive and :data:`LIDAR_CLEAR_M` of road
     from its neighbours, because its stretch reaches beyond its frames (:data:`WINDOW_M`).
@@ -110,6 +111,9 @@ def schedule(
         elif prev_lidar:
             start = max(start, frame_at(s[min(t, n_frames) - 1] + LIDAR_CLEAR_M))
         if start + span > n_frames - 5:
+            if lidar and t + gap + span <= n_frames - 5:
+                i += 1  # no room for the lidar stretch here: the next condition instead
+                continue
             return events
         events.append(Event(condition, start, start + span, strength))
         t = start + span

@@ -324,6 +324,11 @@ class _Builder:
                 lateral = PARKING[0] if side > 0 else PARKING[1]
                 self.object(s + float(r.uniform(0, STEP / 2)), lateral, size, Material.VEHICLE,
                             (float(r.uniform(50, 210)), d, size[2]))  # fmt: skip
+            if r.random() < 0.6 and r.random() >= calm:
+                # Bollards along the curb: near, upright, everywhere, as in real streets;
+                # lidar odometry needs such relief close to the sensor.
+                self.object(s + float(r.uniform(0, STEP / 2)), edge + side * 0.4,
+                            (0.18, 0.18, 1.0), Material.BARK, (90.0, d))  # fmt: skip
             if r.random() < 0.18 and r.random() >= calm:
                 s_obj = s + float(r.uniform(0, STEP / 2))
                 lateral = edge + side * 0.8
