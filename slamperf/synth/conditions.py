@@ -42,18 +42,19 @@ WORLD_CONDITIONS = frozenset(
     {Condition.TEXTURE_POOR, Condition.LIDAR_CORRIDOR, Condition.LIDAR_OPEN_FIELD}
 )
 #: Road (metres relative to the camera, along the path) whose world condition a frame's
-#: sensors are exposed to: the cameras look ahead; the lidar sees all around, so a lidar
-#: stretch also reaches that far beyond the event's first and last frame.
+#: sensors are exposed to: the cameras look ahead; the lidar sees all around (structure
+#: 45 m away still anchors ICP), so a lidar stretch also reaches that far beyond the
+#: event's first and last frame.
 WINDOW_M = {
     Condition.TEXTURE_POOR: (0.0, 30.0),
-    Condition.LIDAR_CORRIDOR: (-25.0, 25.0),
-    Condition.LIDAR_OPEN_FIELD: (-25.0, 25.0),
+    Condition.LIDAR_CORRIDOR: (-45.0, 45.0),
+    Condition.LIDAR_OPEN_FIELD: (-45.0, 45.0),
 }
 #: Lidar odometry needs some ordinary street to converge first, and a lidar stretch reaches
 #: back before its first frame: a lidar event starts this far (metres) into the drive ...
-LIDAR_START_M = 90.0
+LIDAR_START_M = 110.0
 #: ... and this much road away from the previous/next event, so windows do not overlap.
-LIDAR_CLEAR_M = 40.0
+LIDAR_CLEAR_M = 50.0
 
 
 @dataclass(frozen=True)

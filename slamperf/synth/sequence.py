@@ -17,6 +17,7 @@ import numpy as np
 from slamperf.synth import trajectory as traj
 from slamperf.synth.camera import View, render_view
 from slamperf.synth.conditions import (
+    WINDOW_M,
     WORLD_CONDITIONS,
     Condition,
     Event,
@@ -46,6 +47,17 @@ class Frame:
     view_1: View
 
 
+def _corridor_frames(events: list[Event], arclength: np.ndarray) -> np.ndarray:
+    """(N,) bool: frames whose lidar sees a corridor stretch (its window around the event)."""
+    out = np.zeros(len(arclength), bool)
+    back, ahead = WINDOW_M[Condition.LIDAR_CORRIDOR]
+    for ev in events:
+        if ev.condition is Condition.LIDAR_CORRIDOR:
+            s0, s1 = arclength[ev.start] + back, arclength[ev.end - 1] + ahead
+            out |= (arclength >= s0) & (arclength <= s1)
+    return out
+
+
 def _rng(seed: int, index: int, *purpose: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([seed, index, *purpose]))
 
@@ -71,6 +83,10 @@ class SequenceSim:
         self.events: list[Event] = schedule(
             n_frames, _rng(seed, index, _EVENTS), order, traj.arclength(base)
         )
+        if trajectory is None:
+            # Same drive (same speeds, so the same schedule), straight through corridors.
+            straight = _corridor_frames(self.events, traj.arclength(base))
+            base = traj.procedural(n_frames, _rng(seed, index, _TRAJECTORY), straight)
         strengths = frame_strengths(self.events, n_frames)
         self.poses = traj.shake(base, strengths[Condition.FAST_ROTATION])
         self.arclength = traj.arclength(self.poses)

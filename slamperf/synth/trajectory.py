@@ -39,8 +39,14 @@ def rot_x(a: float | np.ndarray) -> np.ndarray:
     )
 
 
-def procedural(n_frames: int, rng: np.random.Generator) -> np.ndarray:
-    """(n_frames, 4, 4) poses of a procedural drive starting at the identity."""
+def procedural(
+    n_frames: int, rng: np.random.Generator, straight: np.ndarray | None = None
+) -> np.ndarray:
+    """(n_frames, 4, 4) poses of a procedural drive starting at the identity.
+
+    ``straight`` (n_frames,) bool marks frames driven without turning (a lidar corridor is
+    only degenerate when straight); speeds, hence arclengths, do not depend on it.
+    """
     speeds = np.empty(n_frames)
     yaw_rates = np.empty(n_frames)
     # Start slowly, as a drive from a parked car does: odometry that starts from zero velocity
@@ -66,6 +72,8 @@ def procedural(n_frames: int, rng: np.random.Generator) -> np.ndarray:
             # Turning needs speed: no yaw while (nearly) stopped.
             yaw_rates[f] = rate * min(speed / 3.0, 1.0)
             f += 1
+    if straight is not None:
+        yaw_rates[straight] = 0.0
     yaw = np.concatenate([[0.0], np.cumsum(yaw_rates[:-1] * DT)])
     dist = np.concatenate([[0.0], np.cumsum(speeds[:-1] * DT)])
     fwd = np.stack([np.sin(yaw), np.zeros_like(yaw), np.cos(yaw)], axis=1)

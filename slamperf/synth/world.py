@@ -8,8 +8,8 @@ the camera path (camera 0 drives in the centre of the right lane).
 
 World stretches (:mod:`slamperf.synth.conditions`) change it: texture-poor stretches blank
 the walls, road, cars and trees and thin the clutter a little (0.3 × strength); lidar
-corridors are long unbroken flat walls and open fields grass without buildings, both with
-clutter thinned by their strength. Ordinary frontages carry pilasters: without relief across
+corridors are long unbroken flat walls and open fields grass without buildings, both keeping
+at most 10 % of the clutter (less the stronger they are). Ordinary frontages carry pilasters: without relief across
 the direction of travel, flat walls over a flat road make every street a lidar corridor.
 Structure that would stand on any part of the path (crossings, loops, the inside of sharp
 turns) is left out, so the camera never drives through a wall.
@@ -313,10 +313,13 @@ class _Builder:
     def _furniture(self, side: int, edge: float, walk: float) -> None:
         r, p = self.rng, self.path
         for k in range((len(p.s) - 1) * 2):  # two 4 m slots per segment
-            # Corridors and open fields are empty of clutter; blank stretches thin it a little
-            # and blank what is left (removing it all would make them lidar corridors too).
+            # Blank stretches thin the clutter a little and blank what is left (removing it
+            # all would make them lidar corridors too).
             poor = float(self.poor[k // 2])
-            calm = max(self.corridor[k // 2], self.open[k // 2], 0.3 * poor)
+            lidar = max(self.corridor[k // 2], self.open[k // 2])
+            # Corridors and fields keep at most 10 % of the clutter (less the stronger they
+            # are): a bollard every few tens of metres is enough for ICP to hold on.
+            calm = max(1.0 - 0.25 * (1.0 - lidar) if lidar > 0 else 0.0, 0.3 * poor)
             d = 1.0 - 0.9 * poor
             s = float(p.s[k // 2]) + (k % 2) * STEP / 2
             if r.random() < 0.4 and r.random() >= calm:
