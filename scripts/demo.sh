@@ -1,7 +1,13 @@
 #!/usr/bin/env bash
-# Placeholder until the workflow issue lands: there is no end-to-end demo job yet.
-# It says so and shows that the installed command works; it runs nothing else.
+# `make demo`: the whole study DAG (Snakefile, configs/demo.yaml) run locally on the
+# embedded synthetic data: synthesise sequences → ORB-SLAM3 and KISS-ICP runs → labels →
+# a two-point training grid → MLflow → figures. No data, no internet, no cluster needed.
+# Snakemake caches every stage: a second run only redoes what changed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-echo "demo: the end-to-end workflow has not landed yet; only the slamperf command exists."
-.venv/bin/slamperf --help
+export PATH="$PWD/.venv/bin:$PATH"
+export MLFLOW_DISABLE_TELEMETRY=true
+cores="${SLAMPERF_DEMO_CORES:-2}"
+start=$SECONDS
+snakemake --cores "$cores" --configfile configs/demo.yaml "$@"
+echo "demo: finished in $((SECONDS - start)) s"
