@@ -1,72 +1,107 @@
-"""``slamperf figures``: the paper's figures and results table rebuilt from MLflow alone."""
+"""``slamperf figures``: the paper's figures and results table rebuilt from MLflow alone.
+
+The stores hold runs tagged exactly as the paper grid's tasks tag them: the points of
+configs/experiments/paper.yaml expanded against configs/kitti.yaml, tags from
+``slamperf.grid.task.run_tags``.
+"""
 
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
-from mlflow import MlflowClient
 from test_tracking_support import migrated_template, simulate_training, store_copy
 
 from slamperf.cli import main
+from slamperf.config import read_yaml
 from slamperf.errors import TrackingError
+from slamperf.grid import workflow as wf
+from slamperf.grid.expand import expand_grid
+from slamperf.grid.manifest import ManifestRow
+from slamperf.grid.task import run_tags
 from slamperf.tracking.figures import build_figures
 from slamperf.tracking.observer import MlflowObserver
 from slamperf.tracking.store import init_store
 
+REPO = Path(__file__).resolve().parents[1]
 FREEZES = ("+conv5", "+fc-all", "+fc-last", "new-only")
 EPOCHS = 3
+RANDOM = {"slamperf.split": "random"}
 
 
-def _log(info, tmp, seed, group, freeze, loss):
-    tags = {
-        "slamperf.experiment_group": group,
-        "slamperf.freeze": freeze,
-        "slamperf.loss": loss,
-        "slamperf.hypothesis": f"{group}-{freeze}-{loss}",
-    }
-    config = {"train": {"freeze": freeze, "loss": loss}, "group": group}
-    observer = MlflowObserver(info.tracking_uri, info.experiment_id, tags=tags, log_model=False)
-    return simulate_training(observer, config, tmp / f"run{seed}", seed=seed, epochs=EPOCHS)
+def _paper_points():
+    config = wf.study_config({**read_yaml(REPO / "configs/kitti.yaml"), "kitti_root": "/x"})
+    return expand_grid(wf.grid_spec(config), config)
 
 
-def _run_id(info, hypothesis):
-    (run,) = MlflowClient(info.tracking_uri).search_runs(
-        [info.experiment_id], f"tags.`slamperf.hypothesis` = '{hypothesis}'"
+PAPER = _paper_points()
+
+
+def _point(freeze: str, loss: str, split: str = "random"):
+    """The paper grid's point with this freezing schedule, loss kind and split kind."""
+    (point,) = [
+        p
+        for p in PAPER
+        if (
+            p.config["train"]["freeze"]["schedule"],
+            p.config["train"]["loss"]["kind"],
+            p.config["labels"]["split"]["kind"],
+        )
+        == (freeze, loss, split)
+    ]
+    return point
+
+
+def _log(info, tmp, seed, freeze, loss, split="random"):
+    """Simulated training of one paper grid point, observed with the grid task's tags."""
+    point = _point(freeze, loss, split)
+    row = ManifestRow(
+        point.index, point.id, point.hypothesis, tmp / "c.yaml", tmp, {}, dict(point.tags)
     )
-    return run.info.run_id
+    observer = MlflowObserver(
+        info.tracking_uri, info.experiment_id, tags=run_tags(row, point.config), log_model=False
+    )
+    return simulate_training(observer, point.config, tmp / f"run{seed}", seed=seed, epochs=EPOCHS)
 
 
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
-    """A store with every run the figures need: exp1 frozen, exp2 × 4 freezes, exp3 ce/emd2."""
+    """Random-split CE runs of every freezing configuration, new-only and +conv5 with EMD²,
+    the MSE regression, and one sequence-split run that only ``slamperf.split`` tells apart."""
     tmp = tmp_path_factory.mktemp("figures")
     info = init_store(store_copy(migrated_template(tmp_path_factory), tmp / "mlflow.db"), "paper")
-    logged = {"exp1": _log(info, tmp, 1, "exp1", "new-only", "emd2")}
+    logged = {}
     for i, freeze in enumerate(FREEZES):
-        logged[f"exp2-{freeze}"] = _log(info, tmp, 10 + i, "exp2", freeze, "emd2")
-    logged["exp3-emd2"] = _log(info, tmp, 20, "exp3", "+conv5", "emd2")
-    logged["exp3-ce"] = _log(info, tmp, 21, "exp3", "+conv5", "ce")
+        logged[f"{freeze}-ce"] = _log(info, tmp, 10 + i, freeze, "ce")
+    logged["new-only-emd2"] = _log(info, tmp, 20, "new-only", "emd2")
+    logged["+conv5-emd2"] = _log(info, tmp, 21, "+conv5", "emd2")
+    logged["mse"] = _log(info, tmp, 22, "+conv5", "mse")
+    logged["sequence"] = _log(info, tmp, 23, "+conv5", "emd2", "sequence")
     return info, logged
+
+
+def _assert_matrices(data, run):
+    assert data["run_id"] == run.run_id
+    for head in ("t", "r"):
+        expected = run.matrices[EPOCHS - 1][f"val.{head}.aggregated_probs"]
+        np.testing.assert_array_equal(data["matrices"][head], expected)
 
 
 def test_figures_show_the_logged_values(study, tmp_path):
     info, logged = study
-    result = build_figures(info.tracking_uri, "paper", tmp_path)
-    last = EPOCHS - 1
-    for figure, key in (("fig2", "exp1"), ("fig5", "exp3-emd2"), ("fig6", "exp3-ce")):
-        data = result.data[figure]
-        assert data["run_id"] == logged[key].run_id
-        for head in ("t", "r"):
-            expected = logged[key].matrices[last][f"val.{head}.aggregated_probs"]
-            np.testing.assert_array_equal(data["matrices"][head], expected)
+    result = build_figures(info.tracking_uri, "paper", tmp_path, where=RANDOM)
+    _assert_matrices(result.data["fig2"], logged["new-only-ce"])
+    _assert_matrices(result.data["fig5"], logged["+conv5-emd2"])
+    _assert_matrices(result.data["fig6"], logged["+conv5-ce"])
     for figure, split in (("fig3", "train"), ("fig4", "val")):
+        assert result.data[figure]["loss"] == "ce"
         curves = result.data[figure]["curves"]
-        assert sorted(curves) == sorted(FREEZES)
+        assert sorted(curves) == sorted(FREEZES)  # the mse and emd2 runs are not lines
         for freeze, curve in curves.items():
-            run = logged[f"exp2-{freeze}"]
+            run = logged[f"{freeze}-ce"]
             assert curve["run_id"] == run.run_id
             assert curve["epochs"] == list(range(EPOCHS))
             assert curve["loss"] == [run.metrics[e][f"{split}.loss"] for e in range(EPOCHS)]
@@ -78,13 +113,32 @@ def test_figures_show_the_logged_values(study, tmp_path):
     )
 
 
+def test_where_chooses_a_default_but_cannot_contradict_a_figure(study, tmp_path):
+    info, logged = study
+    emd2 = {**RANDOM, "slamperf.loss": "emd2"}
+    result = build_figures(info.tracking_uri, "paper", tmp_path, only=["fig2", "fig4"], where=emd2)
+    _assert_matrices(result.data["fig2"], logged["new-only-emd2"])
+    curves = result.data["fig4"]["curves"]
+    assert result.data["fig4"]["loss"] == "emd2"
+    assert {k: c["run_id"] for k, c in curves.items()} == {
+        "+conv5": logged["+conv5-emd2"].run_id,
+        "new-only": logged["new-only-emd2"].run_id,
+    }
+    with pytest.raises(TrackingError, match=r"Figure 6.*slamperf.loss=emd2 contradicts.*=ce"):
+        build_figures(info.tracking_uri, "paper", tmp_path / "x", only=["fig6"], where=emd2)
+    # without the split the EMD² final configuration is there twice (random, sequence)
+    with pytest.raises(TrackingError, match=r"Figure 5.*2 FINISHED runs with .*freeze=\+conv5"):
+        build_figures(info.tracking_uri, "paper", tmp_path / "y", only=["fig5"])
+    assert not (tmp_path / "y" / "fig5.png").exists()
+
+
 def test_results_table_has_every_metric_and_baseline(study, tmp_path):
     info, logged = study
-    build_figures(info.tracking_uri, "paper", tmp_path, only=["fig2"])
+    build_figures(info.tracking_uri, "paper", tmp_path, only=["fig2"], where=RANDOM)
     table = pd.read_csv(tmp_path / "results.csv")
-    assert len(table) == 7 * 3  # 7 runs × (train, val, and the split-less "all" row)
-    row = table[(table.run_id == logged["exp3-ce"].run_id) & (table.split == "val")].iloc[0]
-    final = logged["exp3-ce"].result
+    assert len(table) == len(logged) * 3  # runs × (train, val, and the split-less "all" row)
+    row = table[(table.run_id == logged["+conv5-ce"].run_id) & (table.split == "val")].iloc[0]
+    final = logged["+conv5-ce"].result
     assert row["loss"] == pytest.approx(final["val.loss"])
     assert row["t.kappa"] == pytest.approx(final["val.t.kappa"])
     assert row["baseline.majority.r.accuracy"] == pytest.approx(
@@ -98,8 +152,8 @@ def test_results_table_has_every_metric_and_baseline(study, tmp_path):
 
 def test_same_store_gives_byte_identical_pngs(study, tmp_path):
     info, _ = study
-    first = build_figures(info.tracking_uri, "paper", tmp_path / "a")
-    second = build_figures(info.tracking_uri, "paper", tmp_path / "b")
+    first = build_figures(info.tracking_uri, "paper", tmp_path / "a", where=RANDOM)
+    second = build_figures(info.tracking_uri, "paper", tmp_path / "b", where=RANDOM)
     pngs = [p for p in first.files if p.suffix == ".png"]
     assert len(pngs) == 5
     for path in pngs:
@@ -112,57 +166,45 @@ def test_same_store_gives_byte_identical_pngs(study, tmp_path):
 
 def test_missing_or_ambiguous_runs_are_refused(tmp_path, tmp_path_factory):
     info = init_store(store_copy(migrated_template(tmp_path_factory), tmp_path / "m.db"), "part")
-    _log(info, tmp_path, 30, "exp2", "+fc-last", "emd2")
-    with pytest.raises(TrackingError, match=r"Figure 2.*no FINISHED run.*slamperf.freeze=new-only"):
+    _log(info, tmp_path, 30, "+fc-last", "emd2")
+    with pytest.raises(
+        TrackingError,
+        match=r"Figure 2.*no FINISHED run.*slamperf.loss=ce.*slamperf.freeze=new-only",
+    ):
         build_figures(info.tracking_uri, "part", tmp_path / "out", only=["fig2"])
     assert not (tmp_path / "out" / "fig2.png").exists()
-    build_figures(info.tracking_uri, "part", tmp_path / "out", only=["fig3"])  # exp2 is there
-    _log(info, tmp_path, 31, "exp3", "+fc-last", "ce")
-    _log(info, tmp_path, 32, "exp3", "+conv5", "ce")
+    with pytest.raises(TrackingError, match=r"Figure 3.*no FINISHED run.*slamperf.loss=ce"):
+        build_figures(info.tracking_uri, "part", tmp_path / "out", only=["fig3"])
+    emd2 = {"slamperf.loss": "emd2"}
+    build_figures(info.tracking_uri, "part", tmp_path / "out", only=["fig3"], where=emd2)
+    _log(info, tmp_path, 31, "+conv5", "ce")
+    _log(info, tmp_path, 32, "+conv5", "ce", "sequence")
     with pytest.raises(TrackingError, match=r"Figure 6.*2 FINISHED runs with .*slamperf.loss=ce"):
         build_figures(info.tracking_uri, "part", tmp_path / "out", only=["fig6"])
     # a --where tag narrows the selection to one run
     narrowed = build_figures(
-        info.tracking_uri,
-        "part",
-        tmp_path / "out",
-        only=["fig6"],
-        where={"slamperf.freeze": "+conv5"},
+        info.tracking_uri, "part", tmp_path / "out", only=["fig6"], where=RANDOM
     )
-    assert narrowed.data["fig6"]["run_id"] == _run_id(info, "exp3-+conv5-ce")
-    cli = [
-        "figures",
-        "--experiment",
-        "part",
-        "--out",
-        str(tmp_path / "cli"),
-        "--uri",
-        info.tracking_uri,
-        "--only",
-        "fig6",
-        "--where",
-        "slamperf.freeze=+conv5",
-    ]
+    assert narrowed.data["fig6"]["run_id"] == _point_run_id(info, "+conv5", "ce", "random")
+    cli = ["figures", "--experiment", "part", "--out", str(tmp_path / "cli")]
+    cli += ["--uri", info.tracking_uri, "--only", "fig6", "--where", "slamperf.split=random"]
     assert main(cli) == 0
     assert (tmp_path / "cli" / "fig6.pdf").is_file()
-    _log(info, tmp_path, 33, "exp2", "+fc-last", "ce")
     with pytest.raises(
-        TrackingError, match=r"Figure 3: training loss: two FINISHED exp2 runs.*--where"
+        TrackingError, match=r"Figure 3: training loss: two FINISHED runs with .*\+conv5.*--where"
     ):
         build_figures(info.tracking_uri, "part", tmp_path / "out", only=["fig3"])
     with pytest.raises(TrackingError, match="no experiment named 'nope'"):
         build_figures(info.tracking_uri, "nope", tmp_path / "out")
-    code = main(
-        [
-            "figures",
-            "--experiment",
-            "part",
-            "--out",
-            str(tmp_path / "cli"),
-            "--uri",
-            info.tracking_uri,
-            "--only",
-            "fig5",
-        ]
+    cli = ["figures", "--experiment", "part", "--out", str(tmp_path / "cli")]
+    assert main([*cli, "--uri", info.tracking_uri, "--only", "fig5"]) == 2
+
+
+def _point_run_id(info, freeze, loss, split):
+    from mlflow import MlflowClient
+
+    point_id = _point(freeze, loss, split).id
+    (run,) = MlflowClient(info.tracking_uri).search_runs(
+        [info.experiment_id], f"tags.`slamperf.config_hash` = '{point_id}'"
     )
-    assert code == 2
+    return run.info.run_id

@@ -175,7 +175,9 @@ def test_slam_args_and_figures(tmp_path: Path) -> None:
     assert wf.figures_args(demo, points) == "--only fig5 fig6"
     root = str(_fake_kitti(tmp_path / "kitti"))
     paper = wf.plan({**config, "data": {**config["data"], "kitti_root": root}}, "kitti")
-    assert wf.figures_args(config, paper.points) == "--only fig3 fig4 --where slamperf.split=random"
+    assert wf.figures_args(config, paper.points) == (
+        "--only fig2 fig3 fig4 fig5 fig6 --where slamperf.split=random"
+    )
 
 
 def test_slam_images_checked_before_any_slam_job(tmp_path: Path) -> None:

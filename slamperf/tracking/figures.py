@@ -1,11 +1,21 @@
 """Rebuild the paper's figures from MLflow alone.
 
+Runs are selected by what each figure shows (tags ``slamperf.freeze``/``slamperf.loss``,
+see :mod:`slamperf.tracking.select`), not by experiment group, so one grid point can feed
+several figures:
+
 - Figure 2: aggregated probability matrices (translation, rotation) of Experiment 1's frozen
-  baseline (``experiment_group=exp1``, ``freeze=new-only``).
+  baseline: ``freeze=new-only``, trained with CE (Experiments 1-2 come before the loss
+  choice of Experiment 3); ``--where slamperf.loss=emd2`` shows the EMD² one instead.
 - Figures 3 and 4: training and validation loss (``train.loss``, ``val.loss``) per epoch,
-  one line per freezing configuration of Experiment 2 (``experiment_group=exp2``).
-- Figures 5 and 6: aggregated probability matrices of Experiment 3's final configuration
-  trained with EMD² (``loss=emd2``) and with CE (``loss=ce``).
+  one line per freezing configuration (every ``slamperf.freeze`` found), CE runs by default
+  (``--where slamperf.loss=emd2`` for the EMD² ones; losses of different kinds are not
+  comparable on one axis).
+- Figures 5 and 6: aggregated probability matrices of the final configuration
+  (``freeze=+conv5``) trained with EMD² (``loss=emd2``) and with CE (``loss=ce``).
+
+A ``where`` tag may choose a default (the loss of Figures 2-4) but not contradict what a
+figure is (the freeze of Figures 2, 5, 6, the loss of 5 and 6): that is refused.
 
 Aggregated probability matrix: row i = true class i, column j = mean predicted probability
 of class j over the frames of class i (the ``{split}.{head}.aggregated_probs`` the training
@@ -28,7 +38,7 @@ from slamperf.atomic import write_text
 from slamperf.errors import TrackingError
 from slamperf.tracking import select
 from slamperf.tracking.plots import draw_matrix, new_figure, save_figure
-from slamperf.tracking.select import FREEZE_TAG, GROUP_TAG, HEAD_TITLES, LOSS_TAG, Group, Head
+from slamperf.tracking.select import FREEZE_TAG, HEAD_TITLES, LOSS_TAG, Head, Loss
 from slamperf.tracking.store import experiment_id
 from slamperf.tracking.tables import results_table, write_table
 
@@ -63,26 +73,39 @@ class Selection:
     split: str = "val"
     where: Mapping[str, str] = field(default_factory=dict)
 
-    def tags(self, **tags: str) -> dict[str, str]:
-        return {**tags, **self.where}
+    def tags(
+        self, label: str, fixed: Mapping[str, str], default: Mapping[str, str] | None = None
+    ) -> dict[str, str]:
+        """``fixed`` (what the figure is) + ``where`` + ``default`` (``where`` may override).
+
+        A ``where`` tag that contradicts ``fixed`` is refused: it would silently draw another
+        figure under this one's title.
+        """
+        for key, value in fixed.items():
+            if key in self.where and self.where[key] != value:
+                raise TrackingError(
+                    f"{label}: --where {key}={self.where[key]} contradicts this figure's "
+                    f"{key}={value}; leave it out or build the other figures with --only"
+                )
+        return {**(default or {}), **self.where, **fixed}
 
 
 def figure2(client, exp_id: str, sel: Selection):
     """Experiment 1, frozen baseline: aggregated probabilities per RPE component."""
-    tags = sel.tags(**{GROUP_TAG: Group.EXP1.value, FREEZE_TAG: select.FROZEN})
     label = f"Figure 2: frozen baseline ({sel.split})"
+    tags = sel.tags(label, {FREEZE_TAG: select.FROZEN}, {LOSS_TAG: Loss.CE.value})
     return _matrices_figure(client, exp_id, tags, sel.split, label)
 
 
 def _loss_figure(client, exp_id: str, sel: Selection, split: str, number: int):
     label = f"Figure {number}: {'training' if split == 'train' else 'validation'} loss"
-    tags = sel.tags(**{GROUP_TAG: Group.EXP2.value})
+    tags = sel.tags(label, {}, {LOSS_TAG: Loss.CE.value})
+    described = ", ".join(f"{k}={v}" for k, v in tags.items())
     runs = select.finished_runs(client, exp_id, tags)
     if not runs:
-        described = ", ".join(f"{k}={v}" for k, v in tags.items())
         raise TrackingError(
             f"{label}: no FINISHED run in experiment {exp_id} with {described}; "
-            "run Experiment 2 of the grid first"
+            "run the freezing configurations of the grid first"
         )
     curves: dict[str, dict[str, Any]] = {}
     for run in runs:
@@ -91,9 +114,9 @@ def _loss_figure(client, exp_id: str, sel: Selection, split: str, number: int):
             raise TrackingError(f"{label}: run {run.info.run_id} has no tag {FREEZE_TAG}")
         if freeze in curves:
             raise TrackingError(
-                f"{label}: two FINISHED exp2 runs with {FREEZE_TAG}={freeze} "
-                f"({curves[freeze]['run_id']}, {run.info.run_id}); expected one per configuration "
-                "— narrow the selection, e.g. --where slamperf.loss=emd2 slamperf.split=random"
+                f"{label}: two FINISHED runs with {FREEZE_TAG}={freeze}, {described} "
+                f"({curves[freeze]['run_id']}, {run.info.run_id}); expected one per freezing "
+                "configuration — narrow the selection, e.g. --where slamperf.split=random"
             )
         steps, values = select.history(client, run, f"{split}.loss", label)
         curves[freeze] = {
@@ -107,17 +130,17 @@ def _loss_figure(client, exp_id: str, sel: Selection, split: str, number: int):
         ax.plot(curves[freeze]["epochs"], curves[freeze]["loss"], marker="o", ms=3, label=freeze)
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel("epoch")
-    ax.set_ylabel(f"{split}.loss")
+    ax.set_ylabel(f"{split}.loss ({tags[LOSS_TAG]})")
     ax.set_title(label)
     ax.grid(True, alpha=0.3)
     ax.legend(title="freezing", fontsize=7)
-    return fig, {"curves": {k: curves[k] for k in sorted(curves)}}
+    return fig, {"loss": tags[LOSS_TAG], "curves": {k: curves[k] for k in sorted(curves)}}
 
 
-def _final_figure(client, exp_id: str, sel: Selection, loss: select.Loss, number: int):
-    tags = sel.tags(**{GROUP_TAG: Group.EXP3.value, LOSS_TAG: loss.value})
-    name = "EMD²" if loss is select.Loss.EMD2 else "CE"
+def _final_figure(client, exp_id: str, sel: Selection, loss: Loss, number: int):
+    name = "EMD²" if loss is Loss.EMD2 else "CE"
     label = f"Figure {number}: final configuration, {name} ({sel.split})"
+    tags = sel.tags(label, {FREEZE_TAG: select.FINAL, LOSS_TAG: loss.value})
     return _matrices_figure(client, exp_id, tags, sel.split, label)
 
 
@@ -125,8 +148,8 @@ FIGURES: dict[str, Callable[[Any, str, Selection], tuple[Any, dict]]] = {
     "fig2": figure2,
     "fig3": lambda c, e, s: _loss_figure(c, e, s, "train", 3),
     "fig4": lambda c, e, s: _loss_figure(c, e, s, "val", 4),
-    "fig5": lambda c, e, s: _final_figure(c, e, s, select.Loss.EMD2, 5),
-    "fig6": lambda c, e, s: _final_figure(c, e, s, select.Loss.CE, 6),
+    "fig5": lambda c, e, s: _final_figure(c, e, s, Loss.EMD2, 5),
+    "fig6": lambda c, e, s: _final_figure(c, e, s, Loss.CE, 6),
 }
 
 

@@ -1,11 +1,14 @@
 """Pick the runs a figure or table needs, by tags only (never by run ids typed by hand).
 
-Tags the grid sets on every configuration run (see :mod:`slamperf.tracking.tags`):
-``slamperf.experiment_group`` (:class:`Group`), ``slamperf.freeze`` (freezing configuration
-name from ``slamperf.learn.freezing``; :data:`FROZEN` = ``new-only``, only the new layers
-train, is Experiment 1's frozen baseline), ``slamperf.loss`` (:class:`Loss`). Extra
-``where`` tags (e.g. ``slamperf.split=random``) narrow every selection when a grid holds
-several runs per figure slot.
+Figures are chosen by what they show, from the tags the grid task sets on every
+configuration run (``slamperf.grid.task.run_tags``): ``slamperf.freeze`` (the freezing
+configuration, ``train.freeze.schedule``; :data:`FROZEN` = ``new-only``, only the new
+layers train, is Experiment 1's frozen baseline; :data:`FINAL` = ``+conv5`` is the final
+configuration) and ``slamperf.loss`` (:class:`Loss`, ``train.loss.kind``). The
+``slamperf.experiment_group`` tag is not used: one grid point feeds several figures (the
+``new-only``/CE point is Figure 2 and a line of Figures 3-4). Extra ``where`` tags (e.g.
+``slamperf.split=random``, or ``slamperf.experiment_group=exp3``) narrow every selection
+when a grid holds several runs per figure slot.
 Only FINISHED runs of kind ``config`` count.
 """
 
@@ -25,21 +28,15 @@ from slamperf.tracking.observer import FINAL_MATRICES
 from slamperf.tracking.runs import KIND_TAG, RunKind
 from slamperf.tracking.tags import PREFIX
 
-GROUP_TAG = f"{PREFIX}experiment_group"
 FREEZE_TAG = f"{PREFIX}freeze"
 LOSS_TAG = f"{PREFIX}loss"
 FROZEN = "new-only"
-
-
-class Group(StrEnum):
-    """The paper's experiments: 1 frozen baseline, 2 freezing schedules, 3 final loss choice."""
-
-    EXP1 = "exp1"
-    EXP2 = "exp2"
-    EXP3 = "exp3"
+FINAL = "+conv5"
 
 
 class Loss(StrEnum):
+    """The classification losses the figures compare (``mse`` runs have no class matrices)."""
+
     CE = "ce"
     EMD2 = "emd2"
 
