@@ -396,7 +396,7 @@ def _finish(
     spent: list[float],
     identity: dict[str, Any],
 ) -> dict[str, Any]:
-    """Test split, baselines, result.json (last), then the observers' on_end."""
+    """Test split, baselines, the observers' on_end, then result.json (last)."""
     metrics, matrices = dict(metrics), dict(matrices)
     if "test" in datasets:
         m, mats = evaluate(model, datasets["test"], cfg, targets, device, "test")
@@ -421,8 +421,10 @@ def _finish(
         "table": str(cfg.table),
         "run_dir": str(run_dir),
     }
-    write_text(run_dir / "result.json", json.dumps(result, indent=1, sort_keys=True) + "\n")
     example = datasets["val"][0][0].unsqueeze(0).numpy()
     for obs in observers:
         obs.on_end(result, model, example)
+    # Last, so a directory with result.json always has its run finished in every observer
+    # too; a kill before this line resumes from the final checkpoint and ends again.
+    write_text(run_dir / "result.json", json.dumps(result, indent=1, sort_keys=True) + "\n")
     return result
