@@ -222,3 +222,51 @@ def test_cli_expand(tmp_path: Path) -> None:
     assert done.returncode == 2
     assert "duplicate configuration" in done.stderr
     assert not (tmp_path / "d.csv").exists()
+
+
+def test_task_observer_logs_label_plots_and_slam_run_json(tmp_path: Path, tmp_path_factory) -> None:
+    """The grid task hands the observer what the label table was made from."""
+    from mlflow import MlflowClient
+    from test_tracking_support import migrated_template, store_copy, write_sidecar
+
+    from slamperf.grid.manifest import ManifestRow
+    from slamperf.grid.task import TrackingTarget, _observer, label_inputs
+    from slamperf.tracking.store import init_store
+
+    backend = tmp_path / "labels" / "orbslam2"
+    (backend / "plots").mkdir(parents=True)
+    (backend / "plots" / "table_classes.png").write_bytes(b"\x89PNG\r\n\x1a\n")
+    runs = {}
+    for seq in ("01", "00"):
+        run_dir = tmp_path / "slam" / seq
+        run_dir.mkdir(parents=True)
+        (run_dir / "run.json").write_text(json.dumps({"backend": "orbslam2", "sequence": seq}))
+        runs[seq] = {"run_dir": str(run_dir)}
+    split_table = backend / "split-abc" / "table.parquet"
+    split_table.parent.mkdir()
+    sidecar = write_sidecar(split_table.with_suffix(".json"))
+    data = json.loads(sidecar.read_text())
+    data.update(runs=runs, resplit_from={"table": str(backend / "table.parquet")})
+    sidecar.write_text(json.dumps(data))
+    assert label_inputs(sidecar) == (
+        [backend / "plots" / "table_classes.png"],
+        tmp_path / "slam" / "00" / "run.json",
+    )
+
+    info = init_store(store_copy(migrated_template(tmp_path_factory), tmp_path / "m.db"), "t")
+    row = ManifestRow(0, "abcdef0123456789", "final", tmp_path / "c.yaml", tmp_path, {}, {})
+    config = {"train": {"table": str(split_table), "loss": {"kind": "ce"}}}
+    observer = _observer(row, config, TrackingTarget(info.tracking_uri, info.experiment_id))
+    observer.on_start(config, tmp_path / "run")
+    client = MlflowClient(info.tracking_uri)
+    run = client.get_run(observer.run_id)
+    assert run.data.tags["slamperf.slam_backend"] == "orbslam2"
+    assert run.data.tags["slamperf.loss"] == "ce"
+    logged = [a.path for a in client.list_artifacts(observer.run_id, "labels")]
+    assert "labels/table_classes.png" in logged
+    # a sidecar without runs or plots gives nothing to log, not an error
+    bare = write_sidecar(tmp_path / "bare.json")
+    assert label_inputs(bare) == ([], None)
+    bare.write_text("{not json")
+    with pytest.raises(WorkflowError, match=r"bare.json: cannot read"):
+        label_inputs(bare)

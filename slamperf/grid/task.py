@@ -14,6 +14,7 @@ preemption) after writing its checkpoint, the task asks SLURM to requeue itself
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import subprocess
@@ -75,17 +76,43 @@ def run_tags(row: ManifestRow, config: Mapping[str, Any]) -> dict[str, str]:
     return tags
 
 
+def label_inputs(sidecar: Path) -> tuple[list[Path], Path | None]:
+    """Label plots and one SLAM ``run.json`` behind a label table, where they still exist.
+
+    The sidecar names the SLAM run directories (``runs.<seq>.run_dir``) and, for a re-split
+    table, the table it was re-split from (``resplit_from.table``); the label rule writes its
+    plots into ``plots/`` beside that table (workflow/rules/label.smk). Every sequence's
+    ``run.json`` names the same backend and image, so the first sequence's stands for all.
+    """
+    try:
+        data = json.loads(sidecar.read_text())
+    except (OSError, ValueError) as err:
+        raise WorkflowError(f"{sidecar}: cannot read the label table's sidecar: {err}") from err
+    source = Path((data.get("resplit_from") or {}).get("table") or sidecar)
+    plots_dir = source.parent / "plots"
+    plots = sorted(p for p in plots_dir.iterdir() if p.is_file()) if plots_dir.is_dir() else []
+    runs = data.get("runs") or {}
+    run_dir = (runs[min(runs)] or {}).get("run_dir") if runs else None
+    run_json = Path(run_dir) / "run.json" if run_dir else None
+    return plots, run_json if run_json and run_json.is_file() else None
+
+
 def _observer(row: ManifestRow, config: Mapping[str, Any], tracking: TrackingTarget) -> Any:
     from slamperf.tracking.observer import MlflowObserver
 
     table = _get(config, "train.table")
     sidecar = Path(table).with_suffix(".json") if table else None
+    if not (sidecar and sidecar.is_file()):
+        sidecar = None
+    plots, run_json = label_inputs(sidecar) if sidecar else ([], None)
     return MlflowObserver(
         tracking.uri,
         tracking.experiment_id,
         tracking.parent_run_id,
         run_tags(row, config),
-        label_sidecar=sidecar if sidecar and sidecar.is_file() else None,
+        label_sidecar=sidecar,
+        label_plots=plots,
+        slam_run_json=run_json,
     )
 
 
