@@ -1,0 +1,3 @@
+labels:
+  classes: 5
+  split: {kind: sequence, val_sequences: ["03"]}
