@@ -44,3 +44,7 @@ class TrackingError(SlamperfError):
 
 class WorkflowError(SlamperfError):
     """A grid, manifest or SLURM submission is invalid or failed."""
+
+
+class InferenceError(SlamperfError):
+    """A model, exported file or input pair cannot be used for prediction or export."""

@@ -14,7 +14,7 @@ from infer_tables import make_table
 from torch import nn
 
 from slamperf.cli import main
-from slamperf.infer.errors import InferenceError
+from slamperf.errors import InferenceError
 from slamperf.infer.export import FP32_TOLERANCE, ExportFormat, export_model, read_info
 from slamperf.infer.model_io import MatrixPool, load_trained
 from slamperf.infer.predictor import Backend, Precision, Predictor, expected_class

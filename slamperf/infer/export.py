@@ -19,7 +19,7 @@ import onnx
 import torch
 
 from slamperf.atomic import atomic_path
-from slamperf.infer.errors import InferenceError
+from slamperf.errors import InferenceError
 from slamperf.infer.model_io import ModelInfo, ProbabilityNet, fixed_size
 from slamperf.learn.model import StereoNet
 

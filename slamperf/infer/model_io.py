@@ -19,7 +19,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from slamperf.infer.errors import InferenceError
+from slamperf.errors import InferenceError
 from slamperf.learn.config import Arch, Conv1Init, Formulation
 from slamperf.learn.model import StereoNet, build_model
 

@@ -25,9 +25,9 @@ import onnx
 import onnxruntime as ort
 import torch
 
+from slamperf.errors import InferenceError
 from slamperf.infer import export as export_mod
 from slamperf.infer import quantize
-from slamperf.infer.errors import InferenceError
 from slamperf.infer.model_io import ModelInfo, ProbabilityNet, load_trained
 
 Runner = Callable[[np.ndarray], np.ndarray]  # (B, 2, H, W) uint8 -> (B, 2, K) float32

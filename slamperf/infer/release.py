@@ -21,10 +21,10 @@ import numpy as np
 from torch.utils.data import Dataset
 
 from slamperf.atomic import write_text
+from slamperf.errors import InferenceError
 from slamperf.infer import export as ex
 from slamperf.infer import quantize
 from slamperf.infer.dataset import CachedStereoDataset
-from slamperf.infer.errors import InferenceError
 from slamperf.infer.model_io import ModelInfo, load_trained
 from slamperf.infer.predictor import Runner, ort_runner, ort_session, torch_runner
 from slamperf.learn.data import StereoDataset, load_splits

@@ -19,7 +19,7 @@ from tqdm import tqdm
 
 from slamperf import kitti
 from slamperf.atomic import atomic_path
-from slamperf.infer.errors import InferenceError
+from slamperf.errors import InferenceError
 from slamperf.infer.predictor import Predictor, expected_class
 
 
