@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Protocol
 
+from slamperf.errors import SlamError
 from slamperf.kitti import KittiSequence
 from slamperf.slam.contract import Estimate
 
@@ -31,6 +32,17 @@ TIMING_JSON = "timing.json"  # written by a job that can time its own processing
 def write_timing(out: Path, frames: int, seconds: float) -> None:
     """Record how long the processing loop took (without start-up, vocabulary loading)."""
     (out / TIMING_JSON).write_text(json.dumps({"frames": frames, "seconds": seconds}) + "\n")
+
+
+def check_lidar_input(seq: KittiSequence, backend: str) -> None:
+    """Refuse a sequence a lidar backend cannot run on: no scans, or no Tr to reach camera 0."""
+    if not seq.velodyne:
+        raise SlamError(f"{seq.path}: no velodyne folder; {backend} needs lidar scans")
+    if seq.calib.Tr is None:
+        raise SlamError(
+            f"{seq.path / 'calib.txt'}: no Tr line (velodyne → camera 0); a lidar backend "
+            "needs it to express poses in the camera-0 frame"
+        )
 
 
 class Modality(enum.Enum):

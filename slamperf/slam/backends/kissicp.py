@@ -21,7 +21,7 @@ from tqdm import tqdm
 from slamperf import kitti
 from slamperf.errors import SlamError
 from slamperf.kitti import KittiSequence
-from slamperf.slam.backends.base import Job, JobPaths, Modality, write_timing
+from slamperf.slam.backends.base import Job, JobPaths, Modality, check_lidar_input, write_timing
 from slamperf.slam.contract import Estimate, states_from_mask
 from slamperf.slam.settings import KissIcpOptions, parse_options
 
@@ -45,13 +45,7 @@ class KissIcp:
         return f"kiss-icp {metadata.version('kiss-icp')}"
 
     def check(self, seq: KittiSequence) -> None:
-        if not seq.velodyne:
-            raise SlamError(f"{seq.path}: no velodyne folder; kiss-icp needs lidar scans")
-        if seq.calib.Tr is None:
-            raise SlamError(
-                f"{seq.path / 'calib.txt'}: no Tr line (velodyne → camera 0); a lidar backend "
-                "needs it to express poses in the camera-0 frame"
-            )
+        check_lidar_input(seq, self.name)
 
     def inputs(self) -> dict[str, Path]:
         return {}

@@ -25,7 +25,7 @@ import numpy as np
 
 from slamperf.errors import SlamError
 from slamperf.kitti import KittiSequence
-from slamperf.slam.backends.base import JOB_JSON, Job, JobPaths, Modality
+from slamperf.slam.backends.base import JOB_JSON, Job, JobPaths, Modality, check_lidar_input
 from slamperf.slam.backends.orbslam3 import _read_tum
 from slamperf.slam.contract import Estimate, align_by_timestamp, states_from_mask
 from slamperf.slam.settings import parse_options
@@ -69,13 +69,7 @@ class Loam:
         return "LOAM (variant and version as built in the image)"
 
     def check(self, seq: KittiSequence) -> None:
-        if not seq.velodyne:
-            raise SlamError(f"{seq.path}: no velodyne folder; loam needs lidar scans")
-        if seq.calib.Tr is None:
-            raise SlamError(
-                f"{seq.path / 'calib.txt'}: no Tr line (velodyne → camera 0); a lidar backend "
-                "needs it to express poses in the camera-0 frame"
-            )
+        check_lidar_input(seq, self.name)
 
     def inputs(self) -> dict[str, Path]:
         return {}
