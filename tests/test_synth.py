@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import hashlib
 import json
 from pathlib import Path
@@ -14,6 +15,7 @@ from evo.tools import file_interface
 from slamperf.cli import main
 from slamperf.errors import SynthError
 from slamperf.kitti import load_image, load_velodyne, open_sequence, read_poses
+from slamperf.synth import cli as synth_cli
 from slamperf.synth import writer
 from slamperf.synth.conditions import Condition
 from slamperf.synth.rig import LidarModel, Resolution
@@ -34,7 +36,7 @@ def _tree_hash(root: Path) -> str:
 def small(tmp_path_factory) -> Path:
     """Two sequences of 3 frames, half resolution."""
     out = tmp_path_factory.mktemp("synth")
-    synthesize(out, SynthSpec(sequences=2, frames=3, seed=7), progress=False)
+    synthesize(out, SynthSpec(sequences=2, frames=3, seed=7), progress=False, workers=1)
     return out
 
 
@@ -73,11 +75,46 @@ def test_sequences_load_through_kitti_reader(small):
 
 
 def test_same_arguments_give_identical_files(small, tmp_path):
-    synthesize(tmp_path / "again", SynthSpec(sequences=2, frames=3, seed=7), progress=False)
+    # Two worker processes render the same bytes as one (frames have their own seeds).
+    again = SynthSpec(sequences=2, frames=3, seed=7)
+    synthesize(tmp_path / "again", again, progress=False, workers=2)
     assert _tree_hash(tmp_path / "again") == _tree_hash(small)
     synthesize(tmp_path / "other", SynthSpec(sequences=1, frames=3, seed=8), progress=False)
     a = (small / "sequences/00/image_0/000002.png").read_bytes()
     assert (tmp_path / "other/sequences/00/image_0/000002.png").read_bytes() != a
+
+
+def test_default_workers_follow_the_cores(monkeypatch):
+    monkeypatch.setattr(writer.os, "sched_getaffinity", lambda pid: {0, 1})
+    monkeypatch.delenv("SLURM_CPUS_PER_TASK", raising=False)
+    assert writer.default_workers(300) == 2
+    assert writer.default_workers(20) == 1  # a pool costs more than it saves
+    monkeypatch.setattr(writer.os, "sched_getaffinity", lambda pid: set(range(64)))
+    assert writer.default_workers(10_000) == writer.MAX_DEFAULT_WORKERS
+    monkeypatch.setenv("SLURM_CPUS_PER_TASK", "3")
+    assert writer.default_workers(10_000) == 3
+    with pytest.raises(SynthError, match="--workers 0"):
+        synthesize(Path("unused"), SynthSpec(frames=2), progress=False, workers=0)
+
+
+def test_data_schema_takes_every_synth_option(tmp_path):
+    from slamperf.config import load_config
+    from slamperf.errors import ConfigError
+    from slamperf.grid.workflow import synth_args
+
+    gt = tmp_path / "07.txt"
+    gt.write_text("1 0 0 0 0 1 0 0 0 0 1 0\n")
+    synth = {"frames": 2, "workers": 2, "trajectory": str(gt), "resolution": "half",
+             "preset": "demo", "lidar_azimuth_step": 0.5}  # fmt: skip
+    data = load_config({"sequences": ["00"], "synth": synth}, "data")
+    args = synth_args({"data": data, "study": {"seed": 0}}).split()
+    # Every flag the rule passes is one `slamperf synth` accepts.
+    parser = argparse.ArgumentParser()
+    synth_cli.register(parser.add_subparsers())
+    parsed = parser.parse_args(["synth", "--out", str(tmp_path / "o"), *args])
+    assert parsed.workers == 2 and parsed.trajectory == gt
+    with pytest.raises(ConfigError, match="synth.workers"):
+        load_config({"sequences": ["00"], "synth": {"frames": 2, "workers": 0}}, "data")
 
 
 def test_lidar_points_land_on_their_surface_in_the_image(sim):

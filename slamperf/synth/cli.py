@@ -38,8 +38,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="lidar azimuth step in degrees (default 0.4, decimated; KITTI's HDL-64E: 0.09)",
     )  # fmt: skip
     p.add_argument(
-        "--workers", type=int, default=1,
-        help="processes rendering frames (default 1; output does not depend on it)",
+        "--workers", type=int,
+        help="processes rendering frames (default: one per available core, at most 8; "
+        "the output does not depend on it)",
     )  # fmt: skip
     p.add_argument("--preview", action="store_true", help="also write preview/XX.png sheets")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

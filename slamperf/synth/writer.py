@@ -157,6 +157,30 @@ def condition_order(seed: int, index: int, frames: int) -> list[Condition]:
     return order[shift:] + order[:shift]
 
 
+#: Worker processes at most by default: rendering scales to about this many before the
+#: per-process start-up (spawn imports, the pickled world) outweighs it.
+MAX_DEFAULT_WORKERS = 8
+#: Frames per worker below which another process costs more to start than it saves.
+FRAMES_PER_WORKER = 16
+
+
+def available_cores() -> int:
+    """Cores this process may run on: its CPU affinity, or SLURM's ``SLURM_CPUS_PER_TASK``
+    when smaller (a cluster without CPU binding still gives the job only that many)."""
+    cores = len(os.sched_getaffinity(0))
+    slurm = os.environ.get("SLURM_CPUS_PER_TASK", "")
+    if slurm.isdigit() and int(slurm) > 0:
+        cores = min(cores, int(slurm))
+    return cores
+
+
+def default_workers(frames: int) -> int:
+    """Workers for a sequence of ``frames`` when none are asked for: one per available core,
+    at most :data:`MAX_DEFAULT_WORKERS`, and no more than one per :data:`FRAMES_PER_WORKER`
+    frames (a handful of frames is faster in this process than in a fresh pool)."""
+    return max(1, min(available_cores(), MAX_DEFAULT_WORKERS, frames // FRAMES_PER_WORKER))
+
+
 def _check_existing(seq_dir: Path, wanted: dict) -> bool:
     """True when ``seq_dir`` is a finished sequence of ``wanted``; refuse a different one."""
     meta = seq_dir / "synth.json"
@@ -237,9 +261,11 @@ def _write_frames(sim: SequenceSim, folder: Path, bar: tqdm, workers: int) -> No
 
 
 def write_sequence(
-    root: Path, spec: SynthSpec, p: SequencePlan, progress: bool = True, workers: int = 1
-) -> Path:
-    """Render and write one sequence under ``root``; returns ``root/sequences/XX``."""
+    root: Path, spec: SynthSpec, p: SequencePlan, progress: bool = True,
+    workers: int | None = None,
+) -> Path:  # fmt: skip
+    """Render and write one sequence under ``root``; returns ``root/sequences/XX``.
+    ``workers`` None: :func:`default_workers`."""
     seq_root = root / "sequences"
     seq_dir = seq_root / p.sequence_id
     wanted = sequence_spec(spec, p)
@@ -260,7 +286,7 @@ def write_sequence(
         with tqdm(
             total=p.frames, desc=f"synth {p.sequence_id}", unit="frame", disable=not progress
         ) as bar:
-            _write_frames(sim, tmp, bar, workers)
+            _write_frames(sim, tmp, bar, workers or default_workers(p.frames))
         write_calib(tmp / "calib.txt", sim.rig.calib)
         write_times(tmp / "times.txt", np.round(np.arange(p.frames) * DT, 6))
         table = sim.condition_table()
@@ -301,14 +327,15 @@ def write_sequence(
 
 def synthesize(
     out: str | os.PathLike[str], spec: SynthSpec, preview: bool = False, progress: bool = True,
-    workers: int = 1,
+    workers: int | None = None,
 ) -> list[Path]:  # fmt: skip
     """Write every sequence of ``spec`` under ``out`` (KITTI layout); returns their folders.
 
     With ``preview`` also writes ``out/preview/XX.png`` contact sheets. ``workers`` > 1
-    renders frames in that many worker processes (same files, faster on several cores).
+    renders frames in that many worker processes (same files, faster on several cores);
+    None takes :func:`default_workers` per sequence (one per available core).
     """
-    if workers < 1:
+    if workers is not None and workers < 1:
         raise SynthError(f"--workers {workers}: expected at least 1")
     root = Path(out)
     plans = plan(spec)

@@ -3,7 +3,9 @@ if "synth" in CFG["data"]:
 
     rule synth:
         input:
+            # a trajectory to follow is an input: a changed file re-synthesises
             CONFIGFILE,
+            CFG["data"]["synth"].get("trajectory", []),
         output:
             # the whole root: synth writes it atomically and refuses folders it did not make
             directory(ROOT),
