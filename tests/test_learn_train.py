@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 import yaml
@@ -19,6 +20,7 @@ from learn_tables import TEST_SIZE, make_table, tiny_config
 
 from slamperf.cli import main
 from slamperf.errors import ConfigError, DatasetError, TrainingError
+from slamperf.infer.cache import PreprocessParams, build_cache
 from slamperf.learn.train import REQUEUE_EXIT_CODE, _StopFlag, train
 
 REPO = Path(__file__).resolve().parents[1]
@@ -249,3 +251,44 @@ def test_stop_signals_set_the_flag_and_handlers_come_back(signum) -> None:
         time.sleep(0.01)  # the handler runs between bytecodes of the main thread
         assert flag.signal == signum
     assert signal.getsignal(signum) is before
+
+
+def _build_cache(table: Path, out: Path, size: tuple[int, int] = TEST_SIZE) -> Path:
+    build_cache(table, out, PreprocessParams(size), workers=1)
+    return out
+
+
+def test_training_on_the_cache_gives_the_same_weights_as_from_pngs(reference, tmp_path) -> None:
+    """Same pixels (INTER_AREA both ways), same batches, same augmentation draws: identical."""
+    root, table, config, result, _ = reference
+    cache = _build_cache(table, tmp_path / "cache")
+    cached = train({**config, "baselines": False, "cache": str(cache)}, tmp_path / "run")
+    _assert_same(_weights(root / "run"), _weights(tmp_path / "run"))
+    for key in ("train.loss", "val.loss", "val.t.kappa", "val.r.accuracy"):
+        assert cached[key] == result[key], key
+    resolved = yaml.safe_load((tmp_path / "run" / "config.resolved.yaml").read_text())
+    assert resolved["train"]["cache"] == str(cache)
+
+
+def test_a_cache_that_does_not_fit_is_refused_before_anything_is_written(
+    reference, tmp_path
+) -> None:
+    _, table, config, _, _ = reference
+    config = {**config, "baselines": False}
+    other_size = _build_cache(table, tmp_path / "other-size", (32, 96))
+    with pytest.raises(TrainingError, match=r"train.cache .*other-size.* size=\[32, 96\], \[64, 192\] wanted"):  # fmt: skip
+        train({**config, "cache": str(other_size)}, tmp_path / "a")
+    truncated = _build_cache(table, tmp_path / "truncated")
+    array = next((truncated / "01").glob("pairs-*.npy"))
+    os.truncate(array, array.stat().st_size - 100)
+    with pytest.raises(TrainingError, match=r"\(val split\).*truncated or damaged"):
+        train({**config, "cache": str(truncated)}, tmp_path / "b")
+    fewer = table.with_name("fewer.csv")
+    frame = pd.read_csv(table, dtype={"sequence": str})
+    frame[frame["frame"] != 5].to_csv(fewer, index=False)
+    partial = _build_cache(fewer, tmp_path / "partial")
+    with pytest.raises(TrainingError, match=r"frame 5 of sequence 00 \(row 5\) is not cached"):
+        train({**config, "cache": str(partial)}, tmp_path / "c")
+    with pytest.raises(TrainingError, match=r"no cache manifest"):
+        train({**config, "cache": str(tmp_path / "absent")}, tmp_path / "d")
+    assert not any((tmp_path / d).exists() for d in "abcd")

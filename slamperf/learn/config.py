@@ -107,6 +107,7 @@ class AugmentConfig:
 @dataclass(frozen=True)
 class TrainConfig:
     table: Path
+    cache: Path | None  # preprocessing cache directory; None: decode PNGs per item
     K: int
     fold: int | None
     model: ModelConfig
@@ -134,8 +135,9 @@ def resolve_section(config: Mapping[str, Any]) -> dict[str, Any]:
     path (``train.freeze.schedule: ...``) as for every other section. Raises ConfigError.
     """
     section = config.get("train", config)
-    if isinstance(section, Mapping) and "table" in section:
-        section = {**section, "table": str(section["table"])}  # a Path is fine too
+    if isinstance(section, Mapping):  # a Path is fine too
+        paths = {k: str(section[k]) for k in ("table", "cache") if section.get(k) is not None}
+        section = {**section, **paths}
     if section is None:
         section = {}
     if not isinstance(section, Mapping):
@@ -172,6 +174,7 @@ def parse_train_config(config: Mapping[str, Any]) -> TrainConfig:
     m, loss, opt, sch, aug = r["model"], r["loss"], r["optimizer"], r["scheduler"], r["augment"]
     return TrainConfig(
         table=Path(r["table"]),
+        cache=Path(r["cache"]) if r["cache"] else None,
         K=r["K"],
         fold=r["fold"],
         model=ModelConfig(

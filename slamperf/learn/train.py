@@ -33,11 +33,12 @@ from typing import Any
 import numpy as np
 import torch
 import yaml
-from torch.utils.data import DataLoader
+from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
 from slamperf.atomic import write_text
-from slamperf.errors import TrainingError
+from slamperf.errors import DatasetError, TrainingError
+from slamperf.infer.dataset import CachedStereoDataset
 from slamperf.learn import checkpoint, freezing, weights
 from slamperf.learn.augment import augment
 from slamperf.learn.baselines import HEADS, run_baselines
@@ -101,8 +102,30 @@ def _device(cfg: TrainConfig) -> torch.device:
     return torch.device(cfg.device.value)
 
 
+def build_datasets(cfg: TrainConfig, splits: Splits) -> dict[str, Dataset]:
+    """Split name -> Dataset of (uint8 pair, classes, errors): from ``cfg.cache`` when set.
+
+    A cache is checked, never rebuilt here: parameters (model.input_size, the resize filter),
+    array length on disk, each row's frame and image paths, source files unchanged since
+    caching. Rebuilding belongs to ``slamperf cache build`` (its own stage), because the
+    array tasks of a grid share one cache and must not write it concurrently.
+    """
+    if cfg.cache is None:
+        return {name: StereoDataset(frame, cfg.model.input_size) for name, frame in splits.items()}
+    out: dict[str, Dataset] = {}
+    for name, frame in splits.items():
+        try:
+            out[name] = CachedStereoDataset(frame, cfg.cache, cfg.model.input_size, cfg.K)
+        except DatasetError as err:
+            raise TrainingError(
+                f"train.cache {cfg.cache} does not fit table {cfg.table} ({name} split) at "
+                f"model.input_size {list(cfg.model.input_size)}: {err}"
+            ) from err
+    return out
+
+
 def _loader(
-    dataset: StereoDataset, batches: Sequence[list[int]], cfg: TrainConfig, device: torch.device
+    dataset: Dataset, batches: Sequence[list[int]], cfg: TrainConfig, device: torch.device
 ) -> DataLoader:
     # An explicit generator keeps the DataLoader from drawing on the global RNG (dropout's).
     return DataLoader(
@@ -122,7 +145,7 @@ def epoch_batches(n: int, batch_size: int, seed: int, epoch: int) -> list[list[i
 
 def train_one_epoch(
     model: StereoNet,
-    dataset: StereoDataset,
+    dataset: Dataset,
     optimizer: torch.optim.Optimizer,
     scaler: torch.amp.GradScaler,
     cfg: TrainConfig,
@@ -168,7 +191,7 @@ def train_one_epoch(
 @torch.no_grad()
 def evaluate(
     model: StereoNet,
-    dataset: StereoDataset,
+    dataset: Dataset,
     cfg: TrainConfig,
     targets: Targets,
     device: torch.device,
@@ -263,6 +286,7 @@ def train(
             f"{run_dir}: holds a checkpoint; pass --resume to continue it or use a new directory"
         )
     splits = load_splits(cfg.table, cfg.K, cfg.fold)
+    datasets = build_datasets(cfg, splits)
     device = _device(cfg)
     identity = _identity(cfg)
     ckpt = checkpoint.load(ckpt_path, identity) if ckpt_path.exists() else None
@@ -278,8 +302,8 @@ def train(
         optimizer = build_optimizer(model, cfg.optim)
         scheduler = build_scheduler(optimizer, cfg.optim, cfg.epochs)
         scaler = torch.amp.GradScaler(device.type, enabled=device.type == "cuda" and cfg.amp)
-        return _run(cfg, run_dir, observers, splits, device, identity, ckpt, model, optimizer,
-                    scheduler, scaler)  # fmt: skip
+        return _run(cfg, run_dir, observers, splits, datasets, device, identity, ckpt, model,
+                    optimizer, scheduler, scaler)  # fmt: skip
 
 
 def _run(
@@ -287,6 +311,7 @@ def _run(
     run_dir: Path,
     observers: Sequence[TrainingObserver],
     splits: Splits,
+    datasets: Mapping[str, Dataset],
     device: torch.device,
     identity: dict[str, Any],
     ckpt: dict[str, Any] | None,
@@ -299,7 +324,6 @@ def _run(
     resolved = cfg.resolved
     write_text(run_dir / "config.resolved.yaml", yaml.safe_dump(resolved, sort_keys=True))
     targets = Targets.fit(cfg.model.formulation, cfg.K, splits.train)
-    datasets = {name: StereoDataset(frame, cfg.model.input_size) for name, frame in splits.items()}
     first_epoch, step, running, spent = 0, 0, [0.0, 0.0], [0.0, 0.0]
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
@@ -386,7 +410,7 @@ def _finish(
     run_dir: Path,
     observers: Sequence[TrainingObserver],
     splits: Splits,
-    datasets: Mapping[str, StereoDataset],
+    datasets: Mapping[str, Dataset],
     model: StereoNet,
     targets: Targets,
     device: torch.device,
