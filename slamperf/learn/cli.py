@@ -23,6 +23,8 @@ def _train(args: argparse.Namespace) -> int:
     section = dict(config.get("train", config) or {})
     if args.table:
         section["table"] = args.table
+    if args.cache:
+        section["cache"] = args.cache
     try:
         result = train(section, args.out, resume=args.resume)
     except TrainingInterrupted as err:
@@ -55,6 +57,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--config", help="YAML: a study config (its train section is used) or a train section"
     )
     p.add_argument("--table", help="label table (.parquet/.csv); overrides train.table")
+    p.add_argument("--cache", help="cache directory (slamperf cache build); overrides train.cache")
     p.add_argument("--out", required=True, help="run directory")
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
     p.set_defaults(func=_train)
