@@ -13,6 +13,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -58,9 +59,11 @@ def test_paper_dry_run_lists_every_job(tmp_path: Path) -> None:
     assert done.returncode == 0, done.stderr + done.stdout
     # 11 sequences x {orbslam2, loam}; labels per backend; the grid trains on orbslam2's
     # labels re-split two ways (random 80/20, sequence-held-out); one array submission.
+    # one preprocessing cache (orbslam2's labels at 128x416) serves both splits; every
+    # point evaluated after the array job
     assert _job_counts(done.stdout) == {
-        "slam_images": 1, "slam": 22, "label": 2, "split": 2, "grid_expand": 1, "train_grid": 1,
-        "figures": 1, "summary": 1, "all": 1}  # fmt: skip
+        "slam_images": 1, "slam": 22, "label": 2, "split": 2, "grid_expand": 1, "cache": 1,
+        "train_grid": 1, "evaluate": 18, "figures": 1, "summary": 1, "all": 1}  # fmt: skip
     assert f"--sequence {root}/sequences/10" in done.stdout or "sequences/10" in done.stdout
 
 
@@ -89,11 +92,13 @@ def test_demo_dry_run_jobs_and_array_executor() -> None:
     assert done.returncode == 0, done.stderr + done.stdout
     assert _job_counts(done.stdout) == {
         "synth": 1, "vocabulary": 1, "slam_images": 1, "slam": 6, "label": 2, "split": 1, "grid_expand": 1,
-        "mlflow_init": 1, "train": 2, "train_grid": 1, "figures": 1, "summary": 1, "all": 1}  # fmt: skip
+        "cache": 1, "mlflow_init": 1, "train": 2, "evaluate": 2, "train_grid": 1, "figures": 1,
+        "summary": 1, "all": 1}  # fmt: skip
     array = _snakemake("-n", "--config", "grid={executor: array}")
     assert array.returncode == 0, array.stderr + array.stdout
     counts = _job_counts(array.stdout)
     assert counts["train_grid"] == 1 and "train" not in counts and "mlflow_init" not in counts
+    assert counts["evaluate"] == 2
     assert "slamperf grid submit" in _snakemake("-n", "-p", "--config", "grid={executor: array}",
                                                 "--forcerun", "train_grid").stdout  # fmt: skip
 
@@ -171,8 +176,9 @@ def test_slam_args_and_figures(tmp_path: Path) -> None:
     assert "--option voxel_size=1.0" in wf.slam_args(demo, "kiss-icp")
     assert wf.synth_args(demo) == "--sequences 3 --seed 0 --frames 80"
     points = wf.plan(demo).points
-    assert wf.figures_for(points) == ["fig5", "fig6"]
-    assert wf.figures_args(demo, points) == "--only fig5 fig6"
+    # the CE point of the demo feeds the loss curves too (one line each)
+    assert wf.figures_for(points) == ["fig3", "fig4", "fig5", "fig6"]
+    assert wf.figures_args(demo, points) == "--only fig3 fig4 fig5 fig6"
     root = str(_fake_kitti(tmp_path / "kitti"))
     paper = wf.plan({**config, "data": {**config["data"], "kitti_root": root}}, "kitti")
     assert wf.figures_args(config, paper.points) == (
@@ -210,3 +216,112 @@ def test_missing_container_image_refused() -> None:
         check_images(
             Runtime.PODMAN, {"orbslam2": base, "loam": "localhost/slamperf-no-such-image:0"}
         )
+
+
+def _demo_plan(change=None) -> wf.Plan:
+    config = wf.study_config(read_yaml(REPO / "configs/demo.yaml"))
+    if change:
+        change(config)
+    return wf.plan(config)
+
+
+def test_one_cache_per_table_and_size_set_for_every_point() -> None:
+    plan = _demo_plan()
+    cache = "results/cache/demo/orbslam3/64x208"
+    assert plan.overrides == {"train.cache": cache}
+    assert plan.caches == {cache: ("results/labels/demo/orbslam3/table.parquet", "64x208")}
+    assert {p.config["train"]["cache"] for p in plan.points} == {cache}
+    assert plan.set_flags() == f"'--set=train.cache=\"{cache}\"'"
+    # grid expand with the same --set gives the same ids (what the rules expand over)
+    assert {p.id for p in plan.points} == {p.id for p in _expanded(plan)}
+    off = _demo_plan(lambda c: c["grid"].update(cache=False))
+    assert off.overrides == {} and off.caches == {}
+    assert all(not p.config["train"].get("cache") for p in off.points)
+    assert {p.id for p in off.points}.isdisjoint(p.id for p in plan.points)
+    sizes = _demo_plan(lambda c: c["grid"]["hypotheses"][0]["product"].update(
+        {"train.model.input_size": [[64, 208], [64, 192]]}))  # fmt: skip
+    assert sizes.caches == {} and len(sizes.points) == 4
+
+
+def _expanded(plan: wf.Plan):
+    """Points as `slamperf grid expand --set ...` writes them (its manifest), via the CLI."""
+    import shlex
+    import tempfile
+
+    from slamperf.cli import main
+    from slamperf.grid.manifest import read_manifest
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "manifest.csv"
+        args = ["grid", "expand", "--base", str(REPO / "configs/demo.yaml"),
+                *shlex.split(plan.set_flags()), "--out", str(out), "--runs", tmp,
+                "--tables", "results/labels/demo"]  # fmt: skip
+        assert main(args) == 0
+        return read_manifest(out).rows
+
+
+def test_ambiguous_figure_refused_at_plan_time() -> None:
+    def two_final_ce(config) -> None:
+        config["grid"]["hypotheses"].append(
+            {"name": "longer", "set": {"train.loss.kind": "ce", "train.epochs": 2}}
+        )
+
+    points = _demo_plan(two_final_ce).points
+    with pytest.raises(WorkflowError, match=r"fig3: grid points 0 \(final\), 2 \(longer\)"):
+        wf.figures_for(points)
+    # a grid without any CE run feeds only Figure 5
+    emd = _demo_plan(lambda c: c["grid"]["hypotheses"][0]["product"].update(
+        {"train.loss.kind": ["emd2"]})).points  # fmt: skip
+    assert wf.figures_for(emd) == ["fig5"]
+
+
+def _log_point_run(client, exp_id: str, point) -> None:
+    """A FINISHED run tagged as the grid task tags this point, with what figures read."""
+    import json as json_
+    import tempfile
+
+    from slamperf.tracking.runs import KIND_TAG
+
+    run = client.create_run(exp_id, tags={**wf.point_tags(point), KIND_TAG: "config"})
+    rid = run.info.run_id
+    for epoch in range(2):
+        client.log_metric(rid, "train.loss", 1.0 - 0.1 * epoch, step=epoch)
+        client.log_metric(rid, "val.loss", 1.2 - 0.1 * epoch, step=epoch)
+    matrix = (np.eye(5) * 0.6 + 0.08).tolist()
+    matrices = {f"val.{h}.aggregated_probs": matrix for h in ("t", "r")}
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "final.json"
+        path.write_text(json_.dumps({"epoch": 1, "matrices": matrices}))
+        client.log_artifact(rid, str(path), "matrices")
+    client.set_terminated(rid, "FINISHED")
+
+
+def test_figures_for_agrees_with_the_figure_builder(tmp_path: Path) -> None:
+    """The paper grid's runs, as tagged by the grid task, feed exactly figures_for's figures."""
+    from mlflow import MlflowClient
+
+    from slamperf.errors import TrackingError
+    from slamperf.tracking.figures import FIGURES, build_figures
+    from slamperf.tracking.store import init_store, sqlite_uri
+
+    config = wf.study_config({**read_yaml(REPO / "configs/kitti.yaml"), "kitti_root": "/x"})
+    root = str(_fake_kitti(tmp_path / "kitti"))
+    config["data"]["kitti_root"] = root
+    paper = wf.plan(config).points
+    # drop the +conv5 EMD² points: Figure 5 loses its run, the others keep theirs
+    kept = [p for p in paper if p.config["train"]["loss"]["kind"] != "emd2"
+            or p.config["train"]["freeze"]["schedule"] != "+conv5"]  # fmt: skip
+    where = wf.figure_where(config, kept)
+    assert where == {"slamperf.split": "random"}
+    expected = wf.figures_for(kept, where)
+    assert expected == ["fig2", "fig3", "fig4", "fig6"]
+    store = init_store(sqlite_uri(tmp_path / "mlflow.db"), "fig")
+    client = MlflowClient(store.tracking_uri)
+    for point in kept:
+        _log_point_run(client, store.experiment_id, point)
+    built = build_figures(store.tracking_uri, "fig", tmp_path / "out", only=expected, where=where)
+    assert {f.name for f in built.files} >= {f"{n}.png" for n in expected}
+    assert len(built.data["fig3"]["curves"]) == 4  # one line per freezing configuration
+    for name in sorted(set(FIGURES) - set(expected)):
+        with pytest.raises(TrackingError, match="no FINISHED run"):
+            build_figures(store.tracking_uri, "fig", tmp_path / name, only=[name], where=where)

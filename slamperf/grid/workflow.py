@@ -8,19 +8,35 @@ need. A point trains on the labels of its primary SLAM backend (the first of
 ``slam.backends``; a grid axis ``slam.backends: [[orbslam3], [kiss-icp]]`` varies it) with
 its ``labels.split``; other ``labels`` keys cannot vary inside a grid, since one label
 table per backend carries the RPE and classes.
+
+Preprocessing cache (``grid.cache``, on by default): one cache per primary backend's label
+table x model input size (``results/cache/<study>/<backend>/<H>x<W>``, built by the
+``cache`` rule); the re-split tables hold the same frames and images, so it serves every
+split. The workflow sets ``train.cache`` for every point by one override given to
+``slamperf grid expand`` (:func:`plan` applies the same override, so both compute the same
+point ids); a grid that varies the backend or the input size trains without a cache.
 """
 
 from __future__ import annotations
 
 import copy
+import json
+import shlex
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from slamperf.config import load_study
 from slamperf.errors import ConfigError, KittiFormatError, WorkflowError
-from slamperf.grid.expand import GridPoint, GridSpec, expand_grid, load_spec, table_path
+from slamperf.grid.expand import (
+    GridPoint,
+    GridSpec,
+    expand_grid,
+    load_spec,
+    set_dotted,
+    table_path,
+)
 
 #: Folder names below ``results/``: fixed paths, one per stage.
 RESULTS = Path("results")
@@ -82,10 +98,27 @@ class Plan:
     backends: list[str]
     points: list[GridPoint]
     tables: dict[str, GridPoint]
+    #: dotted key -> value given to ``slamperf grid expand --set`` (and applied to ``points``)
+    overrides: dict[str, Any] = field(default_factory=dict)
+    #: cache directory -> (label table it caches, ``HxW``)
+    caches: dict[str, tuple[str, str]] = field(default_factory=dict)
 
     @property
     def grid_dir(self) -> Path:
         return RESULTS / "grid" / self.study
+
+    def point(self, point_id: str) -> GridPoint:
+        """The grid point with id ``point_id``."""
+        for p in self.points:
+            if p.id == point_id:
+                return p
+        raise WorkflowError(f"no grid point has id {point_id}")
+
+    def set_flags(self) -> str:
+        """``--set KEY=VALUE`` flags of :attr:`overrides` for ``slamperf grid expand``."""
+        return " ".join(
+            shlex.quote(f"--set={key}={json.dumps(value)}") for key, value in self.overrides.items()
+        )
 
     def table_config(self, table: str) -> str:
         """Resolved config (written by grid expand) of a point that trains on ``table``."""
@@ -111,7 +144,14 @@ def plan(config: Mapping[str, Any], source: str = "config") -> Plan:
                 f"got {sequences}"
             )
     tables_dir = RESULTS / "labels" / study
-    points = expand_grid(grid_spec(config, source), config, source, tables_dir=tables_dir)
+    spec = grid_spec(config, source)
+    points = expand_grid(spec, config, source, tables_dir=tables_dir)
+    overrides, caches = cache_overrides(config, points)
+    if overrides:
+        config = copy.deepcopy(dict(config))
+        for key, value in overrides.items():
+            set_dotted(config, key, value, source)
+        points = expand_grid(spec, config, source, tables_dir=tables_dir)
     base_labels = {k: v for k, v in config["labels"].items() if k != "split"}
     backends = list(config["slam"]["backends"])
     tables: dict[str, GridPoint] = {}
@@ -127,7 +167,32 @@ def plan(config: Mapping[str, Any], source: str = "config") -> Plan:
             if backend not in backends:
                 backends.append(backend)
         tables.setdefault(table_path(tables_dir, point.config), point)
-    return Plan(study, root, sequences, backends, points, tables)
+    return Plan(study, root, sequences, backends, points, tables, overrides, caches)
+
+
+def cache_overrides(
+    config: Mapping[str, Any], points: list[GridPoint]
+) -> tuple[dict[str, Any], dict[str, tuple[str, str]]]:
+    """``{"train.cache": DIR}`` and ``{DIR: (table, HxW)}`` when every point can share one cache.
+
+    One cache per primary backend's label table x input size; the grid's points must agree
+    on both (else no override: each point would need its own ``train.cache``, which a single
+    ``grid expand --set`` cannot give). Off with ``grid.cache: false`` or an explicit
+    ``train.cache`` in the study config.
+    """
+    if not (config.get("grid") or {}).get("cache", True) or config["train"].get("cache"):
+        return {}, {}
+    combos = {
+        (p.config["slam"]["backends"][0], tuple(p.config["train"]["model"]["input_size"]))
+        for p in points
+    }
+    if len(combos) != 1:
+        return {}, {}
+    (backend, (height, width)), study = combos.pop(), config["study"]["name"]
+    size = f"{height}x{width}"
+    cache = str(RESULTS / "cache" / study / backend / size)
+    table = str(RESULTS / "labels" / study / backend / "table.parquet")
+    return {"train.cache": cache}, {cache: (table, size)}
 
 
 #: What a rule asks for when the config's resources section does not say.
@@ -178,14 +243,74 @@ def slam_args(config: Mapping[str, Any], backend: str) -> str:
     return " ".join(args)
 
 
-#: Figures of ``slamperf figures`` by the experiment group whose runs they need.
-FIGURES_BY_GROUP = {"exp1": ("fig2",), "exp2": ("fig3", "fig4"), "exp3": ("fig5", "fig6")}
+@dataclass(frozen=True)
+class FigureNeed:
+    """Which FINISHED runs a figure of :mod:`slamperf.tracking.figures` selects, by tags.
+
+    ``fixed``: tags that say what the figure is (a ``--where`` may not contradict them);
+    ``default``: tags a ``--where`` may replace; ``one``: the figure draws exactly one run
+    (else one run per ``slamperf.freeze``, the loss curves).
+    """
+
+    fixed: Mapping[str, str]
+    default: Mapping[str, str] = field(default_factory=dict)
+    one: bool = True
 
 
-def figures_for(points: list[GridPoint]) -> list[str]:
-    """The figures the grid's runs can feed (by their ``experiment_group`` tags)."""
-    groups = {p.tags.get("experiment_group") for p in points}
-    return [f for g, figs in FIGURES_BY_GROUP.items() if g in groups for f in figs]
+FREEZE_TAG, LOSS_TAG = "slamperf.freeze", "slamperf.loss"
+#: The selections of slamperf.tracking.figures (figure2, _loss_figure, _final_figure);
+#: tests/test_workflow.py builds the figures from a real store to check they agree.
+FIGURE_NEEDS: dict[str, FigureNeed] = {
+    "fig2": FigureNeed({FREEZE_TAG: "new-only"}, {LOSS_TAG: "ce"}),
+    "fig3": FigureNeed({}, {LOSS_TAG: "ce"}, one=False),
+    "fig4": FigureNeed({}, {LOSS_TAG: "ce"}, one=False),
+    "fig5": FigureNeed({FREEZE_TAG: "+conv5", LOSS_TAG: "emd2"}),
+    "fig6": FigureNeed({FREEZE_TAG: "+conv5", LOSS_TAG: "ce"}),
+}
+
+
+def point_tags(point: GridPoint) -> dict[str, str]:
+    """The MLflow tags the grid task gives this point's run (slamperf.grid.task.run_tags)."""
+    from slamperf.grid.manifest import ManifestRow
+    from slamperf.grid.task import run_tags
+
+    row = ManifestRow(point.index, point.id, point.hypothesis, Path(), Path(),
+                      dict(point.overrides), dict(point.tags))  # fmt: skip
+    return run_tags(row, point.config)
+
+
+def figure_where(config: Mapping[str, Any], points: list[GridPoint]) -> dict[str, str]:
+    """Tags every figure's runs must also have: the study's split when the grid has several."""
+    kinds = {p.config["labels"]["split"]["kind"] for p in points}
+    return {"slamperf.split": config["labels"]["split"]["kind"]} if len(kinds) > 1 else {}
+
+
+def figures_for(points: list[GridPoint], where: Mapping[str, str] | None = None) -> list[str]:
+    """The figures the grid's runs can feed, selected as ``slamperf figures`` selects runs.
+
+    Refuses a grid whose runs would make a figure ambiguous (two runs for a one-run figure,
+    or two runs of one freezing configuration in the loss curves): ``slamperf figures``
+    would fail on it after the whole grid has trained.
+    """
+    where = dict(where or {})
+    tagged = [(p, point_tags(p)) for p in points]
+    names = []
+    for name, need in FIGURE_NEEDS.items():
+        clash = {k: v for k, v in need.fixed.items() if where.get(k, v) != v}
+        if clash:
+            raise WorkflowError(f"{name}: figure tags {clash} contradict the selection {where}")
+        wanted = {**need.default, **where, **need.fixed}
+        hits = [(p, t) for p, t in tagged if all(t.get(k) == v for k, v in wanted.items())]
+        slots = [None] * len(hits) if need.one else [t.get(FREEZE_TAG) for _, t in hits]
+        if len(slots) != len(set(slots)):
+            points_ = ", ".join(f"{p.index} ({p.hypothesis})" for p, _ in hits)
+            raise WorkflowError(
+                f"{name}: grid points {points_} all match {wanted}; the figure needs one run "
+                f"{'in all' if need.one else 'per slamperf.freeze'} — tag them apart"
+            )
+        if hits:
+            names.append(name)
+    return names
 
 
 def figures_args(config: Mapping[str, Any], points: list[GridPoint]) -> str:
@@ -194,11 +319,13 @@ def figures_args(config: Mapping[str, Any], points: list[GridPoint]) -> str:
     When the grid trains on several splits (random 80/20 and sequence-held-out), the figures
     show the runs of the study's own ``labels.split.kind``; the results table has them all.
     """
-    args = []
-    figures = figures_for(points)
-    if figures:
-        args.append("--only " + " ".join(figures))
-    kinds = {p.config["labels"]["split"]["kind"] for p in points}
-    if len(kinds) > 1:
-        args.append(f"--where slamperf.split={config['labels']['split']['kind']}")
+    where = figure_where(config, points)
+    figures = figures_for(points, where)
+    if not figures:
+        raise WorkflowError(
+            "the grid feeds none of the paper's figures (slamperf.tracking.figures); "
+            f"it needs runs tagged as in {FIGURE_NEEDS}"
+        )
+    args = ["--only " + " ".join(figures)]
+    args += [f"--where {key}={value}" for key, value in where.items()]
     return " ".join(args)

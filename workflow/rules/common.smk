@@ -16,6 +16,7 @@ BENCH = f"results/benchmarks/{STUDY}"
 MANIFEST = f"results/grid/{STUDY}/manifest.csv"
 GRID_DONE = f"results/grid/{STUDY}/done.json"
 FIGURES = f"results/figures/{STUDY}"
+EVAL = f"results/eval/{STUDY}"
 SUMMARY = f"results/summary/{STUDY}.txt"
 MLFLOW_URI = "sqlite:///" + os.path.abspath("results/mlflow/mlflow.db")
 SET_ROOT = f"--set data.kitti_root={ROOT}" if "kitti_root" in CFG["data"] else ""
@@ -26,6 +27,8 @@ wildcard_constraints:
     seq=r"\d\d+",
     backend="|".join(PLAN.backends),
     split=r"split-[0-9a-f]+",
+    size=r"\d+x\d+",
+    id=r"[0-9a-f]+",
 
 
 def res(group, key):
@@ -73,3 +76,24 @@ def slam_flags(wildcards, input):
     if "vocabulary" in input.keys():
         flags += f" --vocabulary {input.vocabulary}"
     return flags
+
+
+# training grid: one array job (grid.executor: array) or one snakemake job per point (jobs)
+GRID = CFG.get("grid", {})
+EXECUTOR = GRID.get("executor", "array")
+
+
+def point_inputs(wildcards):
+    """A point's label table and, when the workflow set one, its preprocessing cache."""
+    train = PLAN.point(wildcards.id).config["train"]
+    return {"table": train["table"], **({"cache": train["cache"]} if train.get("cache") else {})}
+
+
+def evaluate_inputs(wildcards):
+    """The finished run (its result.json, or the whole array job) plus table and cache."""
+    done = (
+        {"done": GRID_DONE}
+        if EXECUTOR == "array"
+        else {"result": f"results/train/{STUDY}/{wildcards.id}/result.json"}
+    )
+    return {**done, **point_inputs(wildcards)}

@@ -2,10 +2,13 @@
 rule figures:
     input:
         GRID_DONE,
+        # the evaluations log into the same runs; the results table is built after them
+        expand(f"{EVAL}/{{id}}/evaluation.json", id=[p.id for p in PLAN.points]),
     output:
         report(
             directory(FIGURES),
             patterns=["{name}.png"],
+            caption="../report/figures.rst",
             category="Figures",
         ),
     log:

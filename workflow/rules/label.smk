@@ -8,7 +8,9 @@ rule label:
         plots=report(
             directory(f"results/labels/{STUDY}/{{backend}}/plots"),
             patterns=["{name}.png"],
+            caption="../report/labels.rst",
             category="Labels",
+            subcategory="{backend}",
         ),
     log:
         f"{LOGS}/label/{{backend}}.log",

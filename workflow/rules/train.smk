@@ -1,10 +1,27 @@
 # The training grid: expanded to a manifest, then run as ONE SLURM array job
 # (grid.executor: array, via `slamperf grid submit` on the submit host) or as one
 # snakemake job per point (grid.executor: jobs; local runs, or the slurm plugin).
-GRID = CFG.get("grid", {})
-EXECUTOR = GRID.get("executor", "array")
 TABLES = sorted(PLAN.tables)
 TRAIN = wf.rule_resources(CFG, "train")
+
+
+rule cache:
+    input:
+        lambda wildcards: PLAN.caches[f"results/cache/{STUDY}/{wildcards.backend}/{wildcards.size}"][0],
+    output:
+        directory(f"results/cache/{STUDY}/{{backend}}/{{size}}"),
+    log:
+        f"{LOGS}/cache/{{backend}}/{{size}}.log",
+    benchmark:
+        f"{BENCH}/cache/{{backend}}/{{size}}.tsv"
+    threads: res("cache", "cpus_per_task")
+    resources:
+        mem_mb=res("cache", "mem_mb"),
+        runtime=res("cache", "runtime"),
+        cpus_per_task=res("cache", "cpus_per_task"),
+    shell:
+        "slamperf cache build --table {input} --out {output} --size {wildcards.size}"
+        " --workers {threads} > {log} 2>&1"
 
 
 rule grid_expand:
@@ -21,9 +38,11 @@ rule grid_expand:
         f"{BENCH}/grid/expand.tsv"
     params:
         set_root=SET_ROOT,
+        sets=PLAN.set_flags(),
         study=STUDY,
     shell:
-        "slamperf grid expand --base {input.base} {params.set_root} --out {output.manifest}"
+        "slamperf grid expand --base {input.base} {params.set_root} {params.sets}"
+        " --out {output.manifest}"
         " --runs results/train/{params.study} --tables results/labels/{params.study} > {log} 2>&1"
 
 
@@ -34,6 +53,7 @@ if EXECUTOR == "array":
         input:
             manifest=MANIFEST,
             tables=TABLES,
+            caches=list(PLAN.caches),
         output:
             GRID_DONE,
         log:
@@ -81,11 +101,9 @@ else:
 
     rule train:
         input:
+            unpack(point_inputs),
             manifest=MANIFEST,
             experiment=f"results/mlflow/{STUDY}.experiment_id",
-            table=lambda wildcards: next(
-                p.config["train"]["table"] for p in PLAN.points if p.id == wildcards.id
-            ),
         output:
             f"results/train/{STUDY}/{{id}}/result.json",
         log:
@@ -94,7 +112,7 @@ else:
             f"{BENCH}/train/{{id}}.tsv"
         params:
             uri=MLFLOW_URI,
-            index=lambda wildcards: next(p.index for p in PLAN.points if p.id == wildcards.id),
+            index=lambda wildcards: PLAN.point(wildcards.id).index,
         threads: res("train", "cpus_per_task")
         resources:
             mem_mb=res("train", "mem_mb"),

@@ -1,0 +1,283 @@
+"""Evaluate a finished training run on its held-out split: ``slamperf evaluate``.
+
+Why a stage of its own: the held-out numbers of the paper (test split when the label
+table has one, else validation) should come from the final model as saved, by one code
+path for every grid point, with the baselines' numbers beside them, and land in the same
+MLflow run as the training. Training keeps what it needs while it runs (train/val metrics
+per epoch for the loss curves); the evaluation reads the run directory afterwards
+(``checkpoint.pt`` after the last epoch, ``result.json``, ``config.resolved.yaml``, see
+docs/design.md "Training run") and never changes it.
+
+Metrics are the training's own (:func:`slamperf.learn.train.evaluate`, which calls
+:func:`slamperf.learn.metrics.class_metrics`); baselines are
+:func:`slamperf.learn.baselines.run_baselines`, fitted on the training split and scored on
+the held-out split only. When the run's ``result.json`` already holds the baselines of that
+split (``train.baselines: true``) they are taken from there instead of being fitted again.
+
+Output folder: ``evaluation.json`` (written last, so its presence means the folder is
+complete) with flat keys as in result.json — ``{split}.{head}.{metric}``,
+``{split}.loss``, ``baseline.{name}.{split}.{head}.{metric}`` and ``matrices`` — and
+``confusion.png``/``confusion.pdf`` (rows: the model and each baseline, columns: heads).
+In MLflow the same numbers are logged with the prefix ``eval.`` (``eval.test.t.kappa``,
+``eval.baseline.features.test.t.kappa``) at the run's last epoch, so they never mix with
+the per-epoch histories training logged; files go under ``evaluation/``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import yaml
+
+from slamperf.atomic import write_text
+from slamperf.errors import TrackingError, TrainingError
+from slamperf.learn import checkpoint
+from slamperf.learn.baselines import HEADS, run_baselines
+from slamperf.learn.config import Formulation, TrainConfig, parse_train_config
+from slamperf.learn.data import Splits, load_splits
+from slamperf.learn.model import build_model
+from slamperf.learn.targets import Targets
+from slamperf.learn.train import _device, _identity, _torch_settings, build_datasets
+from slamperf.learn.train import evaluate as evaluate_split
+
+log = logging.getLogger(__name__)
+
+RUN_FILES = ("checkpoint.pt", "result.json", "config.resolved.yaml")
+EVALUATION_FILE = "evaluation.json"
+PLOT_STEM = "confusion"
+MLFLOW_PREFIX = "eval."
+ARTIFACT_DIR = "evaluation"
+SPLIT_TAG = "slamperf.evaluated_split"
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """What :func:`evaluate_run` wrote: the evaluation record and its files."""
+
+    record: dict[str, Any]
+    files: list[Path]
+
+    @property
+    def split(self) -> str:
+        return self.record["split"]
+
+
+def _read_run(run_dir: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(resolved config, result) of a finished run; refuses an unfinished or foreign folder."""
+    missing = [name for name in RUN_FILES if not (run_dir / name).is_file()]
+    if missing:
+        raise TrainingError(
+            f"{run_dir}: missing {missing}; expected a finished training run directory "
+            f"({', '.join(RUN_FILES)}; result.json is written when training ends)"
+        )
+    try:
+        config = yaml.safe_load((run_dir / "config.resolved.yaml").read_text())
+        result = json.loads((run_dir / "result.json").read_text())
+    except (OSError, ValueError, yaml.YAMLError) as err:
+        raise TrainingError(f"{run_dir}: unreadable run files: {err}") from err
+    if not isinstance(config, Mapping) or "train" not in config:
+        raise TrainingError(
+            f"{run_dir}/config.resolved.yaml: no 'train' section; expected the resolved config "
+            "slamperf train writes"
+        )
+    return dict(config), result
+
+
+def _targets(ckpt: Mapping[str, Any], K: int, path: Path) -> Targets:
+    """The training's target transform as saved in the checkpoint (regression statistics)."""
+    try:
+        saved = ckpt["targets"]
+        return Targets(
+            Formulation(saved["formulation"]),
+            K,
+            np.asarray(saved["log1p_mean"], dtype=np.float64),
+            np.asarray(saved["log1p_std"], dtype=np.float64),
+            np.asarray(saved["edges"], dtype=np.float64),
+        )
+    except (KeyError, ValueError, TypeError) as err:
+        raise TrainingError(f"{path}: checkpoint has no usable 'targets' entry ({err!r})") from err
+
+
+def _final_model(cfg: TrainConfig, path: Path) -> tuple[torch.nn.Module, Targets]:
+    """The model as training left it after its last epoch (not a mid-epoch checkpoint)."""
+    ckpt = checkpoint.load(path, _identity(cfg))
+    if (ckpt.get("epoch"), ckpt.get("step")) != (cfg.epochs, 0):
+        raise TrainingError(
+            f"{path}: checkpoint is at epoch {ckpt.get('epoch')} step {ckpt.get('step')}; "
+            f"expected the end of training (epoch {cfg.epochs} step 0)"
+        )
+    model = build_model(cfg.model.arch, cfg.K, cfg.model.formulation, cfg.model.conv1_init, None)
+    model.load_state_dict(ckpt["model"])
+    return model, _targets(ckpt, cfg.K, path)
+
+
+def held_out(splits: Splits) -> str:
+    """``test`` when the table has a test split, else ``val``."""
+    return "test" if len(splits.test) else "val"
+
+
+def _baselines(
+    splits: Splits, split: str, cfg: TrainConfig, result: Mapping[str, Any]
+) -> tuple[dict[str, float], dict[str, list[list[float]]], str]:
+    """Baselines on ``split``: from result.json when training computed them, else fitted."""
+
+    def of_split(key: str) -> bool:
+        parts = key.split(".")
+        return parts[0] == "baseline" and len(parts) > 3 and parts[2] == split
+
+    metrics = {k: v for k, v in result.items() if of_split(k)}
+    if metrics:
+        matrices = {k: v for k, v in (result.get("matrices") or {}).items() if of_split(k)}
+        return metrics, matrices, "result.json"
+    empty = splits.train.iloc[:0]
+    # only the training split (to fit) and the held-out one: no features of the other split
+    subset = Splits(
+        train=splits.train,
+        val=splits.val if split == "val" else empty,
+        test=splits.test if split == "test" else empty,
+    )
+    metrics, matrices = run_baselines(subset, cfg.K, cfg.model.input_size, cfg.seed)
+    keep = {k: v for k, v in metrics.items() if of_split(k)}
+    return keep, {k: v for k, v in matrices.items() if of_split(k)}, "computed"
+
+
+def _confusion_figure(record: Mapping[str, Any], stem: Path) -> list[Path]:
+    """Confusion matrices of the model and every baseline on the evaluated split."""
+    from slamperf.tracking.plots import draw_matrix, new_figure, save_figure
+
+    split, matrices = record["split"], record["matrices"]
+    rows = [("model", f"{split}")] + [
+        (name, f"baseline.{name}.{split}") for name in record["baseline_names"]
+    ]
+    fig = new_figure(6.4, 2.9 * len(rows))
+    axes = fig.subplots(len(rows), len(HEADS), squeeze=False)
+    for r, (name, prefix) in enumerate(rows):
+        for h, head in enumerate(HEADS):
+            kappa = record[f"{prefix}.{head}.kappa"]
+            title = f"{name}, {head} ({split}, QWK {kappa:.2f})"
+            draw_matrix(axes[r, h], matrices[f"{prefix}.{head}.confusion"], title, fmt=".0f")
+    fig.suptitle(f"confusion matrices ({split}, {record['counts'][split]} frames)")
+    return save_figure(fig, stem)
+
+
+def evaluate_run(
+    run_dir: str | Path, out_dir: str | Path, table: str | Path | None = None
+) -> Evaluation:
+    """Evaluate ``run_dir``'s final model on the held-out split of ``table``; write ``out_dir``.
+
+    ``table``: the label table (default: the run's ``train.table``); its splits must be the
+    ones the model was trained with (same rows marked train), which the caller vouches for.
+    """
+    run_dir, out_dir = Path(run_dir), Path(out_dir)
+    config, result = _read_run(run_dir)
+    if table is not None:
+        config = {**config, "train": {**config["train"], "table": str(table)}}
+    cfg = parse_train_config(config)
+    splits = load_splits(cfg.table, cfg.K, cfg.fold)
+    split = held_out(splits)
+    device = _device(cfg)
+    with _torch_settings(cfg, device):
+        model, targets = _final_model(cfg, run_dir / "checkpoint.pt")
+        model = model.to(device)
+        frame = getattr(splits, split)
+        dataset = build_datasets(cfg, splits)[split]  # the run's train.cache when it had one
+        metrics, matrices = evaluate_split(model, dataset, cfg, targets, device, split)
+    base_metrics, base_matrices, source = _baselines(splits, split, cfg, result)
+    names = sorted({k.split(".")[1] for k in base_metrics})
+    record: dict[str, Any] = {
+        **metrics,
+        **base_metrics,
+        "matrices": {**matrices, **base_matrices},
+        "split": split,
+        "counts": {"train": len(splits.train), split: len(frame)},
+        "baseline_names": names,
+        "baselines_from": source,
+        "epochs": cfg.epochs,
+        "run_dir": str(run_dir.resolve()),
+        "table": str(cfg.table),
+    }
+    out_dir.mkdir(parents=True, exist_ok=True)
+    files = _confusion_figure(record, out_dir / PLOT_STEM)
+    path = out_dir / EVALUATION_FILE
+    write_text(path, json.dumps(record, indent=1, sort_keys=True) + "\n")
+    log.info(
+        "%s: %s (%d frames) t.kappa %.3f r.kappa %.3f -> %s",
+        run_dir, split, len(frame), record[f"{split}.t.kappa"], record[f"{split}.r.kappa"], path,
+    )  # fmt: skip
+    return Evaluation(record, [*files, path])
+
+
+def find_training_run(
+    uri: str,
+    experiment: str,
+    run_dir: str | Path,
+    *,
+    run_id: str | None = None,
+    config_hash: str | None = None,
+) -> str:
+    """The MLflow run that logged the training of ``run_dir``.
+
+    As :mod:`slamperf.tracking.runs` finds a run again on resume: by the tag
+    ``slamperf.config_hash`` (the grid point's id, what the grid task tags) when given,
+    else by ``slamperf.run_dir`` (the run directory the observer recorded); ``run_id``
+    skips the search.
+    """
+    from mlflow import MlflowClient
+    from mlflow.exceptions import MlflowException
+
+    from slamperf.tracking.runs import CONFIG_HASH_TAG, find_runs
+    from slamperf.tracking.store import experiment_id
+    from slamperf.tracking.tags import PREFIX
+
+    if run_id:
+        try:
+            MlflowClient(tracking_uri=uri).get_run(run_id)
+        except MlflowException as err:
+            raise TrackingError(f"{uri}: no run {run_id}: {err}") from err
+        return run_id
+    exp_id = experiment_id(uri, experiment)
+    tag, value = (
+        (CONFIG_HASH_TAG, config_hash)
+        if config_hash
+        else (f"{PREFIX}run_dir", str(Path(run_dir).resolve()))
+    )
+    found = find_runs(uri, exp_id, tag, value)
+    if not found:
+        raise TrackingError(
+            f"{uri}: experiment {experiment!r} has no run with {tag}={value}; was the training "
+            "logged there (slamperf grid task --tracking-uri)? Or pass --run-id"
+        )
+    if len(found) > 1:
+        log.warning("%s=%s has %d runs; using the oldest", tag, value, len(found))
+    return found[0].info.run_id
+
+
+def log_evaluation(uri: str, run_id: str, evaluation: Evaluation) -> None:
+    """Log the evaluation's numbers (prefix ``eval.``) and files into the training's run.
+
+    Step = the run's last epoch, like the observer's final metrics. The run's status is left
+    as training ended it (FINISHED).
+    """
+    from mlflow import MlflowClient
+    from mlflow.entities import Metric, RunTag
+
+    from slamperf.tracking.observer import numeric_items
+
+    client = MlflowClient(tracking_uri=uri)
+    record = evaluation.record
+    step, stamp = max(int(record["epochs"]) - 1, 0), int(time.time() * 1000)
+    numbers = numeric_items({k: v for k, v in record.items() if "." in k})
+    metrics = [Metric(f"{MLFLOW_PREFIX}{k}", v, stamp, step) for k, v in numbers.items()]
+    for start in range(0, len(metrics), 1000):
+        client.log_batch(run_id, metrics=metrics[start : start + 1000])
+    client.log_batch(run_id, tags=[RunTag(SPLIT_TAG, evaluation.split)])
+    for path in evaluation.files:
+        client.log_artifact(run_id, str(path), ARTIFACT_DIR)
