@@ -12,6 +12,8 @@ import json
 import os
 import signal
 import subprocess
+import sys
+import tarfile
 import time
 from pathlib import Path
 
@@ -59,8 +61,9 @@ def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return write_sequence(tmp_path_factory.mktemp("cscene"), N)
 
 
-def leftover_containers(client) -> list:
-    return client.containers.list(all=True, filters={"label": "slamperf=slam"})
+def leftover_containers(client, image: str) -> list:
+    """SLAM containers of ``image`` still there (benchmarks may run the project image)."""
+    return client.containers.list(all=True, filters={"label": "slamperf=slam", "ancestor": image})
 
 
 def test_orbslam2_standin_plumbing_and_reset_alignment(client, standins, scene, tmp_path) -> None:
@@ -83,11 +86,26 @@ def test_orbslam2_standin_plumbing_and_reset_alignment(client, standins, scene, 
     np.testing.assert_array_equal(est.frames, np.arange(4, N))
     assert est.states[:5] == (FrameState.LOST,) * 4 + (FrameState.REINITIALISED,)
     np.testing.assert_allclose(est.poses[:, 2, 3], 0.5 * np.arange(N - 4))
-    assert record["image"] == standins["orbslam2"] and "sha256:" in record["image_digest"]
+    image = client.images.get(standins["orbslam2"])
+    assert record["image"] == standins["orbslam2"]
+    assert record["image_digest"] == image.attrs["RepoDigests"][0]
+    assert record["image_digest"].startswith("localhost/slamperf-orbslam2-standin@sha256:")
     assert record["runtime"] == "podman" and record["exit_code"] == 0
+    assert record["user"] == "65534:65534"
+    assert record["limits"] == {
+        "timeout_s": 3600.0,
+        "cpus": 1.5,
+        "memory": "256m",
+        "user": "65534:65534",
+    }
+    assert json.loads((out / "run.json").read_text()) == record
+    assert {"version", "settings", "seed", "wall_s", "frames_per_s", "host", "started"} <= set(
+        record
+    )
+    assert record["settings"] == {"env": {"STANDIN_DROP_FIRST": "4"}} and record["frames"] == N
     assert all(p.stat().st_uid == os.getuid() for p in (out / "raw").iterdir())
     assert json.loads((out / "raw" / "job.json").read_text())["n_frames"] == N
-    assert leftover_containers(client) == []
+    assert leftover_containers(client, standins["orbslam2"]) == []
 
 
 def test_container_exit_code_is_an_error_with_log_tail(client, standins, scene, tmp_path) -> None:
@@ -96,10 +114,14 @@ def test_container_exit_code_is_an_error_with_log_tail(client, standins, scene, 
     ):
         run_slam(
             "orbslam2", scene, tmp_path / "run", runtime=Runtime.PODMAN, image=standins["orbslam2"],
-            options={"env": {"STANDIN_EXIT_CODE": "3"}},
+            options={"env": {"STANDIN_EXIT_CODE": "3"}}, limits=Limits(user="0:0"),
         )  # fmt: skip
     assert not (tmp_path / "run").exists()
-    assert leftover_containers(client) == []
+    # even root inside cannot write the image's file system, only /out
+    log = (tmp_path / "run.failed-log.txt").read_text()
+    assert "uid=0" in log and "root file system is read-only" in log
+    assert "sequence is read-only" in log
+    assert leftover_containers(client, standins["orbslam2"]) == []
 
 
 def test_container_timeout_kills_and_removes_it(client, standins, scene, tmp_path) -> None:
@@ -111,7 +133,7 @@ def test_container_timeout_kills_and_removes_it(client, standins, scene, tmp_pat
         )  # fmt: skip
     assert time.monotonic() - start < 60
     assert not (tmp_path / "run").exists()
-    assert leftover_containers(client) == []
+    assert leftover_containers(client, standins["orbslam2"]) == []
 
 
 def test_missing_image_and_container_only_backend(standins, scene, tmp_path) -> None:
@@ -133,12 +155,6 @@ def test_loam_standin_fewer_poses_aligned_by_timestamp(client, standins, scene, 
     np.testing.assert_allclose(est.poses[:, 2, 3], 0.5 * keep, atol=1e-9)
     np.testing.assert_allclose(est.poses[:, :2, 3], 0.0, atol=1e-9)
     assert est.states[2] is FrameState.LOST and est.states[3] is FrameState.REINITIALISED
-
-
-def test_apptainer_absent_is_a_clear_error(scene, tmp_path, monkeypatch) -> None:
-    monkeypatch.setenv("PATH", "/nonexistent")
-    with pytest.raises(SlamError, match=r"apptainer: not found on PATH"):
-        run_slam("kiss-icp", scene, tmp_path / "run", runtime=Runtime.APPTAINER, image="x.sif")
 
 
 @pytest.fixture(scope="module")
@@ -170,34 +186,76 @@ def test_project_image_runs_orbslam3_and_kiss_icp(project_image, scene, tmp_path
     )
     assert record["image"] == project_image and record["exit_code"] == 0
     assert record["version"].startswith("pyorbslam3")
+    assert record["user"] == f"{os.getuid()}:{os.getgid()}"  # "auto": the caller's ids
     est = read_estimate(tmp_path / "orb")
     assert len(est.frames) >= N - 2
     rel_e = np.linalg.inv(est.poses[:-1]) @ est.poses[1:]
     rel_g = np.linalg.inv(gt[est.frames][:-1]) @ gt[est.frames][1:]
     err = np.linalg.norm(rel_e[:, :3, 3] - rel_g[:, :3, 3], axis=1)
     assert np.median(err) < 0.1, err
-    # KISS-ICP is deterministic: the container must reproduce the native run
-    run_slam("kiss-icp", scene, tmp_path / "kiss", runtime=Runtime.PODMAN)
+    # KISS-ICP is deterministic: the container must reproduce the native run, also as the
+    # image's non-root USER (files come back to the caller)
+    record = run_slam(
+        "kiss-icp", scene, tmp_path / "kiss", runtime=Runtime.PODMAN, limits=Limits(user="image")
+    )
+    assert record["user"] == "1000:1000"
+    assert all(p.stat().st_uid == os.getuid() for p in (tmp_path / "kiss" / "raw").iterdir())
     run_slam("kiss-icp", scene, tmp_path / "kiss-native")
     inside, native = read_estimate(tmp_path / "kiss"), read_estimate(tmp_path / "kiss-native")
     np.testing.assert_array_equal(inside.frames, np.arange(N))
     np.testing.assert_allclose(inside.poses, native.poses, atol=1e-6)
 
 
-def test_ctrl_c_removes_the_container(client, standins, scene, tmp_path) -> None:
-    def interrupt(signum, frame):
-        raise KeyboardInterrupt
-
-    old = signal.signal(signal.SIGALRM, interrupt)
-    signal.setitimer(signal.ITIMER_REAL, 4.0)
+def test_sigint_to_slam_run_removes_the_container(client, standins, scene, tmp_path) -> None:
+    """Ctrl-C of a real ``slamperf slam run``; while it runs, the engine shows the limits."""
+    out = tmp_path / "run"
+    cmd = [
+        str(Path(sys.executable).parent / "slamperf"), "slam", "run", "--backend", "orbslam2",
+        "--sequence", str(scene), "--out", str(out), "--runtime", "podman",
+        "--image", standins["orbslam2"], "--cpus", "0.5", "--memory", "300m", "--user", "image",
+        "--option", 'env={"STANDIN_SLEEP_S": "120"}',
+    ]  # fmt: skip
+    assert leftover_containers(client, standins["orbslam2"]) == []
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
-        with pytest.raises(KeyboardInterrupt):
-            run_slam(
-                "orbslam2", scene, tmp_path / "run", runtime=Runtime.PODMAN,
-                image=standins["orbslam2"], options={"env": {"STANDIN_SLEEP_S": "120"}},
-            )  # fmt: skip
+        deadline = time.monotonic() + 90
+        while not (running := leftover_containers(client, standins["orbslam2"])):
+            assert proc.poll() is None, proc.stdout.read().decode()
+            assert time.monotonic() < deadline, "no container appeared"
+            time.sleep(0.2)
+        attrs = client.api.inspect_container(running[0].id)
+        host = attrs["HostConfig"]
+        assert host["NanoCpus"] == 500_000_000 or (host["CpuQuota"], host["CpuPeriod"]) == (
+            50_000,
+            100_000,
+        )
+        assert host["Memory"] == 300 * 2**20
+        assert host["NetworkMode"] == "none" and host["ReadonlyRootfs"] is True
+        assert attrs["Config"]["User"] == "65534:65534"  # the image's non-root USER
+        modes = {m["Destination"]: m["RW"] for m in attrs["Mounts"]}
+        assert modes["/data/sequence"] is False and modes["/out"] is True
+        assert [d for d, rw in modes.items() if rw] == ["/out"]
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=60)
     finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, old)
-    assert leftover_containers(client) == []
-    assert not (tmp_path / "run").exists()
+        if proc.poll() is None:  # a failed assertion above: still clean up through Ctrl-C
+            proc.send_signal(signal.SIGINT)
+            proc.wait(timeout=60)
+    assert proc.returncode != 0
+    assert leftover_containers(client, standins["orbslam2"]) == []
+    assert not out.exists() and (tmp_path / "run.failed-log.txt").exists()
+
+
+def test_oci_archive_for_apptainer(standins, tmp_path) -> None:
+    """`podman save --format oci-archive`, the verifiable half of building a .sif offline."""
+    archive = tmp_path / "standin.oci.tar"
+    cmd = ["podman", "save", "--format", "oci-archive", "-o", str(archive), standins["loam"]]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    with tarfile.open(archive) as tar:
+        names = set(tar.getnames())
+        index = json.load(tar.extractfile("index.json"))
+    assert {"oci-layout", "index.json"} <= names
+    manifest = index["manifests"][0]
+    assert manifest["mediaType"] == "application/vnd.oci.image.manifest.v1+json"
+    assert f"blobs/sha256/{manifest['digest'].removeprefix('sha256:')}" in names

@@ -174,7 +174,9 @@ def test_replay_13_column_subset_and_coverage(
     assert est.states[:3] == (T, L, R)
     # a trajectory that does not cover the sequence is refused and leaves nothing behind
     with pytest.raises(
-        SlamError, match=r"covers 2271 of 4541 frames \(50%\), expected at least 90%"
+        SlamError,
+        match=r"covers 2271 of 4541 frames \(50%\), expected at least 90%; log tail:\n"
+        r"(.|\n)*replay: copied .*sub.txt \(2271 rows\)",
     ):
         run_slam(
             "replay",

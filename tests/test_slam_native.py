@@ -8,6 +8,7 @@ import shutil
 import signal
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from slam_scene import write_sequence
@@ -79,6 +80,34 @@ def test_orbslam3_tracks_the_rendered_scene(scene: Path, vocabulary: Path, tmp_p
     )
     assert "Camera.bf: 129.6" in (out / "raw" / "orbslam3.yaml").read_text()
     assert "New Map created" in (out / "log.txt").read_text()  # ORB-SLAM3's own output
+
+
+def test_orbslam3_map_reset_aligned_by_timestamp(
+    scene: Path, vocabulary: Path, tmp_path: Path
+) -> None:
+    """Blank frames 10-13: ORB-SLAM3 loses track, resets its young map, starts a new one.
+
+    Its KITTI saver then writes fewer rows than frames (and not the last ones: which frames
+    they belong to cannot be told from the file); the TUM stamps place the new map's poses.
+    """
+    seq = copy_scene(scene, tmp_path)
+    for i in range(10, 14):
+        for cam in ("image_0", "image_1"):
+            cv2.imwrite(str(seq / cam / f"{i:06d}.png"), np.zeros((160, 480), np.uint8))
+    out = tmp_path / "run"
+    run_slam("orbslam3", seq, out, options={"vocabulary": str(vocabulary)}, min_coverage=0.3)
+    assert "Active map reset" in (out / "log.txt").read_text()
+    assert len(kitti.read_poses(out / "raw" / "orbslam3_kitti.txt")) < N_FRAMES
+    est = read_estimate(out)
+    first = int(est.frames[0])
+    assert 14 <= first <= 16
+    np.testing.assert_array_equal(est.frames, np.arange(first, N_FRAMES))
+    # the discarded map's frames were tracked at the time but have no estimate: lost
+    assert est.states[:first] == (FrameState.LOST,) * first
+    assert est.states[first] is FrameState.REINITIALISED
+    assert set(est.states[first + 1 :]) == {FrameState.TRACKED}
+    gt = kitti.read_poses(scene.parent.parent / "poses" / "00.txt")
+    assert step_errors(est.poses, gt[est.frames]).max() < 0.2  # steps are 0.5 m
 
 
 def test_kiss_icp_on_the_rendered_scene(scene: Path, tmp_path: Path) -> None:

@@ -15,6 +15,7 @@ right=$(find "$seq/image_1" -name '*.png' | wc -l)
 echo "orbslam2-standin: job n_frames=$n settings=$settings image_0=$left image_1=$right uid=$(id -u)"
 [[ $left == "$n" && $right == "$n" ]] || { echo "orbslam2-standin: image counts differ" >&2; exit 65; }
 if touch "$seq/.probe" 2>/dev/null; then echo "orbslam2-standin: sequence is WRITABLE"; else echo "orbslam2-standin: sequence is read-only"; fi
+if touch /.probe 2>/dev/null; then echo "orbslam2-standin: root file system is WRITABLE"; else echo "orbslam2-standin: root file system is read-only"; fi
 ifaces=$(awk -F: 'NR > 2 {gsub(/ /, "", $1); printf "%s ", $1}' /proc/net/dev)
 echo "orbslam2-standin: network interfaces: ${ifaces}"
 if [[ -r /sys/fs/cgroup/cpu.max ]]; then  # cgroup v2

@@ -14,7 +14,7 @@ from slamperf.config import read_yaml
 from slamperf.errors import ConfigError
 from slamperf.learn import weights
 from slamperf.learn.config import Arch
-from slamperf.learn.train import TrainingInterrupted, train
+from slamperf.learn.train import TrainingInterrupted, profile_training, train
 
 log = logging.getLogger(__name__)
 
@@ -26,6 +26,10 @@ def _train(args: argparse.Namespace) -> int:
         section["table"] = args.table
     if args.cache:
         section["cache"] = args.cache
+    if args.profile_steps is not None:
+        profile = profile_training(section, args.out, args.profile_steps)
+        print(json.dumps(profile, indent=1, sort_keys=True))
+        return 0
     try:
         result = train(section, args.out, resume=args.resume)
     except TrainingInterrupted as err:
@@ -80,6 +84,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--cache", help="cache directory (slamperf cache build); overrides train.cache")
     p.add_argument("--out", required=True, help="run directory")
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
+    p.add_argument(
+        "--profile-steps",
+        type=int,
+        metavar="N",
+        help="only time N training steps (after one warm-up step): data wait vs compute "
+        "seconds and shares, printed and written to RUN_DIR/profile.json; no checkpoint",
+    )
     p.set_defaults(func=_train)
 
     e = subparsers.add_parser(

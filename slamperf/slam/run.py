@@ -118,6 +118,7 @@ def run_slam(
             "runtime": runtime.value,
             "image": outcome.image,
             "image_digest": outcome.image_digest,
+            "user": outcome.user,
             "settings": be.settings(),
             "limits": asdict(limits),
             "min_coverage": min_coverage,

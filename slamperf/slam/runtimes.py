@@ -3,8 +3,8 @@
 Every runtime streams the job's stdout and stderr into ``log.txt`` as they come, enforces a
 wall-clock timeout, and cleans up on every exit path (timeout, error, Ctrl-C): the child's
 process group is killed, a container is removed. Containers get no network, the sequence and
-extra inputs read-only, the raw output directory as the only writable mount, a non-root user
-(the caller's) unless told otherwise, and CPU/memory limits.
+extra inputs read-only, the raw output directory as the only writable mount, the caller's user
+(or the image's non-root ``USER`` with ``user="image"``), and CPU/memory limits.
 """
 
 from __future__ import annotations
@@ -44,9 +44,10 @@ class Limits:
     timeout_s: float = 3600.0
     cpus: float = 2.0
     memory: str = "8g"
-    # "auto": the caller's uid:gid, so the job reads what the caller can read (a dataset
-    # written with mode 0600 included) and its files belong to the caller; "image": the
-    # image's USER; or "UID:GID".
+    # "auto": the caller's uid:gid, so the job reads what the caller can read (files slamperf
+    # wrote atomically are mode 0600) and its files belong to the caller; a root caller thus
+    # runs the job as root. "image": the image's USER (non-root in the project's and the
+    # stand-in images); or "UID:GID".
     user: str = "auto"
 
 
@@ -67,6 +68,7 @@ class Outcome:
     wall_s: float
     image: str | None = None
     image_digest: str | None = None
+    user: str | None = None  # uid:gid (or name) the job ran as
 
 
 class JobTimeout(SlamError):
@@ -104,7 +106,11 @@ def run_native(job: Job, log_path: Path, limits: Limits) -> Outcome:
         except BaseException:
             _kill_group(proc)
             raise
-    return Outcome(code, time.perf_counter() - start)
+    return Outcome(code, time.perf_counter() - start, user=_caller())
+
+
+def _caller() -> str:
+    return f"{os.getuid()}:{os.getgid()}"
 
 
 def _kill_group(proc: subprocess.Popen[Any]) -> None:
@@ -141,18 +147,23 @@ def docker_client(runtime: Runtime) -> Any:
     return client
 
 
-def _user(limits: Limits) -> str | None:
+def container_user(limits: Limits, image_user: str) -> str:
+    """The user a container runs as, from ``limits.user`` and the image's ``USER`` ("" = root)."""
+    if limits.user == "auto":
+        return _caller()
     if limits.user == "image":
-        return None
-    if limits.user != "auto":
-        return limits.user
-    return f"{os.getuid()}:{os.getgid()}"
+        return image_user or "0:0"
+    return limits.user
+
+
+def _is_root(user: str) -> bool:
+    return user.split(":")[0] in ("0", "root")
 
 
 @contextlib.contextmanager
-def _writable_for(path: Path, user: str | None) -> Iterator[None]:
+def _writable_for(path: Path, user: str) -> Iterator[None]:
     """Let another container user write ``path``; afterwards give the files back to us (root)."""
-    if user in (None, "0:0", "0") or os.getuid() != 0:
+    if _is_root(user) or os.getuid() != 0:
         yield
         return
     os.chmod(path, 0o777)
@@ -188,7 +199,7 @@ def run_docker(
             f"{runtime.value}: image {image!r} not found (build or pull it first)"
         ) from err
     digest = (img.attrs.get("RepoDigests") or [img.id])[0]
-    user = _user(limits)
+    user = container_user(limits, img.attrs.get("Config", {}).get("User") or "")
     writable = [m.host for m in mounts if not m.read_only]
     kwargs: dict[str, Any] = {
         "command": list(job.argv) or None,
@@ -202,9 +213,8 @@ def run_docker(
         "tmpfs": {"/tmp": "rw,size=1g"},
         "labels": {"slamperf": "slam"},
         "detach": True,
+        "user": user,
     }
-    if user:
-        kwargs["user"] = user
     if limits.cpus:
         kwargs["nano_cpus"] = int(limits.cpus * 1e9)
     if limits.memory:
@@ -237,37 +247,64 @@ def run_docker(
             if container is not None:
                 with contextlib.suppress(Exception):
                     container.remove(force=True)
-    return Outcome(code, time.perf_counter() - start, image, digest)
+    return Outcome(code, time.perf_counter() - start, image, digest, user)
 
 
 # --------------------------------------------------------------------------- apptainer
+APPTAINER_INSTALL = (
+    "install Apptainer (https://apptainer.org/docs/admin/main/installation.html: the .deb/.rpm "
+    "packages of its releases, or `module load apptainer` on an HPC cluster; it is not in "
+    "Debian 12's archive nor on PyPI), or use --runtime podman|docker"
+)
+
+
+def apptainer_argv(
+    exe: str, image: str, job: Job, mounts: Sequence[Mount], limits: Limits
+) -> list[str]:
+    """The ``apptainer exec|run`` command line of a job; pure, so it is tested without Apptainer.
+
+    ``--containall`` (own PID/IPC namespaces, empty /tmp and $HOME, clean environment) and
+    ``--no-home`` keep the host out; ``--net --network none`` leaves only loopback (the one
+    network type unprivileged users may ask for); each mount is a ``--bind host:target:ro|rw``,
+    the raw output directory the only ``rw`` one. The job runs as the calling user (Apptainer
+    does not switch users). CPU/memory limits become ``--cpus``/``--memory`` (cgroups: needs
+    cgroups v2 for unprivileged users; set them to 0/"" where a SLURM job's cgroup bounds it).
+    An empty ``job.argv`` runs the image's own runscript (``run``), as the container-only
+    backends' entrypoints do.
+    """
+    argv = [exe, "exec" if job.argv else "run", "--containall", "--no-home", "--cleanenv"]
+    argv += ["--net", "--network", "none"]
+    if limits.cpus:
+        argv += ["--cpus", f"{limits.cpus:g}"]
+    if limits.memory:
+        argv += ["--memory", limits.memory]
+    for m in mounts:
+        argv += ["--bind", f"{m.host.resolve()}:{m.target}:{'ro' if m.read_only else 'rw'}"]
+    for key, value in job.env.items():
+        argv += ["--env", f"{key}={value}"]
+    return [*argv, image, *job.argv]
+
+
 def run_apptainer(
     image: str, job: Job, mounts: Sequence[Mount], log_path: Path, limits: Limits
 ) -> Outcome:
-    """Run the job with ``apptainer exec`` (or ``run`` for the image's own entrypoint)."""
+    """Run the job with ``apptainer exec`` (or ``run`` for the image's own entrypoint).
+
+    ``image`` is a ``.sif`` file (its sha256 is recorded as the digest) or any URI Apptainer
+    takes (``docker-daemon://…``, ``oras://…``; no digest recorded).
+    """
+    sif = Path(image)
+    if "://" not in image and not sif.is_file():
+        raise SlamError(f"apptainer runtime: image {image!r} not found (expected a .sif file)")
     exe = shutil.which("apptainer")
     if exe is None:
         raise SlamError(
-            "apptainer: not found on PATH; install Apptainer, or use --runtime podman|docker"
+            f"apptainer runtime: no `apptainer` executable on PATH; {APPTAINER_INSTALL}"
         )
-    binds = [f"{m.host.resolve()}:{m.target}:{'ro' if m.read_only else 'rw'}" for m in mounts]
-    argv = [
-        exe,
-        "exec" if job.argv else "run",
-        "--containall",
-        "--cleanenv",
-        "--no-home",
-        "--net",
-        "--network",
-        "none",
-    ]
-    for bind in binds:
-        argv += ["--bind", bind]
-    for key, value in job.env.items():
-        argv += ["--env", f"{key}={value}"]
-    argv += [image, *job.argv]
     digest = None
-    if Path(image).is_file():
-        digest = "sha256:" + hashlib.sha256(Path(image).read_bytes()).hexdigest()
+    if sif.is_file():
+        with sif.open("rb") as fh:
+            digest = "sha256:" + hashlib.file_digest(fh, "sha256").hexdigest()
+    argv = apptainer_argv(exe, image, job, mounts, limits)
     outcome = run_native(Job(tuple(argv)), log_path, limits)
-    return Outcome(outcome.exit_code, outcome.wall_s, image, digest)
+    return Outcome(outcome.exit_code, outcome.wall_s, image, digest, _caller())

@@ -11,6 +11,7 @@ vocabulary) read-only under :data:`CONTAINER_INPUTS`.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import json
 from collections.abc import Mapping
@@ -21,6 +22,7 @@ from typing import Any, ClassVar, Protocol
 from slamperf.errors import SlamError
 from slamperf.kitti import KittiSequence
 from slamperf.slam.contract import Estimate
+from slamperf.slam.settings import parse_options
 
 CONTAINER_SEQUENCE = "/data/sequence"
 CONTAINER_OUT = "/out"
@@ -103,3 +105,30 @@ class Backend(Protocol):
     def collect(self, raw: Path, seq: KittiSequence) -> Estimate:
         """Parse the job's raw output and align it to the sequence's frames."""
         ...
+
+
+class OptionsBackend:
+    """The members most backends share: typed options parsed from ``slam.<name>``, settings.
+
+    A backend subclasses this, sets the :class:`Backend` class variables and
+    ``options_type`` (a frozen dataclass), and adds ``version``, ``check``, ``job``,
+    ``collect``; it overrides ``settings``/``inputs`` where it has more to record or mount.
+    """
+
+    name: ClassVar[str]
+    options_type: ClassVar[type]
+
+    def __init__(self, options: Mapping[str, Any]) -> None:
+        self.options = parse_options(self.options_type, options, f"slam.{self.name}")
+
+    def settings(self) -> dict[str, Any]:
+        return dataclasses.asdict(self.options)
+
+    def inputs(self) -> dict[str, Path]:
+        return {}
+
+
+def worker_job(backend: str, paths: JobPaths, *args: str) -> Job:
+    """The job of a backend that runs in ``slamperf.slam.worker`` (natively or in the image)."""
+    argv = (paths.python, "-m", "slamperf.slam.worker", backend)
+    return Job((*argv, "--sequence", paths.sequence, "--out", paths.out, *args))

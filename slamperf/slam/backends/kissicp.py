@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Mapping
 from importlib import metadata
 from pathlib import Path
 from typing import Any, ClassVar
@@ -21,25 +20,32 @@ from tqdm import tqdm
 from slamperf import kitti
 from slamperf.errors import SlamError
 from slamperf.kitti import KittiSequence
-from slamperf.slam.backends.base import Job, JobPaths, Modality, check_lidar_input, write_timing
+from slamperf.slam.backends.base import (
+    Job,
+    JobPaths,
+    Modality,
+    OptionsBackend,
+    check_lidar_input,
+    worker_job,
+    write_timing,
+)
 from slamperf.slam.contract import Estimate, states_from_mask
-from slamperf.slam.settings import KissIcpOptions, parse_options
+from slamperf.slam.settings import KissIcpOptions
 
 POSES = "kissicp_velodyne_poses.txt"  # 12-column, velodyne frame, one row per scan
 
 
-class KissIcp:
+class KissIcp(OptionsBackend):
     """``kiss-icp``: LiDAR odometry; the project's own LOAM-class lidar backend."""
 
     name: ClassVar[str] = "kiss-icp"
     modality: ClassVar[Modality] = Modality.LIDAR
     native: ClassVar[bool] = True
-
-    def __init__(self, options: Mapping[str, Any]) -> None:
-        self.options = parse_options(KissIcpOptions, options, "slam.kiss-icp")
+    options_type: ClassVar[type] = KissIcpOptions
+    options: KissIcpOptions
 
     def settings(self) -> dict[str, Any]:
-        return dataclasses.asdict(self.options) | {"deskew": False}
+        return super().settings() | {"deskew": False}
 
     def version(self) -> str:
         return f"kiss-icp {metadata.version('kiss-icp')}"
@@ -47,25 +53,11 @@ class KissIcp:
     def check(self, seq: KittiSequence) -> None:
         check_lidar_input(seq, self.name)
 
-    def inputs(self) -> dict[str, Path]:
-        return {}
-
     def job(self, seq: KittiSequence, raw: Path, paths: JobPaths) -> Job:
         options = [
             f"--{k.replace('_', '-')}={v}" for k, v in dataclasses.asdict(self.options).items()
         ]
-        argv = (
-            paths.python,
-            "-m",
-            "slamperf.slam.worker",
-            self.name,
-            "--sequence",
-            paths.sequence,
-            "--out",
-            paths.out,
-            *options,
-        )
-        return Job(argv)
+        return worker_job(self.name, paths, *options)
 
     def collect(self, raw: Path, seq: KittiSequence) -> Estimate:
         poses_velo = kitti.read_poses(raw / POSES)

@@ -17,7 +17,7 @@ from __future__ import annotations
 import enum
 import json
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -25,10 +25,16 @@ import numpy as np
 
 from slamperf.errors import SlamError
 from slamperf.kitti import KittiSequence
-from slamperf.slam.backends.base import JOB_JSON, Job, JobPaths, Modality, check_lidar_input
+from slamperf.slam.backends.base import (
+    JOB_JSON,
+    Job,
+    JobPaths,
+    Modality,
+    OptionsBackend,
+    check_lidar_input,
+)
 from slamperf.slam.backends.orbslam3 import _read_tum
 from slamperf.slam.contract import Estimate, align_by_timestamp, states_from_mask
-from slamperf.slam.settings import parse_options
 
 ODOMETRY = "odometry.tum"
 
@@ -51,28 +57,30 @@ class LoamOptions:
     env: dict[str, str] = field(default_factory=dict)
 
 
-class Loam:
+class Loam(OptionsBackend):
     """``loam``: LOAM-family lidar odometry, only in a container."""
 
     name: ClassVar[str] = "loam"
     modality: ClassVar[Modality] = Modality.LIDAR
     native: ClassVar[bool] = False
+    options_type: ClassVar[type] = LoamOptions
+    options: LoamOptions
 
     def __init__(self, options: Mapping[str, Any]) -> None:
-        self.options = parse_loam(options)
-        self.frame = LoamFrame(self.options.frame)
-
-    def settings(self) -> dict[str, Any]:
-        return asdict(self.options)
+        super().__init__(options)
+        try:
+            self.frame = LoamFrame(self.options.frame)
+        except ValueError as err:
+            raise SlamError(
+                f"slam.loam.frame: {self.options.frame!r}; expected one of "
+                f"{[f.value for f in LoamFrame]}"
+            ) from err
 
     def version(self) -> str:
         return "LOAM (variant and version as built in the image)"
 
     def check(self, seq: KittiSequence) -> None:
         check_lidar_input(seq, self.name)
-
-    def inputs(self) -> dict[str, Path]:
-        return {}
 
     def job(self, seq: KittiSequence, raw: Path, paths: JobPaths) -> Job:
         job = {"backend": self.name, "sequence_id": seq.sequence_id, "n_frames": len(seq)}
@@ -81,18 +89,6 @@ class Loam:
 
     def collect(self, raw: Path, seq: KittiSequence) -> Estimate:
         return align_loam(raw / ODOMETRY, seq, self.frame)
-
-
-def parse_loam(options: Mapping[str, Any]) -> LoamOptions:
-    """Parse the loam options and check the frame name."""
-    opts = parse_options(LoamOptions, options, "slam.loam")
-    try:
-        LoamFrame(opts.frame)
-    except ValueError as err:
-        raise SlamError(
-            f"slam.loam.frame: {opts.frame!r}; expected one of {[f.value for f in LoamFrame]}"
-        ) from err
-    return opts
 
 
 def align_loam(path: Path, seq: KittiSequence, frame: LoamFrame) -> Estimate:

@@ -15,19 +15,25 @@ the first frame of the file is where the system re-initialised.
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import ClassVar
 
 import numpy as np
 
 from slamperf import kitti
 from slamperf.errors import SlamError
 from slamperf.kitti import KittiSequence
-from slamperf.slam.backends.base import CONTAINER_OUT, JOB_JSON, Job, JobPaths, Modality
+from slamperf.slam.backends.base import (
+    CONTAINER_OUT,
+    JOB_JSON,
+    Job,
+    JobPaths,
+    Modality,
+    OptionsBackend,
+)
 from slamperf.slam.contract import Estimate, FrameState
-from slamperf.slam.settings import OrbSlam3Options, parse_options, write_orbslam_settings
+from slamperf.slam.settings import OrbSlam3Options, write_orbslam_settings
 
 TRAJECTORY = "CameraTrajectory.txt"
 GENERATED_SETTINGS = "orbslam2.yaml"
@@ -48,18 +54,14 @@ def settings_file(sequence_id: str) -> str | None:
     )
 
 
-class OrbSlam2:
+class OrbSlam2(OptionsBackend):
     """``orbslam2``: ORB-SLAM2 stereo, only in a container (no native build here)."""
 
     name: ClassVar[str] = "orbslam2"
     modality: ClassVar[Modality] = Modality.STEREO
     native: ClassVar[bool] = False
-
-    def __init__(self, options: Mapping[str, Any]) -> None:
-        self.options = parse_options(OrbSlam2Options, options, "slam.orbslam2")
-
-    def settings(self) -> dict[str, Any]:
-        return asdict(self.options)
+    options_type: ClassVar[type] = OrbSlam2Options
+    options: OrbSlam2Options
 
     def version(self) -> str:
         return "ORB-SLAM2 stereo_kitti (version as built in the image)"
@@ -67,9 +69,6 @@ class OrbSlam2:
     def check(self, seq: KittiSequence) -> None:
         if not seq.image_1:
             raise SlamError(f"{seq.path}: no image_1 folder; orbslam2 needs stereo pairs")
-
-    def inputs(self) -> dict[str, Path]:
-        return {}
 
     def job(self, seq: KittiSequence, raw: Path, paths: JobPaths) -> Job:
         shipped = settings_file(seq.sequence_id)

@@ -5,17 +5,19 @@ state after each frame, and at the end saves the trajectory twice: TUM (with tim
 to align rows to frames, since the KITTI saver drops frames after a reset without saying
 which) and KITTI (kept in the raw directory for reference). Frames whose state is not OK get
 no pose: ORB-SLAM's saver fills lost frames with a pose relative to the last reference
-keyframe, which is a guess, not an estimate.
+keyframe, which is a guess, not an estimate. When ORB-SLAM3 loses track before its first map
+has enough keyframes it resets that map and starts a new one; the frames of the discarded map
+were tracked at the time but no estimate of them survives, so they are lost too, and the new
+map's first frame is marked re-initialised. (Seen here with pyorbslam3 on 24 frames with 4
+blank ones: the KITTI file had 20 rows, the TUM file the 10 frames of the new map.)
 """
 
 from __future__ import annotations
 
 import csv
-import dataclasses
 import logging
 import os
 import time
-from collections.abc import Mapping
 from importlib import metadata
 from pathlib import Path
 from typing import Any, ClassVar
@@ -26,9 +28,16 @@ from scipy.spatial.transform import Rotation
 from slamperf import kitti
 from slamperf.errors import SlamError
 from slamperf.kitti import KittiSequence
-from slamperf.slam.backends.base import Job, JobPaths, Modality, write_timing
-from slamperf.slam.contract import Estimate, FrameState, align_by_timestamp
-from slamperf.slam.settings import OrbSlam3Options, parse_options, write_orbslam_settings
+from slamperf.slam.backends.base import (
+    Job,
+    JobPaths,
+    Modality,
+    OptionsBackend,
+    worker_job,
+    write_timing,
+)
+from slamperf.slam.contract import Estimate, FrameState, align_by_timestamp, states_from_mask
+from slamperf.slam.settings import OrbSlam3Options, write_orbslam_settings
 from slamperf.slam.vocabulary import check_vocabulary
 
 log = logging.getLogger(__name__)
@@ -40,15 +49,14 @@ KITTI = "orbslam3_kitti.txt"
 _OK = ("OK", "OK_KLT")
 
 
-class OrbSlam3:
+class OrbSlam3(OptionsBackend):
     """``orbslam3``: stereo ORB-SLAM3, runs natively or in the project's image."""
 
     name: ClassVar[str] = "orbslam3"
     modality: ClassVar[Modality] = Modality.STEREO
     native: ClassVar[bool] = True
-
-    def __init__(self, options: Mapping[str, Any]) -> None:
-        self.options = parse_options(OrbSlam3Options, options, "slam.orbslam3")
+    options_type: ClassVar[type] = OrbSlam3Options
+    options: OrbSlam3Options
 
     def vocabulary(self) -> Path:
         """The vocabulary file: the option, else ``$PYORBSLAM3_VOCAB`` (never a download)."""
@@ -61,7 +69,7 @@ class OrbSlam3:
         return Path(path)
 
     def settings(self) -> dict[str, Any]:
-        return dataclasses.asdict(self.options) | {"vocabulary": str(self.vocabulary())}
+        return super().settings() | {"vocabulary": str(self.vocabulary())}
 
     def version(self) -> str:
         return f"pyorbslam3 {metadata.version('pyorbslam3')}"
@@ -78,24 +86,11 @@ class OrbSlam3:
         height, width = kitti.load_image(seq.image_0[0]).shape
         fps = 1.0 / float(np.median(np.diff(seq.times))) if len(seq.times) > 1 else 10.0
         write_orbslam_settings(raw / SETTINGS_YAML, seq.calib, width, height, fps, self.options)
-        argv = (
-            paths.python,
-            "-m",
-            "slamperf.slam.worker",
-            self.name,
-            "--sequence",
-            paths.sequence,
-            "--out",
-            paths.out,
-            "--vocabulary",
-            paths.inputs["vocabulary.txt"],
-        )
-        if self.options.pace:
-            argv += ("--pace",)
-        return Job(argv)
+        pace = ("--pace",) if self.options.pace else ()
+        return worker_job(self.name, paths, "--vocabulary", paths.inputs["vocabulary.txt"], *pace)
 
     def collect(self, raw: Path, seq: KittiSequence) -> Estimate:
-        states = _read_states(raw / STATES_CSV, len(seq))
+        ok = _read_ok(raw / STATES_CSV, len(seq))
         stamps, poses = _read_tum(raw / TUM)
         # The saver writes one row per frame since initialisation; a lost frame repeats the
         # previous row's timestamp (and a guessed pose), so only first occurrences are estimates.
@@ -103,35 +98,26 @@ class OrbSlam3:
         first.sort()
         stamps, poses = stamps[first], poses[first]
         frames, poses = align_by_timestamp(stamps, poses, seq.times, str(raw / TUM))
-        ok = np.array([s is not FrameState.LOST for s in states])
         keep = ok[frames]
-        return Estimate(frames[keep], poses[keep], states)
+        frames, poses = frames[keep], poses[keep]
+        has = np.zeros(len(seq), dtype=bool)
+        has[frames] = True
+        states = list(states_from_mask(has))
+        # Frames tracked in a map that was reset later: the first surviving one re-initialised.
+        if len(frames) and ok[: frames[0]].any():
+            states[frames[0]] = FrameState.REINITIALISED
+        return Estimate(frames, poses, tuple(states))
 
 
-def _read_states(path: Path, n: int) -> tuple[FrameState, ...]:
-    """Map ORB-SLAM3 tracking states per frame to contract states.
-
-    OK after a non-OK frame that followed an earlier OK frame is a re-initialisation (new map
-    or relocalisation); the frames before the very first OK are the wait for initialisation.
-    """
+def _read_ok(path: Path, n: int) -> np.ndarray:
+    """(n,) bool: ORB-SLAM3's tracking state was OK after the frame (from the job's CSV)."""
     try:
         rows = list(csv.DictReader(path.open()))
     except OSError as err:
         raise SlamError(f"{path}: cannot read ORB-SLAM3 states: {err}") from err
     if len(rows) != n:
         raise SlamError(f"{path}: {len(rows)} frame states, expected {n} (the job stopped early?)")
-    out, seen_ok, prev_ok = [], False, False
-    for row in rows:
-        ok = row["state"] in _OK
-        if not ok:
-            out.append(FrameState.LOST)
-        elif seen_ok and not prev_ok:
-            out.append(FrameState.REINITIALISED)
-        else:
-            out.append(FrameState.TRACKED)
-        seen_ok |= ok
-        prev_ok = ok
-    return tuple(out)
+    return np.array([row["state"] in _OK for row in rows], dtype=bool)
 
 
 def _read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:

@@ -18,9 +18,8 @@ import numpy as np
 from slamperf import kitti
 from slamperf.errors import SlamError
 from slamperf.kitti import KittiSequence
-from slamperf.slam.backends.base import Job, JobPaths, Modality
+from slamperf.slam.backends.base import Job, JobPaths, Modality, OptionsBackend, worker_job
 from slamperf.slam.contract import Estimate, states_from_mask
-from slamperf.slam.settings import parse_options
 
 COPY = "replayed_trajectory.txt"
 
@@ -30,15 +29,17 @@ class ReplayOptions:
     trajectory: str = ""  # path of the 12- or 13-column file
 
 
-class Replay:
+class Replay(OptionsBackend):
     """``replay``: an existing trajectory file, aligned and checked like any other run."""
 
     name: ClassVar[str] = "replay"
     modality: ClassVar[Modality] = Modality.FILE
     native: ClassVar[bool] = True
+    options_type: ClassVar[type] = ReplayOptions
+    options: ReplayOptions
 
     def __init__(self, options: Mapping[str, Any]) -> None:
-        self.options = parse_options(ReplayOptions, options, "slam.replay")
+        super().__init__(options)
         if not self.options.trajectory:
             raise SlamError(
                 "slam.replay.trajectory: missing; expected the trajectory file to replay"
@@ -59,19 +60,7 @@ class Replay:
         return {"trajectory.txt": Path(self.options.trajectory)}
 
     def job(self, seq: KittiSequence, raw: Path, paths: JobPaths) -> Job:
-        argv = (
-            paths.python,
-            "-m",
-            "slamperf.slam.worker",
-            self.name,
-            "--sequence",
-            paths.sequence,
-            "--out",
-            paths.out,
-            "--trajectory",
-            paths.inputs["trajectory.txt"],
-        )
-        return Job(argv)
+        return worker_job(self.name, paths, "--trajectory", paths.inputs["trajectory.txt"])
 
     def collect(self, raw: Path, seq: KittiSequence) -> Estimate:
         path = raw / COPY
