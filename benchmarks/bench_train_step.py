@@ -1,24 +1,25 @@
 """Training step time at the default input size, and the share of it spent waiting for data.
 
-Runs ``--profile-steps N`` steps (after one warm-up step) of the default model (AlexNet,
-K=5, all layers trainable, SGD) at ``train.model.input_size``'s default and batch 32, once
-fed from the preprocessing cache and once from the naive per-item-decoding Dataset, in the
-same process with the same loader settings. Reports seconds per step, samples/s and data-wait
-share (:func:`slamperf.infer.pipeline.profile_steps`); target: wait share < 10% with the
-cache. On CUDA it also reports peak GPU memory (``benchmarks/gpu_check.sh`` runs it there).
+Runs the real training loop (:func:`slamperf.learn.train.profile_training`, what
+``slamperf train --profile-steps N`` runs) on the train section's defaults (AlexNet, K=5,
+``+conv5`` freezing stage of epoch 0, SGD, batch 32, ``model.input_size``) except
+``pretrained: false`` (offline; weights do not change the timing). Twice in this one
+process: fed from the preprocessing cache (``train.cache``), and as the baseline from the
+label table's PNGs (decoded and resized per item). Target: data-wait share < 10% with the
+cache. On CUDA the profile also holds peak GPU memory (``benchmarks/gpu_check.sh``).
 
-    .venv/bin/python benchmarks/bench_train_step.py [--profile-steps 3] [--device cpu|cuda]
+    .venv/bin/python benchmarks/bench_train_step.py [--profile-steps 5] [--device cpu|cuda]
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import json
+import os
 import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -26,80 +27,65 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import write_result  # noqa: E402
 from bench_input_pipeline import kitti_like_table  # noqa: E402
 
+from slamperf.config import load_study  # noqa: E402
 from slamperf.infer.cache import PreprocessParams, build_cache, parse_size  # noqa: E402
-from slamperf.infer.dataset import CachedStereoDataset  # noqa: E402
-from slamperf.infer.pipeline import (  # noqa: E402
-    PipelineOptions,
-    make_loader,
-    prepare_model,
-    profile_steps,
-)
-from slamperf.learn.config import Arch, Conv1Init, Formulation  # noqa: E402
-from slamperf.learn.data import StereoDataset, read_table  # noqa: E402
-from slamperf.learn.model import build_model  # noqa: E402
+from slamperf.learn.train import profile_training  # noqa: E402
 
-SCHEMA = Path(__file__).resolve().parents[1] / "slamperf" / "schemas" / "train.schema.json"
+KEPT = ("step_s", "samples_per_s", "data_wait_s", "compute_s", "data_wait_share",
+        "gpu_peak_memory_mb", "steps", "samples")  # fmt: skip
 
 
 def default_size() -> str:
-    """The train section's default input size, read from its schema (e.g. '128x416')."""
-    schema = json.loads(SCHEMA.read_text())
-    height, width = schema["properties"]["model"]["properties"]["input_size"]["default"]
+    """The train section's default input size (e.g. '128x416')."""
+    height, width = load_study({"train": {}})["train"]["model"]["input_size"]
     return f"{height}x{width}"
 
 
-def run(dataset, args, device: torch.device, options: PipelineOptions) -> dict:
-    torch.manual_seed(0)
-    model = build_model(Arch.ALEXNET, 5, Formulation.CLASSIFICATION, Conv1Init.RANDOM, None)
-    model = prepare_model(model, device, options)
-    optimizer = torch.optim.SGD(model.parameters(), lr=1e-4, momentum=0.9)
-    loader = make_loader(dataset, args.batch_size, options, device)
-    profile = profile_steps(model, loader, optimizer, device, options, args.profile_steps)
-    return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in profile.as_dict().items()}
+def profile(section: dict[str, Any], run_dir: Path, steps: int) -> dict[str, Any]:
+    figures = profile_training(section, run_dir, steps)
+    return {k: round(v, 4) if isinstance(v, float) else v for k, v in figures.items() if k in KEPT}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--profile-steps", type=int, default=3, help="timed steps (N)")
+    parser.add_argument("--profile-steps", type=int, default=5, help="timed steps (N)")
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--size", default=default_size(), help="input HxW")
-    parser.add_argument("--frames", type=int, default=128)
+    parser.add_argument("--frames", type=int, default=160, help="label-table rows (4/5 train)")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
-    parser.add_argument("--no-naive", action="store_true", help="skip the naive Dataset run")
-    parser.add_argument(
-        "--no-channels-last", action="store_true", help="(channels_last: CUDA only)"
-    )
+    parser.add_argument("--workers", type=int, default=0, help="train.workers (default 0)")
+    parser.add_argument("--threads", type=int, default=2, help="train.threads")
+    parser.add_argument("--no-png", action="store_true", help="skip the PNG baseline")
     parser.add_argument("--no-amp", action="store_true")
     parser.add_argument("--name", default="train_step", help="results/bench/<name>.json")
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
-    device = torch.device(args.device)
     size = parse_size(args.size)
-    channels_last = device.type == "cuda" and not args.no_channels_last
-    options = PipelineOptions(workers=args.workers, channels_last=channels_last,
-                              amp=not args.no_amp)  # fmt: skip
     with tempfile.TemporaryDirectory() as tmp:
         table, source = kitti_like_table(Path(tmp) / "data", args.frames)
         start = time.perf_counter()
         build_cache(table, Path(tmp) / "cache", PreprocessParams(size))
         build_s = time.perf_counter() - start
-        frame = read_table(table)
-        figures = {
-            "device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
+        section = {
+            "table": str(table), "device": args.device, "batch_size": args.batch_size,
+            "workers": args.workers, "threads": args.threads, "amp": not args.no_amp,
+            "model": {"pretrained": False, "input_size": list(size)}, "baselines": False,
+        }  # fmt: skip
+        figures: dict[str, Any] = {
+            "device": torch.cuda.get_device_name() if args.device == "cuda" else "cpu",
             "images": source, "size": list(size), "batch_size": args.batch_size,
             "threads": args.threads, "workers": args.workers, "cache_build_s": round(build_s, 2),
-            "options": dataclasses.asdict(options),
+            "load_average_1m": round(os.getloadavg()[0], 2),
         }  # fmt: skip
-        cached = CachedStereoDataset(frame, Path(tmp) / "cache", size, K=5)
-        figures["cached"] = run(cached, args, device, options)
-        if not args.no_naive:
-            figures["naive"] = run(StereoDataset(frame, size), args, device, options)
-            figures["speedup_cached_over_naive"] = round(
-                figures["cached"]["samples_per_s"] / figures["naive"]["samples_per_s"], 2
+        cache = {**section, "cache": str(Path(tmp) / "cache")}
+        figures["cached"] = profile(cache, Path(tmp) / "cached", args.profile_steps)
+        if not args.no_png:
+            figures["png"] = profile(section, Path(tmp) / "png", args.profile_steps)
+            figures["step_speedup_cached_over_png"] = round(
+                figures["png"]["step_s"] / figures["cached"]["step_s"], 2
             )
         figures["target_data_wait_share"] = 0.10
+        figures["target_met"] = figures["cached"]["data_wait_share"] < 0.10
+        figures["load_average_1m_after"] = round(os.getloadavg()[0], 2)
     write_result(args.name, figures)
 
 

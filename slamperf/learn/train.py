@@ -44,6 +44,7 @@ from slamperf.learn.augment import augment
 from slamperf.learn.baselines import HEADS, run_baselines
 from slamperf.learn.config import Device, TrainConfig, parse_train_config
 from slamperf.learn.data import Splits, StereoDataset, load_splits
+from slamperf.learn.feed import EpochBatches, Feed, StepMeter, seed_for
 from slamperf.learn.losses import total_loss
 from slamperf.learn.metrics import class_metrics
 from slamperf.learn.model import StereoNet, build_model
@@ -86,14 +87,6 @@ class _StopFlag:
         self.signal = signum
 
 
-def _seed_for(*parts: int) -> int:
-    """A 63-bit seed from integers, stable across runs and platforms."""
-    value = 0
-    for p in parts:
-        value = (value * 1_000_003 + int(p) + 1) % (2**63 - 1)
-    return value
-
-
 def _device(cfg: TrainConfig) -> torch.device:
     if cfg.device == Device.CUDA and not torch.cuda.is_available():
         raise TrainingError("train.device: 'cuda' requested but no CUDA device is available")
@@ -124,56 +117,43 @@ def build_datasets(cfg: TrainConfig, splits: Splits) -> dict[str, Dataset]:
     return out
 
 
-def _loader(
-    dataset: Dataset, batches: Sequence[list[int]], cfg: TrainConfig, device: torch.device
-) -> DataLoader:
-    # An explicit generator keeps the DataLoader from drawing on the global RNG (dropout's).
-    return DataLoader(
-        dataset,
-        batch_sampler=batches,
-        num_workers=cfg.workers,
-        pin_memory=device.type == "cuda",
-        generator=torch.Generator().manual_seed(cfg.seed),
-    )
-
-
-def epoch_batches(n: int, batch_size: int, seed: int, epoch: int) -> list[list[int]]:
-    """The shuffled batches of ``epoch``: a function of (seed, epoch) only."""
-    order = torch.randperm(n, generator=torch.Generator().manual_seed(_seed_for(seed, epoch)))
-    return [order[i : i + batch_size].tolist() for i in range(0, n, batch_size)]
-
-
 def train_one_epoch(
     model: StereoNet,
-    dataset: Dataset,
+    loader: DataLoader,
     optimizer: torch.optim.Optimizer,
     scaler: torch.amp.GradScaler,
     cfg: TrainConfig,
     targets: Targets,
-    device: torch.device,
+    feed: Feed,
     epoch: int,
     start_step: int,
     stop: _StopFlag,
     running: list[float],
+    meter: StepMeter | None = None,
 ) -> int | None:
     """Train batches ``start_step..`` of ``epoch``; None when done, else the next step to run.
 
+    ``loader`` iterates an :class:`EpochBatches` (re-pointed here to this epoch).
     ``running`` = [sum of batch losses x batch size, samples] is updated in place so a
-    stopped epoch's running loss survives in the checkpoint.
+    stopped epoch's running loss survives in the checkpoint. ``meter`` (profiling) times
+    each step and stops the epoch once it has seen enough steps.
     """
     model.train()
-    batches = epoch_batches(len(dataset), cfg.batch_size, cfg.seed, epoch)
-    use_amp = device.type == "cuda" and cfg.amp
+    batches: EpochBatches = loader.batch_sampler  # type: ignore[assignment]
+    batches.set_epoch(epoch, start_step)
     weights_ = (cfg.loss.weight_t, cfg.loss.weight_r)
-    loader = _loader(dataset, batches[start_step:], cfg, device)
-    bar = tqdm(loader, desc=f"epoch {epoch}", initial=start_step, total=len(batches), disable=None)
+    bar = tqdm(loader, desc=f"epoch {epoch}", initial=start_step, total=batches.total, disable=None)
+    if meter is not None:
+        meter.begin()
     for step, (pair, classes, errors) in enumerate(bar, start=start_step):
-        pair = pair.to(device, non_blocking=True).float()
+        pair = feed.batch(pair)
+        target = feed.to(targets.target(classes, errors))
+        if meter is not None:
+            meter.data_ready()
         if cfg.augment.enabled:
-            gen = torch.Generator().manual_seed(_seed_for(cfg.seed, epoch, step, 7))
+            gen = torch.Generator().manual_seed(seed_for(cfg.seed, epoch, step, 7))
             pair = augment(pair, cfg.augment, gen)
-        target = targets.target(classes, errors).to(device, non_blocking=True)
-        with torch.autocast(device_type=device.type, enabled=use_amp):
+        with torch.autocast(device_type=feed.device.type, enabled=feed.amp):
             loss, _ = total_loss(cfg.loss.kind, model(pair), target, weights_)
         optimizer.zero_grad(set_to_none=True)
         scaler.scale(loss).backward()
@@ -183,7 +163,11 @@ def train_one_epoch(
         running[0] += value * len(pair)
         running[1] += len(pair)
         log.debug("epoch %d step %d loss %.5f", epoch, step, value)
-        if stop.signal is not None and step + 1 < len(batches):
+        if meter is not None:
+            meter.step_done(len(pair))
+        if (stop.signal is not None or (meter is not None and meter.full)) and (
+            step + 1 < batches.total
+        ):
             return step + 1
     return None
 
@@ -200,14 +184,14 @@ def evaluate(
     """Metrics ``{split}.{head}.*`` and ``{split}.loss`` of ``dataset`` in eval mode."""
     model.eval()
     n = len(dataset)
-    batches = [list(range(i, min(i + cfg.batch_size, n))) for i in range(0, n, cfg.batch_size)]
-    use_amp = device.type == "cuda" and cfg.amp
+    feed = Feed.for_device(device, cfg.workers, cfg.amp)
+    batches = EpochBatches(n, cfg.batch_size, cfg.seed, shuffle=False)
     weights_ = (cfg.loss.weight_t, cfg.loss.weight_r)
     probs, truth, head_loss = [], [], np.zeros(2)
-    for pair, classes, errors in _loader(dataset, batches, cfg, device):
-        target = targets.target(classes, errors).to(device)
-        with torch.autocast(device_type=device.type, enabled=use_amp):
-            out = model(pair.to(device).float())
+    for pair, classes, errors in feed.loader(dataset, batches, cfg.seed, persistent=False):
+        target = feed.to(targets.target(classes, errors))
+        with torch.autocast(device_type=device.type, enabled=feed.amp):
+            out = model(feed.batch(pair))
             _, (loss_t, loss_r) = total_loss(cfg.loss.kind, out, target, weights_)
         head_loss += np.array([float(loss_t), float(loss_r)]) * len(pair)
         probs.append(targets.probabilities(out))
@@ -290,20 +274,83 @@ def train(
     device = _device(cfg)
     identity = _identity(cfg)
     ckpt = checkpoint.load(ckpt_path, identity) if ckpt_path.exists() else None
-    pretrained = (
-        weights.load_state(cfg.model.arch, cfg.model.weights) if cfg.model.pretrained else None
-    )
+    pretrained = _pretrained(cfg)
     with _torch_settings(cfg, device):
-        torch.manual_seed(cfg.seed)
-        np.random.seed(cfg.seed % 2**32)
-        model = build_model(
-            cfg.model.arch, cfg.K, cfg.model.formulation, cfg.model.conv1_init, pretrained
-        ).to(device)
-        optimizer = build_optimizer(model, cfg.optim)
-        scheduler = build_scheduler(optimizer, cfg.optim, cfg.epochs)
-        scaler = torch.amp.GradScaler(device.type, enabled=device.type == "cuda" and cfg.amp)
-        return _run(cfg, run_dir, observers, splits, datasets, device, identity, ckpt, model,
+        feed = Feed.for_device(device, cfg.workers, cfg.amp)
+        model, optimizer, scheduler, scaler = _build(cfg, feed, pretrained)
+        return _run(cfg, run_dir, observers, splits, datasets, feed, identity, ckpt, model,
                     optimizer, scheduler, scaler)  # fmt: skip
+
+
+def _pretrained(cfg: TrainConfig) -> dict[str, torch.Tensor] | None:
+    if not cfg.model.pretrained:
+        return None
+    return weights.load_state(cfg.model.arch, cfg.model.weights)
+
+
+def _build(
+    cfg: TrainConfig, feed: Feed, pretrained: Mapping[str, torch.Tensor] | None
+) -> tuple[StereoNet, torch.optim.Optimizer, torch.optim.lr_scheduler.LRScheduler,
+           torch.amp.GradScaler]:  # fmt: skip
+    """Seeded model (on the device, channels_last on CUDA), optimiser, scheduler, AMP scaler."""
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed % 2**32)
+    model = build_model(
+        cfg.model.arch, cfg.K, cfg.model.formulation, cfg.model.conv1_init, pretrained
+    )
+    model = feed.model(model)
+    optimizer = build_optimizer(model, cfg.optim)
+    scheduler = build_scheduler(optimizer, cfg.optim, cfg.epochs)
+    scaler = torch.amp.GradScaler(feed.device.type, enabled=feed.amp)
+    return model, optimizer, scheduler, scaler  # type: ignore[return-value]
+
+
+def _train_loader(cfg: TrainConfig, feed: Feed, dataset: Dataset) -> DataLoader:
+    """One loader for the whole run, so its workers (if any) persist across epochs."""
+    return feed.loader(dataset, EpochBatches(len(dataset), cfg.batch_size, cfg.seed), cfg.seed)
+
+
+def profile_training(
+    config: Mapping[str, Any], run_dir: str | Path, steps: int, warmup: int = 1
+) -> dict[str, Any]:
+    """Time ``steps`` steps of the configured training (after ``warmup``): data wait vs compute.
+
+    The same loop, loader, device path and epoch-0 freezing stage as :func:`train`; nothing
+    is checkpointed. Writes ``run_dir/profile.json`` and returns it. Steps run on into
+    later epochs when one epoch has fewer batches.
+    """
+    if steps < 1 or warmup < 0:
+        raise TrainingError(f"--profile-steps {steps}: expected >= 1 (warm-up {warmup} >= 0)")
+    cfg = parse_train_config(config)
+    splits = load_splits(cfg.table, cfg.K, cfg.fold)
+    dataset = build_datasets(cfg, splits)["train"]
+    device = _device(cfg)
+    pretrained = _pretrained(cfg)
+    with _torch_settings(cfg, device):
+        feed = Feed.for_device(device, cfg.workers, cfg.amp)
+        model, optimizer, _, scaler = _build(cfg, feed, pretrained)
+        targets = Targets.fit(cfg.model.formulation, cfg.K, splits.train)
+        freezing.apply(model, freezing.trainable_groups(cfg.freeze.schedule, 0, cfg.freeze.every))
+        loader, meter, epoch = (
+            _train_loader(cfg, feed, dataset),
+            StepMeter(device, steps, warmup),
+            0,
+        )
+        while not meter.full:
+            train_one_epoch(model, loader, optimizer, scaler, cfg, targets, feed, epoch, 0,
+                            _StopFlag(), [0.0, 0.0], meter)  # fmt: skip
+            epoch += 1
+    profile = {
+        **meter.profile().as_dict(),
+        "batch_size": cfg.batch_size,
+        "input_size": list(cfg.model.input_size),
+        "workers": cfg.workers,
+        "source": "cache" if cfg.cache else "png",
+        "feed": {k: getattr(feed, k) for k in ("pin_memory", "non_blocking", "channels_last",
+                                               "amp", "persistent_workers")},
+    }  # fmt: skip
+    write_text(Path(run_dir) / "profile.json", json.dumps(profile, indent=1, sort_keys=True) + "\n")
+    return profile
 
 
 def _run(
@@ -312,7 +359,7 @@ def _run(
     observers: Sequence[TrainingObserver],
     splits: Splits,
     datasets: Mapping[str, Dataset],
-    device: torch.device,
+    feed: Feed,
     identity: dict[str, Any],
     ckpt: dict[str, Any] | None,
     model: StereoNet,
@@ -351,6 +398,7 @@ def _run(
             "config": resolved, "identity": identity, "targets": targets.as_dict(),
         })  # fmt: skip
 
+    loader = _train_loader(cfg, feed, datasets["train"])
     stop = _StopFlag()
     metrics: dict[str, float] = {}
     matrices: dict[str, list[list[float]]] = {}
@@ -364,8 +412,8 @@ def _run(
                 sorted(g.value for g in trainable),
                 count,
             )
-            next_step = train_one_epoch(model, datasets["train"], optimizer, scaler, cfg, targets,
-                                        device, epoch, step, stop, running)  # fmt: skip
+            next_step = train_one_epoch(model, loader, optimizer, scaler, cfg, targets, feed,
+                                        epoch, step, stop, running)  # fmt: skip
             if next_step is not None:
                 save(epoch, next_step)
                 raise TrainingInterrupted(
@@ -375,7 +423,7 @@ def _run(
             scheduler.step()
             metrics, matrices = {}, {}
             for name in ("train", "val"):
-                m, mats = evaluate(model, datasets[name], cfg, targets, device, name)
+                m, mats = evaluate(model, datasets[name], cfg, targets, feed.device, name)
                 metrics.update(m)
                 matrices.update(mats)
             metrics["train.running_loss"] = running[0] / max(running[1], 1)
@@ -398,10 +446,10 @@ def _run(
                 )
     if not metrics:  # resumed a checkpoint written after the last epoch
         for name in ("train", "val"):
-            m, mats = evaluate(model, datasets[name], cfg, targets, device, name)
+            m, mats = evaluate(model, datasets[name], cfg, targets, feed.device, name)
             metrics.update(m)
             matrices.update(mats)
-    return _finish(cfg, run_dir, observers, splits, datasets, model, targets, device,
+    return _finish(cfg, run_dir, observers, splits, datasets, model, targets, feed.device,
                    metrics, matrices, started, spent, identity)  # fmt: skip
 
 
