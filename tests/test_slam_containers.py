@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -143,6 +144,21 @@ def test_missing_image_and_container_only_backend(standins, scene, tmp_path) -> 
         )
     with pytest.raises(SlamError, match=r"orbslam2: needs --image"):
         run_slam("orbslam2", scene, tmp_path / "run", runtime=Runtime.PODMAN)
+
+
+def test_input_the_container_user_cannot_read_is_refused(standins, scene, tmp_path) -> None:
+    seq = tmp_path / "sequences" / "00"
+    shutil.copytree(scene, seq)
+    (seq / "calib.txt").chmod(0o600)
+    with pytest.raises(
+        SlamError,
+        match=r"podman: .*calib.txt has mode 0600; the container user 65534:65534 cannot read it",
+    ):
+        run_slam(
+            "orbslam2", seq, tmp_path / "run", runtime=Runtime.PODMAN, image=standins["orbslam2"],
+            limits=Limits(user="image"),
+        )  # fmt: skip
+    assert not (tmp_path / "run").exists()
 
 
 def test_loam_standin_fewer_poses_aligned_by_timestamp(client, standins, scene, tmp_path) -> None:

@@ -17,7 +17,14 @@ from slam_scene import write_sequence
 from slamperf.errors import SlamError
 from slamperf.slam.backends.base import Job
 from slamperf.slam.run import run_slam
-from slamperf.slam.runtimes import Limits, Mount, Runtime, apptainer_argv, container_user
+from slamperf.slam.runtimes import (
+    Limits,
+    Mount,
+    Runtime,
+    apptainer_argv,
+    container_user,
+    unreadable_for,
+)
 
 
 def test_apptainer_argv_isolates_the_job(tmp_path: Path) -> None:
@@ -69,6 +76,33 @@ def test_container_user(monkeypatch: pytest.MonkeyPatch) -> None:
     assert container_user(Limits(user="image"), "65534:65534") == "65534:65534"
     assert container_user(Limits(user="image"), "") == "0:0"  # an image without USER
     assert container_user(Limits(user="7:8"), "65534:65534") == "7:8"
+
+
+def test_unreadable_inputs_are_found_before_the_container_starts(tmp_path: Path) -> None:
+    seq = tmp_path / "seq"
+    (seq / "image_0").mkdir(parents=True)
+    png, voc = seq / "image_0" / "000000.png", tmp_path / "voc.txt"
+    png.write_bytes(b"x")
+    voc.write_bytes(b"x")
+    for path, mode in ((seq, 0o755), (seq / "image_0", 0o755), (png, 0o644), (voc, 0o644)):
+        path.chmod(mode)
+    os.chown(voc, 0, 0)
+    mounts = [
+        Mount(seq, "/data/sequence"),
+        Mount(voc, "/data/inputs/v"),
+        Mount(tmp_path, "/out", False),
+    ]
+    assert unreadable_for("1000:1000", mounts) is None
+    voc.chmod(0o600)  # as slamperf's atomic writes leave it
+    assert unreadable_for("1000:1000", mounts) == (voc, 0o600)
+    assert unreadable_for("0:0", mounts) is None and unreadable_for("slamperf", mounts) is None
+    os.chown(voc, 1000, 1000)
+    assert unreadable_for("1000:1000", mounts) is None  # its owner may
+    (seq / "image_0").chmod(0o700)
+    assert unreadable_for("1000:1000", mounts) == (seq / "image_0", 0o700)
+    os.chown(seq / "image_0", 0, 1000)
+    (seq / "image_0").chmod(0o750)
+    assert unreadable_for("1000:1000", mounts) is None  # through its group
 
 
 REPO = Path(__file__).resolve().parents[1]

@@ -156,6 +156,41 @@ def container_user(limits: Limits, image_user: str) -> str:
     return limits.user
 
 
+def unreadable_for(user: str, mounts: Sequence[Mount]) -> tuple[Path, int] | None:
+    """The first path under a read-only mount that ``user`` ("UID:GID") cannot read, and its mode.
+
+    Checked by mode bits before a container starts, because a job that cannot open its input
+    fails later with the system's own, often misleading, message ("Vocabulary file not found").
+    A user given by name cannot be resolved on the host: nothing is checked (None).
+    """
+    uid_text, _, gid_text = user.partition(":")
+    if not uid_text.isdigit() or (gid_text and not gid_text.isdigit()):
+        return None
+    uid, gid = int(uid_text), int(gid_text or -1)
+    if uid == 0:
+        return None
+
+    def denied(path: Path) -> int | None:
+        try:
+            st = path.stat()
+        except OSError:  # a dangling link: the job reports the missing file itself
+            return None
+        shift = 6 if st.st_uid == uid else 3 if st.st_gid == gid else 0
+        need = (0o5 if path.is_dir() else 0o4) << shift
+        return st.st_mode & 0o777 if st.st_mode & need != need else None
+
+    for mount in (m for m in mounts if m.read_only):
+        paths = [mount.host]
+        if mount.host.is_dir():
+            for root, dirs, files in os.walk(mount.host):
+                paths += [Path(root, name) for name in dirs + files]
+        for path in paths:
+            mode = denied(path)
+            if mode is not None:
+                return path, mode
+    return None
+
+
 def _is_root(user: str) -> bool:
     return user.split(":")[0] in ("0", "root")
 
@@ -200,6 +235,11 @@ def run_docker(
         ) from err
     digest = (img.attrs.get("RepoDigests") or [img.id])[0]
     user = container_user(limits, img.attrs.get("Config", {}).get("User") or "")
+    if user != _caller() and (bad := unreadable_for(user, mounts)):
+        raise SlamError(
+            f"{runtime.value}: {bad[0]} has mode {bad[1]:04o}; the container user {user} cannot "
+            "read it (use --user auto, the caller's ids, or make the inputs readable)"
+        )
     writable = [m.host for m in mounts if not m.read_only]
     kwargs: dict[str, Any] = {
         "command": list(job.argv) or None,
