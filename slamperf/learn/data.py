@@ -21,20 +21,11 @@ import torch
 from torch.utils.data import Dataset
 
 from slamperf.errors import DatasetError
+from slamperf.labels.labelset import COMPONENTS
+from slamperf.labels.table import BASE_COLUMNS
 
-COLUMNS: tuple[str, ...] = (
-    "sequence",
-    "frame",
-    "timestamp",
-    "image_0",
-    "image_1",
-    "velodyne",
-    "rpe_t",
-    "rpe_r",
-    "class_t",
-    "class_r",
-    "split",
-)
+# The label table's columns, from the stage that writes it (labels), not a copy of them.
+COLUMNS: tuple[str, ...] = (*BASE_COLUMNS, *(cls for _, cls in COMPONENTS), "split")
 NAMED_SPLITS = ("train", "val", "test")
 UNUSED_SPLITS = ("guard",)  # block splits: frames too close to validation to train on
 
