@@ -157,3 +157,13 @@ def test_profile_steps_must_be_positive(cached, tmp_path) -> None:
     table, _ = cached
     with pytest.raises(TrainingError, match=r"--profile-steps 0: expected >= 1"):
         profile_training(tiny_config(table), tmp_path / "run", 0)
+
+
+@pytest.mark.gpu
+def test_profile_on_cuda_runs_the_whole_gpu_path(cached, tmp_path) -> None:
+    table, cache = cached
+    config = tiny_config(table, cache=str(cache), device="cuda", workers=1, amp=True)
+    profile = profile_training(config, tmp_path / "run", 3)
+    assert all(profile["feed"].values())  # pinned, non-blocking, channels_last, amp, persistent
+    assert profile["gpu_peak_memory_mb"] > 0 and profile["device"] != "cpu"
+    assert profile["data_wait_share"] + profile["compute_share"] == pytest.approx(1.0)
