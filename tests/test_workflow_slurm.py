@@ -54,24 +54,37 @@ def _env() -> dict[str, str]:
     return {**os.environ, "PATH": f"{BIN}:{os.environ['PATH']}", "MLFLOW_DISABLE_TELEMETRY": "true"}
 
 
-@pytest.mark.slurm
-def test_short_demo_through_the_slurm_profile(tmp_path: Path) -> None:
-    config = _config(tmp_path, "array")
+def _slurm_cmd(tmp_path: Path, config: Path) -> list[str]:
     partition = os.environ.get("SLURM_PARTITION", "debug")
-    cmd = [str(BIN / "snakemake"), "-s", str(REPO / "Snakefile"), "-d", str(tmp_path),
-           "--profile", str(REPO / "slurm"), "--configfile", str(config), "--jobs", "2",
-           "--default-resources", f"slurm_partition={partition}", "mem_mb=1000", "runtime=15",
-           "cpus_per_task=1"]  # fmt: skip
+    return [str(BIN / "snakemake"), "-s", str(REPO / "Snakefile"), "-d", str(tmp_path),
+            "--profile", str(REPO / "slurm"), "--configfile", str(config), "--jobs", "2",
+            "--default-resources", f"slurm_partition={partition}", "mem_mb=1000", "runtime=15",
+            "cpus_per_task=1"]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def slurm_demo(tmp_path_factory) -> Path:
+    """The shortened demo DAG run once through the SLURM profile; its working directory."""
+    tmp_path = tmp_path_factory.mktemp("slurm-demo")
+    cmd = _slurm_cmd(tmp_path, _config(tmp_path, "array"))
     done = subprocess.run(cmd, capture_output=True, text=True, env=_env(), timeout=3000)
     assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-4000:]
+    return tmp_path
+
+
+@pytest.mark.slurm
+def test_short_demo_through_the_slurm_profile(slurm_demo: Path) -> None:
+    tmp_path = slurm_demo
     summary = (tmp_path / "results/summary/e2earray.txt").read_text()
     assert "MLflow store: sqlite:///" in summary and "fig5.png" in summary
-    # every non-local rule ran as a SLURM job (synth, 2 x slam, label, split, figures), its
-    # log kept per rule by the profile; all of one snakemake run, all COMPLETED in sacct
+    # every non-local rule ran as a SLURM job (synth, 2 x slam, label, split, cache, one
+    # evaluate per grid point, figures), its log kept per rule by the profile; all of one
+    # snakemake run, all COMPLETED in sacct
     logs = tmp_path / "results/logs/slurm"
     by_rule = {d.name: sorted(p.stem for p in d.rglob("*.log")) for d in logs.iterdir()}
     assert {k: len(v) for k, v in by_rule.items()} == {
-        "rule_synth": 1, "rule_slam": 2, "rule_label": 1, "rule_split": 1, "rule_figures": 1}  # fmt: skip
+        "rule_synth": 1, "rule_slam": 2, "rule_label": 1, "rule_split": 1, "rule_cache": 1,
+        "rule_evaluate": 2, "rule_figures": 1}  # fmt: skip
     jobs = [j for ids in by_rule.values() for j in ids]
     states = _sacct(*jobs)
     assert sorted(states) == sorted(jobs), states
@@ -83,6 +96,57 @@ def test_short_demo_through_the_slurm_profile(tmp_path: Path) -> None:
     assert sorted(tasks) == [f"{array}_0", f"{array}_1"], tasks
     assert {state for _, state in tasks.values()} == {"COMPLETED"}
     assert {name for name, _ in tasks.values()} == {"e2earray-grid"}
+
+
+@pytest.mark.slurm
+def test_evaluations_land_in_the_training_runs(slurm_demo: Path) -> None:
+    """Each point: trained from the cache, evaluated on val, numbers in its own MLflow run."""
+    from mlflow import MlflowClient
+
+    from slamperf.grid.manifest import read_manifest
+
+    rows = read_manifest(slurm_demo / "results/grid/e2earray/manifest.csv").rows
+    assert {r.load_config()["train"]["cache"] for r in rows} == {
+        "results/cache/e2earray/kiss-icp/64x192"}  # fmt: skip
+    client = MlflowClient(f"sqlite:///{slurm_demo}/results/mlflow/mlflow.db")
+    exp = client.get_experiment_by_name("e2earray").experiment_id
+    for row in rows:
+        record = json.loads(
+            (slurm_demo / f"results/eval/e2earray/{row.id}/evaluation.json").read_text()
+        )
+        result = json.loads(row.result_path.read_text())
+        assert record["split"] == "val" and record["baselines_from"] == "computed"
+        assert record["val.t.kappa"] == pytest.approx(result["val.t.kappa"], abs=1e-6)
+        (run,) = client.search_runs([exp], f"tags.`slamperf.config_hash` = '{row.id}'")
+        assert run.info.status == "FINISHED"
+        assert run.data.metrics["eval.val.r.macro_f1"] == pytest.approx(record["val.r.macro_f1"])
+        assert "eval.baseline.majority.val.t.accuracy" in run.data.metrics
+
+
+@pytest.mark.slurm
+def test_report_embeds_every_figure(slurm_demo: Path) -> None:
+    """``snakemake --report`` after the run: one HTML file holding every figure the rules mark."""
+    import base64
+
+    config = slurm_demo / "study.yaml"
+    report = slurm_demo / "report.html"
+    cmd = [str(BIN / "snakemake"), "-s", str(REPO / "Snakefile"), "-d", str(slurm_demo),
+           "--configfile", str(config), "--report", str(report)]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, env=_env(), timeout=600)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    html = report.read_text()
+    results = slurm_demo / "results"
+    figures = [*sorted((results / "figures/e2earray").glob("*.png")),
+               *sorted((results / "labels/e2earray").glob("*/plots/*.png")),
+               *sorted((results / "eval/e2earray").glob("*/confusion.png"))]  # fmt: skip
+    names = {p.name for p in figures}
+    assert {"fig3.png", "fig4.png", "fig5.png", "fig6.png", "confusion.png"} <= names
+    assert len(figures) >= 8
+    for path in figures:
+        # embedded as data: the report is one self-contained file
+        assert base64.b64encode(path.read_bytes()).decode() in html, path
+    for caption in ("rebuilt by ``slamperf figures``", "quantile classes", "held-out split"):
+        assert caption.split("``")[0] in html
 
 
 def _sacct(*jobs: str) -> dict[str, tuple[str, str]]:
