@@ -28,6 +28,7 @@ from slamperf.slam.backends.base import (
     CONTAINER_OUT,
     CONTAINER_SEQUENCE,
     TIMING_JSON,
+    Job,
     JobPaths,
 )
 from slamperf.slam.contract import LOG, check_coverage, log_tail, write_run
@@ -162,7 +163,7 @@ def _processing_rate(raw: Path) -> float | None:
 def _launch(
     runtime: Runtime,
     image: str | None,
-    job: Any,
+    job: Job,
     seq_dir: Path,
     raw: Path,
     inputs: Mapping[str, Path],
