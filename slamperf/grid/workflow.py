@@ -23,11 +23,11 @@ import copy
 import json
 import shlex
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from slamperf.config import load_study
+from slamperf.config import config_hash, load_study
 from slamperf.errors import ConfigError, KittiFormatError, WorkflowError
 from slamperf.grid.expand import (
     GridPoint,
@@ -147,11 +147,7 @@ def plan(config: Mapping[str, Any], source: str = "config") -> Plan:
     spec = grid_spec(config, source)
     points = expand_grid(spec, config, source, tables_dir=tables_dir)
     overrides, caches = cache_overrides(config, points)
-    if overrides:
-        config = copy.deepcopy(dict(config))
-        for key, value in overrides.items():
-            set_dotted(config, key, value, source)
-        points = expand_grid(spec, config, source, tables_dir=tables_dir)
+    points = [_overridden(p, overrides, source) for p in points]
     base_labels = {k: v for k, v in config["labels"].items() if k != "split"}
     backends = list(config["slam"]["backends"])
     tables: dict[str, GridPoint] = {}
@@ -168,6 +164,21 @@ def plan(config: Mapping[str, Any], source: str = "config") -> Plan:
                 backends.append(backend)
         tables.setdefault(table_path(tables_dir, point.config), point)
     return Plan(study, root, sequences, backends, points, tables, overrides, caches)
+
+
+def _overridden(point: GridPoint, overrides: Mapping[str, Any], source: str) -> GridPoint:
+    """``point`` as ``grid expand --set`` makes it: overrides in its config, id re-hashed.
+
+    Cheaper than expanding the grid again (schema checks dominate parse time); the values
+    set here (a cache path) pass the schema and add no defaults, so the result is the same
+    (tests/test_workflow.py compares the ids with the manifest ``grid expand`` writes).
+    """
+    if not overrides:
+        return point
+    config = copy.deepcopy(dict(point.config))
+    for key, value in overrides.items():
+        set_dotted(config, key, value, source)
+    return replace(point, id=config_hash(config), config=config)
 
 
 def cache_overrides(
