@@ -80,6 +80,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SlamperfError as err:
         print(f"slamperf {args.command}: error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        # Stages clean up in their own finally blocks; the user needs one line, not a trace.
+        print(f"slamperf {args.command}: interrupted", file=sys.stderr)
+        return 130
     return int(result or 0)
 
 

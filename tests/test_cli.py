@@ -55,3 +55,27 @@ def test_known_error_is_one_line_and_exit_2(tmp_path, capsys) -> None:
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("slamperf label: error:")
     assert "nope.txt" in err[0]
+
+
+def test_ctrl_c_is_one_line_exit_130_and_leaves_no_sequence(tmp_path) -> None:
+    """SIGINT to a real long-running stage: exit 130, no traceback, no finished-looking output."""
+    import signal
+    import time
+
+    out = tmp_path / "world"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "slamperf.cli", "synth", "--out", str(out), "--sequences", "1",
+         "--frames", "3000", "--seed", "1", "--no-progress", "--workers", "1"],
+        stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    deadline = time.monotonic() + 120
+    # Interrupt once rendering has started (a temporary output exists), not during imports.
+    while time.monotonic() < deadline and not any(out.parent.glob(".*")) and not out.exists():
+        time.sleep(0.2)
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=180)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err
+    assert err.strip().splitlines()[-1] == "slamperf synth: interrupted"
+    assert not (out / "poses" / "00.txt").exists()
