@@ -1,51 +1,59 @@
-"""Online latency on one CPU thread: eager, TorchScript and ONNX Runtime side by side.
+"""Online latency on one CPU thread: eager, TorchScript and ONNX Runtime side by side,
+and what each quantised variant costs in validation metrics, on a really trained model.
 
-End to end as a robot's process sees it: two uint8 frames at camera resolution in,
-(2, K) probabilities out (:meth:`slamperf.infer.predictor.Predictor.predict`, resize
-included), one intra-op thread everywhere (``torch.set_num_threads(1)``, ONNX Runtime
-``intra_op_num_threads=1``). Backends are timed round-robin, one frame each per round, so
-load on this shared machine hits them alike; the minimum is reported too, as the figure
-least inflated by other processes on a loaded machine. Targets at the default input size: median
-< 15 ms, p99 < 25 ms.
+End to end as a robot's process sees it: two uint8 frames at camera resolution in (real
+KITTI 07 frames, frame i+1 standing in for the right image), (2, K) probabilities out
+(:meth:`slamperf.infer.predictor.Predictor.predict`, resize included), one thread
+everywhere (torch, ONNX Runtime intra-op, OpenCV). Variants are timed round-robin, one
+frame each per round, so load on this shared machine hits them alike; the load average is
+recorded before and after. Targets at the default input size: median < 15 ms, p99 < 25 ms.
 
-int8 (dynamic, linear layers only) is reported with its validation metric change against
-fp32 (:func:`slamperf.infer.quantize.compare`, threshold ``NEGLIGIBLE``). With ``--model RUN
---table TABLE`` that is the run's model on the table's val split. Without, the model is
-AlexNet with random convolutions whose fully connected layers and heads are fitted here on
-a synthetic learnable table (class = texture contrast): no ImageNet weights are available
-offline, and a model with unfitted heads would give near-uniform outputs that hide any
-quantisation effect.
+The model: ``--model RUN --table TABLE`` (a user's run and the table whose val split
+judges quantisation), else the default model trained here once on ORB-SLAM3 labels of
+synthetic sequences (``_trained_model.py``, cached in ``results/bench/latency_model/``).
+Each quantised variant is compared with fp32 of its backend on the val split
+(:func:`slamperf.infer.quantize.compare`): per head accuracy, macro-F1 and kappa, argmax
+agreement, max |delta prob|, and the verdict of :data:`slamperf.infer.quantize.RULE`;
+``auto_choice`` is what ``slamperf export --precision auto`` picks by that rule.
 
-    .venv/bin/python benchmarks/bench_latency.py [--rounds 200] [--also-sizes 96x320]
+    .venv/bin/python benchmarks/bench_latency.py [--rounds 300] [--also-sizes 96x320]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import time
+from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from _common import write_result  # noqa: E402
+from _trained_model import ROOT, trained_run  # noqa: E402
 from bench_train_step import default_size  # noqa: E402
-from infer_tables import make_table  # noqa: E402
 
 from slamperf.infer import quantize  # noqa: E402
 from slamperf.infer.cache import PreprocessParams, build_cache, parse_size  # noqa: E402
-from slamperf.infer.dataset import CachedStereoDataset  # noqa: E402
+from slamperf.infer.export import ExportFormat  # noqa: E402
+from slamperf.infer.model_io import ModelInfo, load_trained  # noqa: E402
 from slamperf.infer.predictor import Backend, Precision, Predictor  # noqa: E402
+from slamperf.infer.release import (  # noqa: E402
+    AUTO_ORDER,
+    ExportPrecision,
+    build_variant,
+    choose,
+    labelled_splits,
+)
 from slamperf.learn import checkpoint  # noqa: E402
 from slamperf.learn.config import Arch, Conv1Init, Formulation  # noqa: E402
-from slamperf.learn.data import load_splits  # noqa: E402
-from slamperf.learn.model import StereoNet, build_model  # noqa: E402
+from slamperf.learn.model import build_model  # noqa: E402
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti" / "sequences" / "07"
 VARIANTS = (
@@ -54,8 +62,9 @@ VARIANTS = (
     (Backend.TORCHSCRIPT, Precision.FP32),
     (Backend.ONNXRUNTIME, Precision.FP32),
     (Backend.ONNXRUNTIME, Precision.INT8),
-    (Backend.ONNXRUNTIME, Precision.INT8_STATIC),  # needs calibration frames (a table)
+    (Backend.ONNXRUNTIME, Precision.INT8_STATIC),
 )
+REPORTED = ("frames", "fp32", "delta", "agreement", "max_abs_prob_diff", "failures", "negligible")
 
 
 def camera_frames(n: int = 20) -> tuple[list[tuple[np.ndarray, np.ndarray]], str]:
@@ -69,146 +78,122 @@ def camera_frames(n: int = 20) -> tuple[list[tuple[np.ndarray, np.ndarray]], str
     return [(imgs[i], imgs[i + 1]) for i in range(n)], "synthetic 1241x376"
 
 
-def _features(net: StereoNet, pairs: torch.Tensor) -> torch.Tensor:
-    """(N, 2, H, W) uint8 -> (N, 9216) inputs of AlexNet's classifier (eval mode)."""
-    with torch.no_grad():
-        x = pairs.float().repeat_interleave(3, dim=1)
-        x = (x - net.mean) / net.std
-        return torch.flatten(net.backbone.avgpool(net.backbone.features(x)), 1)
+def _stats(times: list[float]) -> dict[str, float]:
+    return {"median_ms": round(float(np.median(times)), 2),
+            "p99_ms": round(float(np.percentile(times, 99)), 2),
+            "min_ms": round(float(np.min(times)), 2)}  # fmt: skip
 
 
-def fitted_model(train: CachedStereoDataset, epochs: int = 12) -> StereoNet:
-    """AlexNet, random convolutions, classifier and heads fitted on ``train`` (see docstring)."""
-    torch.manual_seed(0)
-    net = build_model(Arch.ALEXNET, 5, Formulation.CLASSIFICATION, Conv1Init.RANDOM, None).eval()
-    pairs = torch.stack([train[i][0] for i in range(len(train))])
-    feats, classes = _features(net, pairs), train.classes
-    feats = feats / feats.std()  # random convolutions give tiny activations; rescale once
-    params = [*net.backbone.classifier.parameters(), *net.head_t.parameters(),
-              *net.head_r.parameters()]  # fmt: skip
-    opt = torch.optim.Adam(params, lr=1e-4)
-    for _ in range(epochs):
-        for idx in torch.randperm(len(feats)).split(16):
-            hidden = net.backbone.classifier(feats[idx])
-            loss = F.cross_entropy(net.head_t(hidden), classes[idx, 0]) + F.cross_entropy(
-                net.head_r(hidden), classes[idx, 1]
-            )
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-    with torch.no_grad():  # fold the rescaling into fc1 so the saved model needs no extra step
-        scale = _features(net, pairs).std()
-        net.backbone.classifier[1].weight.div_(scale)
-    return net.eval()
-
-
-def time_round_robin(predictors: dict[str, Predictor], frames, rounds: int) -> dict[str, dict]:
-    times = {name: [] for name in predictors}
-    for p in predictors.values():  # warm-up
+def time_round_robin(calls: dict[str, Callable], frames, rounds: int) -> dict[str, dict]:
+    """Median / p99 / min ms of each ``call(left, right)``, interleaved frame by frame."""
+    times: dict[str, list[float]] = {name: [] for name in calls}
+    for call in calls.values():  # warm-up
         for left, right in frames[:3]:
-            p.predict(left, right)
+            call(left, right)
     for r in range(rounds):
         left, right = frames[r % len(frames)]
-        for name, p in predictors.items():
+        for name, call in calls.items():
             start = time.perf_counter()
-            p.predict(left, right)
+            call(left, right)
             times[name].append((time.perf_counter() - start) * 1e3)
-    return {
-        name: {
-            "median_ms": round(float(np.median(t)), 2),
-            "p99_ms": round(float(np.percentile(t, 99)), 2),
-            "min_ms": round(float(np.min(t)), 2),
-        }  # fmt: skip
-        for name, t in times.items()
-    }
+    return {name: _stats(t) for name, t in times.items()}
 
 
-def quant_reports(
-    model: Path, val: CachedStereoDataset, calibration: np.ndarray
-) -> dict[str, dict]:
+def resize_only(size: tuple[int, int]):
+    """The predictor's preprocessing alone: both frames resized (INTER_AREA) into one batch."""
+    batch = np.empty((2, *size), np.uint8)
+
+    def run(left: np.ndarray, right: np.ndarray) -> None:
+        for i, image in enumerate((left, right)):
+            cv2.resize(image, (size[1], size[0]), dst=batch[i], interpolation=cv2.INTER_AREA)
+
+    return run
+
+
+def quant_reports(model: Path, val, calibration: np.ndarray) -> dict[str, dict]:
+    """Each quantised variant against fp32 of the same backend, on the val split."""
     out = {}
     for backend, precision in VARIANTS:
         if precision == Precision.FP32:
             continue
-        fp32 = Predictor.load(model, backend, Precision.FP32)
-        int8 = Predictor.load(model, backend, precision, calibration=calibration)
+        fp32 = Predictor.load(model, backend, Precision.FP32, threads=1)
+        int8 = Predictor.load(model, backend, precision, threads=1, calibration=calibration)
         truth, p32 = quantize.split_probabilities(fp32.predict_pairs, val)
         _, p8 = quantize.split_probabilities(int8.predict_pairs, val)
         report = quantize.compare(truth, p32, p8, fp32.info.K).as_dict()
-        out[f"{backend}_{precision}"] = {k: report[k] for k in ("frames", "fp32", "delta",
-            "negligible", "argmax_agreement", "max_abs_prob_diff")}  # fmt: skip
+        out[f"{backend}_{precision}"] = {k: report[k] for k in REPORTED}
     return out
+
+
+def auto_choice(model: Path, train, val) -> str:
+    """The precision ``slamperf export --format onnx --precision auto`` writes for ``model``."""
+    net, info = load_trained(model)
+    calibration = quantize.calibration_pairs(train)
+    fp32 = build_variant(net, info, ExportFormat.ONNX, ExportPrecision.FP32, None)
+    builds = [partial(build_variant, net, info, ExportFormat.ONNX, p, calibration)
+              for p in AUTO_ORDER[ExportFormat.ONNX]]  # fmt: skip
+    chosen, _ = choose(fp32, builds, val)
+    return chosen.info.precision
+
+
+def other_size(size: tuple[int, int], tmp: Path, frames, rounds: int) -> dict[str, dict]:
+    """ONNX Runtime latency at another input size (random weights: latency only)."""
+    torch.manual_seed(0)
+    net = build_model(Arch.ALEXNET, 5, Formulation.CLASSIFICATION, Conv1Init.RANDOM, None)
+    info = ModelInfo("alexnet", 5, size)
+    run = tmp / f"run{size[0]}x{size[1]}"
+    checkpoint.save(run / "checkpoint.pt", {"model": net.state_dict(), "identity": {
+        **info.as_dict(), "formulation": "classification"}})  # fmt: skip
+    rng = np.random.default_rng(0)
+    cal = np.stack([np.stack([cv2.resize(f, (size[1], size[0]), interpolation=cv2.INTER_AREA)
+                              for f in pair]) for pair in frames])  # fmt: skip
+    cal = np.clip(cal.astype(int) + rng.integers(-2, 3, cal.shape), 0, 255).astype(np.uint8)
+    preds = {f"onnxruntime_{p}": Predictor.load(run, Backend.ONNXRUNTIME, p, threads=1,
+                                                calibration=cal).predict
+             for p in (Precision.FP32, Precision.INT8, Precision.INT8_STATIC)}  # fmt: skip
+    return time_round_robin(preds, frames, rounds)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--size", default=default_size(), help="model input HxW")
-    parser.add_argument("--rounds", type=int, default=200)
-    parser.add_argument("--model", help="training run directory (else a fitted stand-in)")
-    parser.add_argument("--table", help="label table whose val split measures int8 (with --model)")
+    parser.add_argument("--rounds", type=int, default=300)
+    parser.add_argument("--model", help="training run directory (else the cached trained one)")
+    parser.add_argument("--table", help="label table whose val split judges int8 (with --model)")
     parser.add_argument("--also-sizes", default="", help="comma-separated HxW, ONNX Runtime only "
                         "(random weights: latency only)")  # fmt: skip
+    parser.add_argument("--no-metrics", action="store_true", help="latency only")
     args = parser.parse_args()
+    if bool(args.model) != bool(args.table):
+        parser.error("--model and --table go together")
     torch.set_num_threads(1)
-    size = parse_size(args.size)
+    cv2.setNumThreads(1)
+    model, table = (Path(args.model), Path(args.table)) if args.model else trained_run()
+    _, info = load_trained(model)
+    size = info.input_size
+    if f"{size[0]}x{size[1]}" != default_size():
+        print(f"note: {model} has input size {size}, the default is {default_size()}")
+    build_cache(table, ROOT / "cache", PreprocessParams(size))
+    train, val = labelled_splits(table, info, ROOT / "cache")
+    calibration = quantize.calibration_pairs(train)
     frames, source = camera_frames()
-    figures: dict = {"frames": source, "threads": 1, "rounds": args.rounds,
+    figures: dict = {"frames": source, "threads": 1, "rounds": args.rounds, "model": str(model),
+                     "table": str(table), "val_frames": len(val),
                      "targets_ms": {"median": 15, "p99": 25}}  # fmt: skip
-    with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
-        if args.model:
-            model, table = Path(args.model), Path(args.table) if args.table else None
-            figures["model"] = str(model)
-        else:
-            table = make_table(tmp / "data", {"00": 150, "01": 60}, shape=(150, 480))
-            model = None
-            figures["model"] = (
-                "AlexNet, random convs, classifier+heads fitted on 150 synthetic frames"
-            )
-        val = calibration = None
-        if table is not None:
-            build_cache(table, tmp / "cache", PreprocessParams(size))
-            splits = load_splits(table, 5)
-            val = CachedStereoDataset(splits.val, tmp / "cache", size, 5)
-            train = CachedStereoDataset(splits.train, tmp / "cache", size, 5)
-            calibration = quantize.calibration_pairs(train)
-            if model is None:
-                net = fitted_model(train)
-                identity = {"arch": "alexnet", "K": 5, "formulation": "classification",
-                            "input_size": list(size)}  # fmt: skip
-                checkpoint.save(tmp / "run" / "checkpoint.pt",
-                                {"model": net.state_dict(), "identity": identity})  # fmt: skip
-                model = tmp / "run"
-        predictors = {
-            f"{b}_{p}": Predictor.load(model, b, p, threads=1, calibration=calibration)
-            for b, p in VARIANTS
-            if calibration is not None or p != Precision.INT8_STATIC
-        }
-        figures[f"latency_{size[0]}x{size[1]}"] = time_round_robin(predictors, frames, args.rounds)
-        del predictors
-        if val is not None:
-            figures["int8_vs_fp32_on_val"] = quant_reports(model, val, calibration)
-            figures["negligible_threshold_abs"] = quantize.NEGLIGIBLE
-        for other in filter(None, args.also_sizes.split(",")):
-            osize = parse_size(other)
-            torch.manual_seed(0)
-            net = build_model(Arch.ALEXNET, 5, Formulation.CLASSIFICATION, Conv1Init.RANDOM, None)
-            identity = {"arch": "alexnet", "K": 5, "formulation": "classification",
-                        "input_size": list(osize)}  # fmt: skip
-            run = tmp / f"run{other}"
-            checkpoint.save(
-                run / "checkpoint.pt", {"model": net.state_dict(), "identity": identity}
-            )
-            cal = None
-            if table is not None:
-                build_cache(table, tmp / f"cache{other}", PreprocessParams(osize))
-                train = CachedStereoDataset(load_splits(table, 5).train, tmp / f"cache{other}",
-                                            osize, 5)  # fmt: skip
-                cal = quantize.calibration_pairs(train)
-            preds = {f"onnxruntime_{p}": Predictor.load(run, Backend.ONNXRUNTIME, p, threads=1,
-                                                        calibration=cal)
-                     for p in Precision if cal is not None or p != Precision.INT8_STATIC}  # fmt: skip
-            figures[f"latency_{other}"] = time_round_robin(preds, frames, args.rounds)
+    if not args.no_metrics:
+        figures["int8_vs_fp32_on_val"] = quant_reports(model, val, calibration)
+        figures["auto_choice"] = auto_choice(model, train, val)
+        figures["rule"] = quantize.RULE.as_dict()
+    calls = {f"{b}_{p}": Predictor.load(model, b, p, threads=1, calibration=calibration).predict
+             for b, p in VARIANTS}  # fmt: skip
+    calls["resize_only"] = resize_only(size)
+    figures["load_before"] = [round(v, 2) for v in os.getloadavg()]
+    figures[f"latency_{size[0]}x{size[1]}"] = time_round_robin(calls, frames, args.rounds)
+    figures["load_after"] = [round(v, 2) for v in os.getloadavg()]
+    del calls
+    for other in filter(None, args.also_sizes.split(",")):
+        with tempfile.TemporaryDirectory() as tmp:
+            figures[f"latency_{other}"] = other_size(parse_size(other), Path(tmp), frames,
+                                                     args.rounds)  # fmt: skip
     write_result("latency", figures)
 
 

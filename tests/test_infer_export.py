@@ -3,18 +3,23 @@
 from __future__ import annotations
 
 import json
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import onnx
 import pytest
 import torch
+import yaml
 from infer_tables import make_table
 
 from slamperf.cli import main
-from slamperf.infer.export import read_info
+from slamperf.errors import InferenceError
+from slamperf.infer.export import ExportFormat, read_info, read_validation
+from slamperf.infer.model_io import load_trained
 from slamperf.infer.predictor import Backend, Precision, Predictor
-from slamperf.infer.quantize import NEGLIGIBLE, compare
+from slamperf.infer.quantize import RULE, NegligibleRule, compare
+from slamperf.infer.release import ExportPrecision, build_variant, choose, labelled_splits
 from slamperf.learn import checkpoint
 from slamperf.learn.config import Arch, Conv1Init, Formulation
 from slamperf.learn.data import load_pair, read_table
@@ -63,13 +68,20 @@ def test_export_auto_int8_reports_the_metric_change(
     summary = json.loads((world["root"] / "auto.json").read_text())
     assert list(summary["quantization"]) == ["int8"]  # TorchScript's only int8 variant
     report = summary["quantization"]["int8"]
-    assert report["frames"] == 10 and report["threshold_abs_delta"] == NEGLIGIBLE
+    assert report["frames"] == 10 and report["rule"] == RULE.as_dict()
     deltas = [abs(v) for v in report["delta"].values()]
     assert len(deltas) == 6  # accuracy, macro_f1, kappa for each head
-    assert report["negligible"] == (max(deltas) <= NEGLIGIBLE)
+    bounds = report["rule"]["max_abs_delta"]
+    passes = min(report["agreement"].values()) >= RULE.min_agreement and all(
+        abs(v) <= bounds[k.split(".")[1]] + 1e-9 for k, v in report["delta"].items()
+    )
+    assert report["negligible"] == passes == (not report["failures"])
     assert summary["precision"] == ("int8" if report["negligible"] else "fp32")
     assert read_info(out)[1].precision == summary["precision"]
     assert 0 < report["max_abs_prob_diff"] < 0.5
+    recorded = read_validation(out)  # the measurement travels inside the exported file
+    assert recorded["quantization"] == summary["quantization"]
+    assert recorded["precision"] == summary["precision"] and recorded["asked"] == "auto"
 
 
 def test_export_onnx_int8_from_cache(world: dict[str, Path]) -> None:
@@ -144,10 +156,76 @@ def test_compare_counts_metric_changes() -> None:
     truth = np.array([[0, 0], [1, 1], [2, 2], [3, 3]])
     exact = np.eye(4)[truth]  # (4, 2, 4): perfect predictions
     same = compare(truth, exact, exact, K=4)
-    assert same.negligible and same.argmax_agreement == 1.0
+    assert same.negligible() and same.agreement == {"t": 1.0, "r": 1.0}
     worse = exact.copy()
     worse[0, 0] = np.eye(4)[1]  # one translational prediction moves to the neighbour class
     report = compare(truth, exact, worse, K=4)
     assert report.deltas["t.accuracy"] == pytest.approx(-0.25)
     assert report.deltas["r.accuracy"] == 0.0
-    assert not report.negligible and report.argmax_agreement == pytest.approx(7 / 8)
+    assert report.agreement == {"t": pytest.approx(3 / 4), "r": 1.0}
+    assert not report.negligible()
+    assert RULE.failures(report)[0] == "t agreement 0.7500 < 0.99"
+
+
+def _flipped(n: int, flips: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """n frames, classes 0..4 in turn, all right in fp32; ``flips`` t-head frames move +1."""
+    truth = np.stack([np.arange(n) % 5, np.arange(n) % 5], axis=1)
+    fp32 = np.eye(5)[truth] * 0.9 + 0.02
+    int8 = fp32.copy()
+    for i in range(flips):
+        int8[i, 0] = np.eye(5)[(truth[i, 0] + 1) % 5] * 0.9 + 0.02
+    return truth, fp32, int8
+
+
+def test_rule_reads_changes_at_the_resolution_of_the_validation_set() -> None:
+    """One frame is 1/n: on 200 frames one flip passes and three fail; on 50, one fails."""
+    one = compare(*_flipped(200, 1), K=5)
+    assert one.agreement["t"] == 0.995 and one.deltas["t.accuracy"] == pytest.approx(-0.005)
+    assert one.negligible(), RULE.failures(one)
+    three = compare(*_flipped(200, 3), K=5)
+    assert not three.negligible()
+    assert RULE.failures(three)[0] == "t agreement 0.9850 < 0.99"
+    assert "|delta t.accuracy| 0.0150 > 0.01" in RULE.failures(three)
+    small = compare(*_flipped(50, 1), K=5)
+    assert not small.negligible()
+    lax = NegligibleRule(min_agreement=0.9, max_delta=0.1, max_delta_macro_f1=0.1)
+    assert small.negligible(lax) and small.as_dict(lax)["negligible"]
+    assert small.as_dict()["failures"] == RULE.failures(small)
+
+
+def test_auto_skips_a_variant_that_fails_the_rule(world: dict[str, Path]) -> None:
+    """Fastest first; a static int8 calibrated on black frames (activation ranges far too
+    narrow for real frames) fails the rule and is passed over for dynamic int8."""
+    run = world["root"] / "resnet"
+    if not run.exists():
+        _save_run(run, Arch.RESNET18, gain=3)
+    net, info = load_trained(run)
+    _, val = labelled_splits(world["table"], info, None)
+    fp32 = build_variant(net, info, ExportFormat.ONNX, ExportPrecision.FP32, None)
+    black = np.zeros((4, 2, *SIZE), np.uint8)
+    bad = partial(build_variant, net, info, ExportFormat.ONNX, ExportPrecision.INT8_STATIC, black)
+    good = partial(build_variant, net, info, ExportFormat.ONNX, ExportPrecision.INT8, None)
+    chosen, reports = choose(fp32, [bad, good], val)
+    assert list(reports) == ["int8-static", "int8"]
+    assert reports["int8-static"]["failures"] and not reports["int8-static"]["negligible"]
+    assert reports["int8"]["negligible"] and chosen.info.precision == "int8"
+    alone, tried = choose(fp32, [bad], val)  # nothing passes: fp32
+    assert alone is fp32 and not tried["int8-static"]["negligible"]
+
+
+def test_predictor_auto_measures_on_the_runs_own_table(world: dict[str, Path]) -> None:
+    run = world["root"] / "resnet"
+    if not run.exists():
+        _save_run(run, Arch.RESNET18, gain=3)
+    with pytest.raises(InferenceError, match="config.resolved.yaml: cannot read train.table"):
+        Predictor.load(run, Backend.ONNXRUNTIME, Precision.AUTO)
+    config = run / "config.resolved.yaml"
+    config.write_text(yaml.safe_dump({"train": {"table": str(world["root"] / "gone.csv")}}))
+    with pytest.raises(InferenceError, match="gone.csv does not exist; give the table"):
+        Predictor.load(run, Backend.ONNXRUNTIME, Precision.AUTO)
+    config.write_text(yaml.safe_dump({"train": {"table": str(world["table"])}}))
+    auto = Predictor.load(run, Backend.ONNXRUNTIME, Precision.AUTO, threads=1)
+    assert auto.validation["asked"] == "auto" and auto.validation["table"] == str(world["table"])
+    assert auto.info.precision == auto.validation["precision"] != "fp32"
+    assert auto.validation["quantization"][auto.info.precision]["negligible"]
+    assert Predictor.load(run, Backend.EAGER, Precision.AUTO).info.precision == "fp32"

@@ -27,8 +27,9 @@ def _predict(args: argparse.Namespace) -> int:
     predictor = Predictor.load(
         args.model,
         Backend(args.backend),
-        Precision(args.precision) if args.precision else None,
+        Precision(args.precision),
         threads=args.threads,
+        table=Path(args.table) if args.table else None,
     )
     table = predict_sequence(predictor, Path(args.sequence), Path(args.out))
     latency = table["latency_ms"].to_numpy()
@@ -37,6 +38,7 @@ def _predict(args: argparse.Namespace) -> int:
         "frames": len(table),
         "backend": args.backend,
         "precision": predictor.info.precision,
+        "validation": predictor.validation,
         "latency_ms_median": float(np.median(latency)),
         "latency_ms_p99": float(np.percentile(latency, 99)),
     }
@@ -81,8 +83,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--precision",
         choices=[v.value for v in Precision if v != Precision.INT8_STATIC],
-        help="of a run: fp32 (default) or int8; an exported file runs at its own precision "
-        "(int8-static comes from slamperf export)",
+        default="auto",
+        help="of a run: auto (default: the fastest int8 variant whose change on the val split "
+        "is negligible, else fp32; eager: fp32), fp32 or int8; an exported file runs at its "
+        "own precision",
+    )
+    p.add_argument(
+        "--table",
+        help="label table whose val split 'auto' measures on (default: the run's train.table)",
     )
     p.add_argument("--threads", type=int, default=1, help="CPU threads for inference")
     p.set_defaults(func=_predict)

@@ -13,17 +13,22 @@ import enum
 import io
 import json
 import warnings
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import onnx
 import torch
 
 from slamperf.atomic import atomic_path
 from slamperf.errors import InferenceError
+from slamperf.infer.fold import RawInputNet
 from slamperf.infer.model_io import ModelInfo, ProbabilityNet, fixed_size
 from slamperf.learn.model import StereoNet
 
 META_KEY = "slamperf"
+VALIDATION_KEY = "slamperf.validation"  # what export measured: int8 vs fp32 on val
+_OUR_KEYS = (META_KEY, VALIDATION_KEY)
 FP32_TOLERANCE = 1e-5  # max |probability difference| of an fp32 export vs PyTorch eager
 ONNX_OPSET = 17
 
@@ -45,8 +50,13 @@ def torchscript_module(net: StereoNet, info: ModelInfo) -> torch.jit.ScriptModul
 
 
 def onnx_model(net: StereoNet, info: ModelInfo) -> onnx.ModelProto:
-    """ONNX graph with a dynamic batch axis and the model identity as metadata."""
-    wrapped = ProbabilityNet(fixed_size(net, info.input_size)).eval()
+    """ONNX graph with a dynamic batch axis and the model identity as metadata.
+
+    Fixed to the input size (the predictor resizes to it): adaptive pooling as matrix
+    products, input normalisation folded into conv1 (:mod:`slamperf.infer.fold`).
+    """
+    size = info.input_size
+    wrapped = ProbabilityNet(RawInputNet(fixed_size(net, size), size)).eval()
     buf = io.BytesIO()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the TorchScript-based exporter's deprecation notices
@@ -65,27 +75,59 @@ def onnx_model(net: StereoNet, info: ModelInfo) -> onnx.ModelProto:
     return model
 
 
-def set_onnx_info(model: onnx.ModelProto, info: ModelInfo) -> None:
-    """Write (or replace) the ``slamperf`` metadata property."""
-    kept = [p for p in model.metadata_props if p.key != META_KEY]
+def set_onnx_info(
+    model: onnx.ModelProto, info: ModelInfo, validation: Mapping[str, Any] | None = None
+) -> None:
+    """Write (or replace) the ``slamperf`` metadata property (and ``slamperf.validation``)."""
+    props = {p.key: p.value for p in model.metadata_props if p.key not in _OUR_KEYS}
+    props[META_KEY] = info.to_json()
+    if validation is not None:
+        props[VALIDATION_KEY] = json.dumps(validation, sort_keys=True)
     del model.metadata_props[:]
-    model.metadata_props.extend(kept)
-    model.metadata_props.add(key=META_KEY, value=info.to_json())
+    for key, value in props.items():
+        model.metadata_props.add(key=key, value=value)
 
 
-def write_torchscript(module: torch.jit.ScriptModule, info: ModelInfo, out: Path) -> Path:
+def write_torchscript(
+    module: torch.jit.ScriptModule,
+    info: ModelInfo,
+    out: Path,
+    validation: Mapping[str, Any] | None = None,
+) -> Path:
     """Save a traced module with its identity as ``slamperf.json``, atomically."""
+    extra = {f"{META_KEY}.json": info.to_json()}
+    if validation is not None:
+        extra[f"{VALIDATION_KEY}.json"] = json.dumps(validation, sort_keys=True)
     with atomic_path(out) as tmp:
-        torch.jit.save(module, str(tmp), _extra_files={f"{META_KEY}.json": info.to_json()})
+        torch.jit.save(module, str(tmp), _extra_files=extra)
     return Path(out)
 
 
-def write_onnx(model: onnx.ModelProto, info: ModelInfo, out: Path) -> Path:
-    """Save an ONNX graph with its identity as metadata, atomically."""
-    set_onnx_info(model, info)
+def write_onnx(
+    model: onnx.ModelProto,
+    info: ModelInfo,
+    out: Path,
+    validation: Mapping[str, Any] | None = None,
+) -> Path:
+    """Save an ONNX graph with its identity (and validation record) as metadata, atomically."""
+    set_onnx_info(model, info, validation)
     with atomic_path(out) as tmp:
         onnx.save(model, str(tmp))
     return Path(out)
+
+
+def read_validation(path: Path) -> dict[str, Any] | None:
+    """What ``slamperf export`` measured before writing ``path`` (None: exported unmeasured)."""
+    if path.suffix == ".onnx":
+        model = onnx.load(str(path), load_external_data=False)
+        text = {p.key: p.value for p in model.metadata_props}.get(VALIDATION_KEY, "")
+    else:
+        extra = {f"{VALIDATION_KEY}.json": ""}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)
+            torch.jit.load(str(path), map_location="cpu", _extra_files=extra)
+        text = extra[f"{VALIDATION_KEY}.json"]
+    return json.loads(text) if text else None
 
 
 def export_model(net: StereoNet, info: ModelInfo, fmt: ExportFormat, out: Path) -> Path:

@@ -8,29 +8,33 @@ the translational head, row 1 the rotational head, each row summing to 1.
 
 Backends (:class:`Backend`): PyTorch eager, TorchScript, ONNX Runtime (CPU, full graph
 optimisation). ``model`` is a training run directory / checkpoint (any backend, exported in
-memory) or a file written by ``slamperf export`` (its own backend).
+memory) or a file written by ``slamperf export`` (its own backend and precision). Precision
+``auto`` (``slamperf predict``'s default) exports a run the way ``slamperf export
+--precision auto`` does: the fastest int8 variant whose change on the validation split
+passes :data:`slamperf.infer.quantize.RULE`, else fp32; ``Predictor.validation`` holds what
+was measured.
 """
 
 from __future__ import annotations
 
 import enum
+import tempfile
 import warnings
 import zipfile
-from collections.abc import Callable
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
-import onnx
-import onnxruntime as ort
 import torch
 
 from slamperf.errors import InferenceError
 from slamperf.infer import export as export_mod
-from slamperf.infer import quantize
+from slamperf.infer import quantize, release
+from slamperf.infer.export import ExportFormat
 from slamperf.infer.model_io import ModelInfo, ProbabilityNet, load_trained
-
-Runner = Callable[[np.ndarray], np.ndarray]  # (B, 2, H, W) uint8 -> (B, 2, K) float32
+from slamperf.infer.runners import Runner, ort_runner, ort_session, torch_runner
 
 
 class Backend(enum.StrEnum):
@@ -43,32 +47,9 @@ class Precision(enum.StrEnum):
     FP32 = "fp32"
     INT8 = "int8"  # dynamic int8 linear layers (see slamperf.infer.quantize)
     INT8_STATIC = "int8-static"  # calibrated int8 convolutions + linear layers, ONNX Runtime
-
-
-def torch_runner(module: torch.nn.Module) -> Runner:
-    def run(pairs: np.ndarray) -> np.ndarray:
-        with torch.inference_mode():
-            return module(torch.from_numpy(pairs)).numpy()
-
-    return run
-
-
-def ort_session(model: onnx.ModelProto | Path, threads: int | None) -> ort.InferenceSession:
-    """CPU session with every graph optimisation; ``threads`` intra-op threads (None: ORT's)."""
-    opts = ort.SessionOptions()
-    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    opts.intra_op_num_threads = threads or 0
-    opts.inter_op_num_threads = 1
-    source = str(model) if isinstance(model, Path) else model.SerializeToString()
-    return ort.InferenceSession(source, opts, providers=["CPUExecutionProvider"])
-
-
-def ort_runner(session: ort.InferenceSession) -> Runner:
-    def run(pairs: np.ndarray) -> np.ndarray:
-        return session.run(None, {"pair": pairs})[0]
-
-    return run
+    # the fastest variant whose change on the validation split passes quantize.RULE
+    # (slamperf.infer.release.choose); an exported file: its own precision; eager: fp32
+    AUTO = "auto"
 
 
 def _is_torchscript(path: Path) -> bool:
@@ -81,10 +62,17 @@ def _is_torchscript(path: Path) -> bool:
 class Predictor:
     """Per-frame stereo-pair classifier; see the module docstring for shapes."""
 
-    def __init__(self, runner: Runner, info: ModelInfo, backend: Backend) -> None:
+    def __init__(
+        self,
+        runner: Runner,
+        info: ModelInfo,
+        backend: Backend,
+        validation: Mapping[str, Any] | None = None,
+    ) -> None:
         self.runner = runner
         self.info = info
         self.backend = backend
+        self.validation = validation  # what export measured (export.read_validation)
         self._batch = np.empty((1, 2, *info.input_size), np.uint8)
 
     @classmethod
@@ -95,27 +83,37 @@ class Predictor:
         precision: Precision | None = None,
         threads: int | None = None,
         calibration: np.ndarray | None = None,
+        table: Path | None = None,
     ) -> Predictor:
         """Load ``model`` for ``backend``; ``threads`` (eager/TorchScript: process-wide torch
-        threads; ONNX Runtime: the session's intra-op threads); None keeps the default.
+        threads; ONNX Runtime: the session's intra-op threads; OpenCV's resize: process-wide);
+        None keeps the defaults.
 
         ``precision``: None = an exported file's own, fp32 for a run; ``calibration``:
-        (N, 2, H, W) uint8 training pairs, needed for ``int8-static`` of a run.
+        (N, 2, H, W) uint8 training pairs, needed for ``int8-static`` of a run; ``table``:
+        the label table whose val split ``auto`` measures on (default: the run's own,
+        :func:`slamperf.infer.release.run_table`).
         """
         path = Path(model)
+        if threads:  # resizing is part of predict: OpenCV gets the same budget
+            cv2.setNumThreads(threads)
         if threads and backend != Backend.ONNXRUNTIME:
             torch.set_num_threads(threads)
         if path.is_file() and path.suffix == ".onnx":
             _, info = export_mod.read_info(path)
             cls._check_file_backend(path, backend, Backend.ONNXRUNTIME, precision, info)
-            return cls(ort_runner(ort_session(path, threads)), info, backend)
+            validation = export_mod.read_validation(path)
+            return cls(ort_runner(ort_session(path, threads)), info, backend, validation)
         if path.is_file() and _is_torchscript(path):
             _, info = export_mod.read_info(path)
             cls._check_file_backend(path, backend, Backend.TORCHSCRIPT, precision, info)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", FutureWarning)
                 module = torch.jit.load(str(path), map_location="cpu")
-            return cls(torch_runner(module.eval()), info, backend)
+            validation = export_mod.read_validation(path)
+            return cls(torch_runner(module.eval()), info, backend, validation)
+        if precision == Precision.AUTO:
+            return cls._auto(path, backend, threads, table)
         net, info = load_trained(path)
         precision = precision or Precision.FP32
         info = ModelInfo(info.arch, info.K, info.input_size, precision.value)
@@ -140,6 +138,20 @@ class Predictor:
             return cls(torch_runner(export_mod.torchscript_module(net, info)), info, backend)
         return cls(torch_runner(ProbabilityNet(net).eval()), info, backend)
 
+    @classmethod
+    def _auto(
+        cls, run: Path, backend: Backend, threads: int | None, table: Path | None
+    ) -> Predictor:
+        """Export ``run`` with precision auto (in memory, via a temporary file) and load it."""
+        if backend == Backend.EAGER:  # the reference backend: int8 only when asked by name
+            return cls.load(run, backend, Precision.FP32, threads)
+        fmt = ExportFormat.ONNX if backend == Backend.ONNXRUNTIME else ExportFormat.TORCHSCRIPT
+        table = table or release.run_table(run)
+        with tempfile.TemporaryDirectory() as tmp:
+            out = Path(tmp) / ("model.onnx" if fmt == ExportFormat.ONNX else "model.ts")
+            release.export_release(run, fmt, out, release.ExportPrecision.AUTO, table)
+            return cls.load(out, backend, threads=threads)
+
     @staticmethod
     def _check_file_backend(
         path: Path, asked: Backend, own: Backend, precision: Precision | None, info: ModelInfo
@@ -148,7 +160,7 @@ class Predictor:
             raise InferenceError(
                 f"{path}: an exported {own} file runs on backend {own}, not {asked}"
             )
-        if precision is not None and precision.value != info.precision:
+        if precision not in (None, Precision.AUTO) and precision.value != info.precision:
             raise InferenceError(
                 f"{path}: exported as {info.precision}; precision {precision} was asked for "
                 "(quantisation happens at export: slamperf export --precision)"

@@ -9,9 +9,9 @@ weights per stereo pair, and the convolutions do the rest of the work. Two varia
   per-channel weights and activation ranges calibrated on training frames (min/max), which
   lets ONNX Runtime run the convolutions on the CPU's int8 units (VNNI/AMX).
 
-A quantised model is only a default when its metric change against fp32 on the same
-validation frames is negligible: :data:`NEGLIGIBLE` (absolute change of accuracy, macro-F1
-and quadratic kappa, each head).
+A quantised model is only a default when its change against fp32 on the same validation
+frames is negligible by :data:`RULE` (:class:`NegligibleRule`: per head, argmax agreement
+and the change of accuracy, macro-F1 and quadratic kappa).
 """
 
 from __future__ import annotations
@@ -32,13 +32,14 @@ from onnxruntime.quantization import (
     quantize_dynamic,
     quantize_static,
 )
+from onnxruntime.quantization.shape_inference import quant_pre_process
 from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
 from slamperf.learn.metrics import class_metrics
 
-NEGLIGIBLE = 0.005
 COMPARED = ("accuracy", "macro_f1", "kappa")
+_EPS = 1e-9  # 0.99 - 1.0 is -0.01000000000000001 in floats: a bound hit exactly passes
 HEADS = ("t", "r")
 
 
@@ -81,10 +82,13 @@ def quantize_onnx_static(model: onnx.ModelProto, calibration: np.ndarray) -> onn
     if len(heads) != 2:
         raise ValueError(f"expected the two head nodes /net/head_[tr]/..., found {heads}")
     with tempfile.TemporaryDirectory() as tmp:
-        src, dst = Path(tmp) / "fp32.onnx", Path(tmp) / "int8.onnx"
+        src, pre, dst = (Path(tmp) / f"{n}.onnx" for n in ("fp32", "pre", "int8"))
         onnx.save(model, str(src))
+        # shape inference + constant folding first, as ORT's quantiser asks: the exporter
+        # shares equal initialisers through Identity nodes, whose consumers it would skip
+        quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
         quantize_static(
-            str(src),
+            str(pre),
             str(dst),
             _Frames(calibration),
             quant_format=QuantFormat.QDQ,
@@ -113,35 +117,77 @@ def quantize_torch(net: nn.Module) -> nn.Module:
 
 
 @dataclass(frozen=True)
+class NegligibleRule:
+    """When a quantised model may replace fp32: it hardly ever changes a decision, and its
+    metric change is below what the validation frames can tell apart.
+
+    Per head: at least ``min_agreement`` of the frames keep the fp32 argmax (so accuracy
+    moves by at most 1 - min_agreement), accuracy and quadratic kappa move by at most
+    ``max_delta`` and macro-F1 by at most ``max_delta_macro_f1``. With n validation frames
+    one flipped frame moves accuracy by 1/n (and macro-F1 by about 1/n, more when it
+    involves a rare class), so a bound below 1/n would only mean "nothing flipped": on the
+    benchmark's 198 validation frames 0.01 admits one or two flips, far below the sampling
+    error of accuracy on that set (sqrt(p(1-p)/n) ~ 0.035); on fewer than 100 frames the
+    agreement bound demands that no frame flips at all.
+    """
+
+    min_agreement: float = 0.99
+    max_delta: float = 0.01  # accuracy and kappa
+    max_delta_macro_f1: float = 0.02
+
+    def bound(self, metric: str) -> float:
+        return self.max_delta_macro_f1 if metric == "macro_f1" else self.max_delta
+
+    def failures(self, report: QuantReport) -> list[str]:
+        """Why ``report`` is not negligible (empty when it is)."""
+        out = [
+            f"{head} agreement {report.agreement[head]:.4f} < {self.min_agreement}"
+            for head in HEADS
+            if report.agreement[head] < self.min_agreement - _EPS
+        ]
+        for key, value in report.deltas.items():
+            bound = self.bound(key.split(".")[1])
+            if abs(value) > bound + _EPS:
+                out.append(f"|delta {key}| {abs(value):.4f} > {bound}")
+        return out
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"min_agreement": self.min_agreement,
+                "max_abs_delta": {m: self.bound(m) for m in COMPARED}}  # fmt: skip
+
+
+RULE = NegligibleRule()
+
+
+@dataclass(frozen=True)
 class QuantReport:
-    """fp32 vs int8 on one labelled split; ``negligible`` decides whether int8 may be default."""
+    """A quantised model vs fp32 on the same labelled frames."""
 
     frames: int
     fp32: Mapping[str, float]  # "{head}.{metric}"
     int8: Mapping[str, float]
+    agreement: Mapping[str, float]  # head -> share of frames with the fp32 argmax
     max_abs_prob_diff: float
-    argmax_agreement: float  # fraction of (frame, head) with the same predicted class
-    threshold: float = NEGLIGIBLE
 
     @property
     def deltas(self) -> dict[str, float]:
         return {k: self.int8[k] - self.fp32[k] for k in self.fp32}
 
-    @property
-    def negligible(self) -> bool:
-        return all(abs(v) <= self.threshold for v in self.deltas.values())
+    def negligible(self, rule: NegligibleRule = RULE) -> bool:
+        return not rule.failures(self)
 
-    def as_dict(self) -> dict[str, Any]:
+    def as_dict(self, rule: NegligibleRule = RULE) -> dict[str, Any]:
+        failures = rule.failures(self)
         return {
             "frames": self.frames,
             "fp32": dict(self.fp32),
             "int8": dict(self.int8),
             "delta": self.deltas,
+            "agreement": dict(self.agreement),
             "max_abs_prob_diff": self.max_abs_prob_diff,
-            "argmax_agreement": self.argmax_agreement,
-            "threshold_abs_delta": self.threshold,
-            "compared": list(COMPARED),
-            "negligible": self.negligible,
+            "rule": rule.as_dict(),
+            "failures": failures,
+            "negligible": not failures,
         }
 
 
@@ -155,13 +201,13 @@ def _scores(truth: np.ndarray, probs: np.ndarray, K: int) -> dict[str, float]:
 
 def compare(truth: np.ndarray, fp32: np.ndarray, int8: np.ndarray, K: int) -> QuantReport:
     """truth (N, 2) classes; fp32/int8 (N, 2, K) probabilities of the same frames."""
-    agree = float((fp32.argmax(axis=2) == int8.argmax(axis=2)).mean())
+    same = fp32.argmax(axis=2) == int8.argmax(axis=2)  # (N, 2)
     return QuantReport(
         frames=len(truth),
         fp32=_scores(truth, fp32, K),
         int8=_scores(truth, int8, K),
+        agreement={head: float(same[:, h].mean()) for h, head in enumerate(HEADS)},
         max_abs_prob_diff=float(np.abs(fp32 - int8).max()),
-        argmax_agreement=agree,
     )
 
 

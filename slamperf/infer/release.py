@@ -1,10 +1,12 @@
 """``slamperf export``: write a run's model as TorchScript/ONNX, int8 only where it is harmless.
 
-Precision ``auto`` tries the int8 variants of :mod:`slamperf.infer.quantize`, fastest first
-(ONNX: ``int8-static``, then ``int8``; TorchScript: ``int8``), measures each against fp32 on
-the label table's validation split and writes the first whose every compared metric moves by
-at most :data:`~slamperf.infer.quantize.NEGLIGIBLE`; if none does, fp32. Static calibration
-uses evenly spaced frames of the train split. The comparisons are written next to the model
+Precision ``auto`` tries the int8 variants of :mod:`slamperf.infer.quantize` fastest first
+(:data:`AUTO_ORDER`, the order ``benchmarks/bench_latency.py`` measures: ONNX
+``int8-static``, then ``int8``; TorchScript ``int8``), measures each against fp32 on the
+label table's validation split and keeps the first that passes
+:data:`~slamperf.infer.quantize.RULE`; if none does, fp32 (:func:`choose`). Static
+calibration uses evenly spaced frames of the train split. What was measured is written
+into the exported file (:func:`slamperf.infer.export.read_validation`) and next to it
 (same stem, ``.json``).
 """
 
@@ -13,11 +15,14 @@ from __future__ import annotations
 import enum
 import json
 import logging
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 from torch.utils.data import Dataset
 
 from slamperf.atomic import write_text
@@ -25,8 +30,8 @@ from slamperf.errors import InferenceError
 from slamperf.infer import export as ex
 from slamperf.infer import quantize
 from slamperf.infer.dataset import CachedStereoDataset
-from slamperf.infer.model_io import ModelInfo, load_trained
-from slamperf.infer.predictor import Runner, ort_runner, ort_session, torch_runner
+from slamperf.infer.model_io import ModelInfo, checkpoint_path, load_trained
+from slamperf.infer.runners import Runner, ort_runner, ort_session, torch_runner
 from slamperf.learn.data import StereoDataset, load_splits
 from slamperf.learn.model import StereoNet
 
@@ -56,7 +61,7 @@ class Variant:
     runner: Runner
 
 
-def _variant(
+def build_variant(
     net: StereoNet,
     info: ModelInfo,
     fmt: ex.ExportFormat,
@@ -79,6 +84,24 @@ def _variant(
     return Variant(info, module, torch_runner(module))
 
 
+def run_table(run: Path) -> Path:
+    """The label table a training run was trained on (``config.resolved.yaml``: train.table)."""
+    config = checkpoint_path(run).parent / "config.resolved.yaml"
+    try:
+        table = Path(yaml.safe_load(config.read_text())["train"]["table"])
+    except (OSError, KeyError, TypeError, yaml.YAMLError) as err:
+        raise InferenceError(
+            f"{config}: cannot read train.table ({err}); precision auto measures int8 on a "
+            "label table's val split: give one (--table) or choose --precision fp32"
+        ) from err
+    if not table.is_file():
+        raise InferenceError(
+            f"{config}: train.table {table} does not exist; give the table (--table) or "
+            "choose --precision fp32"
+        )
+    return table
+
+
 def labelled_splits(table: Path, info: ModelInfo, cache: Path | None) -> tuple[Dataset, Dataset]:
     """The table's train and val splits at the model's input size (from the cache if given)."""
     splits = load_splits(Path(table), info.K)
@@ -86,6 +109,37 @@ def labelled_splits(table: Path, info: ModelInfo, cache: Path | None) -> tuple[D
         return tuple(CachedStereoDataset(f, cache, info.input_size, info.K)
                      for f in (splits.train, splits.val))  # fmt: skip
     return StereoDataset(splits.train, info.input_size), StereoDataset(splits.val, info.input_size)
+
+
+def _measure(
+    truth: np.ndarray, p32: np.ndarray, variant: Variant, val: Dataset
+) -> quantize.QuantReport:
+    _, probs = quantize.split_probabilities(variant.runner, val)
+    return quantize.compare(truth, p32, probs, variant.info.K)
+
+
+def choose(
+    fp32: Variant,
+    candidates: Iterable[Callable[[], Variant]],
+    val: Dataset,
+    rule: quantize.NegligibleRule = quantize.RULE,
+) -> tuple[Variant, dict[str, dict[str, Any]]]:
+    """The first of ``candidates`` (fastest first) whose change on ``val`` passes ``rule``.
+
+    Candidates are built lazily: a static int8 variant that passes spares quantising the
+    slower ones. Returns the chosen variant (``fp32`` if none passes) and the report of
+    every variant tried, keyed by precision.
+    """
+    truth, p32 = quantize.split_probabilities(fp32.runner, val)
+    reports: dict[str, dict[str, Any]] = {}
+    for build in candidates:
+        variant = build()
+        report = _measure(truth, p32, variant, val)
+        reports[variant.info.precision] = report.as_dict(rule)
+        if report.negligible(rule):
+            return variant, reports
+        log.info("%s not negligible: %s", variant.info.precision, "; ".join(rule.failures(report)))
+    return fp32, reports
 
 
 def export_release(
@@ -113,34 +167,33 @@ def export_release(
     if table is not None and precision != ExportPrecision.FP32:
         train, val = labelled_splits(table, info, cache)  # refuse bad input before exporting
         calibration = quantize.calibration_pairs(train)
-    fp32 = _variant(net, info, fmt, ExportPrecision.FP32, None)
+    fp32 = build_variant(net, info, fmt, ExportPrecision.FP32, None)
     candidates = AUTO_ORDER[fmt] if precision == ExportPrecision.AUTO else (precision,)
     chosen, reports = fp32, {}
     if precision != ExportPrecision.FP32:
-        truth, p32 = (None, None) if val is None else quantize.split_probabilities(fp32.runner, val)
-        for candidate in candidates:
-            variant = _variant(net, info, fmt, candidate, calibration)
-            if val is not None:
-                _, p8 = quantize.split_probabilities(variant.runner, val)
-                report = quantize.compare(truth, p32, p8, info.K)
-                reports[candidate.value] = report.as_dict()
-                if precision == ExportPrecision.AUTO and not report.negligible:
-                    continue
-            chosen = variant
-            break
-    if fmt == ex.ExportFormat.ONNX:
-        ex.write_onnx(chosen.artefact, chosen.info, out)
-    else:
-        ex.write_torchscript(chosen.artefact, chosen.info, out)
+        builds = [partial(build_variant, net, info, fmt, c, calibration) for c in candidates]
+        if val is None:  # an explicit int8 without a table: written unmeasured
+            chosen = builds[0]()
+        elif precision == ExportPrecision.AUTO:
+            chosen, reports = choose(fp32, builds, val)
+        else:  # asked for by name: written whatever it costs, with that cost recorded
+            chosen = builds[0]()
+            truth, p32 = quantize.split_probabilities(fp32.runner, val)
+            reports = {chosen.info.precision: _measure(truth, p32, chosen, val).as_dict()}
     summary = {
-        "model": str(out),
         "format": fmt.value,
         "precision": chosen.info.precision,
         "asked": precision.value,
         "source": str(model),
+        "table": None if table is None else str(table),
         "quantization": reports,
         "calibration_frames": 0 if calibration is None else len(calibration),
     }
+    if fmt == ex.ExportFormat.ONNX:
+        ex.write_onnx(chosen.artefact, chosen.info, out, summary)
+    else:
+        ex.write_torchscript(chosen.artefact, chosen.info, out, summary)
+    summary = {"model": str(out), **summary}
     if reports:
         write_text(out.with_suffix(".json"), json.dumps(summary, indent=1, sort_keys=True) + "\n")
     log.info("exported %s (%s, %s)", out, fmt, chosen.info.precision)
