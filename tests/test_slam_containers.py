@@ -202,7 +202,9 @@ def test_project_image_runs_orbslam3_and_kiss_icp(project_image, scene, tmp_path
     )
     assert record["image"] == project_image and record["exit_code"] == 0
     assert record["version"].startswith("pyorbslam3")
-    assert record["user"] == f"{os.getuid()}:{os.getgid()}"  # "auto": the caller's ids
+    # "auto": a root caller runs the job as the image's non-root USER, anyone else as itself
+    caller = f"{os.getuid()}:{os.getgid()}"
+    assert record["user"] == ("1000:1000" if os.getuid() == 0 else caller)
     est = read_estimate(tmp_path / "orb")
     assert len(est.frames) >= N - 2
     rel_e = np.linalg.inv(est.poses[:-1]) @ est.poses[1:]

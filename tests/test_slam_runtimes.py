@@ -76,6 +76,11 @@ def test_container_user(monkeypatch: pytest.MonkeyPatch) -> None:
     assert container_user(Limits(user="image"), "65534:65534") == "65534:65534"
     assert container_user(Limits(user="image"), "") == "0:0"  # an image without USER
     assert container_user(Limits(user="7:8"), "65534:65534") == "7:8"
+    monkeypatch.setattr(os, "getuid", lambda: 0)
+    monkeypatch.setattr(os, "getgid", lambda: 0)
+    assert container_user(Limits(), "65534:65534") == "65534:65534"  # root: the image's USER
+    assert container_user(Limits(), "") == "0:0"  # an image without USER: root as the caller
+    assert container_user(Limits(), "root") == "0:0"
 
 
 def test_unreadable_inputs_are_found_before_the_container_starts(tmp_path: Path) -> None:

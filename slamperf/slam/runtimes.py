@@ -44,10 +44,10 @@ class Limits:
     timeout_s: float = 3600.0
     cpus: float = 2.0
     memory: str = "8g"
-    # "auto": the caller's uid:gid, so the job reads what the caller can read (files slamperf
-    # wrote atomically are mode 0600) and its files belong to the caller; a root caller thus
-    # runs the job as root. "image": the image's USER (non-root in the project's and the
-    # stand-in images); or "UID:GID".
+    # "auto": a root caller runs the job as the image's USER when the image names a non-root
+    # one (the project's and the stand-in images do), so nothing in the container runs as root
+    # without need; any other caller runs it as itself, so the job reads what the caller can
+    # read and its files belong to the caller. "image": always the image's USER; or "UID:GID".
     user: str = "auto"
 
 
@@ -150,7 +150,10 @@ def docker_client(runtime: Runtime) -> Any:
 def container_user(limits: Limits, image_user: str) -> str:
     """The user a container runs as, from ``limits.user`` and the image's ``USER`` ("" = root)."""
     if limits.user == "auto":
-        return _caller()
+        caller = _caller()
+        return (
+            image_user if _is_root(caller) and image_user and not _is_root(image_user) else caller
+        )
     if limits.user == "image":
         return image_user or "0:0"
     return limits.user
