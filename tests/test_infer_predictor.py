@@ -16,6 +16,7 @@ from torch import nn
 from slamperf.cli import main
 from slamperf.errors import InferenceError
 from slamperf.infer.export import FP32_TOLERANCE, ExportFormat, export_model, read_info
+from slamperf.infer.fold import RawConv, RawInputNet
 from slamperf.infer.model_io import MatrixPool, load_trained
 from slamperf.infer.predictor import Backend, Precision, Predictor, expected_class
 from slamperf.kitti import load_image
@@ -208,3 +209,24 @@ def test_predict_on_real_kitti_frames(eager: Predictor, kitti_root: Path) -> Non
     probs = eager.predict(left, right)
     np.testing.assert_allclose(probs.sum(axis=1), 1.0, atol=1e-5)
     assert not np.allclose(probs, eager.predict(right, load_image(frames[2])))
+
+
+@pytest.mark.parametrize("arch", [Arch.ALEXNET, Arch.RESNET18])
+def test_folded_input_normalisation_is_the_same_function(arch: Arch) -> None:
+    """conv1 on raw pixels + offset map == repeat, normalise, conv1 (zero padding included)."""
+    torch.manual_seed(3)
+    net = build_model(arch, 5, Formulation.CLASSIFICATION, Conv1Init.RANDOM, None).eval()
+    with torch.no_grad():  # a non-zero conv1 bias and weights unlike the init's
+        conv = next(m for m in net.backbone.modules() if isinstance(m, nn.Conv2d))
+        conv.weight.add_(0.05 * torch.randn_like(conv.weight))
+        if conv.bias is not None:
+            conv.bias.normal_()
+    folded = RawInputNet(net, SIZE).eval()
+    first = next(m for m in folded.backbone.modules() if isinstance(m, nn.Conv2d | RawConv))
+    assert isinstance(first, RawConv) and first.weight.shape[1] == 2
+    pairs = torch.randint(0, 256, (3, 2, *SIZE), dtype=torch.uint8)
+    pairs[0] = 0  # the border offsets matter most where raw zero is far from the mean
+    with torch.no_grad():
+        want, got = net(pairs), folded(pairs)
+    assert want.abs().max() > 1
+    torch.testing.assert_close(got, want, atol=1e-4, rtol=1e-5)
