@@ -133,3 +133,26 @@ def test_unfinished_or_foreign_runs_refused(logged_run, tmp_path, capsys) -> Non
     assert not (tmp_path / "e" / "evaluation.json").exists()
     with pytest.raises(TrackingError, match="no experiment named 'other'"):
         find_training_run(logged_run["uri"], "other", partial)
+
+
+def test_a_run_trained_from_the_cache_is_evaluated_from_it(logged_run, tmp_path) -> None:
+    import yaml
+
+    from slamperf.infer.cache import PreprocessParams, build_cache
+
+    cached = tmp_path / "run"
+    shutil.copytree(logged_run["run"], cached)
+    config = yaml.safe_load((cached / "config.resolved.yaml").read_text())
+    size = tuple(config["train"]["model"]["input_size"])
+    build_cache(logged_run["table"], tmp_path / "cache", PreprocessParams(size))
+    config["train"]["cache"] = str(tmp_path / "cache")
+    (cached / "config.resolved.yaml").write_text(yaml.safe_dump(config))
+    record = evaluate_run(cached, tmp_path / "eval").record
+    # the cache holds the same resized pixels the PNG path decodes: the same numbers
+    assert record["val.t.kappa"] == pytest.approx(logged_run["result"]["val.t.kappa"], abs=1e-6)
+    assert record["val.r.loss"] == pytest.approx(logged_run["result"]["val.r.loss"], abs=1e-5)
+    build_cache(logged_run["table"], tmp_path / "small", PreprocessParams((32, 96)))
+    config["train"]["cache"] = str(tmp_path / "small")
+    (cached / "config.resolved.yaml").write_text(yaml.safe_dump(config))
+    with pytest.raises(TrainingError, match=f"train.cache {tmp_path / 'small'} does not fit"):
+        evaluate_run(cached, tmp_path / "eval2")
