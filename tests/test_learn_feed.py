@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -21,6 +25,7 @@ from slamperf.learn.data import load_splits
 from slamperf.learn.feed import EpochBatches, Feed, StepMeter, epoch_batches
 from slamperf.learn.targets import Targets
 from slamperf.learn.train import (
+    REQUEUE_EXIT_CODE,
     _build,
     _StopFlag,
     _torch_settings,
@@ -31,6 +36,7 @@ from slamperf.learn.train import (
 )
 
 CPU = torch.device("cpu")
+REPO = Path(__file__).resolve().parents[1]
 
 
 class Slow(Dataset):
@@ -167,3 +173,25 @@ def test_profile_on_cuda_runs_the_whole_gpu_path(cached, tmp_path) -> None:
     assert all(profile["feed"].values())  # pinned, non-blocking, channels_last, amp, persistent
     assert profile["gpu_peak_memory_mb"] > 0 and profile["device"] != "cpu"
     assert profile["data_wait_share"] + profile["compute_share"] == pytest.approx(1.0)
+
+
+def test_sigterm_to_the_whole_job_step_still_checkpoints_with_loader_workers(tmp_path) -> None:
+    """SLURM signals every process of the step: the loader workers must leave it to training."""
+    table = make_table(tmp_path / "data", {"train": 32, "val": 4})
+    config = tmp_path / "train.yaml"
+    config.write_text(yaml.safe_dump({"train": tiny_config(table, workers=1, epochs=20)}))
+    run = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "slamperf", "train", "--config", str(config), "--out", str(run)],
+        cwd=REPO, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    deadline = time.monotonic() + 240
+    while not (run / "history.jsonl").exists():
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline, "first epoch did not finish in time"
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGTERM)
+    _, err = proc.communicate(timeout=240)
+    assert proc.returncode == REQUEUE_EXIT_CODE, err
+    assert "rerun with --resume" in err and "killed by signal" not in err
+    assert (run / "checkpoint.pt").is_file() and not (run / "result.json").exists()

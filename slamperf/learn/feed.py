@@ -13,6 +13,7 @@ DataLoader per epoch. :class:`StepMeter` splits steps into data wait and compute
 
 from __future__ import annotations
 
+import signal
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -20,6 +21,9 @@ from typing import Any
 
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
+
+#: what SLURM sends before a time limit or preemption; the training loop checkpoints on them
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGUSR1)
 
 
 def seed_for(*parts: int) -> int:
@@ -68,6 +72,17 @@ class EpochBatches(Sampler[list[int]]):
         return self.total - self.start
 
 
+def ignore_stop_signals(_worker_id: int) -> None:
+    """Loader-worker init: leave stop signals to the training process.
+
+    SLURM signals every process of a job step, workers included; a worker killed by SIGTERM
+    makes the DataLoader raise in the main process instead of letting it checkpoint. Workers
+    still end when the loader shuts them down or their parent dies.
+    """
+    for signum in STOP_SIGNALS:
+        signal.signal(signum, signal.SIG_IGN)
+
+
 @dataclass(frozen=True)
 class Feed:
     """How batches reach ``device``; build it with :meth:`for_device` so CUDA gets it all."""
@@ -101,6 +116,7 @@ class Feed:
             num_workers=self.workers,
             pin_memory=self.pin_memory,
             persistent_workers=persistent and self.persistent_workers,
+            worker_init_fn=ignore_stop_signals if self.workers else None,
             generator=torch.Generator().manual_seed(seed),
         )
 

@@ -44,7 +44,7 @@ from slamperf.learn.augment import augment
 from slamperf.learn.baselines import HEADS, run_baselines
 from slamperf.learn.config import Device, TrainConfig, parse_train_config
 from slamperf.learn.data import Splits, StereoDataset, load_splits
-from slamperf.learn.feed import EpochBatches, Feed, StepMeter, seed_for
+from slamperf.learn.feed import STOP_SIGNALS, EpochBatches, Feed, StepMeter, seed_for
 from slamperf.learn.losses import total_loss
 from slamperf.learn.metrics import class_metrics
 from slamperf.learn.model import StereoNet, build_model
@@ -55,7 +55,6 @@ from slamperf.learn.targets import Targets
 log = logging.getLogger(__name__)
 
 REQUEUE_EXIT_CODE = 75
-STOP_SIGNALS = (signal.SIGTERM, signal.SIGUSR1)
 
 
 class TrainingInterrupted(TrainingError):
