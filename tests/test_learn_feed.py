@@ -195,3 +195,14 @@ def test_sigterm_to_the_whole_job_step_still_checkpoints_with_loader_workers(tmp
     assert proc.returncode == REQUEUE_EXIT_CODE, err
     assert "rerun with --resume" in err and "killed by signal" not in err
     assert (run / "checkpoint.pt").is_file() and not (run / "result.json").exists()
+
+
+def test_cudnn_autotuning_only_for_cuda_runs_and_settings_come_back(cached) -> None:
+    table, _ = cached
+    cfg = parse_train_config(tiny_config(table))
+    before = torch.backends.cudnn.benchmark, torch.are_deterministic_algorithms_enabled()
+    with _torch_settings(cfg, torch.device("cuda")):
+        assert torch.backends.cudnn.benchmark and not torch.are_deterministic_algorithms_enabled()
+    with _torch_settings(cfg, CPU):
+        assert not torch.backends.cudnn.benchmark and torch.are_deterministic_algorithms_enabled()
+    assert (torch.backends.cudnn.benchmark, torch.are_deterministic_algorithms_enabled()) == before

@@ -5,6 +5,12 @@ Layout as in torchvision's reference script: :func:`train_one_epoch`, :func:`eva
 ``checkpoint.pt`` (after every epoch, and on SIGTERM/SIGUSR1 mid-epoch), ``history.jsonl``
 (one JSON object of metrics per finished epoch) and ``result.json`` (written last).
 
+Input: the label table's PNGs, or with ``train.cache`` the preprocessing cache (checked,
+see :func:`build_datasets`); batches reach the device as uint8 through
+:class:`slamperf.learn.feed.Feed` (the CUDA path: pinned memory, non-blocking copies,
+channels_last, AMP, persistent workers). :func:`profile_training` (``slamperf train
+--profile-steps N``) times data wait vs compute of the same loop into ``profile.json``.
+
 Exactness: the batch order of epoch e is a permutation drawn from a generator seeded by
 (seed, e), augmentation draws from one seeded by (seed, e, step), and the checkpoint keeps
 the global RNG (dropout), so a run resumed from any checkpoint, even mid-epoch, ends with
@@ -219,16 +225,23 @@ def _identity(cfg: TrainConfig) -> dict[str, Any]:
 
 @contextlib.contextmanager
 def _torch_settings(cfg: TrainConfig, device: torch.device) -> Iterator[None]:
-    """Threads and determinism for this run only; the caller's settings come back after."""
+    """Threads, determinism, cuDNN autotuning for this run only; the caller's come back after.
+
+    On CUDA cuDNN picks the fastest convolution algorithm for the (fixed) input size once;
+    CPU runs stay deterministic (exact resume) instead.
+    """
     threads, deterministic = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
+    benchmark = torch.backends.cudnn.benchmark
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.use_deterministic_algorithms(device.type == "cpu" or deterministic)
+    torch.backends.cudnn.benchmark = device.type == "cuda" and not deterministic
     try:
         yield
     finally:
         torch.set_num_threads(threads)
         torch.use_deterministic_algorithms(deterministic)
+        torch.backends.cudnn.benchmark = benchmark
 
 
 def _read_history(path: Path, before_epoch: int) -> list[dict[str, Any]]:
