@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pandas as pd
 import pytest
@@ -258,10 +259,17 @@ def _build_cache(table: Path, out: Path, size: tuple[int, int] = TEST_SIZE) -> P
     return out
 
 
-def test_training_on_the_cache_gives_the_same_weights_as_from_pngs(reference, tmp_path) -> None:
+def test_training_on_the_cache_gives_the_same_weights_as_from_pngs(
+    reference, tmp_path, monkeypatch
+) -> None:
     """Same pixels (INTER_AREA both ways), same batches, same augmentation draws: identical."""
     root, table, config, result, _ = reference
     cache = _build_cache(table, tmp_path / "cache")
+
+    def no_decoding(*args: object) -> None:
+        raise AssertionError(f"a PNG was decoded while training on the cache: {args}")
+
+    monkeypatch.setattr(cv2, "imread", no_decoding)
     cached = train({**config, "baselines": False, "cache": str(cache)}, tmp_path / "run")
     _assert_same(_weights(root / "run"), _weights(tmp_path / "run"))
     for key in ("train.loss", "val.loss", "val.t.kappa", "val.r.accuracy"):
