@@ -343,11 +343,8 @@ def profile_training(
         model, optimizer, _, scaler = _build(cfg, feed, pretrained)
         targets = Targets.fit(cfg.model.formulation, cfg.K, splits.train)
         freezing.apply(model, freezing.trainable_groups(cfg.freeze.schedule, 0, cfg.freeze.every))
-        loader, meter, epoch = (
-            _train_loader(cfg, feed, dataset),
-            StepMeter(device, steps, warmup),
-            0,
-        )
+        loader = _train_loader(cfg, feed, dataset)
+        meter, epoch = StepMeter(device, steps, warmup), 0
         while not meter.full:
             train_one_epoch(model, loader, optimizer, scaler, cfg, targets, feed, epoch, 0,
                             _StopFlag(), [0.0, 0.0], meter)  # fmt: skip
