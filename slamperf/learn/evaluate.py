@@ -154,7 +154,7 @@ def _confusion_figure(record: Mapping[str, Any], stem: Path) -> list[Path]:
     from slamperf.tracking.plots import draw_matrix, new_figure, save_figure
 
     split, matrices = record["split"], record["matrices"]
-    rows = [("model", f"{split}")] + [
+    rows = [("model", split)] + [
         (name, f"baseline.{name}.{split}") for name in record["baseline_names"]
     ]
     fig = new_figure(6.4, 2.9 * len(rows))
