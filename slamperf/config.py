@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import copy
 import difflib
+import functools
 import hashlib
 import json
 import os
@@ -84,10 +85,20 @@ def read_yaml(path: str | os.PathLike[str]) -> dict[str, Any]:
 def _registry(schema_dir: Path) -> Registry:
     """Every ``*.schema.json`` of ``schema_dir``, keyed by file name, each checked.
 
-    Read on every load (a few small files) so an edited schema is never served stale.
+    Checking every schema costs about a second of CPU, paid at each Snakemake parse and each
+    stage start; the result is reused while no schema file's name, size or mtime changes, so
+    an edited schema is still never served stale.
     """
+    files = sorted(schema_dir.glob(f"*{SCHEMA_SUFFIX}"))
+    stamp = tuple((f.name, f.stat().st_size, f.stat().st_mtime_ns) for f in files)
+    return _checked_registry(schema_dir, stamp)
+
+
+@functools.lru_cache(maxsize=8)
+def _checked_registry(schema_dir: Path, stamp: tuple[tuple[str, int, int], ...]) -> Registry:
     resources = []
-    for file in sorted(schema_dir.glob(f"*{SCHEMA_SUFFIX}")):
+    for name, _, _ in stamp:
+        file = schema_dir / name
         try:
             contents = json.loads(file.read_text())
         except (OSError, ValueError) as err:

@@ -296,3 +296,15 @@ def test_each_missing_required_key_is_named_once(tmp_path: Path) -> None:
         "<mapping>: b: required key is missing",
         "<mapping>: c.x: required key is missing",
     ]
+
+
+def test_an_edited_schema_is_never_served_from_the_cache(schema_dir: Path) -> None:
+    """The checked schemas are reused between loads, but an edit to any file is seen."""
+    assert config.load_config({"name": "a"}, "study", schema_dir=schema_dir)["seed"] == 0
+    edited = {**STUDY, "properties": {**STUDY["properties"], "seed": {"type": "integer",
+              "default": 7}}}  # fmt: skip
+    (schema_dir / "study.schema.json").write_text(json.dumps(edited, indent=1))
+    assert config.load_config({"name": "a"}, "study", schema_dir=schema_dir)["seed"] == 7
+    (schema_dir / "study.schema.json").write_text("{not json")
+    with pytest.raises(ConfigError, match="study.schema.json: not a readable JSON"):
+        config.load_config({"name": "a"}, "study", schema_dir=schema_dir)
