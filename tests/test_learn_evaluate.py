@@ -110,8 +110,11 @@ def test_test_split_is_preferred_and_training_baselines_reused(tmp_path) -> None
     result = train(tiny_config(table, epochs=1, baselines=True), tmp_path / "run")
     ev = evaluate_run(tmp_path / "run", tmp_path / "eval")
     assert ev.split == "test" and ev.record["counts"] == {"train": 12, "test": 6}
+    # training leaves the test split to evaluate: the final model meets it once, here
+    assert not any(k.startswith("test.") for k in result)
     for key in ("test.t.kappa", "test.r.accuracy", "test.loss"):
-        assert ev.record[key] == pytest.approx(result[key], abs=1e-6)
+        assert np.isfinite(ev.record[key])
+    assert sum(map(sum, ev.record["matrices"]["test.t.confusion"])) == 6
     assert ev.record["baselines_from"] == "result.json"
     key = "baseline.features.test.t.kappa"
     assert ev.record[key] == result[key]

@@ -477,12 +477,12 @@ def _finish(
     spent: list[float],
     identity: dict[str, Any],
 ) -> dict[str, Any]:
-    """Test split, baselines, the observers' on_end, then result.json (last)."""
+    """Baselines, the observers' on_end, then result.json (last).
+
+    The test split is not scored here: ``slamperf evaluate`` (slamperf.learn.evaluate) owns
+    the held-out evaluation, so the final model meets the test frames exactly once.
+    """
     metrics, matrices = dict(metrics), dict(matrices)
-    if "test" in datasets:
-        m, mats = evaluate(model, datasets["test"], cfg, targets, device, "test")
-        metrics.update(m)
-        matrices.update(mats)
     train_time = {
         "cpu_s": time.process_time() - started[0] + spent[0],
         "wall_s": time.perf_counter() - started[1] + spent[1],
