@@ -37,6 +37,7 @@ from slamperf.grid.expand import (
     set_dotted,
     table_path,
 )
+from slamperf.tracking.needs import FIGURE_NEEDS, FREEZE_TAG
 
 #: Folder names below ``results/``: fixed paths, one per stage.
 RESULTS = Path("results")
@@ -252,32 +253,6 @@ def slam_args(config: Mapping[str, Any], backend: str) -> str:
         elif isinstance(value, str | int | float | bool):
             args.append(f"--option {key}={value}")
     return " ".join(args)
-
-
-@dataclass(frozen=True)
-class FigureNeed:
-    """Which FINISHED runs a figure of :mod:`slamperf.tracking.figures` selects, by tags.
-
-    ``fixed``: tags that say what the figure is (a ``--where`` may not contradict them);
-    ``default``: tags a ``--where`` may replace; ``one``: the figure draws exactly one run
-    (else one run per ``slamperf.freeze``, the loss curves).
-    """
-
-    fixed: Mapping[str, str]
-    default: Mapping[str, str] = field(default_factory=dict)
-    one: bool = True
-
-
-FREEZE_TAG, LOSS_TAG = "slamperf.freeze", "slamperf.loss"
-#: The selections of slamperf.tracking.figures (figure2, _loss_figure, _final_figure);
-#: tests/test_workflow.py builds the figures from a real store to check they agree.
-FIGURE_NEEDS: dict[str, FigureNeed] = {
-    "fig2": FigureNeed({FREEZE_TAG: "new-only"}, {LOSS_TAG: "ce"}),
-    "fig3": FigureNeed({}, {LOSS_TAG: "ce"}, one=False),
-    "fig4": FigureNeed({}, {LOSS_TAG: "ce"}, one=False),
-    "fig5": FigureNeed({FREEZE_TAG: "+conv5", LOSS_TAG: "emd2"}),
-    "fig6": FigureNeed({FREEZE_TAG: "+conv5", LOSS_TAG: "ce"}),
-}
 
 
 def point_tags(point: GridPoint) -> dict[str, str]:

@@ -37,8 +37,9 @@ import slamperf.tracking  # noqa: F401  (offline environment before mlflow is im
 from slamperf.atomic import write_text
 from slamperf.errors import TrackingError
 from slamperf.tracking import select
+from slamperf.tracking.needs import FIGURE_NEEDS, FREEZE_TAG, LOSS_TAG
 from slamperf.tracking.plots import draw_matrix, new_figure, save_figure
-from slamperf.tracking.select import FREEZE_TAG, HEAD_TITLES, LOSS_TAG, Head, Loss
+from slamperf.tracking.select import HEAD_TITLES, Head, Loss
 from slamperf.tracking.store import experiment_id
 from slamperf.tracking.tables import results_table, write_table
 
@@ -93,13 +94,15 @@ class Selection:
 def figure2(client, exp_id: str, sel: Selection):
     """Experiment 1, frozen baseline: aggregated probabilities per RPE component."""
     label = f"Figure 2: frozen baseline ({sel.split})"
-    tags = sel.tags(label, {FREEZE_TAG: select.FROZEN}, {LOSS_TAG: Loss.CE.value})
+    need = FIGURE_NEEDS["fig2"]
+    tags = sel.tags(label, need.fixed, need.default)
     return _matrices_figure(client, exp_id, tags, sel.split, label)
 
 
 def _loss_figure(client, exp_id: str, sel: Selection, split: str, number: int):
     label = f"Figure {number}: {'training' if split == 'train' else 'validation'} loss"
-    tags = sel.tags(label, {}, {LOSS_TAG: Loss.CE.value})
+    need = FIGURE_NEEDS[f"fig{number}"]
+    tags = sel.tags(label, need.fixed, need.default)
     described = ", ".join(f"{k}={v}" for k, v in tags.items())
     runs = select.finished_runs(client, exp_id, tags)
     if not runs:
@@ -137,10 +140,11 @@ def _loss_figure(client, exp_id: str, sel: Selection, split: str, number: int):
     return fig, {"loss": tags[LOSS_TAG], "curves": {k: curves[k] for k in sorted(curves)}}
 
 
-def _final_figure(client, exp_id: str, sel: Selection, loss: Loss, number: int):
-    name = "EMD²" if loss is Loss.EMD2 else "CE"
+def _final_figure(client, exp_id: str, sel: Selection, number: int):
+    need = FIGURE_NEEDS[f"fig{number}"]
+    name = "EMD²" if need.fixed[LOSS_TAG] == Loss.EMD2 else "CE"
     label = f"Figure {number}: final configuration, {name} ({sel.split})"
-    tags = sel.tags(label, {FREEZE_TAG: select.FINAL, LOSS_TAG: loss.value})
+    tags = sel.tags(label, need.fixed, need.default)
     return _matrices_figure(client, exp_id, tags, sel.split, label)
 
 
@@ -148,8 +152,8 @@ FIGURES: dict[str, Callable[[Any, str, Selection], tuple[Any, dict]]] = {
     "fig2": figure2,
     "fig3": lambda c, e, s: _loss_figure(c, e, s, "train", 3),
     "fig4": lambda c, e, s: _loss_figure(c, e, s, "val", 4),
-    "fig5": lambda c, e, s: _final_figure(c, e, s, Loss.EMD2, 5),
-    "fig6": lambda c, e, s: _final_figure(c, e, s, Loss.CE, 6),
+    "fig5": lambda c, e, s: _final_figure(c, e, s, 5),
+    "fig6": lambda c, e, s: _final_figure(c, e, s, 6),
 }
 
 

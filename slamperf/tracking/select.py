@@ -2,13 +2,14 @@
 
 Figures are chosen by what they show, from the tags the grid task sets on every
 configuration run (``slamperf.grid.task.run_tags``): ``slamperf.freeze`` (the freezing
-configuration, ``train.freeze.schedule``; :data:`FROZEN` = ``new-only``, only the new
-layers train, is Experiment 1's frozen baseline; :data:`FINAL` = ``+conv5`` is the final
+configuration, ``train.freeze.schedule``; ``new-only``, only the new
+layers train, is Experiment 1's frozen baseline; ``+conv5`` is the final
 configuration) and ``slamperf.loss`` (:class:`Loss`, ``train.loss.kind``). The
 ``slamperf.experiment_group`` tag is not used: one grid point feeds several figures (the
 ``new-only``/CE point is Figure 2 and a line of Figures 3-4). Extra ``where`` tags (e.g.
 ``slamperf.split=random``, or ``slamperf.experiment_group=exp3``) narrow every selection
 when a grid holds several runs per figure slot.
+Which tags each figure needs: :mod:`slamperf.tracking.needs`.
 Only FINISHED runs of kind ``config`` count.
 """
 
@@ -26,12 +27,6 @@ import slamperf.tracking  # noqa: F401  (offline environment before mlflow is im
 from slamperf.errors import TrackingError
 from slamperf.tracking.observer import FINAL_MATRICES
 from slamperf.tracking.runs import KIND_TAG, RunKind
-from slamperf.tracking.tags import PREFIX
-
-FREEZE_TAG = f"{PREFIX}freeze"
-LOSS_TAG = f"{PREFIX}loss"
-FROZEN = "new-only"
-FINAL = "+conv5"
 
 
 class Loss(StrEnum):

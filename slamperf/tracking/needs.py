@@ -1,0 +1,45 @@
+"""Which FINISHED runs each paper figure selects, by tags: one table for both sides.
+
+:mod:`slamperf.tracking.figures` draws each figure from the runs this table selects, and the
+workflow (:mod:`slamperf.grid.workflow`) reads the same table at Snakemake parse time to list
+only the figures a grid can feed, so the two never disagree. Kept free of MLflow and
+matplotlib imports, because Snakemake imports it on every parse.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+from slamperf.tracking.tags import PREFIX
+
+FREEZE_TAG = f"{PREFIX}freeze"
+LOSS_TAG = f"{PREFIX}loss"
+#: ``train.freeze.schedule`` of Experiment 1's frozen baseline (only the new layers train).
+FROZEN = "new-only"
+#: ``train.freeze.schedule`` of the final configuration (Experiment 3).
+FINAL = "+conv5"
+
+
+@dataclass(frozen=True)
+class FigureNeed:
+    """The tags a figure's runs must carry.
+
+    ``fixed``: what the figure is (a ``--where`` may not contradict them); ``default``: tags
+    a ``--where`` may replace (the loss of Figures 2-4: CE, since Experiments 1-2 come before
+    the loss comparison); ``one``: the figure draws exactly one run (else one run per
+    ``slamperf.freeze``: the loss curves of Figures 3-4).
+    """
+
+    fixed: Mapping[str, str]
+    default: Mapping[str, str] = field(default_factory=dict)
+    one: bool = True
+
+
+FIGURE_NEEDS: dict[str, FigureNeed] = {
+    "fig2": FigureNeed({FREEZE_TAG: FROZEN}, {LOSS_TAG: "ce"}),
+    "fig3": FigureNeed({}, {LOSS_TAG: "ce"}, one=False),
+    "fig4": FigureNeed({}, {LOSS_TAG: "ce"}, one=False),
+    "fig5": FigureNeed({FREEZE_TAG: FINAL, LOSS_TAG: "emd2"}),
+    "fig6": FigureNeed({FREEZE_TAG: FINAL, LOSS_TAG: "ce"}),
+}
