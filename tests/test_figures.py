@@ -208,3 +208,21 @@ def _point_run_id(info, freeze, loss, split):
         [info.experiment_id], f"tags.`slamperf.config_hash` = '{point_id}'"
     )
     return run.info.run_id
+
+
+@pytest.mark.parametrize(
+    ("key", "expected"),
+    [
+        ("val.t.kappa", ("val", "t.kappa")),
+        ("baseline.prior.val.r.mae", ("val", "baseline.prior.r.mae")),
+        ("eval.test.t.kappa", ("test", "t.kappa")),
+        ("eval.baseline.features.test.r.accuracy", ("test", "baseline.features.r.accuracy")),
+        ("eval.val.loss", ("val", "loss")),
+        ("eval.seconds", ("all", "eval.seconds")),
+        ("train_time_s", ("all", "train_time_s")),
+    ],
+)
+def test_metric_keys_go_to_their_split_row(key, expected) -> None:
+    from slamperf.tracking.tables import split_key
+
+    assert split_key(key) == expected

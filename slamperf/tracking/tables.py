@@ -6,7 +6,8 @@ name, ``experiment_group``, ``hypothesis``, ``freeze``, ``loss_fn`` (tag ``slamp
 column per metric: ``{head}.{metric}`` and ``loss`` from ``{split}.{head}.{metric}`` /
 ``{split}.loss``, and ``baseline.{name}.{head}.{metric}`` from
 ``baseline.{name}.{split}.{head}.{metric}``. Values are the runs' latest logged values.
-Metrics with no split in their name go in rows with split ``all``.
+Metrics with no split in their name go in rows with split ``all``; the ``eval.`` metrics of
+``slamperf evaluate`` go in their split's row (the test split is scored only there).
 """
 
 from __future__ import annotations
@@ -35,8 +36,15 @@ ID_COLUMNS = ["run_id", "run_name", *TAG_COLUMNS, "split"]
 
 def split_key(key: str) -> tuple[str, str]:
     """``val.t.kappa`` → (``val``, ``t.kappa``); ``baseline.prior.val.r.mae`` → (``val``,
-    ``baseline.prior.r.mae``); anything else → (``all``, key)."""
+    ``baseline.prior.r.mae``); ``eval.test.t.kappa`` (logged by ``slamperf evaluate``) →
+    (``test``, ``t.kappa``); anything else → (``all``, key)."""
     parts = key.split(".")
+    if parts[0] == "eval" and len(parts) > 1:
+        # the held-out evaluation of the final model: its split's row (for val, the same
+        # numbers as training's final val metrics)
+        split, column = split_key(".".join(parts[1:]))
+        if split != "all":
+            return split, column
     if parts[0] in SPLITS and len(parts) > 1:
         return parts[0], ".".join(parts[1:])
     if parts[0] == "baseline" and len(parts) > 3 and parts[2] in SPLITS:
