@@ -1,15 +1,19 @@
 """SLAM speed and accuracy: frames/s of each backend, container overhead, hard-frame errors.
 
-For each native backend (orbslam3, kiss-icp) on one synthetic demo sequence: frames/s end to
+For each native backend (orbslam3, kiss-icp) on synthetic demo sequences: frames/s end to
 end (child process start-up and vocabulary loading included) and of the processing loop
 alone (orbslam3 unpaced: as fast as it goes), against KITTI's 10 Hz (target: >= 10
-frames/s). When podman's socket and the project image are there, the same runs inside the container give the overhead per run
+frames/s). When podman's socket and the project image are there (and not
+``--no-containers``), the same runs inside the container give the overhead per run
 (seconds, and the wall-time ratio to the native run measured in this process). With ground
 truth, the per-frame errors of the relative pose to the next frame (translation m,
-rotation deg); with ``conditions.csv``, the median error on hard frames (any condition of the
-backend's sensor at strength >= 0.5) over that on clean frames (all conditions 0).
+rotation deg); with ``conditions.csv``, per sequence, the median error on hard frames over
+that on clean frames for each condition family of the backend's sensor (hard: any of the
+family's conditions at strength >= 0.5; clean: all of them 0), and per condition (its
+frames at >= 0.5 over frames with no condition at all), so a family ratio is never read
+without the conditions behind it.
 
-    python benchmarks/bench_slam.py [--sequence ROOT/sequences/XX] [--frames 150]
+    python benchmarks/bench_slam.py [--sequence ROOT/sequences/XX ...] [--frames 400]
 """
 
 from __future__ import annotations
@@ -40,9 +44,45 @@ CAMERA_CONDITIONS = (
     "sensor_noise", "fast_rotation", "moving_objects",
 )  # fmt: skip
 LIDAR_CONDITIONS = ("lidar_corridor", "lidar_open_field", "fast_rotation", "moving_objects")
+#: Condition families per backend: name -> the conditions whose frames count as hard.
+FAMILIES = {
+    "orbslam3": {"camera": CAMERA_CONDITIONS},
+    "kiss-icp": {"lidar": LIDAR_CONDITIONS, "lidar_world": LIDAR_CONDITIONS[:2]},
+}
 
 
-def accuracy(out: Path, seq: kitti.KittiSequence, conditions: tuple[str, ...]) -> dict[str, Any]:
+def _ratio(err: np.ndarray, hard: np.ndarray, clean: np.ndarray) -> float | None:
+    if hard.any() and clean.any():
+        return round(float(np.median(err[hard]) / np.median(err[clean])), 2)
+    return None
+
+
+def hard_clean(
+    trans: np.ndarray, rot: np.ndarray, table: pd.DataFrame, families: dict[str, tuple[str, ...]]
+) -> dict[str, Any]:
+    """Hard/clean median ratios per family and per condition (rows of ``table`` match the
+    error pairs)."""
+    figures: dict[str, Any] = {}
+    for family, conditions in families.items():
+        strength = table[[c for c in conditions if c in table]].max(axis=1).to_numpy()
+        hard, clean = strength >= 0.5, strength == 0
+        figures[f"{family}.hard_frames"] = int(hard.sum())
+        figures[f"{family}.clean_frames"] = int(clean.sum())
+        figures[f"{family}.t_err_median_hard_over_clean"] = _ratio(trans, hard, clean)
+        figures[f"{family}.r_err_median_hard_over_clean"] = _ratio(rot, hard, clean)
+    calm = (table.to_numpy() == 0).all(axis=1)
+    for condition in sorted({c for cs in families.values() for c in cs} & set(table)):
+        hard = table[condition].to_numpy() >= 0.5
+        if hard.any():
+            figures[f"{condition}.frames"] = int(hard.sum())
+            figures[f"{condition}.t_err_median_over_calm"] = _ratio(trans, hard, calm)
+            figures[f"{condition}.r_err_median_over_calm"] = _ratio(rot, hard, calm)
+    return figures
+
+
+def accuracy(
+    out: Path, seq: kitti.KittiSequence, families: dict[str, tuple[str, ...]]
+) -> dict[str, Any]:
     """Error statistics of one run; pairs (i, i+1) where both frames have a pose."""
     est = read_estimate(out)
     if seq.poses is None:
@@ -68,16 +108,7 @@ def accuracy(out: Path, seq: kitti.KittiSequence, conditions: tuple[str, ...]) -
     cond_path = seq.path / "conditions.csv"
     if cond_path.exists():
         table = pd.read_csv(cond_path).set_index("frame").loc[frames]
-        strength = table[[c for c in conditions if c in table]].max(axis=1).to_numpy()
-        hard, clean = strength >= 0.5, strength == 0
-        figures["hard_frames"] = int(hard.sum())
-        if hard.any() and clean.any():
-            figures["t_err_median_hard_over_clean"] = float(
-                np.median(trans[hard]) / np.median(trans[clean])
-            )
-            figures["r_err_median_hard_over_clean"] = float(
-                np.median(rot[hard]) / np.median(rot[clean])
-            )
+        figures.update(hard_clean(trans, rot, table, families))
     return figures
 
 
@@ -94,46 +125,58 @@ def containers_ready() -> bool:
     return True
 
 
+def bench_sequence(seq_dir: Path, tmp: Path, with_containers: bool, label: str) -> dict[str, Any]:
+    """Figures of both backends on one sequence, keys prefixed with ``label``."""
+    seq = kitti.open_sequence(seq_dir)
+    images = [kitti.load_image(p) for p in seq.image_0[:: max(1, len(seq) // 100)]]
+    voc = tmp / f"voc-{label}.txt"
+    build_vocabulary(orb_descriptors(images), voc)
+    os.chmod(voc, 0o644)
+    figures: dict[str, Any] = {f"{label}.frames": len(seq)}
+    for backend, options in (
+        ("orbslam3", {"vocabulary": str(voc), "pace": False}),
+        ("kiss-icp", {}),
+    ):
+        out = tmp / f"{label}-{backend}-native"
+        native = run_slam(backend, seq_dir, out, options=options)
+        figures[f"{label}.{backend}.frames_per_s"] = native["frames_per_s"]
+        figures[f"{label}.{backend}.processing_frames_per_s"] = native["processing_frames_per_s"]
+        for key, value in accuracy(out, seq, FAMILIES[backend]).items():
+            figures[f"{label}.{backend}.{key}"] = value
+        if with_containers:
+            inside = run_slam(
+                backend, seq_dir, tmp / f"{label}-{backend}-podman", runtime=Runtime.PODMAN,
+                options=options,
+            )  # fmt: skip
+            figures[f"{label}.{backend}.podman_frames_per_s"] = inside["frames_per_s"]
+            figures[f"{label}.{backend}.podman_overhead_s"] = round(
+                inside["wall_s"] - native["wall_s"], 3
+            )
+            figures[f"{label}.{backend}.podman_wall_ratio"] = round(
+                inside["wall_s"] / native["wall_s"], 3
+            )
+    return figures
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sequence", type=Path, help="default: a fresh `slamperf synth` demo")
-    parser.add_argument("--frames", type=int, default=150, help="frames of the synthetic sequence")
+    parser.add_argument(
+        "--sequence", type=Path, nargs="+", help="default: a fresh `slamperf synth` demo"
+    )
+    parser.add_argument("--frames", type=int, default=400, help="frames of the synthetic sequence")
+    parser.add_argument("--no-containers", action="store_true", help="native runs only")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
-        seq_dir = args.sequence
-        if seq_dir is None:
+        seq_dirs = args.sequence
+        if seq_dirs is None:
             synth = ["synth", "--out", str(tmp / "data"), "--sequences", "1"]
             slamperf_main([*synth, "--frames", str(args.frames), "--no-progress"])
-            seq_dir = tmp / "data" / "sequences" / "00"
-        seq = kitti.open_sequence(seq_dir)
-        images = [kitti.load_image(p) for p in seq.image_0[:: max(1, len(seq) // 100)]]
-        voc = tmp / "voc.txt"
-        build_vocabulary(orb_descriptors(images), voc)
-        os.chmod(voc, 0o644)
-        figures: dict[str, Any] = {"frames": len(seq), "width_px": int(images[0].shape[1])}
-        with_containers = containers_ready()
-        for backend, options, conds in (
-            ("orbslam3", {"vocabulary": str(voc), "pace": False}, CAMERA_CONDITIONS),
-            ("kiss-icp", {}, LIDAR_CONDITIONS),
-        ):
-            native = run_slam(backend, seq_dir, tmp / f"{backend}-native", options=options)
-            figures[f"{backend}.frames_per_s"] = native["frames_per_s"]
-            figures[f"{backend}.processing_frames_per_s"] = native["processing_frames_per_s"]
-            for key, value in accuracy(tmp / f"{backend}-native", seq, conds).items():
-                figures[f"{backend}.{key}"] = value
-            if with_containers:
-                inside = run_slam(
-                    backend, seq_dir, tmp / f"{backend}-podman", runtime=Runtime.PODMAN,
-                    options=options,
-                )  # fmt: skip
-                figures[f"{backend}.podman_frames_per_s"] = inside["frames_per_s"]
-                figures[f"{backend}.podman_overhead_s"] = round(
-                    inside["wall_s"] - native["wall_s"], 3
-                )
-                figures[f"{backend}.podman_wall_ratio"] = round(
-                    inside["wall_s"] / native["wall_s"], 3
-                )
+            seq_dirs = [tmp / "data" / "sequences" / "00"]
+        with_containers = not args.no_containers and containers_ready()
+        figures: dict[str, Any] = {}
+        for seq_dir in seq_dirs:
+            figures.update(bench_sequence(seq_dir, tmp, with_containers, seq_dir.name))
         figures["load_average_1min"] = os.getloadavg()[0]
     write_result("slam", figures)
 

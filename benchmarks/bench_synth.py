@@ -1,7 +1,8 @@
 """Speed and memory of ``slamperf synth`` at half resolution (target: ≥ 10 frames/s on 2 cores,
 peak RSS < 2 GiB whatever the sequence length).
 
-Figures: end-to-end frames/s (stereo pair + lidar scan rendered, files written) with 1 and 2
+Figures: end-to-end frames/s (stereo pair + lidar scan rendered, files written) with the
+default worker count (one per available core, what ``slamperf synth`` uses), 1 and 2
 worker processes; the same for the file writing alone (PNG encoding + scan write of frames
 rendered beforehand), run in the same process as a baseline so a loaded machine shows up as
 a lower baseline too; peak RSS (this process plus its workers) for a short and a 4× longer
@@ -29,16 +30,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import write_result  # noqa: E402
 
 from slamperf.kitti import write_velodyne  # noqa: E402
-from slamperf.synth.writer import SynthSpec, synthesize  # noqa: E402
+from slamperf.synth.writer import SynthSpec, default_workers, synthesize  # noqa: E402
 
 
 def _measure(frames: int, workers: int, seed: int) -> tuple[float, float]:
-    """(frames/s, peak RSS MiB of the process plus its workers) writing one sequence; run in
-    a fresh process so each peak is its own."""
+    """(frames/s, peak RSS MiB of the process plus its workers) writing one sequence, with
+    ``workers`` processes (0: synth's default); run in a fresh process so each peak is its
+    own."""
     out = Path(tempfile.mkdtemp(prefix="bench_synth_"))
     try:
         t0 = time.perf_counter()
-        synthesize(out, SynthSpec(sequences=1, frames=frames, seed=seed), False, False, workers)
+        spec = SynthSpec(sequences=1, frames=frames, seed=seed)
+        synthesize(out, spec, False, False, workers or None)
         elapsed = time.perf_counter() - t0
     finally:
         shutil.rmtree(out, ignore_errors=True)
@@ -72,13 +75,14 @@ def _io_fps(frames: int) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=60)
+    parser.add_argument("--frames", type=int, default=64)
     parser.add_argument("--one", type=int, nargs=3, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.one:
         print(*_measure(*args.one))
         return
     io = _io_fps(args.frames)
+    fps_default, rss_default = _fps(args.frames, 0, seed=4)
     fps1, rss_short = _fps(args.frames, 1, seed=1)
     _, rss_long = _fps(4 * args.frames, 1, seed=2)
     fps2, rss_two = _fps(args.frames, 2, seed=3)
@@ -86,6 +90,8 @@ def main() -> None:
         "synth",
         {
             "frames": args.frames,
+            "default_workers": default_workers(args.frames),
+            "fps_default_workers": round(fps_default, 2),
             "fps_1_worker": round(fps1, 2),
             "fps_2_workers": round(fps2, 2),
             "fps_file_writing_only": round(io, 2),
@@ -93,6 +99,7 @@ def main() -> None:
             "peak_rss_mib_1_worker": round(rss_short, 1),
             "peak_rss_mib_1_worker_4x_frames": round(rss_long, 1),
             "peak_rss_mib_2_workers_total": round(rss_two, 1),
+            "peak_rss_mib_default_workers_total": round(rss_default, 1),
             "load_average_1min": round(psutil.getloadavg()[0], 2),
             "cpu_count": psutil.cpu_count(),
         },

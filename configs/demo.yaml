@@ -5,7 +5,9 @@ study:
   seed: 0
 data:
   sequences: ["00", "01", "02"]
-  synth: {frames: 80}
+  # 400 frames: room for a lidar corridor/open field (125 m into the drive, 60 m reach)
+  # and 8-10 camera conditions per sequence; synth's demo preset default is the same.
+  synth: {frames: 400}
 slam:
   backends: [orbslam3, kiss-icp]
   runtime: native

@@ -68,10 +68,12 @@ def test_sequences_load_through_kitti_reader(small):
         assert header == ["frame"] + [c.value for c in Condition]
         meta = json.loads((seq.path / "synth.json").read_text())
         assert meta["spec"]["seed"] == 7 and meta["version"]
-    # The two sequences are different drives.
-    a = read_poses(small / "poses" / "00.txt")
-    b = read_poses(small / "poses" / "01.txt")
-    assert not np.allclose(a[2], b[2])
+    # The two sequences are different streets (both drives start from rest) ...
+    a = (small / "sequences/00/image_0/000002.png").read_bytes()
+    assert (small / "sequences/01/image_0/000002.png").read_bytes() != a
+    # ... and different drives.
+    drives = [SequenceSim(7, i, 60, Resolution.HALF, LidarModel(), []).poses for i in (0, 1)]
+    assert np.allclose(drives[0][:5], np.eye(4)) and not np.allclose(drives[0], drives[1])
 
 
 def test_same_arguments_give_identical_files(small, tmp_path):
@@ -313,3 +315,84 @@ def test_world_stretches_remove_structure():
 
     assert structure_near(plain, 130, 170) > 50
     assert structure_near(field, 130, 170) == 0
+
+
+def test_every_demo_sequence_gets_a_lidar_stretch_and_camera_conditions():
+    from slamperf.synth.conditions import IMAGE_ONLY, LIDAR_CONDITIONS
+
+    frames = writer.DEMO_FRAMES
+    for seed in (0, 1, 2):
+        for index in range(3):
+            order = writer.condition_order(seed, index, frames)
+            sim = SequenceSim(seed, index, frames, Resolution.HALF, LidarModel(), order)
+            kinds = [e.condition for e in sim.events]
+            assert any(c in LIDAR_CONDITIONS for c in kinds), (seed, index, kinds)
+            camera = {c for c in kinds if c not in LIDAR_CONDITIONS}
+            assert len(camera) >= 4, (seed, index, kinds)
+            # Events never share frames; only image conditions share a lidar stretch's road.
+            ev = sorted(sim.events, key=lambda e: e.start)
+            assert all(a.end <= b.start for a, b in zip(ev, ev[1:], strict=False))
+            lidar = np.maximum(sim.strengths[Condition.LIDAR_CORRIDOR],
+                               sim.strengths[Condition.LIDAR_OPEN_FIELD])  # fmt: skip
+            for e in sim.events:
+                if e.condition not in LIDAR_CONDITIONS | IMAGE_ONLY:
+                    assert lidar[e.start : e.end].max() == 0.0, (seed, index, e)
+            # The car keeps moving wherever its lidar is in a stretch (no stop to start from).
+            speed = np.linalg.norm(np.diff(sim.poses[:, :3, 3], axis=0), axis=1) / 0.1
+            assert speed[lidar[:-1] > 0].min() > 1.0
+
+
+def test_scan_alone_is_the_rendered_scan(sim):
+    np.testing.assert_array_equal(sim.scan(7).points, sim.render(7).scan.points)
+
+
+def _kiss_icp_errors(sim: SequenceSim) -> np.ndarray:
+    """(N-1,) translational error (m) of the real KISS-ICP's frame-to-frame motion, with the
+    project's kiss-icp settings, on the scans of ``sim`` (rendered in memory)."""
+    from kiss_icp.config import KISSConfig
+    from kiss_icp.kiss_icp import KissICP
+
+    from slamperf.slam.settings import KissIcpOptions
+
+    opts = KissIcpOptions()
+    config = KISSConfig()
+    config.data.deskew = False
+    config.data.max_range, config.data.min_range = opts.max_range, opts.min_range
+    config.mapping.voxel_size = opts.voxel_size
+    config.mapping.max_points_per_voxel = opts.max_points_per_voxel
+    odometry = KissICP(config)
+    poses = []
+    for f in range(sim.n_frames):
+        points = sim.scan(f).points[:, :3].astype(np.float64)
+        odometry.register_frame(points, np.zeros(len(points)))
+        poses.append(np.array(odometry.last_pose))
+    tr = sim.rig.tr
+    est = tr @ np.stack(poses) @ np.linalg.inv(tr)
+    rel_e = np.linalg.inv(est[:-1]) @ est[1:]
+    rel_g = np.linalg.inv(sim.poses[:-1]) @ sim.poses[1:]
+    return np.linalg.norm((np.linalg.inv(rel_g) @ rel_e)[:, :3, 3], axis=1)
+
+
+#: Frames KISS-ICP may take to re-lock once the car is out of a lidar stretch's reach.
+AFTER_FRAMES = 15
+
+
+@pytest.mark.slow
+def test_lidar_stretch_degrades_kiss_icp_there_and_not_after():
+    """A demo sequence's corridor: KISS-ICP's error is many times its ordinary-street error
+    while the car is in it, and back to ordinary soon after the car drives out."""
+    frames = writer.DEMO_FRAMES
+    sim = SequenceSim(0, 0, frames, Resolution.HALF, LidarModel(),
+                      writer.condition_order(0, 0, frames))  # fmt: skip
+    assert any(e.condition is Condition.LIDAR_CORRIDOR for e in sim.events)
+    err = _kiss_icp_errors(sim)
+    lidar = np.maximum(sim.strengths[Condition.LIDAR_CORRIDOR], sim.strengths[
+        Condition.LIDAR_OPEN_FIELD])[:-1]  # fmt: skip
+    frame = np.arange(len(err))
+    clean = (lidar == 0) & (frame >= 30)  # after KISS-ICP's start from rest
+    hard = lidar >= 0.5
+    out = int(np.flatnonzero(lidar > 0).max()) + 1  # first frame out of the stretch's reach
+    after = frame >= out + AFTER_FRAMES
+    assert hard.sum() > 50 and clean.sum() > 50 and after.sum() >= 10
+    assert np.median(err[hard]) > 5 * np.median(err[clean])
+    assert np.median(err[after]) < 2 * np.median(err[clean])

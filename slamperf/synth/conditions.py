@@ -4,9 +4,23 @@ A sequence gets non-overlapping *events* after a clean warm-up (SLAM systems nee
 good frames to initialise). Each event has one :class:`Condition`, a frame span, and a
 strength in [0, 1] drawn from the seed; its per-frame strength ramps in and out over a few
 frames. Image and motion conditions act on the frames of the event; world conditions
-(:data:`WORLD_CONDITIONS`) change the world along the stretch of road the event covers, and
-their recorded per-frame strength is the mean strength over the road the sensors see
-(:data:`WINDOW_M`).
+(:data:`WORLD_CONDITIONS`) change the world along the stretch of road the event covers
+(lidar ones reaching :data:`REACH_M` beyond it), and their recorded per-frame strength is
+the mean strength over the road the sensors see (:data:`WINDOW_M`).
+
+Why lidar stretches look the way they do (measured with the real KISS-ICP): where walls
+and ground look the same from every position along the road, ICP cannot observe the motion
+along it and keeps its constant-velocity prediction, pulled towards zero motion (beam hits
+on surfaces parallel to the motion move with the sensor). A speed change there — the car
+brakes in every lidar event — then becomes error. Once its estimate has stalled, it inserts
+every scan into its local map at one wrong pose; any structure in view (clutter, traffic,
+the street where the stretch began) becomes a smear along the road that matches every
+later scan, so it stays stalled until that structure is out of its map. Hence: no clutter
+or traffic in lidar stretches, walls reaching 60 m beyond the event (a few hundred returns
+from 50–70 m away still anchor ICP), no stops where the lidar sees the stretch, the
+stretch well away from the drive's start (an odometer that stalls before it has converged
+never recovers), and a second brake where the car drives out (it re-locks onto the
+returning structure only while it moves less per scan than its correspondence gate).
 """
 
 from __future__ import annotations
@@ -18,6 +32,8 @@ import numpy as np
 
 WARMUP_FRAMES = 30
 RAMP_FRAMES = 5
+#: Sequences shorter than this get shorter gaps and events (see :func:`schedule`).
+SHORT_FRAMES = 600
 #: A world stretch is at least this long, so an event during a stop still changes the world.
 MIN_STRETCH_M = 40.0
 
@@ -38,23 +54,44 @@ class Condition(enum.Enum):
     LIDAR_OPEN_FIELD = "lidar_open_field"  # no buildings or objects, just ground (world)
 
 
+#: Conditions of the lidar's world (its stretch reaches beyond its frames, REACH_M).
+LIDAR_CONDITIONS = frozenset({Condition.LIDAR_CORRIDOR, Condition.LIDAR_OPEN_FIELD})
+#: Conditions that change neither the lidar's view nor the motion: they may share frames
+#: with a lidar stretch's road (each sensor's hard frames stay its own).
+IMAGE_ONLY = frozenset(
+    {Condition.LOW_LIGHT, Condition.OVER_EXPOSURE, Condition.UNDER_EXPOSURE, Condition.MOTION_BLUR}
+)
 WORLD_CONDITIONS = frozenset(
     {Condition.TEXTURE_POOR, Condition.LIDAR_CORRIDOR, Condition.LIDAR_OPEN_FIELD}
 )
 #: Road (metres relative to the camera, along the path) whose world condition a frame's
-#: sensors are exposed to: the cameras look ahead; the lidar sees all around (structure
-#: 45 m away still anchors ICP), so a lidar stretch also reaches that far beyond the
-#: event's first and last frame.
+#: sensors are exposed to, averaged into its recorded strength: the cameras look ahead; a
+#: lidar odometer fails while the car is between the walls (or out in the field), so its
+#: window is the road around the car.
 WINDOW_M = {
     Condition.TEXTURE_POOR: (0.0, 30.0),
-    Condition.LIDAR_CORRIDOR: (-45.0, 45.0),
-    Condition.LIDAR_OPEN_FIELD: (-45.0, 45.0),
+    Condition.LIDAR_CORRIDOR: (-10.0, 10.0),
+    Condition.LIDAR_OPEN_FIELD: (-10.0, 10.0),
+}
+#: How far a world stretch reaches beyond its event's first and last frame (metres back,
+#: ahead). The lidar sees all around, and a few hundred returns from structure 50–70 m
+#: away (seen past the ends of a corridor) still anchor KISS-ICP, so a lidar stretch is
+#: only degenerate that far from its ends.
+REACH_M = {
+    Condition.TEXTURE_POOR: (0.0, 30.0),
+    Condition.LIDAR_CORRIDOR: (60.0, 60.0),
+    Condition.LIDAR_OPEN_FIELD: (60.0, 60.0),
 }
 #: Lidar odometry needs some ordinary street to converge first, and a lidar stretch reaches
 #: back before its first frame: a lidar event starts this far (metres) into the drive ...
-LIDAR_START_M = 110.0
-#: ... and this much road away from the previous/next event, so windows do not overlap.
-LIDAR_CLEAR_M = 50.0
+LIDAR_START_M = 125.0
+#: Road is measured on the drive before the car brakes in a lidar stretch, which then
+#: takes up to this many metres more of the frames that follow.
+BRAKE_SLACK_M = 20.0
+#: ... and this much road away from other events, so recorded strengths do not overlap.
+LIDAR_CLEAR_M = (
+    REACH_M[Condition.LIDAR_CORRIDOR][1] - WINDOW_M[Condition.LIDAR_CORRIDOR][0] + BRAKE_SLACK_M
+)
 
 
 @dataclass(frozen=True)
@@ -73,6 +110,19 @@ class Event:
         return np.clip(ramp, 0.0, 1.0) * self.strength
 
 
+#: Frames a sequence goes on after the car has driven out of a lidar stretch (so the
+#: odometer's recovery is in it).
+LIDAR_AFTER = 25
+#: The car keeps at least this speed (m/s) wherever its lidar sees a lidar stretch: a lidar
+#: odometer that stops or starts where it cannot observe motion never recovers (its map
+#: becomes a smear of scans taken at one wrong pose).
+LIDAR_MIN_SPEED = 3.0
+
+
+def _is_lidar(condition: Condition) -> bool:
+    return condition in LIDAR_CONDITIONS
+
+
 def schedule(
     n_frames: int, rng: np.random.Generator, order: list[Condition],
     arclength: np.ndarray | None = None,
@@ -80,46 +130,100 @@ def schedule(
     """Events for one sequence, conditions taken from ``order`` cyclically.
 
     Gaps of 15–40 frames and spans of 25–50 frames (half that, and a shorter warm-up, in
-    sequences under 300 frames so a short demo still shows several conditions); no event
-    in the warm-up or the last 5 frames. A very short sequence (tests) may get none, and a
-    lidar condition that does not fit is passed over for the next one.
+    sequences under :data:`SHORT_FRAMES` so a demo still shows several conditions); no event
+    in the warm-up or the last 5 frames. The first lidar condition of ``order`` comes first,
+    at the first place it fits, so every sequence long enough for one has a lidar stretch;
+    camera conditions then fill the time around it in ``order``, and later lidar conditions
+    take their turn in the cycle. A very short sequence (tests) may get none.
     With ``arclength`` (N,) metres travelled per frame (default: 1 m a frame), a lidar
-    event starts :data:`LIDAR_START_M` into the drive and :data:`LIDAR_CLEAR_M` of road
-    from its neighbours, because its stretch reaches beyond its frames (:data:`WINDOW_M`).
+    event starts :data:`LIDAR_START_M` into the drive, :data:`LIDAR_CLEAR_M` of road from
+    other events, and only where the car keeps :data:`LIDAR_MIN_SPEED` over all the road its
+    stretch reaches (:data:`REACH_M`).
     """
-    short = n_frames < 300
+    short = n_frames < SHORT_FRAMES
     gaps, spans = ((6, 16), (12, 26)) if short else ((15, 41), (25, 51))
     s = np.arange(n_frames, dtype=np.float64) if arclength is None else arclength
+    speed = np.diff(s, append=s[-1] + (s[-1] - s[-2] if n_frames > 1 else 1.0)) / 0.1
+    last = n_frames - 5  # events end by here
+    warmup = WARMUP_FRAMES * 2 // 3 if short else WARMUP_FRAMES
 
     def frame_at(metres: float) -> int:
         return int(np.searchsorted(s, metres))
 
+    def zone(ev: Event) -> tuple[int, int]:
+        """Frames a lidar event keeps other events out of (its road ± LIDAR_CLEAR_M)."""
+        return frame_at(s[ev.start] - LIDAR_CLEAR_M), frame_at(s[ev.end - 1] + LIDAR_CLEAR_M)
+
+    def free(a: int, b: int, events: list[Event], image_only: bool = False) -> bool:
+        for ev in events:
+            if _is_lidar(ev.condition) and image_only:
+                lo, hi = ev.start, ev.end
+            else:
+                lo, hi = zone(ev) if _is_lidar(ev.condition) else (ev.start, ev.end)
+            if a < hi and lo < b:
+                return False
+        return True
+
+    def lidar_fits(start: int, span: int, events: list[Event]) -> bool:
+        """A lidar event on frames start..start+span-1: clear of others, car moving."""
+        back, ahead = REACH_M[Condition.LIDAR_CORRIDOR]
+        end = start + span
+        if end > last:
+            return False
+        far = max(s[end - 1], s[start] + MIN_STRETCH_M)  # see stretches()
+        # The car drives out of it, and some way on, within the sequence.
+        out = frame_at(far + ahead + BRAKE_SLACK_M)
+        if start < frame_at(LIDAR_START_M) or out + LIDAR_AFTER > n_frames:
+            return False
+        reach = slice(frame_at(s[start] - back), out + 1)
+        lo, hi = frame_at(s[start] - LIDAR_CLEAR_M), frame_at(far + LIDAR_CLEAR_M)
+        return bool(speed[reach].min() >= LIDAR_MIN_SPEED) and free(lo, hi, events)
+
+    def place_lidar(
+        earliest: int, span: int, events: list[Event], within_m: float = np.inf
+    ) -> int | None:
+        """First start ≥ ``earliest`` (and within ``within_m`` of road) where a lidar event
+        of ``span`` frames fits."""
+        until = min(last, frame_at(s[min(earliest, n_frames - 1)] + within_m) + 1)
+        return next((f for f in range(earliest, until) if lidar_fits(f, span, events)), None)
+
+    def draw() -> tuple[int, int, float]:
+        gap, span = int(rng.integers(*gaps)), int(rng.integers(*spans))
+        return gap, span, float(np.round(rng.uniform(0.4, 1.0), 3))
+
     events: list[Event] = []
-    t = WARMUP_FRAMES * 2 // 3 if short else WARMUP_FRAMES
-    i = 0
-    prev_lidar = False
-    while True:
-        gap = int(rng.integers(*gaps))
-        span = int(rng.integers(*spans))
-        strength = float(np.round(rng.uniform(0.4, 1.0), 3))
-        condition = order[i % len(order)]
-        lidar = WINDOW_M.get(condition, (0.0, 0.0))[0] < 0
+    lidar_order = [c for c in order if _is_lidar(c)]
+    rest = list(order)
+    if lidar_order and n_frames > 1:
+        gap, span, strength = draw()
+        start = place_lidar(warmup + gap, span, events)
+        if start is not None:
+            events.append(Event(lidar_order[0], start, start + span, strength))
+            rest.remove(lidar_order[0])
+            rest.append(lidar_order[0])  # its next turn comes after the other conditions
+    # In frame order: at each place the first condition of the queue that fits there (image
+    # conditions may share a lidar stretch's road) goes to the back of the queue; where none
+    # fits, on past what blocks it. Conditions passed over keep their place in the queue.
+    t = warmup
+    while t < last:
+        gap, span, strength = draw()
         start = t + gap
-        if lidar:
-            start = max(
-                start, frame_at(LIDAR_START_M), frame_at(s[min(t, n_frames) - 1] + LIDAR_CLEAR_M)
-            )
-        elif prev_lidar:
-            start = max(start, frame_at(s[min(t, n_frames) - 1] + LIDAR_CLEAR_M))
-        if start + span > n_frames - 5:
-            if lidar and t + gap + span <= n_frames - 5:
-                i += 1  # no room for the lidar stretch here: the next condition instead
-                continue
-            return events
-        events.append(Event(condition, start, start + span, strength))
-        t = start + span
-        prev_lidar = lidar
-        i += 1
+        for k, condition in enumerate(rest):
+            at = start
+            if _is_lidar(condition):
+                # A lidar stretch needs clear road around it: it may wait for it a while.
+                found = place_lidar(start, span, events, 2 * LIDAR_CLEAR_M)
+                fits, at = found is not None, start if found is None else found
+            else:
+                fits = free(start, start + span, events, condition in IMAGE_ONLY)
+            if fits and at + span <= last:
+                events.append(Event(condition, at, at + span, strength))
+                rest.append(rest.pop(k))
+                t = at + span
+                break
+        else:
+            t = start  # nothing fits here (a lidar stretch's road, or the end): move on
+    return sorted(events, key=lambda e: e.start)
 
 
 def frame_strengths(events: list[Event], n_frames: int) -> dict[Condition, np.ndarray]:
@@ -148,8 +252,8 @@ def stretches(events: list[Event], arclength: np.ndarray) -> list[Stretch]:
         if ev.condition in WORLD_CONDITIONS:
             s0 = float(arclength[ev.start])
             s1 = max(float(arclength[ev.end - 1]), s0 + MIN_STRETCH_M)
-            back, ahead = WINDOW_M[ev.condition]
-            out.append(Stretch(ev.condition, s0 + back, s1 + max(ahead, -back), ev.strength))
+            back, ahead = REACH_M[ev.condition]
+            out.append(Stretch(ev.condition, s0 - back, s1 + ahead, ev.strength))
     return out
 
 
@@ -166,7 +270,8 @@ def stretch_strength(items: list[Stretch], condition: Condition, s: np.ndarray) 
 def world_frame_strengths(
     items: list[Stretch], arclength: np.ndarray
 ) -> dict[Condition, np.ndarray]:
-    """Recorded per-frame strength of each world condition: mean over its window."""
+    """Recorded per-frame strength of each world condition: mean over its window (a lidar
+    stretch: the whole time the car is in it, ramping over ±10 m at its ends)."""
     out = {}
     for c in WORLD_CONDITIONS:
         seen = arclength[:, None] + np.linspace(*WINDOW_M[c], 31)[None, :]

@@ -17,21 +17,29 @@ import numpy as np
 from slamperf.synth import trajectory as traj
 from slamperf.synth.camera import View, render_view
 from slamperf.synth.conditions import (
-    WINDOW_M,
+    IMAGE_ONLY,
+    LIDAR_CONDITIONS,
     WORLD_CONDITIONS,
     Condition,
     Event,
     frame_strengths,
     schedule,
+    stretch_strength,
     stretches,
     world_frame_strengths,
 )
 from slamperf.synth.lidar import LidarRenderer, Scan
+from slamperf.synth.polygons import Polygons
 from slamperf.synth.raster import Pinhole
 from slamperf.synth.rig import LidarModel, Resolution, Rig, make_rig
 from slamperf.synth.sensor import expose, fog_density
 from slamperf.synth.world import World, build_world
 
+#: The car also brakes within this many metres of a lidar stretch's far end (a junction):
+#: an odometer that lost the motion along the stretch predicts ~zero motion, and only
+#: matches the structure it drives back into while the car moves less per scan than its
+#: correspondence gate (KISS-ICP: 3σ of its past model deviations, ~0.9 m here).
+EXIT_BRAKE_M = 5.0
 # Purposes mixed into the seed so each consumer of randomness has its own stream.
 _TRAJECTORY, _EVENTS, _WORLD, _FRAME = 1, 2, 3, 4
 
@@ -45,17 +53,6 @@ class Frame:
     scan: Scan
     view_0: View
     view_1: View
-
-
-def _corridor_frames(events: list[Event], arclength: np.ndarray) -> np.ndarray:
-    """(N,) bool: frames whose lidar sees a corridor stretch (its window around the event)."""
-    out = np.zeros(len(arclength), bool)
-    back, ahead = WINDOW_M[Condition.LIDAR_CORRIDOR]
-    for ev in events:
-        if ev.condition is Condition.LIDAR_CORRIDOR:
-            s0, s1 = arclength[ev.start] + back, arclength[ev.end - 1] + ahead
-            out |= (arclength >= s0) & (arclength <= s1)
-    return out
 
 
 def _rng(seed: int, index: int, *purpose: int) -> np.random.Generator:
@@ -76,6 +73,7 @@ class SequenceSim:
         self.cam = Pinhole(
             self.rig.fx, self.rig.fy, self.rig.cx, self.rig.cy, self.rig.width, self.rig.height
         )
+        through = False
         if trajectory is None:
             base = traj.procedural(n_frames, _rng(seed, index, _TRAJECTORY))
         else:
@@ -83,10 +81,39 @@ class SequenceSim:
         self.events: list[Event] = schedule(
             n_frames, _rng(seed, index, _EVENTS), order, traj.arclength(base)
         )
+        if trajectory is None and not any(e.condition in LIDAR_CONDITIONS for e in self.events):
+            # No room for a lidar stretch between the stops and turns: a through road.
+            through = True
+            base = traj.procedural(n_frames, _rng(seed, index, _TRAJECTORY), through=through)
+            self.events = schedule(
+                n_frames, _rng(seed, index, _EVENTS), order, traj.arclength(base)
+            )
         if trajectory is None:
-            # Same drive (same speeds, so the same schedule), straight through corridors.
-            straight = _corridor_frames(self.events, traj.arclength(base))
-            base = traj.procedural(n_frames, _rng(seed, index, _TRAJECTORY), straight)
+            # The same drive, but straight in corridors, braking hard in a lidar stretch's
+            # event (an odometer blind along the stretch keeps the speed it had) and
+            # again where the car drives out of it.
+            s_base = traj.arclength(base)
+            walls = stretches(self.events, s_base)
+            straight = stretch_strength(walls, Condition.LIDAR_CORRIDOR, s_base) > 0
+            brake = np.zeros(n_frames, bool)
+            for ev in self.events:
+                if ev.condition in LIDAR_CONDITIONS:
+                    brake[ev.start : ev.end] = True
+            for st in walls:
+                if st.condition in LIDAR_CONDITIONS:
+                    brake |= np.abs(s_base - st.s1) < EXIT_BRAKE_M
+            base = traj.procedural(
+                n_frames, _rng(seed, index, _TRAJECTORY), straight, brake, through
+            )
+            # Braking made the drive slower, so a lidar stretch's road takes more frames
+            # than the schedule saw: conditions that touch the lidar or the motion give way.
+            s_final = traj.arclength(base)
+            seen = world_frame_strengths(stretches(self.events, s_final), s_final)
+            walled = np.maximum(seen[Condition.LIDAR_CORRIDOR], seen[Condition.LIDAR_OPEN_FIELD])
+            self.events = [
+                e for e in self.events
+                if e.condition in LIDAR_CONDITIONS | IMAGE_ONLY or not walled[e.start : e.end].any()
+            ]  # fmt: skip
         strengths = frame_strengths(self.events, n_frames)
         self.poses = traj.shake(base, strengths[Condition.FAST_ROTATION])
         self.arclength = traj.arclength(self.poses)
@@ -128,12 +155,28 @@ class SequenceSim:
             optics[Condition.MOTION_BLUR], angle = 0.5 * swing, 0.0
         img0 = expose(view_0.image, view_0.depth, optics, rng, self.pixel_scale, angle)
         img1 = expose(view_1.image, view_1.depth, optics, rng, self.pixel_scale, angle)
-        scan = self.lidar.scan(
+        return Frame(img0, img1, self._scan(polys, cam0_from_world, s, rng), view_0, view_1)
+
+    def scan(self, frame: int) -> Scan:
+        """The velodyne scan of ``frame`` alone (the same points :meth:`render` gives), for
+        lidar-only uses that need not pay for the images."""
+        s = {c: float(self.strengths[c][frame]) for c in Condition}
+        pose = self.poses[frame]
+        polys = self.world.visible(frame, pose[:3, 3])
+        rng = _rng(self.seed, self.index, _FRAME, frame)
+        for _ in range(2):  # the two images' noise comes first in this stream (expose)
+            rng.standard_normal((self.rig.height, self.rig.width), dtype=np.float32)
+        return self._scan(polys, np.linalg.inv(pose), s, rng)
+
+    def _scan(
+        self, polys: Polygons, cam0_from_world: np.ndarray, s: dict[Condition, float],
+        rng: np.random.Generator,
+    ) -> Scan:  # fmt: skip
+        return self.lidar.scan(
             polys, self.velo_from_cam0 @ cam0_from_world, rng,
             range_noise=self.lidar.model.range_noise + 0.12 * s[Condition.SENSOR_NOISE],
             drop_density=0.5 * fog_density(s[Condition.FOG]),
         )  # fmt: skip
-        return Frame(img0, img1, scan, view_0, view_1)
 
 
 __all__ = ["WORLD_CONDITIONS", "Frame", "SequenceSim"]

@@ -19,6 +19,7 @@ from slamperf.kitti import read_poses
 DT = 0.1  # seconds between frames (KITTI's 10 Hz)
 SHAKE_PERIOD = 7.0  # frames per yaw swing of a fast-rotation event
 ACCEL, DECEL = 1.8, 3.0  # m/s²
+HOLD_FRAMES = 5  # frames standing still at the start
 
 
 def rot_y(a: float | np.ndarray) -> np.ndarray:
@@ -39,22 +40,35 @@ def rot_x(a: float | np.ndarray) -> np.ndarray:
     )
 
 
+#: Fraction of its speed the car sheds, braking hard, where ``brake`` is set (see
+#: :func:`procedural`).
+BRAKE = 0.7
+
+
 def procedural(
-    n_frames: int, rng: np.random.Generator, straight: np.ndarray | None = None
-) -> np.ndarray:
+    n_frames: int, rng: np.random.Generator, straight: np.ndarray | None = None,
+    brake: np.ndarray | None = None, through: bool = False,
+) -> np.ndarray:  # fmt: skip
     """(n_frames, 4, 4) poses of a procedural drive starting at the identity.
 
     ``straight`` (n_frames,) bool marks frames driven without turning (a lidar corridor is
-    only degenerate when straight); speeds, hence arclengths, do not depend on it.
+    only degenerate when straight). ``brake`` (n_frames,) bool marks frames where the car
+    brakes hard (DECEL) to ``1 − BRAKE`` of its speed, and speeds up again (ACCEL) after:
+    a lidar odometer that cannot observe motion along a degenerate stretch keeps its
+    prediction (KISS-ICP: constant velocity), so a sharp speed change there is what turns
+    degeneracy into error. Without either the drive is the same (same random draws);
+    ``through`` drives a through road: cruising only, no stops or turns (another drive).
     """
     speeds = np.empty(n_frames)
     yaw_rates = np.empty(n_frames)
-    # Start slowly, as a drive from a parked car does: odometry that starts from zero velocity
-    # (KISS-ICP's constant-velocity model) would otherwise begin a metre per frame off.
-    speed = float(rng.uniform(0.5, 2.5))
-    f = 0
+    # Start from rest, as a drive from a parked car does: odometry starts from zero velocity
+    # (KISS-ICP's constant-velocity model) and a few still scans to build its map from.
+    speeds[:HOLD_FRAMES], yaw_rates[:HOLD_FRAMES] = 0.0, 0.0
+    speed = 0.0
+    f = HOLD_FRAMES
     while f < n_frames:
-        kind = rng.choice(["cruise", "cruise", "turn", "stop"]) if f > 30 else "cruise"
+        kinds = ["cruise"] if through else ["cruise", "cruise", "turn", "stop"]
+        kind = rng.choice(kinds) if f > 30 else "cruise"
         if kind == "cruise":
             frames, target = int(rng.uniform(60, 150)), float(rng.uniform(6.0, 12.0))
             rate = float(rng.uniform(-0.03, 0.03))
@@ -66,8 +80,9 @@ def procedural(
         for _ in range(frames):
             if f >= n_frames:
                 break
-            step = ACCEL if target > speed else DECEL
-            speed += float(np.clip(target - speed, -step * DT, step * DT))
+            goal = target * (1.0 - BRAKE) if brake is not None and brake[f] else target
+            step = ACCEL if goal > speed else DECEL
+            speed += float(np.clip(goal - speed, -step * DT, step * DT))
             speeds[f] = speed
             # Turning needs speed: no yaw while (nearly) stopped.
             yaw_rates[f] = rate * min(speed / 3.0, 1.0)

@@ -8,9 +8,11 @@ the camera path (camera 0 drives in the centre of the right lane).
 
 World stretches (:mod:`slamperf.synth.conditions`) change it: texture-poor stretches blank
 the walls, road, cars and trees and thin the clutter a little (0.3 × strength); lidar
-corridors are long unbroken flat walls and open fields grass without buildings, both keeping
-at most 10 % of the clutter (less the stronger they are). Ordinary frontages carry pilasters: without relief across
-the direction of travel, flat walls over a flat road make every street a lidar corridor.
+corridors are long unbroken flat walls and open fields grass without buildings, both without
+clutter or traffic (anything left there is what a lidar odometer holds on to, or smears
+into its map). Ordinary frontages carry 1.5 m pilasters: without relief across the
+direction of travel, flat walls over a flat road make every street a lidar corridor (with
+0.6 m, finer than KISS-ICP's 1 m voxels, it could not pick up the motion from rest).
 Structure that would stand on any part of the path (crossings, loops, the inside of sharp
 turns) is left out, so the camera never drives through a wall.
 """
@@ -99,7 +101,7 @@ class World:
 
     def __init__(
         self, path: StreetPath, static: Polygons, traffic: list[Vehicle], moving: np.ndarray,
-        cam_s: np.ndarray,
+        cam_s: np.ndarray, no_traffic: list[tuple[float, float]] = (),
     ) -> None:  # fmt: skip
         self.path = path
         self.static = static
@@ -111,6 +113,7 @@ class World:
         self.traffic = traffic
         self.moving = moving  # (N,) moving-objects strength per frame
         self.cam_s = cam_s  # (N,) camera arclength per frame
+        self.no_traffic = list(no_traffic)  # (s0, s1) arclength spans without traffic
 
     def visible(self, frame: int, position: np.ndarray) -> Polygons:
         """Polygons near ``position`` (world, metres) at ``frame``: static + traffic."""
@@ -125,7 +128,7 @@ class World:
         s_cam = float(self.cam_s[frame])
         for car in self.traffic:
             s = car.s0 + car.speed * t
-            if abs(s - s_cam) < VIEW_RADIUS:
+            if abs(s - s_cam) < VIEW_RADIUS and not any(a <= s < b for a, b in self.no_traffic):
                 g, tan, right = self.path.at(s)
                 b.box(
                     g + right * car.lateral,
@@ -280,7 +283,7 @@ class _Builder:
             k = k1
         self._furniture(side, edge, walk)
 
-    def _block(self, k0, k1, lat, side, height, st, prev, relief: float = 0.6) -> None:
+    def _block(self, k0, k1, lat, side, height, st, prev, relief: float = 1.5) -> None:
         """Building frontage over segments k0..k1 at ``lateral`` with pilasters standing
         ``relief`` metres out of the wall (none below 5 cm)."""
         edge = ROAD[1] if side > 0 else ROAD[0]
@@ -317,9 +320,9 @@ class _Builder:
             # all would make them lidar corridors too).
             poor = float(self.poor[k // 2])
             lidar = max(self.corridor[k // 2], self.open[k // 2])
-            # Corridors and fields keep at most 10 % of the clutter (less the stronger they
-            # are): a bollard every few tens of metres is enough for ICP to hold on.
-            calm = max(1.0 - 0.25 * (1.0 - lidar) if lidar > 0 else 0.0, 0.3 * poor)
+            # Corridors and fields keep none: a bollard every few tens of metres is enough
+            # for ICP to hold on, and whatever is left is smeared into its map.
+            calm = 1.0 if lidar > 0 else 0.3 * poor
             d = 1.0 - 0.9 * poor
             s = float(p.s[k // 2]) + (k % 2) * STEP / 2
             if r.random() < 0.4 and r.random() >= calm:
@@ -376,4 +379,7 @@ def build_world(
             )  # fmt: skip
         )
         s += float(rng.uniform(40, 120))
-    return World(path, builder.b.build(), traffic, moving, arclength)
+    # Moving cars are the only structure a lidar stretch would have left (and it moves).
+    lidar = (Condition.LIDAR_CORRIDOR, Condition.LIDAR_OPEN_FIELD)
+    quiet = [(st.s0, st.s1) for st in stretches if st.condition in lidar]
+    return World(path, builder.b.build(), traffic, moving, arclength, quiet)

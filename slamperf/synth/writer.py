@@ -38,14 +38,17 @@ from slamperf.synth.trajectory import DT
 log = logging.getLogger(__name__)
 
 #: Bumped whenever the same spec would render different files.
-SYNTH_FORMAT = 1
+SYNTH_FORMAT = 2
+#: Frames per sequence of the demo preset: room for a lidar stretch (it starts 125 m into
+#: the drive and reaches 60 m either side) besides several camera conditions.
+DEMO_FRAMES = 400
 #: Frames per sequence of KITTI odometry 00–10 (their ground-truth lengths).
 KITTI_LENGTHS = (4541, 1101, 4661, 801, 271, 2761, 1101, 1101, 4071, 1591, 1201)
 _PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1]
 
 
 class Preset(enum.Enum):
-    """``demo``: 3 sequences × 300 frames by default; ``kitti-like``: 11 sequences with
+    """``demo``: 3 sequences × :data:`DEMO_FRAMES` frames by default; ``kitti-like``: 11 sequences with
     KITTI 00–10's lengths (and their real trajectories when a poses folder is given)."""
 
     DEMO = "demo"
@@ -114,7 +117,7 @@ def plan(spec: SynthSpec) -> list[SequencePlan]:
         elif traj is not None:
             frames = _count_poses(traj)
         else:
-            frames = KITTI_LENGTHS[i] if kitti else 300
+            frames = KITTI_LENGTHS[i] if kitti else DEMO_FRAMES
         plans.append(SequencePlan(i, f"{i:02d}", frames, traj))
     return plans
 
