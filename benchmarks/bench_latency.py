@@ -125,6 +125,26 @@ def quant_reports(model: Path, val, calibration: np.ndarray) -> dict[str, dict]:
     return out
 
 
+def noise_floor(model: Path, val, seed: int = 0) -> dict:
+    """fp32 against itself on frames with +-1 grey level of noise (below any camera's): how
+    many decisions the model changes on its own, the yardstick for int8's flips."""
+    fp32 = Predictor.load(model, Backend.ONNXRUNTIME, Precision.FP32, threads=1)
+    rng = np.random.default_rng(seed)
+
+    def noisy(pairs: np.ndarray) -> np.ndarray:
+        shaken = pairs.astype(np.int16) + rng.integers(-1, 2, pairs.shape)
+        return fp32.predict_pairs(np.clip(shaken, 0, 255).astype(np.uint8))
+
+    truth, p32 = quantize.split_probabilities(fp32.predict_pairs, val)
+    _, pn = quantize.split_probabilities(noisy, val)
+    top2 = np.sort(p32, axis=2)[:, :, -2:]
+    report = quantize.compare(truth, p32, pn, fp32.info.K).as_dict()
+    return {**{k: report[k] for k in ("agreement", "delta", "max_abs_prob_diff")},
+            "fp32_top_prob_median": np.median(top2[:, :, 1], axis=0).round(3).tolist(),
+            "fp32_frames_with_top2_margin_below_0.003": (np.diff(top2, axis=2)[..., 0] < 0.003)
+            .sum(axis=0).tolist()}  # fmt: skip
+
+
 def auto_choice(model: Path, train, val) -> str:
     """The precision ``slamperf export --format onnx --precision auto`` writes for ``model``."""
     net, info = load_trained(model)
@@ -182,6 +202,7 @@ def main() -> None:
     if not args.no_metrics:
         figures["int8_vs_fp32_on_val"] = quant_reports(model, val, calibration)
         figures["auto_choice"] = auto_choice(model, train, val)
+        figures["fp32_under_pm1_noise"] = noise_floor(model, val)
         figures["rule"] = quantize.RULE.as_dict()
     calls = {f"{b}_{p}": Predictor.load(model, b, p, threads=1, calibration=calibration).predict
              for b, p in VARIANTS}  # fmt: skip

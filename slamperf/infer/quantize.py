@@ -6,8 +6,11 @@ weights per stereo pair, and the convolutions do the rest of the work. Two varia
 - ``int8`` (dynamic): int8 weights of the linear layers (MatMul/Gemm), activations
   quantised on the fly; convolutions stay fp32. Needs no data.
 - ``int8-static`` (ONNX Runtime only): QDQ int8 for convolutions and linear layers with
-  per-channel weights and activation ranges calibrated on training frames (min/max), which
-  lets ONNX Runtime run the convolutions on the CPU's int8 units (VNNI/AMX).
+  per-channel weights and activation ranges calibrated on 128 training frames (min/max),
+  which lets ONNX Runtime run the convolutions on the CPU's int8 units (VNNI/AMX). On the
+  benchmark's trained model min/max on 128 frames changed the fewest decisions of the
+  recipes tried (32 frames; percentile 99.99 / 99.999; entropy, equal to min/max; conv1,
+  fc1 or fc2 left fp32), see the README.
 
 A quantised model is only a default when its change against fp32 on the same validation
 frames is negligible by :data:`RULE` (:class:`NegligibleRule`: per head, argmax agreement
@@ -104,7 +107,7 @@ def quantize_onnx_static(model: onnx.ModelProto, calibration: np.ndarray) -> onn
     return out
 
 
-def calibration_pairs(dataset: Dataset, count: int = 32) -> np.ndarray:
+def calibration_pairs(dataset: Dataset, count: int = 128) -> np.ndarray:
     """``count`` evenly spaced pairs of ``dataset`` -> (count, 2, H, W) uint8."""
     n = len(dataset)
     index = np.unique(np.linspace(0, n - 1, min(count, n)).round().astype(int))
