@@ -11,7 +11,8 @@ exists (every step writes atomically, so a present output is a complete one):
     (AlexNet at the default input size, all layers, from scratch: no ImageNet weights offline)
 
 Everything lands in ``results/bench/latency_model/`` (``world/``, ``voc.txt``, ``runs/``,
-``labels.parquet``, ``train/``); a rerun reuses it. About 15 min on the 2 shared cores.
+``labels.parquet``, ``train/``); a rerun reuses it. About 25 min on the 2 shared cores
+(10 epochs: after 5 the outputs were still almost uniform, val kappa -0.05 / 0.17).
 """
 
 from __future__ import annotations
@@ -64,7 +65,7 @@ def labelled_world(root: Path = ROOT) -> Path:
     return table
 
 
-def train_config(table: Path, epochs: int = 5) -> dict:
+def train_config(table: Path, epochs: int = 10) -> dict:
     """The default model (AlexNet, default input size and K) trained briefly on CPU."""
     return {
         "train": {
