@@ -2,7 +2,8 @@
 
 A sequence gets non-overlapping *events* after a clean warm-up (SLAM systems need a few
 good frames to initialise). Each event has one :class:`Condition`, a frame span, and a
-strength in [0, 1] drawn from the seed; its per-frame strength ramps in and out over a few
+strength in [0, 1] drawn from the seed (1 for lidar stretches: walls do not come in
+strengths); its per-frame strength ramps in and out over a few
 frames. Image and motion conditions act on the frames of the event; world conditions
 (:data:`WORLD_CONDITIONS`) change the world along the stretch of road the event covers
 (lidar ones reaching :data:`REACH_M` beyond it), and their recorded per-frame strength is
@@ -84,7 +85,7 @@ REACH_M = {
 }
 #: Lidar odometry needs some ordinary street to converge first, and a lidar stretch reaches
 #: back before its first frame: a lidar event starts this far (metres) into the drive ...
-LIDAR_START_M = 125.0
+LIDAR_START_M = 150.0
 #: Road is measured on the drive before the car brakes in a lidar stretch, which then
 #: takes up to this many metres more of the frames that follow.
 BRAKE_SLACK_M = 20.0
@@ -131,8 +132,8 @@ def schedule(
 
     Gaps of 15–40 frames and spans of 25–50 frames (half that, and a shorter warm-up, in
     sequences under :data:`SHORT_FRAMES` so a demo still shows several conditions); no event
-    in the warm-up or the last 5 frames. The first lidar condition of ``order`` comes first,
-    at the first place it fits, so every sequence long enough for one has a lidar stretch;
+    in the warm-up or the last 5 frames. A lidar corridor comes first (when ``order`` has
+    one; else its first lidar condition), at the first place it fits, so every sequence long enough for one has a lidar stretch;
     camera conditions then fill the time around it in ``order``, and later lidar conditions
     take their turn in the cycle. A very short sequence (tests) may get none.
     With ``arclength`` (N,) metres travelled per frame (default: 1 m a frame), a lidar
@@ -192,13 +193,16 @@ def schedule(
         return gap, span, float(np.round(rng.uniform(0.4, 1.0), 3))
 
     events: list[Event] = []
-    lidar_order = [c for c in order if _is_lidar(c)]
+    # The corridor first: in an open field the distant street stays in view, and KISS-ICP,
+    # once stalled there, smears it into its map and stays lost long after the field.
+    lidar_order = sorted((c for c in order if _is_lidar(c)),
+                         key=lambda c: c is not Condition.LIDAR_CORRIDOR)  # fmt: skip
     rest = list(order)
     if lidar_order and n_frames > 1:
         gap, span, strength = draw()
         start = place_lidar(warmup + gap, span, events)
         if start is not None:
-            events.append(Event(lidar_order[0], start, start + span, strength))
+            events.append(Event(lidar_order[0], start, start + span, 1.0))
             rest.remove(lidar_order[0])
             rest.append(lidar_order[0])  # its next turn comes after the other conditions
     # In frame order: at each place the first condition of the queue that fits there (image
@@ -217,7 +221,9 @@ def schedule(
             else:
                 fits = free(start, start + span, events, condition in IMAGE_ONLY)
             if fits and at + span <= last:
-                events.append(Event(condition, at, at + span, strength))
+                # A lidar stretch is degenerate or not: its walls do not come in strengths.
+                full = 1.0 if _is_lidar(condition) else strength
+                events.append(Event(condition, at, at + span, full))
                 rest.append(rest.pop(k))
                 t = at + span
                 break

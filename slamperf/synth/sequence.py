@@ -39,7 +39,7 @@ from slamperf.synth.world import World, build_world
 #: an odometer that lost the motion along the stretch predicts ~zero motion, and only
 #: matches the structure it drives back into while the car moves less per scan than its
 #: correspondence gate (KISS-ICP: 3σ of its past model deviations, ~0.9 m here).
-EXIT_BRAKE_M = 5.0
+EXIT_BRAKE_M = 12.0
 # Purposes mixed into the seed so each consumer of randomness has its own stream.
 _TRAJECTORY, _EVENTS, _WORLD, _FRAME = 1, 2, 3, 4
 

@@ -57,7 +57,8 @@ def procedural(
     a lidar odometer that cannot observe motion along a degenerate stretch keeps its
     prediction (KISS-ICP: constant velocity), so a sharp speed change there is what turns
     degeneracy into error. Without either the drive is the same (same random draws);
-    ``through`` drives a through road: cruising only, no stops or turns (another drive).
+    ``through`` drives a through road: cruising only (at 9–12 m/s), no stops or turns
+    (another drive).
     """
     speeds = np.empty(n_frames)
     yaw_rates = np.empty(n_frames)
@@ -70,7 +71,8 @@ def procedural(
         kinds = ["cruise"] if through else ["cruise", "cruise", "turn", "stop"]
         kind = rng.choice(kinds) if f > 30 else "cruise"
         if kind == "cruise":
-            frames, target = int(rng.uniform(60, 150)), float(rng.uniform(6.0, 12.0))
+            low = 9.0 if through else 6.0  # a through road is also a faster one
+            frames, target = int(rng.uniform(60, 150)), float(rng.uniform(low, 12.0))
             rate = float(rng.uniform(-0.03, 0.03))
         elif kind == "turn":
             frames, target = int(rng.uniform(40, 70)), float(rng.uniform(4.0, 6.0))
