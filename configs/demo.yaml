@@ -5,7 +5,7 @@ study:
   seed: 0
 data:
   sequences: ["00", "01", "02"]
-  # 400 frames: room for a lidar corridor/open field (125 m into the drive, 60 m reach)
+  # 400 frames: room for a lidar corridor (150 m into the drive, walls 60 m beyond it)
   # and 8-10 camera conditions per sequence; synth's demo preset default is the same.
   synth: {frames: 400}
 slam:

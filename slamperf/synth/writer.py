@@ -39,7 +39,7 @@ log = logging.getLogger(__name__)
 
 #: Bumped whenever the same spec would render different files.
 SYNTH_FORMAT = 2
-#: Frames per sequence of the demo preset: room for a lidar stretch (it starts 125 m into
+#: Frames per sequence of the demo preset: room for a lidar stretch (it starts 150 m into
 #: the drive and reaches 60 m either side) besides several camera conditions.
 DEMO_FRAMES = 400
 #: Frames per sequence of KITTI odometry 00–10 (their ground-truth lengths).
