@@ -174,7 +174,11 @@ def test_slam_args_and_figures(tmp_path: Path) -> None:
     assert "--timeout 14400" in args
     demo = wf.study_config(read_yaml(REPO / "configs/demo.yaml"))
     assert "--option voxel_size=1.0" in wf.slam_args(demo, "kiss-icp")
-    assert wf.synth_args(demo) == "--sequences 3 --seed 0 --frames 80"
+    raw = read_yaml(REPO / "configs/demo.yaml")
+    frames = raw["data"]["synth"]["frames"]
+    assert wf.synth_args(demo) == f"--sequences 3 --seed 0 --frames {frames}"
+    extra = wf.study_config({**raw, "data": {**raw["data"], "synth": {"frames": 9, "workers": 2}}})
+    assert wf.synth_args(extra) == "--sequences 3 --seed 0 --frames 9 --workers 2"
     points = wf.plan(demo).points
     # the CE point of the demo feeds the loss curves too (one line each)
     assert wf.figures_for(points) == ["fig3", "fig4", "fig5", "fig6"]
