@@ -5,7 +5,7 @@ Figures: end-to-end frames/s (stereo pair + lidar scan rendered, files written) 
 default worker count (one per available core, what ``slamperf synth`` uses), 1 and 2
 worker processes; the same for the file writing alone (PNG encoding + scan write of frames
 rendered beforehand), run in the same process as a baseline so a loaded machine shows up as
-a lower baseline too; peak RSS (this process plus its workers) for a short and a 4× longer
+a lower baseline too; peak RSS (this process plus its workers) for a sequence and a 2× longer
 sequence, which should match because frames are streamed to disk.
 
 Run: ``.venv/bin/python benchmarks/bench_synth.py [--frames N]``.
@@ -75,17 +75,20 @@ def _io_fps(frames: int) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=64)
+    # The demo's sequence length by default: a worker pool's start-up is paid once per
+    # sequence, so a short run under-states what users get.
+    parser.add_argument("--frames", type=int, default=400)
     parser.add_argument("--one", type=int, nargs=3, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.one:
         print(*_measure(*args.one))
         return
     io = _io_fps(args.frames)
-    fps_default, rss_default = _fps(args.frames, 0, seed=4)
+    # the same scene for every worker count, so only the worker count differs
+    fps_default, rss_default = _fps(args.frames, 0, seed=1)
     fps1, rss_short = _fps(args.frames, 1, seed=1)
-    _, rss_long = _fps(4 * args.frames, 1, seed=2)
-    fps2, rss_two = _fps(args.frames, 2, seed=3)
+    _, rss_long = _fps(2 * args.frames, 1, seed=2)
+    fps2, rss_two = _fps(args.frames, 2, seed=1)
     write_result(
         "synth",
         {
@@ -97,7 +100,7 @@ def main() -> None:
             "fps_file_writing_only": round(io, 2),
             "render_cost_vs_writing": round(io / fps1, 2),
             "peak_rss_mib_1_worker": round(rss_short, 1),
-            "peak_rss_mib_1_worker_4x_frames": round(rss_long, 1),
+            "peak_rss_mib_1_worker_2x_frames": round(rss_long, 1),
             "peak_rss_mib_2_workers_total": round(rss_two, 1),
             "peak_rss_mib_default_workers_total": round(rss_default, 1),
             "load_average_1min": round(psutil.getloadavg()[0], 2),
