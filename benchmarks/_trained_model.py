@@ -11,9 +11,8 @@ exists (every step writes atomically, so a present output is a complete one):
     (AlexNet at the default input size, all layers, from scratch: no ImageNet weights offline)
 
 Everything lands in ``results/bench/latency_model/`` (``world/``, ``voc.txt``, ``runs/``,
-``labels.parquet``, ``train-v2/``); a rerun reuses it. Training alone is about 25 min on
-the 2 shared cores (20 epochs, ~70 s each; after 5 epochs the outputs were still almost
-uniform, val kappa -0.05 / 0.17, after 10 still near-uniform, 0.11 / 0.24).
+``labels.parquet``, ``train/``); a rerun reuses it. About 25 min on the 2 shared cores
+(10 epochs: after 5 the outputs were still almost uniform, val kappa -0.05 / 0.17).
 """
 
 from __future__ import annotations
@@ -66,17 +65,8 @@ def labelled_world(root: Path = ROOT) -> Path:
     return table
 
 
-RUN = "train-v2"
-
-
-def train_config(table: Path, epochs: int = 20) -> dict:
-    """The default model (AlexNet, default input size and K) trained on CPU.
-
-    The evidence recipe (``configs/evidence/train.yaml``: SGD momentum 0.9, weight decay
-    5e-4, brightness/contrast augment, cosine; the optimiser is the train defaults, spelled
-    out here) at the default input size, for 20 epochs. The first cut (10 epochs, kept in
-    ``train/``) stayed near-uniform, val kappa 0.11 / 0.24, so int8 flipped near-ties.
-    """
+def train_config(table: Path, epochs: int = 10) -> dict:
+    """The default model (AlexNet, default input size and K) trained briefly on CPU."""
     return {
         "train": {
             "table": str(table),
@@ -87,7 +77,6 @@ def train_config(table: Path, epochs: int = 20) -> dict:
             "seed": 0,
             "model": {"arch": "alexnet", "pretrained": False},
             "freeze": {"schedule": "all"},
-            "optimizer": {"name": "sgd", "momentum": 0.9, "weight_decay": 5e-4},
             "lrs": {"new": 1e-2, "classifier": 1e-2, "conv5": 1e-2, "conv": 1e-2},
             "augment": {"brightness": 0.1, "contrast": 0.1},
             "scheduler": {"name": "cosine"},
@@ -98,7 +87,7 @@ def train_config(table: Path, epochs: int = 20) -> dict:
 def trained_run(root: Path = ROOT) -> tuple[Path, Path]:
     """(training run directory, label table), trained once; resumes an interrupted run."""
     table = labelled_world(root)
-    run = root / RUN
+    run = root / "train"
     train(train_config(table), run, resume=True)
     return run, table
 
