@@ -28,10 +28,10 @@ from slamperf.learn.train import (
     REQUEUE_EXIT_CODE,
     _build,
     _StopFlag,
-    _torch_settings,
     _train_loader,
     build_datasets,
     profile_training,
+    torch_settings,
     train_one_epoch,
 )
 
@@ -122,7 +122,7 @@ def _profile_epoch(table: Path, dataset_wrapper, steps: int = 2) -> dict:
     dataset = dataset_wrapper(build_datasets(cfg, splits)["train"])
     meter = StepMeter(CPU, steps, warmup=1)
     running = [0.0, 0.0]
-    with _torch_settings(cfg, CPU):  # one thread, as the config says
+    with torch_settings(cfg, CPU):  # one thread, as the config says
         next_step = train_one_epoch(model, _train_loader(cfg, feed, dataset), optimizer, scaler,
                                     cfg, targets, feed, 0, 0, _StopFlag(), running, meter)  # fmt: skip
     assert next_step == 1 + steps  # the meter stops the epoch (4 batches) once it is full
@@ -201,8 +201,8 @@ def test_cudnn_autotuning_only_for_cuda_runs_and_settings_come_back(cached) -> N
     table, _ = cached
     cfg = parse_train_config(tiny_config(table))
     before = torch.backends.cudnn.benchmark, torch.are_deterministic_algorithms_enabled()
-    with _torch_settings(cfg, torch.device("cuda")):
+    with torch_settings(cfg, torch.device("cuda")):
         assert torch.backends.cudnn.benchmark and not torch.are_deterministic_algorithms_enabled()
-    with _torch_settings(cfg, CPU):
+    with torch_settings(cfg, CPU):
         assert not torch.backends.cudnn.benchmark and torch.are_deterministic_algorithms_enabled()
     assert (torch.backends.cudnn.benchmark, torch.are_deterministic_algorithms_enabled()) == before

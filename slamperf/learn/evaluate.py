@@ -45,7 +45,7 @@ from slamperf.learn.config import Formulation, TrainConfig, parse_train_config
 from slamperf.learn.data import Splits, load_splits
 from slamperf.learn.model import build_model
 from slamperf.learn.targets import Targets
-from slamperf.learn.train import _device, _identity, _torch_settings, build_datasets
+from slamperf.learn.train import build_datasets, device_for, model_identity, torch_settings
 from slamperf.learn.train import evaluate as evaluate_split
 
 log = logging.getLogger(__name__)
@@ -108,7 +108,7 @@ def _targets(ckpt: Mapping[str, Any], K: int, path: Path) -> Targets:
 
 def _final_model(cfg: TrainConfig, path: Path) -> tuple[torch.nn.Module, Targets]:
     """The model as training left it after its last epoch (not a mid-epoch checkpoint)."""
-    ckpt = checkpoint.load(path, _identity(cfg))
+    ckpt = checkpoint.load(path, model_identity(cfg))
     if (ckpt.get("epoch"), ckpt.get("step")) != (cfg.epochs, 0):
         raise TrainingError(
             f"{path}: checkpoint is at epoch {ckpt.get('epoch')} step {ckpt.get('step')}; "
@@ -183,8 +183,8 @@ def evaluate_run(
     cfg = parse_train_config(config)
     splits = load_splits(cfg.table, cfg.K, cfg.fold)
     split = held_out(splits)
-    device = _device(cfg)
-    with _torch_settings(cfg, device):
+    device = device_for(cfg)
+    with torch_settings(cfg, device):
         model, targets = _final_model(cfg, run_dir / "checkpoint.pt")
         model = model.to(device)
         frame = getattr(splits, split)

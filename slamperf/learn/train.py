@@ -92,7 +92,8 @@ class _StopFlag:
         self.signal = signum
 
 
-def _device(cfg: TrainConfig) -> torch.device:
+def device_for(cfg: TrainConfig) -> torch.device:
+    """The device ``train.device`` names (``auto``: CUDA when present); evaluation uses it too."""
     if cfg.device == Device.CUDA and not torch.cuda.is_available():
         raise TrainingError("train.device: 'cuda' requested but no CUDA device is available")
     if cfg.device == Device.AUTO:
@@ -213,7 +214,8 @@ def evaluate(
     return metrics, matrices
 
 
-def _identity(cfg: TrainConfig) -> dict[str, Any]:
+def model_identity(cfg: TrainConfig) -> dict[str, Any]:
+    """What a checkpoint must match to be loaded for ``cfg`` (architecture, heads, input)."""
     m = cfg.model
     return {
         "arch": m.arch.value,
@@ -224,7 +226,7 @@ def _identity(cfg: TrainConfig) -> dict[str, Any]:
 
 
 @contextlib.contextmanager
-def _torch_settings(cfg: TrainConfig, device: torch.device) -> Iterator[None]:
+def torch_settings(cfg: TrainConfig, device: torch.device) -> Iterator[None]:
     """Threads, determinism, cuDNN autotuning for this run only; the caller's come back after.
 
     On CUDA cuDNN picks the fastest convolution algorithm for the (fixed) input size once;
@@ -283,11 +285,11 @@ def train(
         )
     splits = load_splits(cfg.table, cfg.K, cfg.fold)
     datasets = build_datasets(cfg, splits)
-    device = _device(cfg)
-    identity = _identity(cfg)
+    device = device_for(cfg)
+    identity = model_identity(cfg)
     ckpt = checkpoint.load(ckpt_path, identity) if ckpt_path.exists() else None
     pretrained = _pretrained(cfg)
-    with _torch_settings(cfg, device):
+    with torch_settings(cfg, device):
         feed = Feed.for_device(device, cfg.workers, cfg.amp)
         model, optimizer, scheduler, scaler = _build(cfg, feed, pretrained)
         return _run(cfg, run_dir, observers, splits, datasets, feed, identity, ckpt, model,
@@ -336,9 +338,9 @@ def profile_training(
     cfg = parse_train_config(config)
     splits = load_splits(cfg.table, cfg.K, cfg.fold)
     dataset = build_datasets(cfg, splits)["train"]
-    device = _device(cfg)
+    device = device_for(cfg)
     pretrained = _pretrained(cfg)
-    with _torch_settings(cfg, device):
+    with torch_settings(cfg, device):
         feed = Feed.for_device(device, cfg.workers, cfg.amp)
         model, optimizer, _, scaler = _build(cfg, feed, pretrained)
         targets = Targets.fit(cfg.model.formulation, cfg.K, splits.train)
