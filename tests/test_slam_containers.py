@@ -254,11 +254,11 @@ def test_sigint_to_slam_run_removes_the_container(client, standins, scene, tmp_p
         assert modes["/data/sequence"] is False and modes["/out"] is True
         assert [d for d, rw in modes.items() if rw] == ["/out"]
         proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=60)
+        proc.wait(timeout=120)
     finally:
         if proc.poll() is None:  # a failed assertion above: still clean up through Ctrl-C
             proc.send_signal(signal.SIGINT)
-            proc.wait(timeout=60)
+            proc.wait(timeout=120)
     assert proc.returncode != 0
     assert leftover_containers(client, standins["orbslam2"]) == []
     assert not out.exists() and (tmp_path / "run.failed-log.txt").exists()

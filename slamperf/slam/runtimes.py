@@ -288,6 +288,11 @@ def run_docker(
             raise SlamError(f"{runtime.value}: running {image!r} failed: {err}") from err
         finally:
             if container is not None:
+                # SIGKILL first: a forced remove stops the container with the engine's grace
+                # period (podman: 10 s, more under load), which a job in PID 1 that ignores
+                # SIGTERM always uses up; on Ctrl-C or a timeout nothing in it is worth keeping.
+                with contextlib.suppress(Exception):
+                    container.kill()
                 with contextlib.suppress(Exception):
                     container.remove(force=True)
     return Outcome(code, time.perf_counter() - start, image, digest, user)
