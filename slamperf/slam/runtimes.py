@@ -3,8 +3,8 @@
 Every runtime streams the job's stdout and stderr into ``log.txt`` as they come, enforces a
 wall-clock timeout, and cleans up on every exit path (timeout, error, Ctrl-C): the child's
 process group is killed, a container is removed. Containers get no network, the sequence and
-extra inputs read-only, the raw output directory as the only writable mount, the caller's user
-(or the image's non-root ``USER`` with ``user="image"``), and CPU/memory limits.
+extra inputs read-only, the raw output directory as the only writable mount, the image's non-root
+``USER`` for a root caller (else the caller's user; see :class:`Limits`), and CPU/memory limits.
 """
 
 from __future__ import annotations
