@@ -9,7 +9,29 @@ import platform
 from pathlib import Path
 from typing import Any
 
+from slamperf.config import load_study
+
 RESULTS = Path(__file__).resolve().parents[1] / "results" / "bench"
+
+
+# CPU features that change CNN inference speed several-fold (int8 dot products, 512-bit SIMD)
+SIMD_FLAGS = ("avx2", "fma", "avx512f", "avx512_vnni", "avx_vnni", "amx_int8")
+
+
+def cpu() -> dict[str, Any]:
+    """CPU model and SIMD features (Linux /proc/cpuinfo; empty elsewhere): the same code ran
+    2.6x slower on an AVX2-only 2 GHz EPYC than on the machine the targets were set on."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return {}
+    fields = dict(
+        line.split(":", 1) for line in text.split("\n\n", 1)[0].splitlines() if ":" in line
+    )
+    flags = set(fields.get("flags\t\t", fields.get("flags", "")).split())
+    info = {k.strip(): v.strip() for k, v in fields.items()}
+    return {"model": info.get("model name", ""), "mhz": info.get("cpu MHz", ""),
+            "simd": [f for f in SIMD_FLAGS if f in flags]}  # fmt: skip
 
 
 def machine() -> dict[str, Any]:
@@ -18,8 +40,15 @@ def machine() -> dict[str, Any]:
         "host": platform.node(),
         "cpu_count": os.cpu_count(),
         "processor": platform.processor() or platform.machine(),
+        "cpu": cpu(),
         "python": platform.python_version(),
     }
+
+
+def default_size() -> str:
+    """The train section's default input size (e.g. '64x208')."""
+    height, width = load_study({"train": {}})["train"]["model"]["input_size"]
+    return f"{height}x{width}"
 
 
 def write_result(name: str, figures: dict[str, Any]) -> Path:

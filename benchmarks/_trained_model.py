@@ -11,8 +11,15 @@ exists (every step writes atomically, so a present output is a complete one):
     (AlexNet at the default input size, all layers, from scratch: no ImageNet weights offline)
 
 Everything lands in ``results/bench/latency_model/`` (``world/``, ``voc.txt``, ``runs/``,
-``labels.parquet``, ``train/``); a rerun reuses it. About 25 min on the 2 shared cores
-(10 epochs: after 5 the outputs were still almost uniform, val kappa -0.05 / 0.17).
+``labels.parquet``, ``train/``); a rerun reuses it. About 12 min on the 2 shared cores of
+an AVX2 EPYC (world and labels ~4 min, 12 epochs at 64x208 ~35 s each).
+
+The recipe was chosen on validation quality (the SGD model below passed the int8 rule in
+both variants, Adam's only in the dynamic one, so the choice made int8 harder, not easier):
+Adam at 1e-4 for every group, 12 epochs, cosine. SGD at 1e-2 (the evidence run's recipe)
+stayed at the uniform loss on these 4 x 240 frames (2 ln 5 = 3.219; after 10 epochs
+train/val loss 3.167 / 3.217, val kappa 0.11 / 0.09, accuracy below chance); Adam reached
+val loss 3.16 and kappa 0.27 / 0.34 (t / r).
 """
 
 from __future__ import annotations
@@ -65,7 +72,7 @@ def labelled_world(root: Path = ROOT) -> Path:
     return table
 
 
-def train_config(table: Path, epochs: int = 10) -> dict:
+def train_config(table: Path, epochs: int = 12) -> dict:
     """The default model (AlexNet, default input size and K) trained briefly on CPU."""
     return {
         "train": {
@@ -77,7 +84,8 @@ def train_config(table: Path, epochs: int = 10) -> dict:
             "seed": 0,
             "model": {"arch": "alexnet", "pretrained": False},
             "freeze": {"schedule": "all"},
-            "lrs": {"new": 1e-2, "classifier": 1e-2, "conv5": 1e-2, "conv": 1e-2},
+            "optimizer": {"name": "adam", "weight_decay": 0.0},
+            "lrs": {"new": 1e-4, "classifier": 1e-4, "conv5": 1e-4, "conv": 1e-4},
             "augment": {"brightness": 0.1, "contrast": 0.1},
             "scheduler": {"name": "cosine"},
         }

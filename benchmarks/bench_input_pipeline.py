@@ -26,7 +26,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import write_result  # noqa: E402
+from _common import default_size, write_result  # noqa: E402
 
 from slamperf.infer.cache import PreprocessParams, build_cache, parse_size  # noqa: E402
 from slamperf.infer.dataset import CachedStereoDataset  # noqa: E402
@@ -90,7 +90,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=256)
     parser.add_argument("--batch-size", type=int, default=32)
-    parser.add_argument("--size", default="128x416", help="model input HxW (train default)")
+    parser.add_argument("--size", default=default_size(), help="model input HxW (train default)")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--epochs", type=int, default=2)
     args = parser.parse_args()

@@ -35,9 +35,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import write_result  # noqa: E402
+from _common import default_size, write_result  # noqa: E402
 from _trained_model import ROOT, trained_run  # noqa: E402
-from bench_train_step import default_size  # noqa: E402
 
 from slamperf.infer import quantize  # noqa: E402
 from slamperf.infer.cache import PreprocessParams, build_cache, parse_size  # noqa: E402

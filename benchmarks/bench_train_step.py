@@ -24,21 +24,14 @@ from typing import Any
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import write_result  # noqa: E402
+from _common import default_size, write_result  # noqa: E402
 from bench_input_pipeline import kitti_like_table  # noqa: E402
 
-from slamperf.config import load_study  # noqa: E402
 from slamperf.infer.cache import PreprocessParams, build_cache, parse_size  # noqa: E402
 from slamperf.learn.train import profile_training  # noqa: E402
 
 KEPT = ("step_s", "samples_per_s", "data_wait_s", "compute_s", "data_wait_share",
         "gpu_peak_memory_mb", "steps", "samples")  # fmt: skip
-
-
-def default_size() -> str:
-    """The train section's default input size (e.g. '128x416')."""
-    height, width = load_study({"train": {}})["train"]["model"]["input_size"]
-    return f"{height}x{width}"
 
 
 def profile(section: dict[str, Any], run_dir: Path, steps: int) -> dict[str, Any]:

@@ -27,6 +27,8 @@ train:
   batch_size: 32
   device: auto
   workers: 4
+  # 128x416, not the 64x208 default: ImageNet filters fine-tuned on a GPU keep a 3x12 conv5
+  # map; for the online predictor on a robot's CPU train at the default (README, latency)
   model: {arch: alexnet, pretrained: true, input_size: [128, 416]}
   lrs: {new: 1.0e-3, classifier: 1.0e-4, conv5: 1.0e-5}
 grid:

@@ -19,7 +19,13 @@ from slamperf.infer.export import ExportFormat, read_info, read_validation
 from slamperf.infer.model_io import load_trained
 from slamperf.infer.predictor import Backend, Precision, Predictor
 from slamperf.infer.quantize import RULE, NegligibleRule, compare
-from slamperf.infer.release import ExportPrecision, build_variant, choose, labelled_splits
+from slamperf.infer.release import (
+    ExportPrecision,
+    VariantUnavailable,
+    build_variant,
+    choose,
+    labelled_splits,
+)
 from slamperf.learn import checkpoint
 from slamperf.learn.config import Arch, Conv1Init, Formulation
 from slamperf.learn.data import load_pair, read_table
@@ -88,8 +94,9 @@ def test_export_onnx_int8_from_cache(world: dict[str, Path]) -> None:
     cache = world["root"] / "cache64"
     assert main(["cache", "build", "--table", str(world["table"]), "--out", str(cache),
                  "--size", "64x192"]) == 0  # fmt: skip
-    # ResNet-18 keeps this fast: quantising AlexNet's 9216x4096 layer takes ~30 s here
-    run = _save_run(world["root"] / "resnet", Arch.RESNET18, gain=3)
+    # at this size export folds the pooling into AlexNet's first fully connected layer,
+    # which leaves 1280 x 4096 weights to quantise instead of 9216 x 4096
+    run = _save_run(world["root"] / "alexnet-gain3", Arch.ALEXNET, gain=3)
     out = world["root"] / "int8.onnx"
     assert main(["export", "--model", str(run), "--format", "onnx", "--out", str(out),
                  "--precision", "int8", "--table", str(world["table"]), "--cache", str(cache)]) == 0  # fmt: skip
@@ -196,9 +203,9 @@ def test_rule_reads_changes_at_the_resolution_of_the_validation_set() -> None:
 def test_auto_skips_a_variant_that_fails_the_rule(world: dict[str, Path]) -> None:
     """Fastest first; a static int8 calibrated on black frames (activation ranges far too
     narrow for real frames) fails the rule and is passed over for dynamic int8."""
-    run = world["root"] / "resnet"
+    run = world["root"] / "alexnet-gain3"
     if not run.exists():
-        _save_run(run, Arch.RESNET18, gain=3)
+        _save_run(run, Arch.ALEXNET, gain=3)
     net, info = load_trained(run)
     _, val = labelled_splits(world["table"], info, None)
     fp32 = build_variant(net, info, ExportFormat.ONNX, ExportPrecision.FP32, None)
@@ -229,3 +236,26 @@ def test_predictor_auto_measures_on_the_runs_own_table(world: dict[str, Path]) -
     assert auto.info.precision == auto.validation["precision"] != "fp32"
     assert auto.validation["quantization"][auto.info.precision]["negligible"]
     assert Predictor.load(run, Backend.EAGER, Precision.AUTO).info.precision == "fp32"
+
+
+def test_dynamic_int8_keeps_heads_and_pooling_fp32_and_skips_resnets(
+    world: dict[str, Path],
+) -> None:
+    """Dynamic int8 quantises only the backbone's fully connected layers: AlexNet's two
+    (the heads stay fp32); a ResNet has none, so auto records it as skipped, not as a
+    "passing" int8 file that is really fp32."""
+    net, info = load_trained(world["run"])
+    graph = build_variant(net, info, ExportFormat.ONNX, ExportPrecision.INT8, None).artefact
+    quantised = [n.name for n in graph.graph.node if n.op_type == "MatMulInteger"]
+    assert len(quantised) == 2 and all("/classifier/" in name for name in quantised)
+    heads = [n for n in graph.graph.node if n.name.startswith(("/net/head_t/", "/net/head_r/"))]
+    assert heads and {n.op_type for n in heads} <= {"Gemm", "MatMul", "Add"}  # fp32 ops
+    run = _save_run(world["root"] / "resnet-skip", Arch.RESNET18, gain=3)
+    net, info = load_trained(run)
+    with pytest.raises(VariantUnavailable, match="int8.*none besides its heads"):
+        build_variant(net, info, ExportFormat.ONNX, ExportPrecision.INT8, None)
+    _, val = labelled_splits(world["table"], info, None)
+    fp32 = build_variant(net, info, ExportFormat.ONNX, ExportPrecision.FP32, None)
+    dynamic = partial(build_variant, net, info, ExportFormat.ONNX, ExportPrecision.INT8, None)
+    chosen, reports = choose(fp32, [dynamic], val)
+    assert chosen is fp32 and "none besides its heads" in reports["int8"]["skipped"]

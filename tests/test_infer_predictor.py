@@ -16,8 +16,8 @@ from torch import nn
 from slamperf.cli import main
 from slamperf.errors import InferenceError
 from slamperf.infer.export import FP32_TOLERANCE, ExportFormat, export_model, read_info
-from slamperf.infer.fold import RawConv, RawInputNet
-from slamperf.infer.model_io import MatrixPool, load_trained
+from slamperf.infer.fold import RawConv, RawInputNet, fold_pool_into_classifier
+from slamperf.infer.model_io import MatrixPool, fixed_size, load_trained
 from slamperf.infer.predictor import Backend, Precision, Predictor, expected_class
 from slamperf.kitti import load_image
 from slamperf.learn import checkpoint
@@ -209,6 +209,32 @@ def test_predict_on_real_kitti_frames(eager: Predictor, kitti_root: Path) -> Non
     probs = eager.predict(left, right)
     np.testing.assert_allclose(probs.sum(axis=1), 1.0, atol=1e-5)
     assert not np.allclose(probs, eager.predict(right, load_image(frames[2])))
+
+
+@pytest.mark.parametrize(
+    ("size", "inputs"), [((64, 208), 256 * 1 * 5), ((96, 320), 256 * 2 * 9), ((128, 416), 9216)]
+)
+def test_pooling_folded_into_the_first_fc_layer_is_the_same_function(
+    size: tuple[int, int], inputs: int
+) -> None:
+    """Below 128x416 AlexNet's conv5 map is smaller than 6x6: the folded layer reads the
+    map itself (64x208: 1280 weights per unit instead of 9216) and computes the same."""
+    torch.manual_seed(4)
+    net = build_model(Arch.ALEXNET, 5, Formulation.CLASSIFICATION, Conv1Init.RANDOM, None).eval()
+    fixed = fixed_size(net, size)
+    folded = fold_pool_into_classifier(fixed)
+    first = next(m for m in folded.backbone.classifier if isinstance(m, nn.Linear))
+    assert first.in_features == inputs
+    if inputs == 9216:  # the map is already 6x6 or larger: nothing to gain, left alone
+        assert folded is fixed
+    pairs = torch.randint(0, 256, (3, 2, *size), dtype=torch.uint8)
+    with torch.no_grad():
+        want, got = net(pairs), folded(pairs)
+    assert want.abs().max() > 0.1
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    resnet = build_model(Arch.RESNET18, 5, Formulation.CLASSIFICATION, Conv1Init.RANDOM, None)
+    fixed = fixed_size(resnet, size)
+    assert fold_pool_into_classifier(fixed) is fixed  # pools to 1x1: folding would grow fc
 
 
 @pytest.mark.parametrize("arch", [Arch.ALEXNET, Arch.RESNET18])

@@ -65,8 +65,8 @@ class CachedStereoDataset(Dataset):
                     f"({key[0]}, {key[3]}) but the table names ({left}, {right}); rebuild"
                 )
             self.which[i], self.row[i] = seq_index[seq], j
-        self.classes = torch.as_tensor(frame[["class_t", "class_r"]].to_numpy(np.int64))
-        self.errors = torch.as_tensor(frame[["rpe_t", "rpe_r"]].to_numpy(np.float32))
+        self.classes = torch.as_tensor(frame[["class_t", "class_r"]].to_numpy(np.int64, copy=True))
+        self.errors = torch.as_tensor(frame[["rpe_t", "rpe_r"]].to_numpy(np.float32, copy=True))
         self._pairs: list[np.ndarray] | None = [caches[s].pairs for s in self.sequences]
 
     def _check_classes(self, frame: pd.DataFrame, K: int) -> None:

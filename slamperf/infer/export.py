@@ -22,7 +22,7 @@ import torch
 
 from slamperf.atomic import atomic_path
 from slamperf.errors import InferenceError
-from slamperf.infer.fold import RawInputNet
+from slamperf.infer.fold import RawInputNet, fold_pool_into_classifier
 from slamperf.infer.model_io import ModelInfo, ProbabilityNet, fixed_size
 from slamperf.learn.model import StereoNet
 
@@ -53,10 +53,12 @@ def onnx_model(net: StereoNet, info: ModelInfo) -> onnx.ModelProto:
     """ONNX graph with a dynamic batch axis and the model identity as metadata.
 
     Fixed to the input size (the predictor resizes to it): adaptive pooling as matrix
-    products, input normalisation folded into conv1 (:mod:`slamperf.infer.fold`).
+    products or, where it only enlarges the map, folded into the first fully connected
+    layer; input normalisation folded into conv1 (:mod:`slamperf.infer.fold`).
     """
     size = info.input_size
-    wrapped = ProbabilityNet(RawInputNet(fixed_size(net, size), size)).eval()
+    fixed = fold_pool_into_classifier(fixed_size(net, size))
+    wrapped = ProbabilityNet(RawInputNet(fixed, size)).eval()
     buf = io.BytesIO()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the TorchScript-based exporter's deprecation notices

@@ -1,4 +1,6 @@
-"""Fold StereoNet's input normalisation into its first convolution, for export.
+"""Fold linear steps of StereoNet into neighbouring layers, for export (exact algebra).
+
+Input normalisation into the first convolution (:class:`RawInputNet`):
 
 :class:`~slamperf.learn.model.StereoNet` turns each grey image into three identical
 channels (L L L R R R) and normalises them per channel before conv1. Both steps are linear,
@@ -12,6 +14,13 @@ so conv1 can read the two raw [0, 255] planes directly:
 
 The result equals the original network to float rounding (tested), and an int8 graph
 quantises its input, raw uint8 values, without loss.
+
+Adaptive pooling into the first fully connected layer (:func:`fold_pool_into_classifier`):
+AlexNet pools its conv5 map to 6x6 before a 9216 -> 4096 layer. Below 128x416 input that
+map is smaller than 6x6 (64x208: 1x5), so the pooling only copies and averages it up to
+9216 values; pooling and layer are both linear, so one layer reading the 1280 values of
+the map itself does the same with 7.2x fewer weights: that layer's ~150 MB of fp32 weights,
+most of a frame's time on one CPU thread, shrink to ~21 MB.
 """
 
 from __future__ import annotations
@@ -22,6 +31,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from slamperf.infer.model_io import MatrixPool
 from slamperf.learn.model import StereoNet
 
 
@@ -66,3 +76,39 @@ class RawInputNet(nn.Module):
     def forward(self, pair: torch.Tensor) -> torch.Tensor:
         features = self.backbone(pair.float())
         return torch.stack([self.head_t(features), self.head_r(features)], dim=1)
+
+
+def fold_pool_into_classifier(net: StereoNet) -> StereoNet:
+    """A copy of ``net`` whose classifier's first layer reads the pooling's input directly.
+
+    ``net`` must come from :func:`slamperf.infer.model_io.fixed_size` (its adaptive
+    pooling a :class:`~slamperf.infer.model_io.MatrixPool`). With pooled ``y = P_h x P_w^T``
+    and ``fc(y) = W y + b``: ``W'[o, c, a, b] = sum_ij W[o, c, i, j] P_h[i, a] P_w[j, b]``.
+    Returned unchanged where that would not shrink the layer (the pooling's input is at
+    least as large as its output, e.g. AlexNet at 128x416) or the backbone has no
+    pooling -> Dropout -> Linear classifier (ResNets pool to 1x1 and stay as they are).
+    """
+    backbone = net.backbone
+    pool = getattr(backbone, "avgpool", None)
+    classifier = getattr(backbone, "classifier", None)
+    if not isinstance(pool, MatrixPool) or not isinstance(classifier, nn.Sequential):
+        return net
+    index = next((i for i, m in enumerate(classifier) if not isinstance(m, nn.Dropout)), None)
+    fc = classifier[index] if index is not None else None
+    (out_h, in_h), (in_w, out_w) = pool.rows.shape, pool.cols.shape
+    if not isinstance(fc, nn.Linear) or in_h * in_w >= out_h * out_w:
+        return net
+    channels = fc.in_features // (out_h * out_w)
+    if channels * out_h * out_w != fc.in_features:
+        raise ValueError(f"{fc}: in_features is not channels x {out_h} x {out_w}")
+    out = copy.deepcopy(net).eval()
+    with torch.no_grad():
+        weight = fc.weight.view(fc.out_features, channels, out_h, out_w)
+        folded = torch.einsum("ocij,ia,bj->ocab", weight, pool.rows, pool.cols)
+        layer = nn.Linear(channels * in_h * in_w, fc.out_features, bias=fc.bias is not None)
+        layer.weight.copy_(folded.reshape(fc.out_features, -1))
+        if fc.bias is not None:
+            layer.bias.copy_(fc.bias)
+    out.backbone.avgpool = nn.Identity()
+    out.backbone.classifier[index] = layer
+    return out

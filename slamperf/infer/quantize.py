@@ -1,10 +1,11 @@
 """int8 quantisation, and its price in validation metrics.
 
 At batch 1 the two 4096-wide fully connected layers of AlexNet read ~220 MB of fp32
-weights per stereo pair, and the convolutions do the rest of the work. Two variants:
+weights per stereo pair (~88 MB below 128x416 input, where export folds the pooling into
+the first of them: :mod:`slamperf.infer.fold`), and the convolutions do the rest. Two variants:
 
-- ``int8`` (dynamic): int8 weights of the linear layers (MatMul/Gemm), activations
-  quantised on the fly; convolutions stay fp32. Needs no data.
+- ``int8`` (dynamic): int8 weights of the backbone's linear layers (MatMul/Gemm),
+  activations quantised on the fly; convolutions and the two heads stay fp32. Needs no data.
 - ``int8-static`` (ONNX Runtime only): QDQ int8 for convolutions and linear layers with
   per-channel weights and activation ranges calibrated on 128 training frames (min/max),
   which lets ONNX Runtime run the convolutions on the CPU's int8 units (VNNI/AMX). On the
@@ -39,6 +40,7 @@ from onnxruntime.quantization.shape_inference import quant_pre_process
 from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
+from slamperf.errors import InferenceError
 from slamperf.learn.metrics import class_metrics
 
 COMPARED = ("accuracy", "macro_f1", "kappa")
@@ -46,13 +48,39 @@ _EPS = 1e-9  # 0.99 - 1.0 is -0.01000000000000001 in floats: a bound hit exactly
 HEADS = ("t", "r")
 
 
+def _head_nodes(model: onnx.ModelProto) -> list[str]:
+    heads = [
+        n.name for n in model.graph.node if n.name.startswith(("/net/head_t/", "/net/head_r/"))
+    ]
+    if len(heads) != 2:
+        raise ValueError(f"expected the two head nodes /net/head_[tr]/..., found {heads}")
+    return heads
+
+
 def quantize_onnx(model: onnx.ModelProto) -> onnx.ModelProto:
-    """int8 weights for MatMul/Gemm (the linear layers); metadata kept."""
+    """int8 weights for the backbone's linear layers (MatMul/Gemm); metadata kept.
+
+    The heads stay fp32 (as in :func:`quantize_onnx_static`: they cost nothing and
+    quantising them rounds the logits), and so do the pooling matrix products, which are
+    averages, not weights.
+    """
+    keep = _head_nodes(model) + [n.name for n in model.graph.node if "/avgpool/" in n.name]
+    linear = [n.name for n in model.graph.node if n.op_type in ("MatMul", "Gemm")]
+    if not set(linear) - set(keep):
+        raise InferenceError(
+            "int8 (dynamic) quantises the backbone's fully connected layers and this model "
+            "has none besides its heads (e.g. ResNet); use int8-static or fp32"
+        )
+    keep += [f"{name}_MatMul" for name in keep]  # the quantiser turns Gemm into MatMul first
     with tempfile.TemporaryDirectory() as tmp:
         src, dst = Path(tmp) / "fp32.onnx", Path(tmp) / "int8.onnx"
         onnx.save(model, str(src))
         quantize_dynamic(
-            str(src), str(dst), weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul", "Gemm"]
+            str(src),
+            str(dst),
+            weight_type=QuantType.QInt8,
+            op_types_to_quantize=["MatMul", "Gemm"],
+            nodes_to_exclude=keep,
         )
         out = onnx.load(str(dst))
     del out.metadata_props[:]
@@ -79,11 +107,7 @@ def quantize_onnx_static(model: onnx.ModelProto, calibration: np.ndarray) -> onn
     """
     if calibration.ndim != 4 or calibration.dtype != np.uint8 or len(calibration) == 0:
         raise ValueError(f"calibration: expected (N, 2, H, W) uint8, got {calibration.shape}")
-    heads = [
-        n.name for n in model.graph.node if n.name.startswith(("/net/head_t/", "/net/head_r/"))
-    ]
-    if len(heads) != 2:
-        raise ValueError(f"expected the two head nodes /net/head_[tr]/..., found {heads}")
+    heads = _head_nodes(model)
     with tempfile.TemporaryDirectory() as tmp:
         src, pre, dst = (Path(tmp) / f"{n}.onnx" for n in ("fp32", "pre", "int8"))
         onnx.save(model, str(src))

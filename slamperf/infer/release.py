@@ -52,6 +52,14 @@ AUTO_ORDER: dict[ex.ExportFormat, tuple[ExportPrecision, ...]] = {
 }
 
 
+class VariantUnavailable(InferenceError):
+    """An int8 variant this architecture does not have (dynamic int8 of a ResNet)."""
+
+    def __init__(self, precision: str, reason: str) -> None:
+        super().__init__(f"{precision}: {reason}")
+        self.precision = precision
+
+
 @dataclass(frozen=True)
 class Variant:
     """One exportable form of the model plus a runner for measuring it."""
@@ -72,7 +80,10 @@ def build_variant(
     if fmt == ex.ExportFormat.ONNX:
         graph = ex.onnx_model(net, info)
         if precision == ExportPrecision.INT8:
-            graph = quantize.quantize_onnx(graph)
+            try:
+                graph = quantize.quantize_onnx(graph)
+            except InferenceError as err:
+                raise VariantUnavailable(precision.value, str(err)) from err
         elif precision == ExportPrecision.INT8_STATIC:
             assert calibration is not None
             graph = quantize.quantize_onnx_static(graph, calibration)
@@ -127,13 +138,18 @@ def choose(
     """The first of ``candidates`` (fastest first) whose change on ``val`` passes ``rule``.
 
     Candidates are built lazily: a static int8 variant that passes spares quantising the
-    slower ones. Returns the chosen variant (``fp32`` if none passes) and the report of
+    slower ones; one the architecture lacks (:class:`VariantUnavailable`) is skipped. Returns the chosen variant (``fp32`` if none passes) and the report of
     every variant tried, keyed by precision.
     """
     truth, p32 = quantize.split_probabilities(fp32.runner, val)
     reports: dict[str, dict[str, Any]] = {}
     for build in candidates:
-        variant = build()
+        try:
+            variant = build()
+        except VariantUnavailable as err:
+            reports[err.precision] = {"skipped": str(err), "negligible": False}
+            log.info("%s skipped: %s", err.precision, err)
+            continue
         report = _measure(truth, p32, variant, val)
         reports[variant.info.precision] = report.as_dict(rule)
         if report.negligible(rule):

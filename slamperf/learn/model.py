@@ -8,12 +8,15 @@ channels, so training, the online predictor and exported models share one prepro
 Output: ``(B, 2, n)`` with ``[:, 0]`` the translational head and ``[:, 1]`` the rotational
 head; ``n = K`` logits for classification, ``n = 1`` for regression.
 
-Input size (``train.model.input_size``, default 128x416): KITTI frames are 1241x376
-(aspect 3.3); 128x416 scales both axes by about 0.34 (aspect kept within 2 %), holds about
-as many pixels as the classic 224x224 (53k vs 50k, so the convolutions cost about the same)
-and leaves AlexNet a 3x12 conv5 map that its adaptive pooling turns into the 6x6 the
-pretrained classifier expects; the fully connected layers cost the same at any input size.
-Smaller sizes (e.g. 96x320) cut the convolution time further for the online predictor.
+Input size (``train.model.input_size``, default 64x208): KITTI frames are 1241x376
+(aspect 3.3); 64x208 scales both axes by about 0.17 (aspect kept within 2 %). It is the
+default because the model is meant to run online beside SLAM on the robot's CPU: on one
+2 GHz AVX2 core the fully connected layers (the same cost at any input size) plus the
+convolutions at 64x208 fit the 15 ms budget with int8 linear layers, and at 128x416 they
+do not (README, "Online latency"). 128x416 holds about as many pixels as the classic 224x224 and leaves
+AlexNet a 3x12 conv5 map (64x208: 1x5), which suits fine-tuning ImageNet filters on a GPU
+when latency does not matter; adaptive pooling turns either into the 6x6 the classifier
+expects.
 
 Backbones are registered in :data:`BACKBONES` (name -> :class:`Backbone`). Each names the
 parameter groups that freezing schedules and per-group learning rates refer to:
