@@ -138,8 +138,9 @@ def choose(
     """The first of ``candidates`` (fastest first) whose change on ``val`` passes ``rule``.
 
     Candidates are built lazily: a static int8 variant that passes spares quantising the
-    slower ones; one the architecture lacks (:class:`VariantUnavailable`) is skipped. Returns the chosen variant (``fp32`` if none passes) and the report of
-    every variant tried, keyed by precision.
+    slower ones; one the architecture lacks (:class:`VariantUnavailable`) is skipped.
+    Returns the chosen variant (``fp32`` if none passes) and the report of every variant
+    tried, keyed by precision.
     """
     truth, p32 = quantize.split_probabilities(fp32.runner, val)
     reports: dict[str, dict[str, Any]] = {}

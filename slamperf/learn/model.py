@@ -11,12 +11,12 @@ head; ``n = K`` logits for classification, ``n = 1`` for regression.
 Input size (``train.model.input_size``, default 64x208): KITTI frames are 1241x376
 (aspect 3.3); 64x208 scales both axes by about 0.17 (aspect kept within 2 %). It is the
 default because the model is meant to run online beside SLAM on the robot's CPU: on one
-2 GHz AVX2 core the fully connected layers (the same cost at any input size) plus the
-convolutions at 64x208 fit the 15 ms budget with int8 linear layers, and at 128x416 they
-do not (README, "Online latency"). 128x416 holds about as many pixels as the classic 224x224 and leaves
-AlexNet a 3x12 conv5 map (64x208: 1x5), which suits fine-tuning ImageNet filters on a GPU
-when latency does not matter; adaptive pooling turns either into the 6x6 the classifier
-expects.
+2 GHz AVX2 core the exported model at 64x208 (convolutions ~4x cheaper than at 128x416,
+the pooling folded into the first fully connected layer, int8 linear layers) fits the
+15 ms budget, and at 128x416 it does not (README, "Online latency"). 128x416 holds about
+as many pixels as the classic 224x224 and leaves AlexNet a 3x12 conv5 map (64x208: 1x5),
+which suits fine-tuning ImageNet filters on a GPU when latency does not matter; adaptive
+pooling turns either into the 6x6 the classifier expects.
 
 Backbones are registered in :data:`BACKBONES` (name -> :class:`Backbone`). Each names the
 parameter groups that freezing schedules and per-group learning rates refer to:
