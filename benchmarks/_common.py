@@ -25,11 +25,9 @@ def cpu() -> dict[str, Any]:
         text = Path("/proc/cpuinfo").read_text()
     except OSError:
         return {}
-    fields = dict(
-        line.split(":", 1) for line in text.split("\n\n", 1)[0].splitlines() if ":" in line
-    )
-    flags = set(fields.get("flags\t\t", fields.get("flags", "")).split())
-    info = {k.strip(): v.strip() for k, v in fields.items()}
+    first = text.split("\n\n", 1)[0].splitlines()  # the first core stands for all
+    info = {k.strip(): v.strip() for k, v in (line.split(":", 1) for line in first if ":" in line)}
+    flags = set(info.get("flags", "").split())
     return {"model": info.get("model name", ""), "mhz": info.get("cpu MHz", ""),
             "simd": [f for f in SIMD_FLAGS if f in flags]}  # fmt: skip
 
