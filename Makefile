@@ -1,7 +1,7 @@
 # slamperf: every target does its own set-up and is safe to run again.
 #   make demo   create .venv, install, run the demo job on the embedded demo data
 #   make test   install, lint, start the real services (as root), run pytest
-# Other targets: install (alias venv), lint, services-up, services-down, bench.
+# Other targets: install (alias venv), lint, images, services-up, services-down, bench.
 
 SHELL := /bin/bash
 .SHELLFLAGS := -euo pipefail -c
@@ -22,7 +22,7 @@ else
 STAMP_INPUTS := pyproject.toml
 endif
 
-.PHONY: help venv install lint services-up services-down test demo bench
+.PHONY: help venv install lint images services-up services-down test demo bench
 
 help:
 	@sed -n '2,5p' Makefile | sed 's/^# \{0,1\}//'
@@ -59,8 +59,13 @@ services-up:
 services-down:
 	SLAMPERF_SERVICES_DIR=$(SERVICES_DIR) bash tests/services/stop.sh
 
+# The SLAM images (ORB-SLAM2, A-LOAM, the project's own) built with podman from the local
+# base and the pinned sources in ../shared/vendor; each is skipped when its inputs are unchanged.
+images:
+	bash docker/build.sh
+
 # pytest exit 5 means nothing was collected: a broken suite, never a pass.
-test: install lint services-up
+test: install lint services-up images
 	@rc=0; $(VENV)/bin/pytest -q $(PYTEST_ARGS) || rc=$$?; \
 	if [[ $$rc == 5 ]]; then echo "test: pytest collected no tests; failing" >&2; exit 1; fi; \
 	exit $$rc
