@@ -65,7 +65,7 @@ images:
 	bash docker/build.sh
 
 # pytest exit 5 means nothing was collected: a broken suite, never a pass.
-test: install lint services-up images
+test: install lint services-up
 	@rc=0; $(VENV)/bin/pytest -q $(PYTEST_ARGS) || rc=$$?; \
 	if [[ $$rc == 5 ]]; then echo "test: pytest collected no tests; failing" >&2; exit 1; fi; \
 	exit $$rc
