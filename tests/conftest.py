@@ -113,7 +113,14 @@ def pytest_runtest_setup(item: pytest.Item) -> None:
 
 @pytest.fixture(scope="session")
 def kitti_root() -> Path:
-    """The real KITTI samples in ../shared/data/kitti (see its README); skip when absent."""
+    """The real KITTI samples in ../shared/data/kitti (see its README).
+
+    Outside CI a checkout without them skips these tests; CI always has ``../shared`` beside
+    the clone, so there their absence is a failure, not a silent skip.
+    """
     if not SHARED_KITTI.is_dir():
-        pytest.skip(f"real KITTI samples not found at {SHARED_KITTI}")
+        reason = f"real KITTI samples not found at {SHARED_KITTI}"
+        if IN_CI:
+            pytest.fail(f"CI=true: {reason}", pytrace=False)
+        pytest.skip(reason)
     return SHARED_KITTI
