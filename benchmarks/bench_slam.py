@@ -34,8 +34,9 @@ from _common import write_result  # noqa: E402
 
 from slamperf import kitti  # noqa: E402
 from slamperf.cli import main as slamperf_main  # noqa: E402
+from slamperf.slam.backends.base import PROJECT_IMAGE as DEFAULT_IMAGE  # noqa: E402
 from slamperf.slam.contract import read_estimate  # noqa: E402
-from slamperf.slam.run import DEFAULT_IMAGE, run_slam  # noqa: E402
+from slamperf.slam.run import run_slam  # noqa: E402
 from slamperf.slam.runtimes import Runtime  # noqa: E402
 from slamperf.slam.vocabulary import build_vocabulary, orb_descriptors  # noqa: E402
 

@@ -24,8 +24,9 @@ from slam_scene import write_sequence
 
 from slamperf import kitti
 from slamperf.errors import SlamError
+from slamperf.slam.backends.base import PROJECT_IMAGE as DEFAULT_IMAGE
 from slamperf.slam.contract import FrameState, read_estimate
-from slamperf.slam.run import DEFAULT_IMAGE, run_slam
+from slamperf.slam.run import run_slam
 from slamperf.slam.runtimes import JobTimeout, Limits, Runtime, docker_client
 from slamperf.slam.vocabulary import build_vocabulary, orb_descriptors
 
@@ -138,12 +139,16 @@ def test_container_timeout_kills_and_removes_it(client, standins, scene, tmp_pat
 
 
 def test_missing_image_and_container_only_backend(standins, scene, tmp_path) -> None:
-    with pytest.raises(SlamError, match=r"image 'localhost/nope:1' not found"):
+    with pytest.raises(
+        SlamError, match=r"image 'localhost/nope:1' not found \(build it with `make images`"
+    ):
         run_slam(
             "orbslam2", scene, tmp_path / "run", runtime=Runtime.PODMAN, image="localhost/nope:1"
         )
-    with pytest.raises(SlamError, match=r"orbslam2: needs --image"):
-        run_slam("orbslam2", scene, tmp_path / "run", runtime=Runtime.PODMAN)
+    with pytest.raises(SlamError, match=r"orbslam2: --runtime apptainer needs --image FILE.sif"):
+        run_slam("orbslam2", scene, tmp_path / "run", runtime=Runtime.APPTAINER)
+    with pytest.raises(SlamError, match=r"orbslam2: runs only in a container"):
+        run_slam("orbslam2", scene, tmp_path / "run")
 
 
 def test_input_the_container_user_cannot_read_is_refused(standins, scene, tmp_path) -> None:

@@ -44,8 +44,6 @@ from slamperf.slam.runtimes import (
 
 log = logging.getLogger(__name__)
 
-DEFAULT_IMAGE = "localhost/slamperf:latest"  # the top-level Dockerfile's image
-
 
 def run_slam(
     backend: str,
@@ -74,9 +72,9 @@ def run_slam(
             f"{backend}: runs only in a container; use --runtime podman|docker|apptainer"
         )
     if runtime is not Runtime.NATIVE and image is None:
-        if not be.native:
-            raise SlamError(f"{backend}: needs --image (built from docker/{backend}/Dockerfile)")
-        image = DEFAULT_IMAGE
+        if runtime is Runtime.APPTAINER:
+            raise SlamError(f"{backend}: --runtime apptainer needs --image FILE.sif")
+        image = be.image
     out = Path(out)
     failed_log = out.with_name(out.name + ".failed-log.txt")
     started = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")

@@ -234,7 +234,8 @@ def run_docker(
         img = client.images.get(image)
     except docker.errors.ImageNotFound as err:
         raise SlamError(
-            f"{runtime.value}: image {image!r} not found (build or pull it first)"
+            f"{runtime.value}: image {image!r} not found (build it with `make images`, "
+            "or pass --image)"
         ) from err
     digest = (img.attrs.get("RepoDigests") or [img.id])[0]
     user = container_user(limits, img.attrs.get("Config", {}).get("User") or "")

@@ -27,6 +27,7 @@ from slamperf.slam.settings import parse_options
 CONTAINER_SEQUENCE = "/data/sequence"
 CONTAINER_OUT = "/out"
 CONTAINER_INPUTS = "/data/inputs"
+PROJECT_IMAGE = "localhost/slamperf:latest"  # the top-level Dockerfile's image
 JOB_JSON = "job.json"  # written into the raw directory before the job starts
 TIMING_JSON = "timing.json"  # written by a job that can time its own processing loop
 
@@ -79,6 +80,7 @@ class Backend(Protocol):
     name: ClassVar[str]
     modality: ClassVar[Modality]
     native: ClassVar[bool]  # can run without a container on this machine
+    image: ClassVar[str]  # the image `make images` builds for it (docker/build.sh)
 
     def __init__(self, options: Mapping[str, Any]) -> None: ...
 

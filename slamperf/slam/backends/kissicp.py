@@ -21,6 +21,7 @@ from slamperf import kitti
 from slamperf.errors import SlamError
 from slamperf.kitti import KittiSequence
 from slamperf.slam.backends.base import (
+    PROJECT_IMAGE,
     Job,
     JobPaths,
     Modality,
@@ -41,6 +42,7 @@ class KissIcp(OptionsBackend):
     name: ClassVar[str] = "kiss-icp"
     modality: ClassVar[Modality] = Modality.LIDAR
     native: ClassVar[bool] = True
+    image: ClassVar[str] = PROJECT_IMAGE
     options_type: ClassVar[type] = KissIcpOptions
     options: KissIcpOptions
 

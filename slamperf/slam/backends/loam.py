@@ -63,6 +63,7 @@ class Loam(OptionsBackend):
     name: ClassVar[str] = "loam"
     modality: ClassVar[Modality] = Modality.LIDAR
     native: ClassVar[bool] = False
+    image: ClassVar[str] = "localhost/slamperf-loam:latest"
     options_type: ClassVar[type] = LoamOptions
     options: LoamOptions
 

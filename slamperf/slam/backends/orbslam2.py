@@ -60,6 +60,7 @@ class OrbSlam2(OptionsBackend):
     name: ClassVar[str] = "orbslam2"
     modality: ClassVar[Modality] = Modality.STEREO
     native: ClassVar[bool] = False
+    image: ClassVar[str] = "localhost/slamperf-orbslam2:latest"
     options_type: ClassVar[type] = OrbSlam2Options
     options: OrbSlam2Options
 

@@ -29,6 +29,7 @@ from slamperf import kitti
 from slamperf.errors import SlamError
 from slamperf.kitti import KittiSequence
 from slamperf.slam.backends.base import (
+    PROJECT_IMAGE,
     Job,
     JobPaths,
     Modality,
@@ -55,6 +56,7 @@ class OrbSlam3(OptionsBackend):
     name: ClassVar[str] = "orbslam3"
     modality: ClassVar[Modality] = Modality.STEREO
     native: ClassVar[bool] = True
+    image: ClassVar[str] = PROJECT_IMAGE
     options_type: ClassVar[type] = OrbSlam3Options
     options: OrbSlam3Options
 

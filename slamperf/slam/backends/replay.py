@@ -18,7 +18,14 @@ import numpy as np
 from slamperf import kitti
 from slamperf.errors import SlamError
 from slamperf.kitti import KittiSequence
-from slamperf.slam.backends.base import Job, JobPaths, Modality, OptionsBackend, worker_job
+from slamperf.slam.backends.base import (
+    PROJECT_IMAGE,
+    Job,
+    JobPaths,
+    Modality,
+    OptionsBackend,
+    worker_job,
+)
 from slamperf.slam.contract import Estimate, states_from_mask
 
 COPY = "replayed_trajectory.txt"
@@ -35,6 +42,7 @@ class Replay(OptionsBackend):
     name: ClassVar[str] = "replay"
     modality: ClassVar[Modality] = Modality.FILE
     native: ClassVar[bool] = True
+    image: ClassVar[str] = PROJECT_IMAGE
     options_type: ClassVar[type] = ReplayOptions
     options: ReplayOptions
 
