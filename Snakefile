@@ -34,6 +34,7 @@ rule all:
 include: "workflow/rules/data.smk"
 include: "workflow/rules/slam.smk"
 include: "workflow/rules/label.smk"
+include: "workflow/rules/cache.smk"
 include: "workflow/rules/train.smk"
 include: "workflow/rules/evaluate.smk"
 include: "workflow/rules/figures.smk"

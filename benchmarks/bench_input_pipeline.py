@@ -3,7 +3,7 @@
 Both sides run in this one process at the same input size and batch size through the same
 DataLoader settings: the naive side is :class:`slamperf.learn.data.StereoDataset` (decode
 both PNGs and resize per item), the cached side
-:class:`slamperf.infer.dataset.CachedStereoDataset` (memory-mapped uint8 rows). Images are
+:class:`slamperf.cache.dataset.CachedStereoDataset` (memory-mapped uint8 rows). Images are
 the real KITTI frames of ../shared/data/kitti/sequences/07 (1226x370, read in place; frame
 i+1 stands in for the right image of frame i) when present, otherwise synthetic 1241x376
 frames. Target: cached >= 10x naive.
@@ -28,9 +28,10 @@ from torch.utils.data import DataLoader, Dataset
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import default_size, write_result  # noqa: E402
 
-from slamperf.infer.cache import PreprocessParams, build_cache, parse_size  # noqa: E402
-from slamperf.infer.dataset import CachedStereoDataset  # noqa: E402
-from slamperf.learn.data import StereoDataset, read_table  # noqa: E402
+from slamperf.cache.cache import PreprocessParams, build_cache, parse_size  # noqa: E402
+from slamperf.cache.dataset import CachedStereoDataset  # noqa: E402
+from slamperf.label.table import read_rows  # noqa: E402
+from slamperf.learn.data import StereoDataset  # noqa: E402
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti" / "sequences" / "07"
 
@@ -101,7 +102,7 @@ def main() -> None:
         start = time.perf_counter()
         build_cache(table, Path(tmp) / "cache", PreprocessParams(size))
         build_s = time.perf_counter() - start
-        frame = read_table(table)
+        frame = read_rows(table)
         naive = StereoDataset(frame, size)
         cached = CachedStereoDataset(frame, Path(tmp) / "cache", size, K=5)
         figures = {"images": source, "frames": args.frames, "batch_size": args.batch_size,

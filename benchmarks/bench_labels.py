@@ -1,4 +1,4 @@
-"""Labelling speed: slamperf.labels RPE against evo's RPE on all of KITTI 00–10.
+"""Labelling speed: slamperf.label RPE against evo's RPE on all of KITTI 00–10.
 
 Target (issue 5): labelling the 23,201 frames of KITTI 00–10 takes under 1 s of compute and
 is at least 20× faster than evo's ``RPE`` (translation_part + rotation_angle_deg, delta 1,
@@ -24,8 +24,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import write_result  # noqa: E402
 
 from slamperf import kitti  # noqa: E402
-from slamperf.labels.labelset import LabelConfig, apply_labels  # noqa: E402
-from slamperf.labels.rpe import FrameErrors, frame_errors  # noqa: E402
+from slamperf.label.labelset import LabelConfig, apply_labels  # noqa: E402
+from slamperf.label.rpe import FrameErrors, frame_errors  # noqa: E402
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti" / "poses"
 SIZES = (4541, 1101, 4661, 801, 271, 2761, 1101, 1101, 4071, 1591, 1201)

@@ -38,8 +38,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import default_size, write_result  # noqa: E402
 from _trained_model import ROOT, trained_run  # noqa: E402
 
+from slamperf.cache.cache import PreprocessParams, build_cache, parse_size  # noqa: E402
 from slamperf.infer import quantize  # noqa: E402
-from slamperf.infer.cache import PreprocessParams, build_cache, parse_size  # noqa: E402
 from slamperf.infer.export import ExportFormat  # noqa: E402
 from slamperf.infer.model_io import ModelInfo, load_trained  # noqa: E402
 from slamperf.infer.predictor import Backend, Precision, Predictor  # noqa: E402

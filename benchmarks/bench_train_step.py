@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import default_size, write_result  # noqa: E402
 from bench_input_pipeline import kitti_like_table  # noqa: E402
 
-from slamperf.infer.cache import PreprocessParams, build_cache, parse_size  # noqa: E402
+from slamperf.cache.cache import PreprocessParams, build_cache, parse_size  # noqa: E402
 from slamperf.learn.train import profile_training  # noqa: E402
 
 KEPT = ("step_s", "samples_per_s", "data_wait_s", "compute_s", "data_wait_share",

@@ -27,9 +27,9 @@ from slamperf.errors import SlamperfError
 COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("slamperf.synth.cli", "synthesise KITTI-format demo sequences"),
     "slam": ("slamperf.slam.cli", "run SLAM systems on KITTI-format sequences"),
-    "label": ("slamperf.labels.cli", "per-frame RPE labels and the dataset table"),
-    "split": ("slamperf.labels.cli", "re-split an existing label table"),
-    "cache": ("slamperf.infer.cli", "preprocessing cache of resized stereo pairs"),
+    "label": ("slamperf.label.cli", "per-frame RPE labels and the dataset table"),
+    "split": ("slamperf.label.cli", "re-split an existing label table"),
+    "cache": ("slamperf.cache.cli", "preprocessing cache of resized stereo pairs"),
     "train": ("slamperf.learn.cli", "train the stereo CNN on a label table"),
     "evaluate": ("slamperf.learn.cli", "evaluate a finished training run on held-out data"),
     "weights": ("slamperf.learn.cli", "pretrained ImageNet weights (torch hub cache)"),

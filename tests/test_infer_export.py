@@ -26,9 +26,10 @@ from slamperf.infer.release import (
     choose,
     labelled_splits,
 )
+from slamperf.label.table import read_rows
 from slamperf.learn import checkpoint
 from slamperf.learn.config import Arch, Conv1Init, Formulation
-from slamperf.learn.data import load_pair, read_table
+from slamperf.learn.data import load_pair
 from slamperf.learn.model import build_model
 
 SIZE = (64, 192)
@@ -129,7 +130,7 @@ def test_export_onnx_auto_tries_static_int8_first(world: dict[str, Path]) -> Non
     if summary["precision"] == "int8-static":
         ops = [node.op_type for node in onnx.load(str(out)).graph.node]
         assert "QuantizeLinear" in ops and "DequantizeLinear" in ops
-    frame = read_table(world["table"])
+    frame = read_rows(world["table"])
     pairs = np.stack([load_pair(frame["image_0"][i], frame["image_1"][i], SIZE) for i in (7, 12)])
     fp32 = Predictor.load(run, Backend.EAGER).predict_pairs(pairs)
     got = loaded.predict_pairs(pairs)

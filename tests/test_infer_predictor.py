@@ -20,9 +20,10 @@ from slamperf.infer.fold import RawConv, RawInputNet, fold_pool_into_classifier
 from slamperf.infer.model_io import MatrixPool, fixed_size, load_trained
 from slamperf.infer.predictor import Backend, Precision, Predictor, expected_class
 from slamperf.kitti import load_image
+from slamperf.label.table import read_rows
 from slamperf.learn import checkpoint
 from slamperf.learn.config import Arch, Conv1Init, Formulation
-from slamperf.learn.data import load_pair, read_table
+from slamperf.learn.data import load_pair
 from slamperf.learn.model import build_model
 
 SIZE = (64, 192)  # smallest KITTI-like size AlexNet's pooling accepts comfortably
@@ -69,7 +70,7 @@ def test_predict_equals_the_model_on_training_preprocessing(
 ) -> None:
     net, info = load_trained(world["run"])
     assert info.K == 5 and info.input_size == SIZE
-    frame = read_table(world["table"])
+    frame = read_rows(world["table"])
     spread = []
     for i in (6, 9):
         left, right = load_image(frame["image_0"][i]), load_image(frame["image_1"][i])

@@ -141,7 +141,7 @@ def test_unfinished_or_foreign_runs_refused(logged_run, tmp_path, capsys) -> Non
 def test_a_run_trained_from_the_cache_is_evaluated_from_it(logged_run, tmp_path) -> None:
     import yaml
 
-    from slamperf.infer.cache import PreprocessParams, build_cache
+    from slamperf.cache.cache import PreprocessParams, build_cache
 
     cached = tmp_path / "run"
     shutil.copytree(logged_run["run"], cached)

@@ -16,9 +16,9 @@ import yaml
 from learn_tables import TEST_SIZE, make_table, tiny_config
 from torch.utils.data import Dataset
 
+from slamperf.cache.cache import PreprocessParams, build_cache
 from slamperf.cli import main
 from slamperf.errors import TrainingError
-from slamperf.infer.cache import PreprocessParams, build_cache
 from slamperf.learn import freezing
 from slamperf.learn.config import parse_train_config
 from slamperf.learn.data import load_splits

@@ -19,9 +19,9 @@ import torch
 import yaml
 from learn_tables import TEST_SIZE, make_table, tiny_config
 
+from slamperf.cache.cache import PreprocessParams, build_cache
 from slamperf.cli import main
 from slamperf.errors import ConfigError, DatasetError, TrainingError
-from slamperf.infer.cache import PreprocessParams, build_cache
 from slamperf.learn.train import REQUEUE_EXIT_CODE, _StopFlag, train
 
 REPO = Path(__file__).resolve().parents[1]

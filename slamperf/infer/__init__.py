@@ -1,1 +1,1 @@
-"""Speed: a preprocessing cache for training input, an online predictor, model export."""
+"""Predict and export stages: the online predictor, model export and int8 quantisation."""

@@ -1,4 +1,4 @@
-"""CLI: ``slamperf cache build``, ``slamperf predict``, ``slamperf export`` (thin wrappers)."""
+"""CLI: ``slamperf predict``, ``slamperf export`` (thin wrappers)."""
 
 from __future__ import annotations
 
@@ -8,19 +8,10 @@ from pathlib import Path
 
 import numpy as np
 
-from slamperf.infer.cache import Interpolation, PreprocessParams, build_cache, parse_size
 from slamperf.infer.export import ExportFormat
 from slamperf.infer.predictor import Backend, Precision, Predictor
 from slamperf.infer.release import ExportPrecision, export_release
 from slamperf.infer.stream import predict_sequence
-
-
-def _cache_build(args: argparse.Namespace) -> int:
-    params = PreprocessParams(parse_size(args.size), Interpolation(args.interpolation))
-    builds = build_cache(Path(args.table), Path(args.out), params, args.workers)
-    for b in builds:
-        print(f"{b.sequence}: {b.decoded} decoded, {b.reused} reused -> {b.array}")
-    return 0
 
 
 def _predict(args: argparse.Namespace) -> int:
@@ -60,19 +51,6 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    c = subparsers.add_parser("cache", help="preprocessing cache of resized stereo pairs")
-    csub = c.add_subparsers(dest="cache_command", required=True)
-    b = csub.add_parser(
-        "build",
-        help="decode and resize every pair of a label table once (only changed frames again)",
-    )
-    b.add_argument("--table", required=True, help="label table (.parquet/.csv)")
-    b.add_argument("--out", required=True, help="cache directory (one folder per sequence)")
-    b.add_argument("--size", required=True, help="model input HEIGHTxWIDTH, e.g. 128x416")
-    b.add_argument("--interpolation", choices=[i.value for i in Interpolation], default="area")
-    b.add_argument("--workers", type=int, default=None, help="decoding threads")
-    b.set_defaults(func=_cache_build)
-
     p = subparsers.add_parser(
         "predict", help="stream a sequence's stereo frames through the online predictor"
     )

@@ -3,7 +3,7 @@
 ``Predictor.load(model).predict(left, right)`` is what a robot's process embeds: ``left``
 and ``right`` are the raw grey frames of camera 0 and camera 1 ((H, W) uint8, equal
 sizes); they are resized to the model's input size with the same filter as training
-(cv2 INTER_AREA, :mod:`slamperf.infer.cache`) and the result is ``(2, K)`` float32, row 0
+(cv2 INTER_AREA, :mod:`slamperf.cache.cache`) and the result is ``(2, K)`` float32, row 0
 the translational head, row 1 the rotational head, each row summing to 1.
 
 Backends (:class:`Backend`): PyTorch eager, TorchScript, ONNX Runtime (CPU, full graph

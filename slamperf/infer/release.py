@@ -26,10 +26,10 @@ import yaml
 from torch.utils.data import Dataset
 
 from slamperf.atomic import write_text
+from slamperf.cache.dataset import CachedStereoDataset
 from slamperf.errors import InferenceError
 from slamperf.infer import export as ex
 from slamperf.infer import quantize
-from slamperf.infer.dataset import CachedStereoDataset
 from slamperf.infer.model_io import ModelInfo, checkpoint_path, load_trained
 from slamperf.infer.runners import Runner, ort_runner, ort_session, torch_runner
 from slamperf.learn.data import StereoDataset, load_splits

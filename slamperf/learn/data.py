@@ -8,7 +8,6 @@ errors, an empty training or validation split. Each DatasetError names the file,
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -21,37 +20,10 @@ import torch
 from torch.utils.data import Dataset
 
 from slamperf.errors import DatasetError
-from slamperf.labels.labelset import COMPONENTS
-from slamperf.labels.table import BASE_COLUMNS
+from slamperf.label.table import read_rows, read_sidecar
 
-# The label table's columns, from the stage that writes it (labels), not a copy of them.
-COLUMNS: tuple[str, ...] = (*BASE_COLUMNS, *(cls for _, cls in COMPONENTS), "split")
 NAMED_SPLITS = ("train", "val", "test")
 UNUSED_SPLITS = ("guard",)  # block splits: frames too close to validation to train on
-
-
-def read_table(path: Path) -> pd.DataFrame:
-    """Read a .parquet or .csv label table and check its columns; ``split`` becomes str."""
-    if not path.is_file():
-        raise DatasetError(f"{path}: label table not found")
-    try:
-        if path.suffix == ".parquet":
-            table = pd.read_parquet(path)
-        elif path.suffix == ".csv":
-            table = pd.read_csv(path, dtype={"sequence": str, "split": str})
-        else:
-            raise DatasetError(f"{path}: expected a .parquet or .csv label table")
-    except (OSError, ValueError) as err:
-        raise DatasetError(f"{path}: cannot read label table: {err}") from err
-    missing = [c for c in COLUMNS if c not in table.columns]
-    if missing:
-        raise DatasetError(
-            f"{path}: missing column(s) {missing}; a label table has columns {list(COLUMNS)}"
-        )
-    table = table.reset_index(drop=True)
-    table["split"] = table["split"].astype(str)
-    table["sequence"] = table["sequence"].astype(str)
-    return table
 
 
 def _check_classes(path: Path, table: pd.DataFrame, K: int) -> None:
@@ -105,17 +77,12 @@ class Splits:
 
 def _check_sidecar(path: Path, K: int) -> None:
     """The sidecar (same stem, .json) names the labels' class count; it must be K."""
-    sidecar = path.with_suffix(".json")
-    if not sidecar.is_file():
-        return
-    try:
-        classes = json.loads(sidecar.read_text()).get("config", {}).get("classes")
-    except (OSError, ValueError, AttributeError) as err:
-        raise DatasetError(f"{sidecar}: unreadable label sidecar: {err}") from err
+    sidecar = read_sidecar(path) or {}
+    classes = (sidecar.get("config") or {}).get("classes")
     if classes is not None and classes != K:
         raise DatasetError(
-            f"{sidecar}: labels were cut into {classes} classes but train.K is {K}; "
-            "set train.K to match (or relabel)"
+            f"{path.with_suffix('.json')}: labels were cut into {classes} classes but train.K "
+            f"is {K}; set train.K to match (or relabel)"
         )
 
 
@@ -136,7 +103,8 @@ def load_splits(path: Path, K: int, fold: int | None = None) -> Splits:
     For a fold, every row takes that fold's classes (edges fitted on its training part).
     """
     _check_sidecar(path, K)
-    table = read_table(path)
+    table = read_rows(path)
+    table["split"] = table["split"].astype(str)  # fold numbers compare as names
     if fold is not None:
         table = _fold_classes(path, table, fold)
     _check_classes(path, table, K)

@@ -43,8 +43,8 @@ from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
 from slamperf.atomic import write_text
+from slamperf.cache.dataset import CachedStereoDataset
 from slamperf.errors import DatasetError, TrainingError
-from slamperf.infer.dataset import CachedStereoDataset
 from slamperf.learn import checkpoint, freezing, weights
 from slamperf.learn.augment import augment
 from slamperf.learn.baselines import HEADS, run_baselines

@@ -23,8 +23,8 @@ import pandas as pd
 import torch
 from torch.utils.data import Dataset
 
+from slamperf.cache.cache import Interpolation, PreprocessParams, SequenceCache, open_caches
 from slamperf.errors import DatasetError
-from slamperf.infer.cache import Interpolation, PreprocessParams, SequenceCache, open_caches
 
 
 class CachedStereoDataset(Dataset):

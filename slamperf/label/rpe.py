@@ -34,7 +34,7 @@ import numpy as np
 
 from slamperf import kitti
 from slamperf.errors import KittiFormatError, LabelError
-from slamperf.labels.status import RunStatus, read_status
+from slamperf.label.status import RunStatus, read_status
 
 
 class Anchor(enum.Enum):

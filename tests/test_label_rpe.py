@@ -12,9 +12,9 @@ from scipy.spatial.transform import Rotation
 
 from slamperf import kitti
 from slamperf.errors import LabelError
-from slamperf.labels.rpe import Anchor, frame_errors, label_files, rotation_angle_deg
-from slamperf.labels.segments import path_lengths, segment_errors
-from slamperf.labels.status import TrackState, read_status
+from slamperf.label.rpe import Anchor, frame_errors, label_files, rotation_angle_deg
+from slamperf.label.segments import path_lengths, segment_errors
+from slamperf.label.status import TrackState, read_status
 
 
 def _trajectory(n: int, seed: int = 0) -> np.ndarray:

@@ -37,7 +37,7 @@ from tqdm import tqdm
 
 from slamperf.atomic import atomic_path, write_text
 from slamperf.errors import DatasetError
-from slamperf.learn.data import read_table
+from slamperf.label.table import read_rows
 
 log = logging.getLogger(__name__)
 
@@ -320,7 +320,7 @@ def build_cache(
     table_path: Path, out: Path, params: PreprocessParams, workers: int | None = None
 ) -> list[SequenceBuild]:
     """Cache every (sequence, frame) of the label table under ``out``; returns what was done."""
-    table = read_table(Path(table_path))
+    table = read_rows(Path(table_path))
     per_sequence = table_sources(table, str(table_path))
     total = sum(len(v) for v in per_sequence.values())
     workers = workers or min(4, os.cpu_count() or 1)

@@ -8,7 +8,7 @@ rotation error = angle / L. Reported as the mean over all segments: translation 
 rotation in degrees per metre (the devkit's rad/m × 180/π).
 
 Differences from the devkit, both deliberate: the angle is the stable atan2 form of
-:func:`~slamperf.labels.rpe.rotation_angle_deg` (the devkit's clipped arccos loses precision
+:func:`~slamperf.label.rpe.rotation_angle_deg` (the devkit's clipped arccos loses precision
 below ~0.1°), and with a trajectory that has gaps, segments whose first or last frame has no
 estimate are skipped (the devkit cannot run on such a trajectory at all).
 """
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from slamperf.labels.rpe import pair_errors
+from slamperf.label.rpe import pair_errors
 
 LENGTHS_M = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
 STEP_FRAMES = 10

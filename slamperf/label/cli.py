@@ -13,11 +13,11 @@ import pandas as pd
 from slamperf.atomic import atomic_path
 from slamperf.config import load_config, read_yaml
 from slamperf.errors import ConfigError, LabelError
-from slamperf.labels.labelset import LabelConfig
-from slamperf.labels.plots import plot_label_set
-from slamperf.labels.rpe import Anchor, label_run, load_run
-from slamperf.labels.segments import segment_errors
-from slamperf.labels.table import RunInput, build_table, read_table, resplit_table
+from slamperf.label.labelset import LabelConfig
+from slamperf.label.plots import plot_label_set
+from slamperf.label.rpe import Anchor, label_run, load_run
+from slamperf.label.segments import segment_errors
+from slamperf.label.table import RunInput, build_table, read_table, resplit_table
 
 
 def load_label_config(path: str | Path | None) -> LabelConfig:

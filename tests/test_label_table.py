@@ -15,10 +15,10 @@ from slamperf import kitti
 from slamperf.cli import main
 from slamperf.config import config_hash
 from slamperf.errors import LabelError
-from slamperf.labels.labelset import LabelConfig
-from slamperf.labels.rpe import label_files
-from slamperf.labels.splits import SplitConfig, SplitKind
-from slamperf.labels.table import RunInput, build_table, read_table, resplit_table
+from slamperf.label.labelset import LabelConfig
+from slamperf.label.rpe import label_files
+from slamperf.label.splits import SplitConfig, SplitKind
+from slamperf.label.table import RunInput, build_table, read_table, resplit_table
 
 P0 = np.array([[700.0, 0, 600, 0], [0, 700, 180, 0], [0, 0, 1, 0]])
 P1 = P0.copy()

@@ -11,10 +11,10 @@ from sklearn.preprocessing import KBinsDiscretizer
 
 from slamperf.config import load_config
 from slamperf.errors import ConfigError, LabelError
-from slamperf.labels.labelset import LabelConfig, apply_labels, fold_view
-from slamperf.labels.leakage import near_train
-from slamperf.labels.quantiles import fit_edges
-from slamperf.labels.splits import Part, SplitConfig, SplitKind, make_split
+from slamperf.label.labelset import LabelConfig, apply_labels, fold_view
+from slamperf.label.leakage import near_train
+from slamperf.label.quantiles import fit_edges
+from slamperf.label.splits import Part, SplitConfig, SplitKind, make_split
 
 
 def _table(lengths: dict[str, int], seed: int = 0) -> pd.DataFrame:

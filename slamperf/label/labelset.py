@@ -21,10 +21,10 @@ import numpy as np
 import pandas as pd
 
 from slamperf.errors import LabelError
-from slamperf.labels.leakage import leakage_report
-from slamperf.labels.quantiles import class_counts, fit_edges
-from slamperf.labels.rpe import Anchor
-from slamperf.labels.splits import Part, SplitConfig, SplitKind, make_split
+from slamperf.label.leakage import leakage_report
+from slamperf.label.quantiles import class_counts, fit_edges
+from slamperf.label.rpe import Anchor
+from slamperf.label.splits import Part, SplitConfig, SplitKind, make_split
 
 COMPONENTS = (("rpe_t", "class_t"), ("rpe_r", "class_r"))
 

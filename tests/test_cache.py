@@ -12,11 +12,12 @@ import torch
 from infer_tables import SMALL, make_table, write_pair
 from torch.utils.data import DataLoader
 
+from slamperf.cache import cache as cache_mod
+from slamperf.cache.cache import Interpolation, PreprocessParams, build_cache, parse_size
+from slamperf.cache.dataset import CachedStereoDataset
 from slamperf.errors import DatasetError
-from slamperf.infer import cache as cache_mod
-from slamperf.infer.cache import Interpolation, PreprocessParams, build_cache, parse_size
-from slamperf.infer.dataset import CachedStereoDataset
-from slamperf.learn.data import StereoDataset, load_pair, read_table
+from slamperf.label.table import read_rows
+from slamperf.learn.data import StereoDataset, load_pair
 
 PARAMS = PreprocessParams(SMALL)
 
@@ -34,7 +35,7 @@ def _touch_later(path: str) -> None:
 def test_cached_items_equal_the_learn_dataset(table: Path, tmp_path: Path) -> None:
     builds = build_cache(table, tmp_path / "cache", PARAMS)
     assert {b.sequence: (b.decoded, b.reused) for b in builds} == {"00": (12, 0), "01": (6, 0)}
-    frame = read_table(table)
+    frame = read_rows(table)
     cached = CachedStereoDataset(frame, tmp_path / "cache", SMALL, K=5)
     naive = StereoDataset(frame, SMALL)
     assert len(cached) == len(naive) == 18
@@ -53,7 +54,7 @@ def test_rebuild_decodes_only_changed_frames(table: Path, tmp_path: Path) -> Non
     again = {b.sequence: b for b in build_cache(table, out, PARAMS)}
     assert [(b.decoded, b.reused) for b in again.values()] == [(0, 12), (0, 6)]
     assert again["00"].array == first["00"].array
-    frame = read_table(table)
+    frame = read_rows(table)
     # frame 5 of sequence 00 gets new content (class 4's texture instead of class 0's)
     write_pair(table.parent, "00", 5, 4, (40, 120), seed=99)
     _touch_later(frame["image_0"][5])
@@ -72,7 +73,7 @@ def test_rebuild_decodes_only_changed_frames(table: Path, tmp_path: Path) -> Non
 def test_other_parameters_are_refused_then_rebuilt(table: Path, tmp_path: Path) -> None:
     out = tmp_path / "cache"
     build_cache(table, out, PARAMS)
-    frame = read_table(table)
+    frame = read_rows(table)
     with pytest.raises(DatasetError, match=r"cache built with size=\[32, 96\], \[24, 64\] wanted"):
         CachedStereoDataset(frame, out, (24, 64), K=5)
     with pytest.raises(DatasetError, match="interpolation='area', 'linear' wanted"):
@@ -92,7 +93,7 @@ def test_truncated_array_is_refused_then_rebuilt(table: Path, tmp_path: Path) ->
     size = array.stat().st_size
     with array.open("r+b") as f:
         f.truncate(size - 100)
-    frame = read_table(table)
+    frame = read_rows(table)
     with pytest.raises(DatasetError, match=rf"{size - 100} bytes on disk, {size} expected"):
         CachedStereoDataset(frame, out, SMALL, K=5)
     rebuilt = {b.sequence: b for b in build_cache(table, out, PARAMS)}
@@ -105,7 +106,7 @@ def test_interrupted_build_leaves_the_old_cache_in_use(
 ) -> None:
     out = tmp_path / "cache"
     build_cache(table, out, PARAMS)
-    frame = read_table(table)
+    frame = read_rows(table)
     before = CachedStereoDataset(frame, out, SMALL, K=5)[2][0].clone()
     real, calls = cache_mod.decode_pair, []
 
@@ -134,7 +135,7 @@ def test_interrupted_build_leaves_the_old_cache_in_use(
 def test_model_K_and_table_rows_must_fit_the_cache(table: Path, tmp_path: Path) -> None:
     out = tmp_path / "cache"
     build_cache(table, out, PARAMS)
-    frame = read_table(table)
+    frame = read_rows(table)
     with pytest.raises(DatasetError, match=r"class 3 outside 0..2: the model has K=3"):
         CachedStereoDataset(frame, out, SMALL, K=3)
     extra = pd.concat([frame, frame.iloc[[0]].assign(frame=40)], ignore_index=True)
@@ -147,7 +148,7 @@ def test_model_K_and_table_rows_must_fit_the_cache(table: Path, tmp_path: Path) 
 
 
 def test_unequal_stereo_sources_are_refused(table: Path, tmp_path: Path) -> None:
-    frame = read_table(table)
+    frame = read_rows(table)
     write_pair(table.parent, "99", 0, 0, (50, 100), seed=1)
     bad = frame.copy()
     bad.loc[0, "image_1"] = str(table.parent / "sequences" / "99" / "image_1" / "000000.png")
@@ -159,7 +160,7 @@ def test_unequal_stereo_sources_are_refused(table: Path, tmp_path: Path) -> None
 def test_dataloader_workers_read_the_cache(table: Path, tmp_path: Path) -> None:
     out = tmp_path / "cache"
     build_cache(table, out, PARAMS)
-    frame = read_table(table)
+    frame = read_rows(table)
     dataset = CachedStereoDataset(frame, out, SMALL, K=5)
     loader = DataLoader(dataset, batch_size=8, num_workers=1)
     pairs = torch.cat([pair for pair, _, _ in loader])

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from slamperf.errors import LabelError
-from slamperf.labels.leakage import near_train
+from slamperf.label.leakage import near_train
 
 
 class SplitKind(enum.Enum):

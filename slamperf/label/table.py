@@ -31,10 +31,10 @@ from tqdm import tqdm
 from slamperf import __version__, kitti
 from slamperf.atomic import atomic_path
 from slamperf.config import config_hash
-from slamperf.errors import KittiFormatError, LabelError
-from slamperf.labels.labelset import LabelConfig, apply_labels
-from slamperf.labels.rpe import label_run, load_run
-from slamperf.labels.segments import segment_errors
+from slamperf.errors import DatasetError, KittiFormatError, LabelError
+from slamperf.label.labelset import COMPONENTS, LabelConfig, apply_labels
+from slamperf.label.rpe import label_run, load_run
+from slamperf.label.segments import segment_errors
 
 BASE_COLUMNS = (
     "sequence",
@@ -46,6 +46,8 @@ BASE_COLUMNS = (
     "rpe_t",
     "rpe_r",
 )
+#: What every table has, and what its readers (training, cache, evaluation) rely on.
+COLUMNS: tuple[str, ...] = (*BASE_COLUMNS, *(cls for _, cls in COMPONENTS), "split")
 RUN_FILES = ("trajectory.txt", "status.csv", "run.json")
 #: status.csv timestamps must agree with times.txt to this many seconds (KITTI: 0.1 s frames).
 TIME_TOL_S = 1e-3
@@ -185,25 +187,57 @@ def write_table(table: pd.DataFrame, sidecar: dict[str, Any], out: Path) -> Path
     return out
 
 
+def read_rows(path: str | os.PathLike[str]) -> pd.DataFrame:
+    """The table's rows (the one parser of the file); ``sequence`` is str.
+
+    ``split`` keeps its stored type: names (str), or fold numbers (int) of a loso table.
+    Checks that every column in :data:`COLUMNS` is there; the sidecar is not needed (see
+    :func:`read_table` and :func:`read_sidecar`).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{path}: label table not found")
+    try:
+        if path.suffix == ".parquet":
+            table = pd.read_parquet(path)
+        elif path.suffix == ".csv":
+            table = pd.read_csv(path, dtype={"sequence": str})
+        else:
+            raise DatasetError(f"{path}: expected a .parquet or .csv label table")
+    except (OSError, ValueError) as err:
+        raise DatasetError(f"{path}: cannot read label table: {err}") from err
+    missing = [c for c in COLUMNS if c not in table.columns]
+    if missing:
+        raise DatasetError(
+            f"{path}: missing column(s) {missing}; a label table has columns {list(COLUMNS)}"
+        )
+    table = table.reset_index(drop=True)
+    table["sequence"] = table["sequence"].astype(str)
+    return table
+
+
+def read_sidecar(table_path: str | os.PathLike[str]) -> dict[str, Any] | None:
+    """The table's sidecar JSON (``TABLE.json``), or None when the table has none."""
+    side = sidecar_path(Path(table_path))
+    if not side.is_file():
+        return None
+    try:
+        meta = json.loads(side.read_text())
+    except (OSError, ValueError) as err:
+        raise DatasetError(f"{side}: unreadable label sidecar: {err}") from err
+    if not isinstance(meta, dict):
+        raise DatasetError(f"{side}: label sidecar must hold a JSON object")
+    return meta
+
+
 def read_table(path: str | os.PathLike[str]) -> tuple[pd.DataFrame, dict[str, Any]]:
     """Read a table and its sidecar; refuse a table without its sidecar."""
     path = Path(path)
-    fmt = TableFormat.for_path(path)
-    side = sidecar_path(path)
-    if not path.is_file() or not side.is_file():
-        raise LabelError(f"{path}: table or its sidecar {side.name} does not exist")
-    try:
-        if fmt is TableFormat.PARQUET:
-            table = pd.read_parquet(path)
-        else:
-            table = pd.read_csv(path, dtype={"sequence": str})
-        meta = json.loads(side.read_text())
-    except (OSError, ValueError) as err:
-        raise LabelError(f"{path}: cannot read table: {err}") from err
-    missing = [c for c in BASE_COLUMNS if c not in table.columns]
-    if missing:
-        raise LabelError(f"{path}: missing column(s) {', '.join(missing)}")
-    return table, meta
+    TableFormat.for_path(path)
+    meta = read_sidecar(path)
+    if meta is None:
+        raise LabelError(f"{path}: its sidecar {sidecar_path(path).name} does not exist")
+    return read_rows(path), meta
 
 
 def _sidecar(

@@ -1,0 +1,18 @@
+# Each label table the grid trains on, decoded and resized once per model input size.
+rule cache:
+    input:
+        lambda wildcards: PLAN.caches[f"results/cache/{STUDY}/{wildcards.backend}/{wildcards.size}"][0],
+    output:
+        directory(f"results/cache/{STUDY}/{{backend}}/{{size}}"),
+    log:
+        f"{LOGS}/cache/{{backend}}/{{size}}.log",
+    benchmark:
+        f"{BENCH}/cache/{{backend}}/{{size}}.tsv"
+    threads: res("cache", "cpus_per_task")
+    resources:
+        mem_mb=res("cache", "mem_mb"),
+        runtime=res("cache", "runtime"),
+        cpus_per_task=res("cache", "cpus_per_task"),
+    shell:
+        "slamperf cache build --table {input} --out {output} --size {wildcards.size}"
+        " --workers {threads} > {log} 2>&1"
