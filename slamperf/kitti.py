@@ -399,15 +399,17 @@ def write_velodyne(path: PathLike, points: np.ndarray) -> None:
 class KittiSequence:
     """One validated sequence folder: every present sensor has one file per timestamp.
 
-    ``image_1`` and ``velodyne`` are empty when the folder is absent (mono-only or camera-only
-    downloads); ``poses`` is the ground truth from ``ROOT/poses/XX.txt`` when that exists.
+    A sensor's tuple is empty when its folder is absent: camera-only downloads have no
+    ``velodyne``, mono ones no ``image_1``, lidar-only sequences (a lidar study) no images;
+    each backend refuses a sequence without the sensor it needs. ``poses`` is the ground
+    truth from ``ROOT/poses/XX.txt`` when that exists.
     """
 
     sequence_id: str
     path: Path
     calib: Calib
     times: np.ndarray
-    image_0: tuple[Path, ...]
+    image_0: tuple[Path, ...] = ()
     image_1: tuple[Path, ...] = ()
     velodyne: tuple[Path, ...] = ()
     poses: np.ndarray | None = None
@@ -426,7 +428,10 @@ def _check_count(what: str, items: Sized, n: int, times_path: Path) -> None:
 
 
 def open_sequence(seq_dir: PathLike) -> KittiSequence:
-    """Open ``ROOT/sequences/XX`` and check that images, scans, times and poses agree in count."""
+    """Open ``ROOT/sequences/XX`` and check that images, scans, times and poses agree in count.
+
+    Any of the sensor folders may be absent, not all of them.
+    """
     path = Path(seq_dir)
     if not path.is_dir():
         raise KittiFormatError(f"{path}: no such sequence directory")
@@ -436,9 +441,14 @@ def open_sequence(seq_dir: PathLike) -> KittiSequence:
     frames: dict[str, tuple[Path, ...]] = {}
     for sensor in Sensor:
         folder = path / sensor.value
-        if sensor is Sensor.IMAGE_0 or folder.exists():
+        if folder.exists():
             frames[sensor.value] = tuple(list_frames(path, sensor))
             _check_count(str(folder), frames[sensor.value], len(times), times_path)
+    if not frames:
+        raise KittiFormatError(
+            f"{path}: no sensor folder, expected at least one of "
+            + ", ".join(s.value for s in Sensor)
+        )
     seq = KittiSequence(path.name, path, calib, times, **frames)
     if seq.poses_path.exists():
         poses = read_poses(seq.poses_path)

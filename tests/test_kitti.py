@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import cv2
@@ -139,9 +140,26 @@ def test_real_sample_cut_to_its_60_frames_opens(kitti_root: Path, tmp_path: Path
     assert seq.calib.fx == pytest.approx(707.0912)
 
 
-def test_real_sequence_00_sample_has_no_images(kitti_root: Path) -> None:
-    with pytest.raises(KittiFormatError, match=r"image_0: no such directory"):
+def test_real_sequence_00_sample_has_no_sensor_folder(kitti_root: Path) -> None:
+    with pytest.raises(KittiFormatError, match=r"00: no sensor folder, expected at least one"):
         kitti.open_sequence(kitti_root / "sequences" / "00")
+
+
+def test_real_scans_as_a_lidar_only_sequence_open(kitti_root: Path, tmp_path: Path) -> None:
+    # velodyne/, calib.txt, times.txt and no image folder: what a lidar study has.
+    seq_dir = tmp_path / "sequences" / "00"
+    seq_dir.mkdir(parents=True)
+    (seq_dir / "velodyne").symlink_to(kitti_root / "velodyne_unposed")
+    (seq_dir / "calib.txt").symlink_to(kitti_root / "sequences" / "00" / "calib.txt")
+    times = kitti.read_times(kitti_root / "sequences" / "00" / "times.txt")[:6]
+    kitti.write_times(seq_dir / "times.txt", times)
+    seq = kitti.open_sequence(seq_dir)
+    assert [p.name for p in seq.velodyne] == [f"{i:06d}.bin" for i in range(6)]
+    assert seq.image_0 == () and seq.image_1 == () and seq.poses is None
+    assert seq.calib.Tr is not None
+    kitti.write_times(seq_dir / "times.txt", times[:5])
+    with pytest.raises(KittiFormatError, match=r"velodyne: 6 entries but .*times.txt has 5"):
+        kitti.open_sequence(seq_dir)
 
 
 # --------------------------------------------------------------------------- round trips
@@ -257,6 +275,18 @@ def test_open_sequence(tmp_path: Path) -> None:
 def test_open_sequence_without_velodyne(tmp_path: Path) -> None:
     seq = kitti.open_sequence(make_sequence(tmp_path, velodyne=False))
     assert seq.velodyne == ()
+
+
+def test_open_sequence_camera_only_and_lidar_only(tmp_path: Path) -> None:
+    seq_dir = make_sequence(tmp_path / "cam", velodyne=False)
+    shutil.rmtree(seq_dir / "image_1")
+    seq = kitti.open_sequence(seq_dir)
+    assert (len(seq.image_0), seq.image_1, seq.velodyne) == (4, (), ())
+    seq_dir = make_sequence(tmp_path / "lidar")
+    for cam in ("image_0", "image_1"):
+        shutil.rmtree(seq_dir / cam)
+    seq = kitti.open_sequence(seq_dir)
+    assert (seq.image_0, seq.image_1, len(seq.velodyne)) == ((), (), 4)
 
 
 def test_open_sequence_count_mismatches(tmp_path: Path) -> None:

@@ -48,6 +48,13 @@ def check_lidar_input(seq: KittiSequence, backend: str) -> None:
         )
 
 
+def check_stereo_input(seq: KittiSequence, backend: str) -> None:
+    """Refuse a sequence a stereo backend cannot run on: no left or no right images."""
+    for name, frames in (("image_0", seq.image_0), ("image_1", seq.image_1)):
+        if not frames:
+            raise SlamError(f"{seq.path}: no {name} folder; {backend} needs stereo pairs")
+
+
 class Modality(enum.Enum):
     """What a backend reads from the sequence."""
 

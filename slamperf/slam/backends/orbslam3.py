@@ -34,6 +34,7 @@ from slamperf.slam.backends.base import (
     JobPaths,
     Modality,
     OptionsBackend,
+    check_stereo_input,
     worker_job,
     write_timing,
 )
@@ -77,8 +78,7 @@ class OrbSlam3(OptionsBackend):
         return f"pyorbslam3 {metadata.version('pyorbslam3')}"
 
     def check(self, seq: KittiSequence) -> None:
-        if not seq.image_1:
-            raise SlamError(f"{seq.path}: no image_1 folder; orbslam3 needs stereo pairs")
+        check_stereo_input(seq, self.name)
         check_vocabulary(self.vocabulary())
 
     def inputs(self) -> dict[str, Path]:
