@@ -1,9 +1,12 @@
-"""Container runtimes for real: podman through the docker SDK, with stand-in and project images.
+"""Container runtimes for real: podman through the docker SDK, with the project's images.
 
-The stand-in images (docker/*-standin) obey the ORB-SLAM2 / LOAM entrypoint contract without
-being those systems; they prove mounts, user, network isolation, logs, exit codes, timeouts,
-clean-up and alignment. The project's own image (top-level Dockerfile) runs the real
-orbslam3 and kiss-icp backends inside.
+The test probe (tests/containers/probe, a few lines of bash on the base image, not a SLAM
+system) is run through the runtime layer itself (:func:`run_docker`) and reports from inside
+what a job sees: user, read-only mounts and root, network interfaces, cgroup limits. The
+project's own image (top-level Dockerfile, built by ``docker/build.sh project``) runs the real
+orbslam3 and kiss-icp backends through ``run_slam``: exit codes, timeouts, Ctrl-C and clean-up
+are checked on those real runs. ORB-SLAM2 and A-LOAM run in their own images in
+tests/test_slam_orbslam2.py and tests/test_slam_loam.py.
 """
 
 from __future__ import annotations
@@ -24,16 +27,17 @@ from slam_scene import write_sequence
 
 from slamperf import kitti
 from slamperf.errors import SlamError
-from slamperf.slam.backends.base import PROJECT_IMAGE as DEFAULT_IMAGE
-from slamperf.slam.contract import FrameState, read_estimate
+from slamperf.slam.backends.base import PROJECT_IMAGE, Job
+from slamperf.slam.contract import read_estimate
 from slamperf.slam.run import run_slam
-from slamperf.slam.runtimes import JobTimeout, Limits, Runtime, docker_client
+from slamperf.slam.runtimes import JobTimeout, Limits, Mount, Runtime, docker_client, run_docker
 from slamperf.slam.vocabulary import build_vocabulary, orb_descriptors
 
 pytestmark = pytest.mark.containers
 
 REPO = Path(__file__).resolve().parents[1]
 BASE = os.environ.get("SLAMPERF_BASE_IMAGE", "localhost/slamperf-base:bookworm")
+PROBE = "localhost/slamperf-test-probe:test"
 N = 15
 
 
@@ -43,19 +47,12 @@ def client():
 
 
 @pytest.fixture(scope="module")
-def standins(client) -> dict[str, str]:
-    """Build both stand-in images from the base image (no network needed)."""
-    tags = {}
-    for name in ("orbslam2", "loam"):
-        tag = f"localhost/slamperf-{name}-standin:test"
-        client.images.build(
-            path=str(REPO / "docker" / f"{name}-standin"),
-            tag=tag,
-            buildargs={"BASE": BASE},
-            rm=True,
-        )
-        tags[name] = tag
-    return tags
+def probe(client) -> str:
+    """Build the test probe from the base image (no network needed)."""
+    client.images.build(
+        path=str(REPO / "tests" / "containers" / "probe"), tag=PROBE, buildargs={"BASE": BASE}
+    )
+    return PROBE
 
 
 @pytest.fixture(scope="module")
@@ -68,77 +65,52 @@ def leftover_containers(client, image: str) -> list:
     return client.containers.list(all=True, filters={"label": "slamperf=slam", "ancestor": image})
 
 
-def test_orbslam2_standin_plumbing_and_reset_alignment(client, standins, scene, tmp_path) -> None:
-    out = tmp_path / "run"
-    record = run_slam(
-        "orbslam2", scene, out, runtime=Runtime.PODMAN, image=standins["orbslam2"],
-        options={"env": {"STANDIN_DROP_FIRST": "4"}},
-        limits=Limits(user="65534:65534", cpus=1.5, memory="256m"),
-    )  # fmt: skip
-    log = (out / "log.txt").read_text()
-    assert "this is a stand-in, not ORB-SLAM2" in log
-    assert f"n_frames={N} settings=KITTI00-02.yaml image_0={N} image_1={N} uid=65534" in log
-    assert "sequence is read-only" in log
-    assert "network interfaces: lo \n" in log  # network_mode none: loopback only
+def _probe_run(probe: str, scene: Path, out: Path, limits: Limits, **env: str):
+    out.mkdir()
+    mounts = [Mount(scene, "/data/sequence"), Mount(out, "/out", read_only=False)]
+    return run_docker(Runtime.PODMAN, probe, Job((), env), mounts, out.parent / "log.txt", limits)
+
+
+def test_what_a_job_sees_inside_the_container(client, probe, scene, tmp_path) -> None:
+    outcome = _probe_run(
+        probe, scene, tmp_path / "out", Limits(user="65534:65534", cpus=1.5, memory="256m")
+    )
+    log = (tmp_path / "log.txt").read_text()
+    assert outcome.exit_code == 0, log
+    files = sum(1 for p in scene.rglob("*") if p.is_file())
+    assert "probe: uid=65534 gid=65534" in log
+    assert f"probe: sequence files: {files}" in log
+    assert "probe: sequence read-only" in log and "probe: root read-only" in log
+    assert "probe: tmp writable" in log
+    assert "probe: interfaces: lo \n" in log  # network_mode none: loopback only
     assert (
         "limits cpu.max=150000 100000 memory.max=268435456" in log
         or "limits cpu.cfs_quota_us=150000 memory.limit_in_bytes=268435456" in log
     )
-    est = read_estimate(out)
-    np.testing.assert_array_equal(est.frames, np.arange(4, N))
-    assert est.states[:5] == (FrameState.LOST,) * 4 + (FrameState.REINITIALISED,)
-    np.testing.assert_allclose(est.poses[:, 2, 3], 0.5 * np.arange(N - 4))
-    image = client.images.get(standins["orbslam2"])
-    assert record["image"] == standins["orbslam2"]
-    assert record["image_digest"] == image.attrs["RepoDigests"][0]
-    assert record["image_digest"].startswith("localhost/slamperf-orbslam2-standin@sha256:")
-    assert record["runtime"] == "podman" and record["exit_code"] == 0
-    assert record["user"] == "65534:65534"
-    assert record["limits"] == {
-        "timeout_s": 3600.0,
-        "cpus": 1.5,
-        "memory": "256m",
-        "user": "65534:65534",
-    }
-    assert json.loads((out / "run.json").read_text()) == record
-    assert {"version", "settings", "seed", "wall_s", "frames_per_s", "host", "started"} <= set(
-        record
-    )
-    assert record["settings"] == {"env": {"STANDIN_DROP_FIRST": "4"}} and record["frames"] == N
-    assert all(p.stat().st_uid == os.getuid() for p in (out / "raw").iterdir())
-    assert json.loads((out / "raw" / "job.json").read_text())["n_frames"] == N
-    assert leftover_containers(client, standins["orbslam2"]) == []
+    # /out was the one writable mount; what the job wrote there comes back to the caller
+    assert (tmp_path / "out" / "probe.txt").read_text() == "seen by the probe\n"
+    assert (tmp_path / "out" / "probe.txt").stat().st_uid == os.getuid()
+    image = client.images.get(probe)
+    assert outcome.image_digest == image.attrs["RepoDigests"][0]
+    assert outcome.user == "65534:65534"
+    # "image": the image's own non-root USER; even root inside sees a read-only root
+    outcome = _probe_run(probe, scene, tmp_path / "root", Limits(user="0:0"), PROBE_EXIT_CODE="3")
+    assert outcome.exit_code == 3
+    log = (tmp_path / "log.txt").read_text()
+    assert "probe: uid=0" in log and log.count("probe: root read-only") == 2
+    assert "exiting with code 3 as asked" in log
+    assert leftover_containers(client, probe) == []
 
 
-def test_container_exit_code_is_an_error_with_log_tail(client, standins, scene, tmp_path) -> None:
-    with pytest.raises(
-        SlamError, match=r"exited with code 3; log tail:\n(.|\n)*exit code 3 as asked"
-    ):
-        run_slam(
-            "orbslam2", scene, tmp_path / "run", runtime=Runtime.PODMAN, image=standins["orbslam2"],
-            options={"env": {"STANDIN_EXIT_CODE": "3"}}, limits=Limits(user="0:0"),
-        )  # fmt: skip
-    assert not (tmp_path / "run").exists()
-    # even root inside cannot write the image's file system, only /out
-    log = (tmp_path / "run.failed-log.txt").read_text()
-    assert "uid=0" in log and "root file system is read-only" in log
-    assert "sequence is read-only" in log
-    assert leftover_containers(client, standins["orbslam2"]) == []
-
-
-def test_container_timeout_kills_and_removes_it(client, standins, scene, tmp_path) -> None:
+def test_container_timeout_kills_and_removes_it(client, probe, scene, tmp_path) -> None:
     start = time.monotonic()
-    with pytest.raises(JobTimeout, match=r"timeout of 3 s; log tail:\n(.|\n)*stand-in"):
-        run_slam(
-            "orbslam2", scene, tmp_path / "run", runtime=Runtime.PODMAN, image=standins["orbslam2"],
-            options={"env": {"STANDIN_SLEEP_S": "120"}}, limits=Limits(timeout_s=3),
-        )  # fmt: skip
+    with pytest.raises(JobTimeout, match=r"timeout of 3 s; log tail:\n(.|\n)*probe: uid="):
+        _probe_run(probe, scene, tmp_path / "out", Limits(timeout_s=3), PROBE_SLEEP_S="120")
     assert time.monotonic() - start < 60
-    assert not (tmp_path / "run").exists()
-    assert leftover_containers(client, standins["orbslam2"]) == []
+    assert leftover_containers(client, probe) == []
 
 
-def test_missing_image_and_container_only_backend(standins, scene, tmp_path) -> None:
+def test_missing_image_and_container_only_backend(scene, tmp_path) -> None:
     with pytest.raises(
         SlamError, match=r"image 'localhost/nope:1' not found \(build it with `make images`"
     ):
@@ -149,61 +121,43 @@ def test_missing_image_and_container_only_backend(standins, scene, tmp_path) -> 
         run_slam("orbslam2", scene, tmp_path / "run", runtime=Runtime.APPTAINER)
     with pytest.raises(SlamError, match=r"orbslam2: runs only in a container"):
         run_slam("orbslam2", scene, tmp_path / "run")
-
-
-def test_input_the_container_user_cannot_read_is_refused(standins, scene, tmp_path) -> None:
-    seq = tmp_path / "sequences" / "00"
-    shutil.copytree(scene, seq)
-    (seq / "calib.txt").chmod(0o600)
-    with pytest.raises(
-        SlamError,
-        match=r"podman: .*calib.txt has mode 0600; the container user 65534:65534 cannot read it",
-    ):
-        run_slam(
-            "orbslam2", seq, tmp_path / "run", runtime=Runtime.PODMAN, image=standins["orbslam2"],
-            limits=Limits(user="image"),
-        )  # fmt: skip
     assert not (tmp_path / "run").exists()
-
-
-def test_loam_standin_fewer_poses_aligned_by_timestamp(client, standins, scene, tmp_path) -> None:
-    # runtime "docker": the same SDK on DOCKER_HOST (podman's docker-compatible socket here)
-    run_slam("loam", scene, tmp_path / "run", runtime=Runtime.DOCKER, image=standins["loam"])
-    est = read_estimate(tmp_path / "run")
-    keep = np.flatnonzero(np.arange(N) % 3 != 2)
-    np.testing.assert_array_equal(est.frames, keep)
-    # 0.5 m per scan along velodyne x is 0.5 m along camera z through the scene's Tr
-    np.testing.assert_allclose(est.poses[:, 2, 3], 0.5 * keep, atol=1e-9)
-    np.testing.assert_allclose(est.poses[:, :2, 3], 0.0, atol=1e-9)
-    assert est.states[2] is FrameState.LOST and est.states[3] is FrameState.REINITIALISED
 
 
 @pytest.fixture(scope="module")
 def project_image() -> str:
-    """Build the top-level Dockerfile (pip needs PyPI: --network host and the host CA bundle)."""
+    """The top-level Dockerfile's image, as `make images` builds it (skipped when up to date)."""
     start = time.monotonic()
-    cmd = [
-        "podman", "build", "--network", "host", "-q",
-        "-v", "/etc/ssl/certs/ca-certificates.crt:/run/host-ca.crt:ro",
-        "--build-arg", f"BASE={BASE}", "-t", DEFAULT_IMAGE, str(REPO),
-    ]  # fmt: skip
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=1500)
+    proc = subprocess.run(
+        ["bash", str(REPO / "docker" / "build.sh"), "project"],
+        capture_output=True,
+        text=True,
+        timeout=1500,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    print(f"project image built in {time.monotonic() - start:.0f} s")
-    return DEFAULT_IMAGE
+    print(f"project image ready in {time.monotonic() - start:.0f} s")
+    return PROJECT_IMAGE
 
 
-def test_project_image_runs_orbslam3_and_kiss_icp(project_image, scene, tmp_path) -> None:
+@pytest.fixture(scope="module")
+def vocabulary(scene: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     images = [kitti.load_image(p) for p in kitti.list_frames(scene, "image_0")]
-    voc = tmp_path / "voc.txt"
+    voc = tmp_path_factory.mktemp("voc") / "voc.txt"
     build_vocabulary(orb_descriptors(images), voc)
+    voc.chmod(0o644)  # the image's non-root user reads it
+    return voc
+
+
+def test_project_image_runs_orbslam3_and_kiss_icp(
+    project_image, vocabulary, scene, tmp_path
+) -> None:
     gt = kitti.read_poses(scene.parent.parent / "poses" / "00.txt")
     record = run_slam(
         "orbslam3",
         scene,
         tmp_path / "orb",
         runtime=Runtime.PODMAN,
-        options={"vocabulary": str(voc)},
+        options={"vocabulary": str(vocabulary)},
     )
     assert record["image"] == project_image and record["exit_code"] == 0
     assert record["version"].startswith("pyorbslam3")
@@ -229,20 +183,39 @@ def test_project_image_runs_orbslam3_and_kiss_icp(project_image, scene, tmp_path
     np.testing.assert_allclose(inside.poses, native.poses, atol=1e-6)
 
 
-def test_sigint_to_slam_run_removes_the_container(client, standins, scene, tmp_path) -> None:
-    """Ctrl-C of a real ``slamperf slam run``; while it runs, the engine shows the limits."""
+def test_input_the_container_user_cannot_read_is_refused(project_image, scene, tmp_path) -> None:
+    seq = tmp_path / "sequences" / "00"
+    shutil.copytree(scene, seq)
+    (seq / "calib.txt").chmod(0o600)
+    with pytest.raises(
+        SlamError,
+        match=r"podman: .*calib.txt has mode 0600; the container user 1000:1000 cannot read it",
+    ):
+        run_slam(
+            "kiss-icp", seq, tmp_path / "run", runtime=Runtime.PODMAN, limits=Limits(user="image")
+        )
+    assert not (tmp_path / "run").exists()
+
+
+def test_sigint_to_slam_run_removes_the_container(
+    client, project_image, vocabulary, scene, tmp_path
+) -> None:
+    """Ctrl-C of a real ``slamperf slam run`` (ORB-SLAM3 paced to its timestamps, 2 s apart,
+    so it runs for ~30 s); while it runs, the engine shows the limits."""
+    seq = tmp_path / "sequences" / "00"
+    shutil.copytree(scene, seq)
+    kitti.write_times(seq / "times.txt", 2.0 * np.arange(N))
     out = tmp_path / "run"
     cmd = [
-        str(Path(sys.executable).parent / "slamperf"), "slam", "run", "--backend", "orbslam2",
-        "--sequence", str(scene), "--out", str(out), "--runtime", "podman",
-        "--image", standins["orbslam2"], "--cpus", "0.5", "--memory", "300m", "--user", "image",
-        "--option", 'env={"STANDIN_SLEEP_S": "120"}',
+        str(Path(sys.executable).parent / "slamperf"), "slam", "run", "--backend", "orbslam3",
+        "--sequence", str(seq), "--out", str(out), "--runtime", "podman",
+        "--vocabulary", str(vocabulary), "--cpus", "0.5", "--memory", "1g", "--user", "image",
     ]  # fmt: skip
-    assert leftover_containers(client, standins["orbslam2"]) == []
+    assert leftover_containers(client, project_image) == []
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
         deadline = time.monotonic() + 90
-        while not (running := leftover_containers(client, standins["orbslam2"])):
+        while not (running := leftover_containers(client, project_image)):
             assert proc.poll() is None, proc.stdout.read().decode()
             assert time.monotonic() < deadline, "no container appeared"
             time.sleep(0.2)
@@ -252,27 +225,30 @@ def test_sigint_to_slam_run_removes_the_container(client, standins, scene, tmp_p
             50_000,
             100_000,
         )
-        assert host["Memory"] == 300 * 2**20
+        assert host["Memory"] == 2**30
         assert host["NetworkMode"] == "none" and host["ReadonlyRootfs"] is True
-        assert attrs["Config"]["User"] == "65534:65534"  # the image's non-root USER
+        assert attrs["Config"]["User"] == "1000:1000"  # the image's non-root USER
         modes = {m["Destination"]: m["RW"] for m in attrs["Mounts"]}
         assert modes["/data/sequence"] is False and modes["/out"] is True
         assert [d for d, rw in modes.items() if rw] == ["/out"]
+        time.sleep(2.0)  # inside the job's frame loop, not its start-up
         proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=120)
+        out_text = proc.communicate(timeout=120)[0].decode()
     finally:
         if proc.poll() is None:  # a failed assertion above: still clean up through Ctrl-C
             proc.send_signal(signal.SIGINT)
             proc.wait(timeout=120)
-    assert proc.returncode != 0
-    assert leftover_containers(client, standins["orbslam2"]) == []
+    assert proc.returncode == 130, out_text
+    assert "Traceback" not in out_text
+    assert out_text.strip().splitlines()[-1] == "slamperf slam: interrupted"
+    assert leftover_containers(client, project_image) == []
     assert not out.exists() and (tmp_path / "run.failed-log.txt").exists()
 
 
-def test_oci_archive_for_apptainer(standins, tmp_path) -> None:
+def test_oci_archive_for_apptainer(probe, tmp_path) -> None:
     """`podman save --format oci-archive`, the verifiable half of building a .sif offline."""
-    archive = tmp_path / "standin.oci.tar"
-    cmd = ["podman", "save", "--format", "oci-archive", "-o", str(archive), standins["loam"]]
+    archive = tmp_path / "probe.oci.tar"
+    cmd = ["podman", "save", "--format", "oci-archive", "-o", str(archive), probe]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     with tarfile.open(archive) as tar:

@@ -8,7 +8,6 @@ for a missing image and a missing executable.
 from __future__ import annotations
 
 import os
-import subprocess
 from pathlib import Path
 
 import pytest
@@ -108,22 +107,3 @@ def test_unreadable_inputs_are_found_before_the_container_starts(tmp_path: Path)
     os.chown(seq / "image_0", 0, 1000)
     (seq / "image_0").chmod(0o750)
     assert unreadable_for("1000:1000", mounts) is None  # through its group
-
-
-REPO = Path(__file__).resolve().parents[1]
-
-
-@pytest.mark.parametrize("image", ["orbslam2", "loam", "orbslam2-standin", "loam-standin"])
-def test_user_images_obey_the_entrypoint_contract(image: str) -> None:
-    """The images that cannot all be built here: a local base, non-root, a parsing entrypoint."""
-    folder = REPO / "docker" / image
-    lines = (folder / "Dockerfile").read_text().splitlines()
-    assert any(line.startswith("ARG BASE=") for line in lines)
-    users = [line.split()[1] for line in lines if line.startswith("USER ")]
-    assert users and users[-1].split(":")[0] not in ("0", "root")
-    assert lines[-1] == 'ENTRYPOINT ["/usr/local/bin/slamperf-entrypoint"]'
-    assert "COPY entrypoint.sh /usr/local/bin/slamperf-entrypoint" in lines
-    proc = subprocess.run(["bash", "-n", str(folder / "entrypoint.sh")], capture_output=True)
-    assert proc.returncode == 0, proc.stderr
-    if (folder / "bridge.py").exists():
-        compile((folder / "bridge.py").read_text(), "bridge.py", "exec")

@@ -136,8 +136,15 @@ def docker_client(runtime: Runtime) -> Any:
     host = os.environ.get("DOCKER_HOST", "")
     if not host and runtime is Runtime.PODMAN:
         host = "unix:///run/podman/podman.sock"
+    # The SDK's 60 s default for one API call is too short for a create or remove while the
+    # engine is busy (several builds and runs on 2 cores); a run's own wait has its timeout.
+    timeout = 300
     try:
-        client = docker.DockerClient(base_url=host) if host else docker.from_env()
+        client = (
+            docker.DockerClient(base_url=host, timeout=timeout)
+            if host
+            else docker.from_env(timeout=timeout)
+        )
         client.version()
     except Exception as err:
         raise SlamError(
