@@ -298,6 +298,23 @@ def load_study(
     return out
 
 
+def study_config(
+    raw: Mapping[str, Any], source: str = "config", required: Iterable[str] = ()
+) -> dict[str, Any]:
+    """Validate a study config; a top-level ``kitti_root`` (from ``--config``) goes to data.
+
+    ``source`` names the config in error messages (its file, when it came from one).
+    """
+    data = copy.deepcopy(dict(raw))
+    root = data.pop("kitti_root", None)
+    if root is not None:
+        data.setdefault("data", {})["kitti_root"] = str(root)
+    try:
+        return load_study(data, required=required)
+    except ConfigError as err:
+        raise ConfigError(str(err).replace("<mapping>", source)) from err
+
+
 # ----------------------------------------------------------------------- hashing, params
 def canonical_json(mapping: Mapping[str, Any]) -> str:
     """Sorted-key compact JSON (paths as strings, tuples as lists); NaN/inf are refused.

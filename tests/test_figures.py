@@ -16,10 +16,9 @@ import pytest
 from test_tracking_support import migrated_template, simulate_training, store_copy
 
 from slamperf.cli import main
-from slamperf.config import read_yaml
+from slamperf.config import read_yaml, study_config
 from slamperf.errors import TrackingError
-from slamperf.grid import workflow as wf
-from slamperf.grid.expand import expand_grid
+from slamperf.grid.expand import expand_grid, grid_spec
 from slamperf.grid.manifest import ManifestRow
 from slamperf.grid.task import run_tags
 from slamperf.tracking.figures import build_figures
@@ -33,8 +32,8 @@ RANDOM = {"slamperf.split": "random"}
 
 
 def _paper_points():
-    config = wf.study_config({**read_yaml(REPO / "configs/kitti.yaml"), "kitti_root": "/x"})
-    return expand_grid(wf.grid_spec(config), config)
+    config = study_config({**read_yaml(REPO / "configs/kitti.yaml"), "kitti_root": "/x"})
+    return expand_grid(grid_spec(config), config)
 
 
 PAPER = _paper_points()

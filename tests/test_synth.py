@@ -102,7 +102,7 @@ def test_default_workers_follow_the_cores(monkeypatch):
 def test_data_schema_takes_every_synth_option(tmp_path):
     from slamperf.config import load_config
     from slamperf.errors import ConfigError
-    from slamperf.grid.workflow import synth_args
+    from slamperf.workflow.args import synth_args
 
     gt = tmp_path / "07.txt"
     gt.write_text("1 0 0 0 0 1 0 0 0 0 1 0\n")

@@ -17,9 +17,11 @@ import numpy as np
 import pytest
 import yaml
 
-from slamperf.config import read_yaml
+from slamperf.config import read_yaml, study_config
 from slamperf.errors import KittiFormatError, WorkflowError
-from slamperf.grid import workflow as wf
+from slamperf.grid.expand import grid_spec
+from slamperf.workflow import args as wargs
+from slamperf.workflow import plan as wf
 
 REPO = Path(__file__).resolve().parents[1]
 SNAKEMAKE = Path(sys.executable).with_name("snakemake")
@@ -68,8 +70,8 @@ def test_paper_dry_run_lists_every_job(tmp_path: Path) -> None:
 
 
 def test_paper_grid_plan() -> None:
-    config = wf.study_config({**read_yaml(REPO / "configs/kitti.yaml"), "kitti_root": "/x"})
-    spec = wf.grid_spec(config)
+    config = study_config({**read_yaml(REPO / "configs/kitti.yaml"), "kitti_root": "/x"})
+    spec = grid_spec(config)
     from slamperf.grid.expand import expand_grid
 
     points = expand_grid(spec, config, tables_dir="results/labels/kitti-paper")
@@ -151,10 +153,10 @@ def test_grid_duplicates_refused(tmp_path: Path) -> None:
 
 
 def test_grid_may_vary_only_the_split_of_labels(tmp_path: Path) -> None:
-    config = wf.study_config(read_yaml(REPO / "configs/demo.yaml"))
+    config = study_config(read_yaml(REPO / "configs/demo.yaml"))
     config["grid"] = {"product": {"labels.delta": [1, 2]}}
     with pytest.raises(WorkflowError, match="vary only labels.split"):
-        wf.plan(config)
+        wf.plan_study(config)
 
 
 def test_resources_scale_per_attempt() -> None:
@@ -168,24 +170,24 @@ def test_resources_scale_per_attempt() -> None:
 
 
 def test_slam_args_and_figures(tmp_path: Path) -> None:
-    config = wf.study_config({**read_yaml(REPO / "configs/kitti.yaml"), "kitti_root": "/x"})
-    args = wf.slam_args(config, "orbslam2")
+    config = study_config({**read_yaml(REPO / "configs/kitti.yaml"), "kitti_root": "/x"})
+    args = wargs.slam_args(config, "orbslam2")
     assert "--runtime podman" in args and "--image localhost/slamperf-orbslam2:latest" in args
     assert "--timeout 14400" in args
-    demo = wf.study_config(read_yaml(REPO / "configs/demo.yaml"))
-    assert "--option voxel_size=1.0" in wf.slam_args(demo, "kiss-icp")
+    demo = study_config(read_yaml(REPO / "configs/demo.yaml"))
+    assert "--option voxel_size=1.0" in wargs.slam_args(demo, "kiss-icp")
     raw = read_yaml(REPO / "configs/demo.yaml")
     frames = raw["data"]["synth"]["frames"]
-    assert wf.synth_args(demo) == f"--sequences 3 --seed 0 --frames {frames}"
-    extra = wf.study_config({**raw, "data": {**raw["data"], "synth": {"frames": 9, "workers": 2}}})
-    assert wf.synth_args(extra) == "--sequences 3 --seed 0 --frames 9 --workers 2"
-    points = wf.plan(demo).points
+    assert wargs.synth_args(demo) == f"--sequences 3 --seed 0 --frames {frames}"
+    extra = study_config({**raw, "data": {**raw["data"], "synth": {"frames": 9, "workers": 2}}})
+    assert wargs.synth_args(extra) == "--sequences 3 --seed 0 --frames 9 --workers 2"
+    points = wf.plan_study(demo).points
     # the CE point of the demo feeds the loss curves too (one line each)
-    assert wf.figures_for(points) == ["fig3", "fig4", "fig5", "fig6"]
-    assert wf.figures_args(demo, points) == "--only fig3 fig4 fig5 fig6"
+    assert wargs.figures_for(points) == ["fig3", "fig4", "fig5", "fig6"]
+    assert wargs.figures_args(demo, points) == "--only fig3 fig4 fig5 fig6"
     root = str(_fake_kitti(tmp_path / "kitti"))
-    paper = wf.plan({**config, "data": {**config["data"], "kitti_root": root}}, "kitti")
-    assert wf.figures_args(config, paper.points) == (
+    paper = wf.plan_study({**config, "data": {**config["data"], "kitti_root": root}}, "kitti")
+    assert wargs.figures_args(config, paper.points) == (
         "--only fig2 fig3 fig4 fig5 fig6 --where slamperf.split=random"
     )
 
@@ -223,10 +225,10 @@ def test_missing_container_image_refused() -> None:
 
 
 def _demo_plan(change=None) -> wf.Plan:
-    config = wf.study_config(read_yaml(REPO / "configs/demo.yaml"))
+    config = study_config(read_yaml(REPO / "configs/demo.yaml"))
     if change:
         change(config)
-    return wf.plan(config)
+    return wf.plan_study(config)
 
 
 def test_one_cache_per_table_and_size_set_for_every_point() -> None:
@@ -272,11 +274,11 @@ def test_ambiguous_figure_refused_at_plan_time() -> None:
 
     points = _demo_plan(two_final_ce).points
     with pytest.raises(WorkflowError, match=r"fig3: grid points 0 \(final\), 2 \(longer\)"):
-        wf.figures_for(points)
+        wargs.figures_for(points)
     # a grid without any CE run feeds only Figure 5
     emd = _demo_plan(lambda c: c["grid"]["hypotheses"][0]["product"].update(
         {"train.loss.kind": ["emd2"]})).points  # fmt: skip
-    assert wf.figures_for(emd) == ["fig5"]
+    assert wargs.figures_for(emd) == ["fig5"]
 
 
 def _log_point_run(client, exp_id: str, point) -> None:
@@ -286,7 +288,7 @@ def _log_point_run(client, exp_id: str, point) -> None:
 
     from slamperf.tracking.runs import KIND_TAG
 
-    run = client.create_run(exp_id, tags={**wf.point_tags(point), KIND_TAG: "config"})
+    run = client.create_run(exp_id, tags={**wargs.point_tags(point), KIND_TAG: "config"})
     rid = run.info.run_id
     for epoch in range(2):
         client.log_metric(rid, "train.loss", 1.0 - 0.1 * epoch, step=epoch)
@@ -308,16 +310,16 @@ def test_figures_for_agrees_with_the_figure_builder(tmp_path: Path) -> None:
     from slamperf.tracking.figures import FIGURES, build_figures
     from slamperf.tracking.store import init_store, sqlite_uri
 
-    config = wf.study_config({**read_yaml(REPO / "configs/kitti.yaml"), "kitti_root": "/x"})
+    config = study_config({**read_yaml(REPO / "configs/kitti.yaml"), "kitti_root": "/x"})
     root = str(_fake_kitti(tmp_path / "kitti"))
     config["data"]["kitti_root"] = root
-    paper = wf.plan(config).points
+    paper = wf.plan_study(config).points
     # drop the +conv5 EMD² points: Figure 5 loses its run, the others keep theirs
     kept = [p for p in paper if p.config["train"]["loss"]["kind"] != "emd2"
             or p.config["train"]["freeze"]["schedule"] != "+conv5"]  # fmt: skip
-    where = wf.figure_where(config, kept)
+    where = wargs.figure_where(config, kept)
     assert where == {"slamperf.split": "random"}
-    expected = wf.figures_for(kept, where)
+    expected = wargs.figures_for(kept, where)
     assert expected == ["fig2", "fig3", "fig4", "fig6"]
     store = init_store(sqlite_uri(tmp_path / "mlflow.db"), "fig")
     client = MlflowClient(store.tracking_uri)

@@ -25,10 +25,9 @@ RESOURCE_FLAGS = {
 
 
 def _expand(args: argparse.Namespace) -> int:
-    from slamperf.config import read_yaml
-    from slamperf.grid.expand import GridSpec, expand_grid, load_spec, set_dotted
+    from slamperf.config import read_yaml, study_config
+    from slamperf.grid.expand import expand_grid, grid_spec, load_spec, set_dotted
     from slamperf.grid.manifest import write_manifest
-    from slamperf.grid.workflow import study_config
 
     raw = read_yaml(args.base)
     for item in args.set:
@@ -37,14 +36,8 @@ def _expand(args: argparse.Namespace) -> int:
             raise WorkflowError(f"--set {item!r}: expected KEY=VALUE")
         set_dotted(raw, key, yaml.safe_load(value), "--set")
     base = study_config(raw, str(args.base), required=("study",))
-    if args.grid is not None:
-        spec, source = load_spec(args.grid), str(args.grid)
-    else:
-        section = base.get("grid") or {}
-        if "file" in section:
-            spec, source = load_spec(section["file"]), section["file"]
-        else:
-            spec, source = GridSpec.from_dict(section, f"{args.base}: grid"), f"{args.base}"
+    spec = load_spec(args.grid) if args.grid is not None else grid_spec(base, str(args.base))
+    source = str(args.grid or (base.get("grid") or {}).get("file") or args.base)
     points = expand_grid(spec, base, source, tables_dir=args.tables)
     runs = args.runs if args.runs is not None else Path(args.out).parent / "runs"
     out = write_manifest(points, args.out, runs)

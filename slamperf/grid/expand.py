@@ -211,3 +211,15 @@ def load_spec(path: str | Path) -> GridSpec:
 
     path = Path(path)
     return GridSpec.from_dict(validate_spec(path), str(path))
+
+
+def grid_spec(config: Mapping[str, Any], source: str = "config") -> GridSpec:
+    """The study's grid: its ``grid.file``, else the inline product/hypotheses.
+
+    The one place that chooses between them: ``grid expand`` and the workflow planner
+    both call it.
+    """
+    section = config.get("grid") or {}
+    if "file" in section:
+        return load_spec(section["file"])
+    return GridSpec.from_dict(section, f"{source}: grid")

@@ -1,7 +1,7 @@
 """Which FINISHED runs each paper figure selects, by tags: one table for both sides.
 
 :mod:`slamperf.tracking.figures` draws each figure from the runs this table selects, and the
-workflow (:mod:`slamperf.grid.workflow`) reads the same table at Snakemake parse time to list
+workflow (:mod:`slamperf.workflow.args`) reads the same table at Snakemake parse time to list
 only the figures a grid can feed, so the two never disagree. Kept free of MLflow and
 matplotlib imports, because Snakemake imports it on every parse.
 """

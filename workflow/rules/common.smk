@@ -1,13 +1,15 @@
-# Parse-time facts of the study; the logic lives in slamperf.grid.workflow (tested there).
+# Parse-time facts of the study; the logic lives in slamperf.workflow (tested there).
 import os
 
-from slamperf.grid import workflow as wf
+from slamperf.config import study_config
+from slamperf.workflow import args as wargs
+from slamperf.workflow import plan as wf
 
 
 CONFIGFILE = (workflow.overwrite_configfiles or workflow.configfiles)[-1]
 # Schema validation of every section (key path named on error), kitti_root folded into data.
-CFG = wf.study_config(config, str(CONFIGFILE))
-PLAN = wf.plan(CFG, str(CONFIGFILE))
+CFG = study_config(config, str(CONFIGFILE), required=wf.WORKFLOW_SECTIONS)
+PLAN = wf.plan_study(CFG, str(CONFIGFILE))
 STUDY = PLAN.study
 ROOT = PLAN.root
 SEQS = PLAN.sequences
@@ -72,7 +74,7 @@ def slam_inputs(wildcards):
 
 
 def slam_flags(wildcards, input):
-    flags = wf.slam_args(CFG, wildcards.backend)
+    flags = wargs.slam_args(CFG, wildcards.backend)
     if "vocabulary" in input.keys():
         flags += f" --vocabulary {input.vocabulary}"
     return flags

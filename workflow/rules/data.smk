@@ -14,7 +14,7 @@ if "synth" in CFG["data"]:
         benchmark:
             f"{BENCH}/synth.tsv"
         params:
-            flags=wf.synth_args(CFG),
+            flags=wargs.synth_args(CFG),
         threads: res("data", "cpus_per_task")
         resources:
             mem_mb=res("data", "mem_mb"),

@@ -18,7 +18,7 @@ rule figures:
     params:
         study=STUDY,
         uri=MLFLOW_URI,
-        flags=wf.figures_args(CFG, PLAN.points),
+        flags=wargs.figures_args(CFG, PLAN.points),
     threads: res("figures", "cpus_per_task")
     resources:
         mem_mb=res("figures", "mem_mb"),

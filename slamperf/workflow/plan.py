@@ -1,4 +1,4 @@
-"""What the Snakemake DAG needs to know at parse time, computed from the study config.
+"""The Snakemake planner: what the DAG needs to know at parse time, from the study config.
 
 Kept here (not in ``workflow/rules/common.smk``) so it is plain, tested Python: the study
 config validated with the section schemas (``kitti_root`` given on the command line folded
@@ -13,7 +13,7 @@ Preprocessing cache (``grid.cache``, on by default): one cache per primary backe
 table x model input size (``results/cache/<study>/<backend>/<H>x<W>``, built by the
 ``cache`` rule); the re-split tables hold the same frames and images, so it serves every
 split. The workflow sets ``train.cache`` for every point by one override given to
-``slamperf grid expand`` (:func:`plan` applies the same override, so both compute the same
+``slamperf grid expand`` (:func:`plan_study` applies the same override, so both compute the same
 point ids); a grid that varies the backend or the input size trains without a cache.
 """
 
@@ -27,17 +27,9 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from slamperf.config import config_hash, load_study
+from slamperf.config import config_hash
 from slamperf.errors import ConfigError, KittiFormatError, WorkflowError
-from slamperf.grid.expand import (
-    GridPoint,
-    GridSpec,
-    expand_grid,
-    load_spec,
-    set_dotted,
-    table_path,
-)
-from slamperf.tracking.needs import FIGURE_NEEDS, FREEZE_TAG
+from slamperf.grid.expand import GridPoint, expand_grid, grid_spec, set_dotted, table_path
 
 #: Folder names below ``results/``: fixed paths, one per stage.
 RESULTS = Path("results")
@@ -45,20 +37,6 @@ RESULTS = Path("results")
 
 #: Sections the whole DAG needs.
 WORKFLOW_SECTIONS = ("study", "data", "slam", "labels", "train")
-
-
-def study_config(
-    raw: Mapping[str, Any], source: str = "config", required: tuple[str, ...] = WORKFLOW_SECTIONS
-) -> dict[str, Any]:
-    """Validate a study config; a top-level ``kitti_root`` (from ``--config``) goes to data."""
-    data = copy.deepcopy(dict(raw))
-    root = data.pop("kitti_root", None)
-    if root is not None:
-        data.setdefault("data", {})["kitti_root"] = str(root)
-    try:
-        return load_study(data, required=required)
-    except ConfigError as err:
-        raise ConfigError(str(err).replace("<mapping>", source)) from err
 
 
 def check_kitti_root(root: str | Path, sequences: list[str], need_poses: bool = True) -> None:
@@ -79,14 +57,6 @@ def check_kitti_root(root: str | Path, sequences: list[str], need_poses: bool = 
             + ", ".join(problems[:6])
             + (" …" if len(problems) > 6 else "")
         )
-
-
-def grid_spec(config: Mapping[str, Any], source: str = "config") -> GridSpec:
-    """The study's grid: its ``grid.file`` or the inline product/hypotheses."""
-    section = config.get("grid") or {}
-    if "file" in section:
-        return load_spec(section["file"])
-    return GridSpec.from_dict(section, f"{source}: grid")
 
 
 @dataclass(frozen=True)
@@ -128,7 +98,7 @@ class Plan:
         return str(self.grid_dir / "configs" / f"{self.tables[table].id}.yaml")
 
 
-def plan(config: Mapping[str, Any], source: str = "config") -> Plan:
+def plan_study(config: Mapping[str, Any], source: str = "config") -> Plan:
     """Check the data and expand the grid of a validated study config."""
     study = config["study"]["name"]
     data = config["data"]
@@ -222,96 +192,3 @@ def rule_resources(config: Mapping[str, Any], group: str) -> dict[str, int]:
 def scaled(value: int, scale: float, attempt: int) -> int:
     """``value * scale**(attempt-1)``, rounded up: attempt 1 gets exactly ``value``."""
     return int(-(-value * scale ** (attempt - 1) // 1))
-
-
-def synth_args(config: Mapping[str, Any]) -> str:
-    """``slamperf synth`` flags from the data section (one sequence per data.sequences)."""
-    synth = config["data"]["synth"]
-    args = [f"--sequences {len(config['data']['sequences'])}", f"--seed {config['study']['seed']}"]
-    for key, value in synth.items():
-        args.append(f"--{key.replace('_', '-')} {value}")
-    return " ".join(args)
-
-
-def slam_args(config: Mapping[str, Any], backend: str) -> str:
-    """``slamperf slam run`` flags from the slam section (runtime, image, limits, options)."""
-    slam = config["slam"]
-    args = [
-        f"--runtime {slam['runtime']}",
-        f"--timeout {slam['timeout_s']}",
-        f"--cpus {slam['cpus']}",
-        f"--memory {slam['memory']}" if slam["memory"] else "--memory ''",
-        f"--user {slam['user']}",
-        f"--min-coverage {slam['min_coverage']}",
-        f"--seed {config['study']['seed']}",
-    ]
-    if backend in (slam.get("image") or {}):
-        args.append(f"--image {slam['image'][backend]}")
-    for key, value in (slam.get(backend) or {}).items():
-        if key in ("vocabulary", "trajectory"):
-            args.append(f"--{key} {value}")
-        elif isinstance(value, str | int | float | bool):
-            args.append(f"--option {key}={value}")
-    return " ".join(args)
-
-
-def point_tags(point: GridPoint) -> dict[str, str]:
-    """The MLflow tags the grid task gives this point's run (slamperf.grid.task.run_tags)."""
-    from slamperf.grid.manifest import ManifestRow
-    from slamperf.grid.task import run_tags
-
-    row = ManifestRow(point.index, point.id, point.hypothesis, Path(), Path(),
-                      dict(point.overrides), dict(point.tags))  # fmt: skip
-    return run_tags(row, point.config)
-
-
-def figure_where(config: Mapping[str, Any], points: list[GridPoint]) -> dict[str, str]:
-    """Tags every figure's runs must also have: the study's split when the grid has several."""
-    kinds = {p.config["labels"]["split"]["kind"] for p in points}
-    return {"slamperf.split": config["labels"]["split"]["kind"]} if len(kinds) > 1 else {}
-
-
-def figures_for(points: list[GridPoint], where: Mapping[str, str] | None = None) -> list[str]:
-    """The figures the grid's runs can feed, selected as ``slamperf figures`` selects runs.
-
-    Refuses a grid whose runs would make a figure ambiguous (two runs for a one-run figure,
-    or two runs of one freezing configuration in the loss curves): ``slamperf figures``
-    would fail on it after the whole grid has trained.
-    """
-    where = dict(where or {})
-    tagged = [(p, point_tags(p)) for p in points]
-    names = []
-    for name, need in FIGURE_NEEDS.items():
-        clash = {k: v for k, v in need.fixed.items() if where.get(k, v) != v}
-        if clash:
-            raise WorkflowError(f"{name}: figure tags {clash} contradict the selection {where}")
-        wanted = {**need.default, **where, **need.fixed}
-        hits = [(p, t) for p, t in tagged if all(t.get(k) == v for k, v in wanted.items())]
-        slots = [None] * len(hits) if need.one else [t.get(FREEZE_TAG) for _, t in hits]
-        if len(slots) != len(set(slots)):
-            points_ = ", ".join(f"{p.index} ({p.hypothesis})" for p, _ in hits)
-            raise WorkflowError(
-                f"{name}: grid points {points_} all match {wanted}; the figure needs one run "
-                f"{'in all' if need.one else 'per slamperf.freeze'} — tag them apart"
-            )
-        if hits:
-            names.append(name)
-    return names
-
-
-def figures_args(config: Mapping[str, Any], points: list[GridPoint]) -> str:
-    """``slamperf figures`` flags: the figures the grid feeds, on one split.
-
-    When the grid trains on several splits (random 80/20 and sequence-held-out), the figures
-    show the runs of the study's own ``labels.split.kind``; the results table has them all.
-    """
-    where = figure_where(config, points)
-    figures = figures_for(points, where)
-    if not figures:
-        raise WorkflowError(
-            "the grid feeds none of the paper's figures (slamperf.tracking.figures); "
-            f"it needs runs tagged as in {FIGURE_NEEDS}"
-        )
-    args = ["--only " + " ".join(figures)]
-    args += [f"--where {key}={value}" for key, value in where.items()]
-    return " ".join(args)

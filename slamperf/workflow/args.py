@@ -1,0 +1,109 @@
+"""Each stage's command-line flags as the rules pass them, from the validated study config.
+
+One function per stage whose flags come from config values (``synth``, ``slam run``,
+``figures``); the rules in ``workflow/rules/`` put them in their ``params``. Tested in
+tests/test_workflow.py and tests/test_figures.py against the real commands.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from slamperf.errors import WorkflowError
+from slamperf.grid.expand import GridPoint
+from slamperf.tracking.needs import FIGURE_NEEDS, FREEZE_TAG
+
+
+def synth_args(config: Mapping[str, Any]) -> str:
+    """``slamperf synth`` flags from the data section (one sequence per data.sequences)."""
+    synth = config["data"]["synth"]
+    args = [f"--sequences {len(config['data']['sequences'])}", f"--seed {config['study']['seed']}"]
+    for key, value in synth.items():
+        args.append(f"--{key.replace('_', '-')} {value}")
+    return " ".join(args)
+
+
+def slam_args(config: Mapping[str, Any], backend: str) -> str:
+    """``slamperf slam run`` flags from the slam section (runtime, image, limits, options)."""
+    slam = config["slam"]
+    args = [
+        f"--runtime {slam['runtime']}",
+        f"--timeout {slam['timeout_s']}",
+        f"--cpus {slam['cpus']}",
+        f"--memory {slam['memory']}" if slam["memory"] else "--memory ''",
+        f"--user {slam['user']}",
+        f"--min-coverage {slam['min_coverage']}",
+        f"--seed {config['study']['seed']}",
+    ]
+    if backend in (slam.get("image") or {}):
+        args.append(f"--image {slam['image'][backend]}")
+    for key, value in (slam.get(backend) or {}).items():
+        if key in ("vocabulary", "trajectory"):
+            args.append(f"--{key} {value}")
+        elif isinstance(value, str | int | float | bool):
+            args.append(f"--option {key}={value}")
+    return " ".join(args)
+
+
+def point_tags(point: GridPoint) -> dict[str, str]:
+    """The MLflow tags the grid task gives this point's run (slamperf.grid.task.run_tags)."""
+    from slamperf.grid.manifest import ManifestRow
+    from slamperf.grid.task import run_tags
+
+    row = ManifestRow(point.index, point.id, point.hypothesis, Path(), Path(),
+                      dict(point.overrides), dict(point.tags))  # fmt: skip
+    return run_tags(row, point.config)
+
+
+def figure_where(config: Mapping[str, Any], points: list[GridPoint]) -> dict[str, str]:
+    """Tags every figure's runs must also have: the study's split when the grid has several."""
+    kinds = {p.config["labels"]["split"]["kind"] for p in points}
+    return {"slamperf.split": config["labels"]["split"]["kind"]} if len(kinds) > 1 else {}
+
+
+def figures_for(points: list[GridPoint], where: Mapping[str, str] | None = None) -> list[str]:
+    """The figures the grid's runs can feed, selected as ``slamperf figures`` selects runs.
+
+    Refuses a grid whose runs would make a figure ambiguous (two runs for a one-run figure,
+    or two runs of one freezing configuration in the loss curves): ``slamperf figures``
+    would fail on it after the whole grid has trained.
+    """
+    where = dict(where or {})
+    tagged = [(p, point_tags(p)) for p in points]
+    names = []
+    for name, need in FIGURE_NEEDS.items():
+        clash = {k: v for k, v in need.fixed.items() if where.get(k, v) != v}
+        if clash:
+            raise WorkflowError(f"{name}: figure tags {clash} contradict the selection {where}")
+        wanted = {**need.default, **where, **need.fixed}
+        hits = [(p, t) for p, t in tagged if all(t.get(k) == v for k, v in wanted.items())]
+        slots = [None] * len(hits) if need.one else [t.get(FREEZE_TAG) for _, t in hits]
+        if len(slots) != len(set(slots)):
+            points_ = ", ".join(f"{p.index} ({p.hypothesis})" for p, _ in hits)
+            raise WorkflowError(
+                f"{name}: grid points {points_} all match {wanted}; the figure needs one run "
+                f"{'in all' if need.one else 'per slamperf.freeze'} — tag them apart"
+            )
+        if hits:
+            names.append(name)
+    return names
+
+
+def figures_args(config: Mapping[str, Any], points: list[GridPoint]) -> str:
+    """``slamperf figures`` flags: the figures the grid feeds, on one split.
+
+    When the grid trains on several splits (random 80/20 and sequence-held-out), the figures
+    show the runs of the study's own ``labels.split.kind``; the results table has them all.
+    """
+    where = figure_where(config, points)
+    figures = figures_for(points, where)
+    if not figures:
+        raise WorkflowError(
+            "the grid feeds none of the paper's figures (slamperf.tracking.figures); "
+            f"it needs runs tagged as in {FIGURE_NEEDS}"
+        )
+    args = ["--only " + " ".join(figures)]
+    args += [f"--where {key}={value}" for key, value in where.items()]
+    return " ".join(args)
