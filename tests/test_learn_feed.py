@@ -23,15 +23,16 @@ from slamperf.learn import freezing
 from slamperf.learn.config import parse_train_config
 from slamperf.learn.data import load_splits
 from slamperf.learn.feed import EpochBatches, Feed, StepMeter, epoch_batches
+from slamperf.learn.profile import profile_training
+from slamperf.learn.state import Run
 from slamperf.learn.targets import Targets
 from slamperf.learn.train import (
     REQUEUE_EXIT_CODE,
-    _build,
-    _StopFlag,
-    _train_loader,
+    StopFlag,
     build_datasets,
-    profile_training,
+    build_state,
     torch_settings,
+    train_loader,
     train_one_epoch,
 )
 
@@ -116,17 +117,16 @@ def _profile_epoch(table: Path, dataset_wrapper, steps: int = 2) -> dict:
     cfg = parse_train_config(tiny_config(table))  # new-only: the heads train, a short step
     splits = load_splits(cfg.table, cfg.K)
     feed = Feed.for_device(CPU, 0, amp=False)
-    model, optimizer, _, scaler = _build(cfg, feed, None)
-    freezing.apply(model, freezing.trainable_groups(cfg.freeze.schedule, 0, cfg.freeze.every))
+    state = build_state(cfg, feed, None)
+    freezing.apply(state.model, freezing.trainable_groups(cfg.freeze.schedule, 0, cfg.freeze.every))
     targets = Targets.fit(cfg.model.formulation, cfg.K, splits.train)
     dataset = dataset_wrapper(build_datasets(cfg, splits)["train"])
+    run = Run(cfg, Path("unused"), splits, {"train": dataset}, feed, targets)
     meter = StepMeter(CPU, steps, warmup=1)
-    running = [0.0, 0.0]
     with torch_settings(cfg, CPU):  # one thread, as the config says
-        next_step = train_one_epoch(model, _train_loader(cfg, feed, dataset), optimizer, scaler,
-                                    cfg, targets, feed, 0, 0, _StopFlag(), running, meter)  # fmt: skip
-    assert next_step == 1 + steps  # the meter stops the epoch (4 batches) once it is full
-    assert running[1] == 4 * (1 + steps)
+        done = train_one_epoch(state, train_loader(cfg, feed, dataset), run, StopFlag(), meter)
+    assert not done and state.step == 1 + steps  # the meter stops the epoch (4 batches) when full
+    assert state.running[1] == 4 * (1 + steps)
     return meter.profile().as_dict()
 
 

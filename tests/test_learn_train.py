@@ -22,7 +22,7 @@ from learn_tables import TEST_SIZE, make_table, tiny_config
 from slamperf.cache.cache import PreprocessParams, build_cache
 from slamperf.cli import main
 from slamperf.errors import ConfigError, DatasetError, TrainingError
-from slamperf.learn.train import REQUEUE_EXIT_CODE, _StopFlag, train
+from slamperf.learn.train import REQUEUE_EXIT_CODE, StopFlag, train
 
 REPO = Path(__file__).resolve().parents[1]
 HEAD_METRICS = ["loss", "accuracy", "macro_f1", "kappa", "mae", "spearman"]
@@ -246,7 +246,7 @@ def test_the_default_network_learns_a_learnable_table(tmp_path) -> None:
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGUSR1])
 def test_stop_signals_set_the_flag_and_handlers_come_back(signum) -> None:
     before = signal.getsignal(signum)
-    flag = _StopFlag()
+    flag = StopFlag()
     with flag.installed():
         os.kill(os.getpid(), signum)
         time.sleep(0.01)  # the handler runs between bytecodes of the main thread

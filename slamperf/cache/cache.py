@@ -280,8 +280,9 @@ def build_sequence(
     height, width = params.size
     todo: list[int] = []
     with atomic_path(seq_dir / name) as tmp:
-        out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.uint8,
-                                        shape=(len(sources), 2, height, width))  # fmt: skip
+        out = np.lib.format.open_memmap(
+            tmp, mode="w+", dtype=np.uint8, shape=(len(sources), 2, height, width)
+        )
         for i, key in enumerate(keys):
             j = reusable.get(json.dumps(key))
             if j is None:

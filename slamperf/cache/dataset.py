@@ -48,9 +48,14 @@ class CachedStereoDataset(Dataset):
         self.row = np.empty(len(frame), np.int64)  # row within that sequence's array
         lookup = {s: _frame_rows(c) for s, c in caches.items()}
         for i, (seq, fr, left, right) in enumerate(
-            zip(frame["sequence"].astype(str), frame["frame"], frame["image_0"], frame["image_1"],
-                strict=True)
-        ):  # fmt: skip
+            zip(
+                frame["sequence"].astype(str),
+                frame["frame"],
+                frame["image_0"],
+                frame["image_1"],
+                strict=True,
+            )
+        ):
             cache = caches[seq]
             j = lookup[seq].get(int(fr))
             if j is None:

@@ -48,8 +48,11 @@ def _expand(args: argparse.Namespace) -> int:
 def _submit(args: argparse.Namespace) -> int:
     from slamperf.grid.submit import SubmitOptions, Tracking, submit_grid
 
-    extra = [f"{flag}={getattr(args, name)}" for name, flag in RESOURCE_FLAGS.items()
-             if getattr(args, name) is not None]  # fmt: skip
+    extra = [
+        f"{flag}={getattr(args, name)}"
+        for name, flag in RESOURCE_FLAGS.items()
+        if getattr(args, name) is not None
+    ]
     for chunk in args.sbatch_arg:
         extra.extend(shlex.split(chunk))
     options = SubmitOptions(
@@ -123,15 +126,27 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sub = grid.add_subparsers(dest="grid_command", metavar="ACTION", required=True)
 
     p = sub.add_parser("expand", help="write a manifest: one row per grid configuration")
-    p.add_argument("grid", nargs="?", type=Path,
-                   help="grid file (product + hypotheses); default: the base config's grid")  # fmt: skip
+    p.add_argument(
+        "grid",
+        nargs="?",
+        type=Path,
+        help="grid file (product + hypotheses); default: the base config's grid",
+    )
     p.add_argument("--base", type=Path, required=True, help="study config the grid varies")
     p.add_argument("--out", type=Path, required=True, help="manifest.csv or manifest.parquet")
     p.add_argument("--runs", type=Path, help="folder of the runs (default: OUT's folder/runs)")
-    p.add_argument("--tables", type=Path,
-                   help="set train.table to TABLES/<labels hash>/table.parquet per point")  # fmt: skip
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a base config value (YAML), e.g. data.kitti_root=/data")  # fmt: skip
+    p.add_argument(
+        "--tables",
+        type=Path,
+        help="set train.table to TABLES/<labels hash>/table.parquet per point",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a base config value (YAML), e.g. data.kitti_root=/data",
+    )
     p.set_defaults(func=_expand)
 
     p = sub.add_parser("submit", help="submit unfinished rows as ONE sbatch --array and wait")
@@ -142,8 +157,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--job-name", default="slamperf-grid")
     for name, flag in RESOURCE_FLAGS.items():
         p.add_argument(flag.replace("_", "-"), dest=name, help=f"sbatch {flag}")
-    p.add_argument("--sbatch-arg", action="append", default=[],
-                   help="more sbatch options, e.g. '--qos=normal' (repeatable)")  # fmt: skip
+    p.add_argument(
+        "--sbatch-arg",
+        action="append",
+        default=[],
+        help="more sbatch options, e.g. '--qos=normal' (repeatable)",
+    )
     p.add_argument("--tracking-uri", help="MLflow store; created with the experiment first")
     p.add_argument("--experiment", help="MLflow experiment name")
     p.add_argument("--poll-seconds", type=float, default=10.0)

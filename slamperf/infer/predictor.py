@@ -192,8 +192,9 @@ class Predictor:
             if image.shape == (height, width):
                 self._batch[0, i] = image
             else:
-                cv2.resize(image, (width, height), dst=self._batch[0, i],
-                           interpolation=cv2.INTER_AREA)  # fmt: skip
+                cv2.resize(
+                    image, (width, height), dst=self._batch[0, i], interpolation=cv2.INTER_AREA
+                )
         return self.runner(self._batch)[0].copy()
 
     def predict_pairs(self, pairs: np.ndarray) -> np.ndarray:

@@ -179,8 +179,10 @@ class NegligibleRule:
         return out
 
     def as_dict(self) -> dict[str, Any]:
-        return {"min_agreement": self.min_agreement,
-                "max_abs_delta": {m: self.bound(m) for m in COMPARED}}  # fmt: skip
+        return {
+            "min_agreement": self.min_agreement,
+            "max_abs_delta": {m: self.bound(m) for m in COMPARED},
+        }
 
 
 RULE = NegligibleRule()

@@ -117,8 +117,10 @@ def labelled_splits(table: Path, info: ModelInfo, cache: Path | None) -> tuple[D
     """The table's train and val splits at the model's input size (from the cache if given)."""
     splits = load_splits(Path(table), info.K)
     if cache is not None:
-        return tuple(CachedStereoDataset(f, cache, info.input_size, info.K)
-                     for f in (splits.train, splits.val))  # fmt: skip
+        return tuple(
+            CachedStereoDataset(f, cache, info.input_size, info.K)
+            for f in (splits.train, splits.val)
+        )
     return StereoDataset(splits.train, info.input_size), StereoDataset(splits.val, info.input_size)
 
 

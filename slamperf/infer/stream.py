@@ -38,8 +38,9 @@ def predict_sequence(predictor: Predictor, sequence_dir: Path, out: Path) -> pd.
     probs = np.empty((len(lefts), 2, K), np.float32)
     latency = np.empty(len(lefts))
     decode = np.empty(len(lefts))
-    for i, (lp, rp) in enumerate(tqdm(list(zip(lefts, rights, strict=True)), desc="predict",
-                                      unit="frame", disable=None)):  # fmt: skip
+    for i, (lp, rp) in enumerate(
+        tqdm(list(zip(lefts, rights, strict=True)), desc="predict", unit="frame", disable=None)
+    ):
         t0 = time.perf_counter()
         left, right = kitti.load_image(lp), kitti.load_image(rp)
         t1 = time.perf_counter()

@@ -14,7 +14,8 @@ from slamperf.config import read_yaml
 from slamperf.errors import ConfigError
 from slamperf.learn import weights
 from slamperf.learn.config import Arch
-from slamperf.learn.train import TrainingInterrupted, profile_training, train
+from slamperf.learn.profile import profile_training
+from slamperf.learn.train import TrainingInterrupted, train
 
 log = logging.getLogger(__name__)
 
@@ -47,15 +48,21 @@ def _evaluate(args: argparse.Namespace) -> int:
         raise ConfigError("evaluate: --tracking-uri and --experiment go together")
     run_id = None
     if args.tracking_uri:  # found before the work, so a wrong store fails fast
-        run_id = find_training_run(args.tracking_uri, args.experiment, args.run_dir,
-                                   run_id=args.run_id, config_hash=args.config_hash)  # fmt: skip
+        run_id = find_training_run(
+            args.tracking_uri,
+            args.experiment,
+            args.run_dir,
+            run_id=args.run_id,
+            config_hash=args.config_hash,
+        )
     evaluation = evaluate_run(args.run_dir, args.out, table=args.table)
     if run_id:
         log_evaluation(args.tracking_uri, run_id, evaluation)
     split = evaluation.split
     summary = {k: v for k, v in evaluation.record.items() if k.startswith(f"{split}.")}
-    print(json.dumps({"split": split, "mlflow_run_id": run_id, **summary}, indent=1,
-                     sort_keys=True))  # fmt: skip
+    print(
+        json.dumps({"split": split, "mlflow_run_id": run_id, **summary}, indent=1, sort_keys=True)
+    )
     return 0
 
 

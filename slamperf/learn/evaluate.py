@@ -45,7 +45,7 @@ from slamperf.learn.config import Formulation, TrainConfig, parse_train_config
 from slamperf.learn.data import Splits, load_splits
 from slamperf.learn.model import build_model
 from slamperf.learn.targets import Targets
-from slamperf.learn.train import build_datasets, device_for, model_identity, torch_settings
+from slamperf.learn.train import build_datasets, device_for, torch_settings
 from slamperf.learn.train import evaluate as evaluate_split
 
 log = logging.getLogger(__name__)
@@ -108,7 +108,7 @@ def _targets(ckpt: Mapping[str, Any], K: int, path: Path) -> Targets:
 
 def _final_model(cfg: TrainConfig, path: Path) -> tuple[torch.nn.Module, Targets]:
     """The model as training left it after its last epoch (not a mid-epoch checkpoint)."""
-    ckpt = checkpoint.load(path, model_identity(cfg))
+    ckpt = checkpoint.load(path, checkpoint.model_identity(cfg))
     if (ckpt.get("epoch"), ckpt.get("step")) != (cfg.epochs, 0):
         raise TrainingError(
             f"{path}: checkpoint is at epoch {ckpt.get('epoch')} step {ckpt.get('step')}; "
@@ -210,8 +210,13 @@ def evaluate_run(
     write_text(path, json.dumps(record, indent=1, sort_keys=True) + "\n")
     log.info(
         "%s: %s (%d frames) t.kappa %.3f r.kappa %.3f -> %s",
-        run_dir, split, len(frame), record[f"{split}.t.kappa"], record[f"{split}.r.kappa"], path,
-    )  # fmt: skip
+        run_dir,
+        split,
+        len(frame),
+        record[f"{split}.t.kappa"],
+        record[f"{split}.r.kappa"],
+        path,
+    )
     return Evaluation(record, [*files, path])
 
 

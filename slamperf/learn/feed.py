@@ -98,8 +98,14 @@ class Feed:
     def for_device(cls, device: torch.device, workers: int, amp: bool) -> Feed:
         """Everything on for CUDA (amp if asked); off on CPU, where exact results matter more."""
         cuda = device.type == "cuda"
-        return cls(device, workers, pin_memory=cuda, non_blocking=cuda, channels_last=cuda,
-                   amp=cuda and amp)  # fmt: skip
+        return cls(
+            device,
+            workers,
+            pin_memory=cuda,
+            non_blocking=cuda,
+            channels_last=cuda,
+            amp=cuda and amp,
+        )
 
     @property
     def persistent_workers(self) -> bool:
@@ -210,5 +216,12 @@ class StepMeter:
         cuda = self.device.type == "cuda"
         peak = torch.cuda.max_memory_allocated(self.device) / 2**20 if cuda else None
         name = torch.cuda.get_device_name(self.device) if cuda else "cpu"
-        return StepProfile(name, self.seen - self.warmup, self.warmup, self.samples,
-                           self.data_wait_s, self.compute_s, peak)  # fmt: skip
+        return StepProfile(
+            name,
+            self.seen - self.warmup,
+            self.warmup,
+            self.samples,
+            self.data_wait_s,
+            self.compute_s,
+            peak,
+        )

@@ -1,15 +1,21 @@
 """Training loop: ``train(config, run_dir, observers=()) -> result`` (docs/design.md contract).
 
-Layout as in torchvision's reference script: :func:`train_one_epoch`, :func:`evaluate`,
-:func:`train`. A run directory holds ``config.resolved.yaml`` (written first),
-``checkpoint.pt`` (after every epoch, and on SIGTERM/SIGUSR1 mid-epoch), ``history.jsonl``
-(one JSON object of metrics per finished epoch) and ``result.json`` (written last).
+Layout as in torchvision's reference script (references/classification/train.py):
+:func:`train_one_epoch`, :func:`evaluate`, checkpoint save/load and :func:`train` as its
+``main``. Two small objects (:mod:`slamperf.learn.state`) carry what those pass around:
+:class:`~slamperf.learn.state.Run` (fixed for the run: config, data, device feed, targets)
+and :class:`~slamperf.learn.state.TrainState` (what changes: model, optimiser, scheduler,
+AMP scaler, position, running loss, time spent; what a checkpoint holds).
+
+A run directory holds ``config.resolved.yaml`` (written first), ``checkpoint.pt`` (after
+every epoch, and on SIGTERM/SIGUSR1 mid-epoch), ``history.jsonl`` (one JSON object of metrics
+per finished epoch) and ``result.json`` (written last).
 
 Input: the label table's PNGs, or with ``train.cache`` the preprocessing cache (checked,
 see :func:`build_datasets`); batches reach the device as uint8 through
 :class:`slamperf.learn.feed.Feed` (the CUDA path: pinned memory, non-blocking copies,
-channels_last, AMP, persistent workers). :func:`profile_training` (``slamperf train
---profile-steps N``) times data wait vs compute of the same loop into ``profile.json``.
+channels_last, AMP, persistent workers). ``slamperf train --profile-steps N`` times data wait
+vs compute of the same loop (:mod:`slamperf.learn.profile`).
 
 Exactness: the batch order of epoch e is a permutation drawn from a generator seeded by
 (seed, e), augmentation draws from one seeded by (seed, e, step), and the checkpoint keeps
@@ -31,7 +37,6 @@ import json
 import logging
 import signal
 import threading
-import time
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -56,11 +61,16 @@ from slamperf.learn.metrics import class_metrics
 from slamperf.learn.model import StereoNet, build_model
 from slamperf.learn.observer import TrainingObserver
 from slamperf.learn.optim import build_optimizer, build_scheduler
+from slamperf.learn.state import CHECKPOINT, Run, TrainState, clock
 from slamperf.learn.targets import Targets
 
 log = logging.getLogger(__name__)
 
 REQUEUE_EXIT_CODE = 75
+HISTORY, RESULT, RESOLVED = "history.jsonl", "result.json", "config.resolved.yaml"
+
+Metrics = dict[str, float]
+Matrices = dict[str, list[list[float]]]
 
 
 class TrainingInterrupted(TrainingError):
@@ -69,14 +79,14 @@ class TrainingInterrupted(TrainingError):
     exit_code = REQUEUE_EXIT_CODE
 
 
-class _StopFlag:
+class StopFlag:
     """Set by SIGTERM/SIGUSR1 while installed; checked between batches."""
 
     def __init__(self) -> None:
         self.signal: int | None = None
 
     @contextlib.contextmanager
-    def installed(self) -> Iterator[_StopFlag]:
+    def installed(self) -> Iterator[StopFlag]:
         if threading.current_thread() is not threading.main_thread():
             yield self  # signals are delivered to the main thread only; nothing to catch
             return
@@ -124,58 +134,53 @@ def build_datasets(cfg: TrainConfig, splits: Splits) -> dict[str, Dataset]:
 
 
 def train_one_epoch(
-    model: StereoNet,
+    state: TrainState,
     loader: DataLoader,
-    optimizer: torch.optim.Optimizer,
-    scaler: torch.amp.GradScaler,
-    cfg: TrainConfig,
-    targets: Targets,
-    feed: Feed,
-    epoch: int,
-    start_step: int,
-    stop: _StopFlag,
-    running: list[float],
+    run: Run,
+    stop: StopFlag,
     meter: StepMeter | None = None,
-) -> int | None:
-    """Train batches ``start_step..`` of ``epoch``; None when done, else the next step to run.
+) -> bool:
+    """Train the batches of ``state.epoch`` from ``state.step`` on; True when it is done.
 
     ``loader`` iterates an :class:`EpochBatches` (re-pointed here to this epoch).
-    ``running`` = [sum of batch losses x batch size, samples] is updated in place so a
-    stopped epoch's running loss survives in the checkpoint. ``meter`` (profiling) times
-    each step and stops the epoch once it has seen enough steps.
+    ``state.step`` and ``state.running`` follow every batch, so when a stop signal (or a
+    full ``meter``, when profiling) ends the epoch early they say where to resume.
     """
+    cfg, feed, model = run.cfg, run.feed, state.model
     model.train()
     batches: EpochBatches = loader.batch_sampler  # type: ignore[assignment]
-    batches.set_epoch(epoch, start_step)
+    batches.set_epoch(state.epoch, state.step)
     weights_ = (cfg.loss.weight_t, cfg.loss.weight_r)
-    bar = tqdm(loader, desc=f"epoch {epoch}", initial=start_step, total=batches.total, disable=None)
+    bar = tqdm(
+        loader, desc=f"epoch {state.epoch}", initial=state.step, total=batches.total, disable=None
+    )
     if meter is not None:
         meter.begin()
-    for step, (pair, classes, errors) in enumerate(bar, start=start_step):
+    for step, (pair, classes, errors) in enumerate(bar, start=state.step):
         pair = feed.batch(pair)
-        target = feed.to(targets.target(classes, errors))
+        target = feed.to(run.targets.target(classes, errors))
         if meter is not None:
             meter.data_ready()
         if cfg.augment.enabled:
-            gen = torch.Generator().manual_seed(seed_for(cfg.seed, epoch, step, 7))
+            gen = torch.Generator().manual_seed(seed_for(cfg.seed, state.epoch, step, 7))
             pair = augment(pair, cfg.augment, gen)
         with torch.autocast(device_type=feed.device.type, enabled=feed.amp):
             loss, _ = total_loss(cfg.loss.kind, model(pair), target, weights_)
-        optimizer.zero_grad(set_to_none=True)
-        scaler.scale(loss).backward()
-        scaler.step(optimizer)
-        scaler.update()
+        state.optimizer.zero_grad(set_to_none=True)
+        state.scaler.scale(loss).backward()
+        state.scaler.step(state.optimizer)
+        state.scaler.update()
         value = loss.item()
-        running[0] += value * len(pair)
-        running[1] += len(pair)
-        log.debug("epoch %d step %d loss %.5f", epoch, step, value)
+        state.running[0] += value * len(pair)
+        state.running[1] += len(pair)
+        state.step = step + 1
+        log.debug("epoch %d step %d loss %.5f", state.epoch, step, value)
         if meter is not None:
             meter.step_done(len(pair))
-        if (stop.signal is not None or (meter is not None and meter.full)) and (
-            step + 1 < batches.total
-        ):
-            return step + 1
-    return None
+        stopping = stop.signal is not None or (meter is not None and meter.full)
+        if stopping and state.step < batches.total:
+            return False
+    return True
 
 
 @torch.no_grad()
@@ -186,7 +191,7 @@ def evaluate(
     targets: Targets,
     device: torch.device,
     split: str,
-) -> tuple[dict[str, float], dict[str, list[list[float]]]]:
+) -> tuple[Metrics, Matrices]:
     """Metrics ``{split}.{head}.*`` and ``{split}.loss`` of ``dataset`` in eval mode."""
     model.eval()
     n = len(dataset)
@@ -204,8 +209,8 @@ def evaluate(
         truth.append(classes.numpy())
     all_probs, all_truth = np.concatenate(probs), np.concatenate(truth)
     head_loss /= n
-    metrics: dict[str, float] = {f"{split}.loss": float(np.dot(weights_, head_loss))}
-    matrices: dict[str, list[list[float]]] = {}
+    metrics: Metrics = {f"{split}.loss": float(np.dot(weights_, head_loss))}
+    matrices: Matrices = {}
     for h, head in enumerate(HEADS):
         values, mats = class_metrics(all_truth[:, h], all_probs[:, h], cfg.K)
         metrics[f"{split}.{head}.loss"] = float(head_loss[h])
@@ -214,15 +219,16 @@ def evaluate(
     return metrics, matrices
 
 
-def model_identity(cfg: TrainConfig) -> dict[str, Any]:
-    """What a checkpoint must match to be loaded for ``cfg`` (architecture, heads, input)."""
-    m = cfg.model
-    return {
-        "arch": m.arch.value,
-        "K": cfg.K,
-        "formulation": m.formulation.value,
-        "input_size": list(m.input_size),
-    }
+def _evaluate_train_val(state: TrainState, run: Run) -> tuple[Metrics, Matrices]:
+    metrics: Metrics = {}
+    matrices: Matrices = {}
+    for name in ("train", "val"):
+        m, mats = evaluate(
+            state.model, run.datasets[name], run.cfg, run.targets, run.feed.device, name
+        )
+        metrics.update(m)
+        matrices.update(mats)
+    return metrics, matrices
 
 
 @contextlib.contextmanager
@@ -244,6 +250,34 @@ def torch_settings(cfg: TrainConfig, device: torch.device) -> Iterator[None]:
         torch.set_num_threads(threads)
         torch.use_deterministic_algorithms(deterministic)
         torch.backends.cudnn.benchmark = benchmark
+
+
+def pretrained_state(cfg: TrainConfig) -> dict[str, torch.Tensor] | None:
+    """The ImageNet weights ``model.pretrained`` asks for (read before any step), else None."""
+    if not cfg.model.pretrained:
+        return None
+    return weights.load_state(cfg.model.arch, cfg.model.weights)
+
+
+def build_state(
+    cfg: TrainConfig, feed: Feed, pretrained: Mapping[str, torch.Tensor] | None
+) -> TrainState:
+    """Seeded model (on the device, channels_last on CUDA), optimiser, scheduler, AMP scaler."""
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed % 2**32)
+    model = build_model(
+        cfg.model.arch, cfg.K, cfg.model.formulation, cfg.model.conv1_init, pretrained
+    )
+    model = feed.model(model)
+    optimizer = build_optimizer(model, cfg.optim)
+    scheduler = build_scheduler(optimizer, cfg.optim, cfg.epochs)
+    scaler = torch.amp.GradScaler(feed.device.type, enabled=feed.amp)
+    return TrainState(model, optimizer, scheduler, scaler)  # type: ignore[arg-type]
+
+
+def train_loader(cfg: TrainConfig, feed: Feed, dataset: Dataset) -> DataLoader:
+    """One loader for the whole run, so its workers (if any) persist across epochs."""
+    return feed.loader(dataset, EpochBatches(len(dataset), cfg.batch_size, cfg.seed), cfg.seed)
 
 
 def _read_history(path: Path, before_epoch: int) -> list[dict[str, Any]]:
@@ -273,7 +307,7 @@ def train(
     """
     cfg = parse_train_config(config)
     run_dir = Path(run_dir)
-    ckpt_path, result_path = run_dir / "checkpoint.pt", run_dir / "result.json"
+    ckpt_path, result_path = run_dir / CHECKPOINT, run_dir / RESULT
     if result_path.exists():
         if resume:
             log.info("%s: run already finished; returning its result", run_dir)
@@ -286,228 +320,107 @@ def train(
     splits = load_splits(cfg.table, cfg.K, cfg.fold)
     datasets = build_datasets(cfg, splits)
     device = device_for(cfg)
-    identity = model_identity(cfg)
-    ckpt = checkpoint.load(ckpt_path, identity) if ckpt_path.exists() else None
-    pretrained = _pretrained(cfg)
-    with torch_settings(cfg, device):
-        feed = Feed.for_device(device, cfg.workers, cfg.amp)
-        model, optimizer, scheduler, scaler = _build(cfg, feed, pretrained)
-        return _run(cfg, run_dir, observers, splits, datasets, feed, identity, ckpt, model,
-                    optimizer, scheduler, scaler)  # fmt: skip
-
-
-def _pretrained(cfg: TrainConfig) -> dict[str, torch.Tensor] | None:
-    if not cfg.model.pretrained:
-        return None
-    return weights.load_state(cfg.model.arch, cfg.model.weights)
-
-
-def _build(
-    cfg: TrainConfig, feed: Feed, pretrained: Mapping[str, torch.Tensor] | None
-) -> tuple[StereoNet, torch.optim.Optimizer, torch.optim.lr_scheduler.LRScheduler,
-           torch.amp.GradScaler]:  # fmt: skip
-    """Seeded model (on the device, channels_last on CUDA), optimiser, scheduler, AMP scaler."""
-    torch.manual_seed(cfg.seed)
-    np.random.seed(cfg.seed % 2**32)
-    model = build_model(
-        cfg.model.arch, cfg.K, cfg.model.formulation, cfg.model.conv1_init, pretrained
+    ckpt = (
+        checkpoint.load(ckpt_path, checkpoint.model_identity(cfg)) if ckpt_path.exists() else None
     )
-    model = feed.model(model)
-    optimizer = build_optimizer(model, cfg.optim)
-    scheduler = build_scheduler(optimizer, cfg.optim, cfg.epochs)
-    scaler = torch.amp.GradScaler(feed.device.type, enabled=feed.amp)
-    return model, optimizer, scheduler, scaler  # type: ignore[return-value]
-
-
-def _train_loader(cfg: TrainConfig, feed: Feed, dataset: Dataset) -> DataLoader:
-    """One loader for the whole run, so its workers (if any) persist across epochs."""
-    return feed.loader(dataset, EpochBatches(len(dataset), cfg.batch_size, cfg.seed), cfg.seed)
-
-
-def profile_training(
-    config: Mapping[str, Any], run_dir: str | Path, steps: int, warmup: int = 1
-) -> dict[str, Any]:
-    """Time ``steps`` steps of the configured training (after ``warmup``): data wait vs compute.
-
-    The same loop, loader, device path and epoch-0 freezing stage as :func:`train`; nothing
-    is checkpointed. Writes ``run_dir/profile.json`` and returns it. Steps run on into
-    later epochs when one epoch has fewer batches.
-    """
-    if steps < 1 or warmup < 0:
-        raise TrainingError(f"--profile-steps {steps}: expected >= 1 (warm-up {warmup} >= 0)")
-    cfg = parse_train_config(config)
-    splits = load_splits(cfg.table, cfg.K, cfg.fold)
-    dataset = build_datasets(cfg, splits)["train"]
-    device = device_for(cfg)
-    pretrained = _pretrained(cfg)
+    pretrained = pretrained_state(cfg)
     with torch_settings(cfg, device):
         feed = Feed.for_device(device, cfg.workers, cfg.amp)
-        model, optimizer, _, scaler = _build(cfg, feed, pretrained)
+        state = build_state(cfg, feed, pretrained)
+        write_text(run_dir / RESOLVED, yaml.safe_dump(cfg.resolved, sort_keys=True))
         targets = Targets.fit(cfg.model.formulation, cfg.K, splits.train)
-        freezing.apply(model, freezing.trainable_groups(cfg.freeze.schedule, 0, cfg.freeze.every))
-        loader = _train_loader(cfg, feed, dataset)
-        meter, epoch = StepMeter(device, steps, warmup), 0
-        while not meter.full:
-            train_one_epoch(model, loader, optimizer, scaler, cfg, targets, feed, epoch, 0,
-                            _StopFlag(), [0.0, 0.0], meter)  # fmt: skip
-            epoch += 1
-    profile = {
-        **meter.profile().as_dict(),
-        "batch_size": cfg.batch_size,
-        "input_size": list(cfg.model.input_size),
-        "workers": cfg.workers,
-        "source": "cache" if cfg.cache else "png",
-        "feed": {k: getattr(feed, k) for k in ("pin_memory", "non_blocking", "channels_last",
-                                               "amp", "persistent_workers")},
-    }  # fmt: skip
-    write_text(Path(run_dir) / "profile.json", json.dumps(profile, indent=1, sort_keys=True) + "\n")
-    return profile
+        run = Run(cfg, run_dir, splits, datasets, feed, targets)
+        if ckpt is not None:
+            checkpoint.restore_state(state, ckpt)
+            log.info("resuming %s at epoch %d step %d", run_dir, state.epoch, state.step)
+        return _train_epochs(state, run, observers)
 
 
-def _run(
-    cfg: TrainConfig,
-    run_dir: Path,
-    observers: Sequence[TrainingObserver],
-    splits: Splits,
-    datasets: Mapping[str, Dataset],
-    feed: Feed,
-    identity: dict[str, Any],
-    ckpt: dict[str, Any] | None,
-    model: StereoNet,
-    optimizer: torch.optim.Optimizer,
-    scheduler: torch.optim.lr_scheduler.LRScheduler,
-    scaler: torch.amp.GradScaler,
+def _train_epochs(
+    state: TrainState, run: Run, observers: Sequence[TrainingObserver]
 ) -> dict[str, Any]:
-    ckpt_path, history_path = run_dir / "checkpoint.pt", run_dir / "history.jsonl"
-    resolved = cfg.resolved
-    write_text(run_dir / "config.resolved.yaml", yaml.safe_dump(resolved, sort_keys=True))
-    targets = Targets.fit(cfg.model.formulation, cfg.K, splits.train)
-    first_epoch, step, running, spent = 0, 0, [0.0, 0.0], [0.0, 0.0]
-    if ckpt is not None:
-        model.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        scheduler.load_state_dict(ckpt["scheduler"])
-        scaler.load_state_dict(ckpt["scaler"])
-        first_epoch, step = ckpt["epoch"], ckpt["step"]
-        running, spent = ckpt["running"], ckpt["spent"]
-        checkpoint.set_rng_state(ckpt["rng"])
-        log.info("resuming %s at epoch %d step %d", run_dir, first_epoch, step)
-    history = _read_history(history_path, first_epoch)
+    """Epochs ``state.epoch..`` with a checkpoint after each (and on a stop signal)."""
+    cfg, history_path = run.cfg, run.run_dir / HISTORY
+    history = _read_history(history_path, state.epoch)
     for obs in observers:
-        obs.on_start(resolved, run_dir)
-    started = (time.process_time(), time.perf_counter())
-
-    def save(epoch_: int, step_: int) -> None:
-        now = (
-            time.process_time() - started[0] + spent[0],
-            time.perf_counter() - started[1] + spent[1],
-        )
-        checkpoint.save(ckpt_path, {
-            "model": model.state_dict(), "optimizer": optimizer.state_dict(),
-            "scheduler": scheduler.state_dict(), "scaler": scaler.state_dict(),
-            "epoch": epoch_, "step": step_, "running": list(running), "spent": list(now),
-            "config": resolved, "identity": identity, "targets": targets.as_dict(),
-        })  # fmt: skip
-
-    loader = _train_loader(cfg, feed, datasets["train"])
-    stop = _StopFlag()
-    metrics: dict[str, float] = {}
-    matrices: dict[str, list[list[float]]] = {}
+        obs.on_start(cfg.resolved, run.run_dir)
+    state.started = clock()
+    loader = train_loader(cfg, run.feed, run.datasets["train"])
+    stop = StopFlag()
+    metrics: Metrics = {}
+    matrices: Matrices = {}
     with stop.installed():
-        for epoch in range(first_epoch, cfg.epochs):
+        while state.epoch < cfg.epochs:
+            epoch = state.epoch
             trainable = freezing.trainable_groups(cfg.freeze.schedule, epoch, cfg.freeze.every)
-            count = freezing.apply(model, trainable)
-            log.info(
-                "epoch %d: training %s (%d parameters)",
-                epoch,
-                sorted(g.value for g in trainable),
-                count,
-            )
-            next_step = train_one_epoch(model, loader, optimizer, scaler, cfg, targets, feed,
-                                        epoch, step, stop, running)  # fmt: skip
-            if next_step is not None:
-                save(epoch, next_step)
+            count = freezing.apply(state.model, trainable)
+            groups = sorted(g.value for g in trainable)
+            log.info("epoch %d: training %s (%d parameters)", epoch, groups, count)
+            if not train_one_epoch(state, loader, run, stop):
+                checkpoint.save_state(state, run)
                 raise TrainingInterrupted(
-                    f"stopped by signal {stop.signal} in epoch {epoch} before step {next_step}; "
-                    f"checkpoint {ckpt_path}; rerun with --resume"
+                    f"stopped by signal {stop.signal} in epoch {epoch} before step {state.step}; "
+                    f"checkpoint {run.checkpoint_path}; rerun with --resume"
                 )
-            scheduler.step()
-            metrics, matrices = {}, {}
-            for name in ("train", "val"):
-                m, mats = evaluate(model, datasets[name], cfg, targets, feed.device, name)
-                metrics.update(m)
-                matrices.update(mats)
-            metrics["train.running_loss"] = running[0] / max(running[1], 1)
-            step, running = 0, [0.0, 0.0]
-            save(epoch + 1, 0)
-            history.append({"epoch": epoch, "stage": freezing.stage_name(
-                cfg.freeze.schedule, epoch, cfg.freeze.every), **metrics})  # fmt: skip
+            state.scheduler.step()
+            metrics, matrices = _evaluate_train_val(state, run)
+            metrics["train.running_loss"] = state.running[0] / max(state.running[1], 1)
+            state.epoch, state.step, state.running = epoch + 1, 0, [0.0, 0.0]
+            checkpoint.save_state(state, run)
+            stage = freezing.stage_name(cfg.freeze.schedule, epoch, cfg.freeze.every)
+            history.append({"epoch": epoch, "stage": stage, **metrics})
             _write_history(history_path, history)
             log.info(
                 "epoch %d: train.loss %.4f val.loss %.4f val.t.kappa %.3f val.r.kappa %.3f",
-                epoch, metrics["train.loss"], metrics["val.loss"], metrics["val.t.kappa"],
-                metrics["val.r.kappa"],
-            )  # fmt: skip
+                *(epoch, metrics["train.loss"], metrics["val.loss"]),
+                *(metrics["val.t.kappa"], metrics["val.r.kappa"]),
+            )
             for obs in observers:
                 obs.on_epoch_end(epoch, metrics, matrices)
             if stop.signal is not None:
                 raise TrainingInterrupted(
                     f"stopped by signal {stop.signal} after epoch {epoch}; checkpoint "
-                    f"{ckpt_path}; rerun with --resume"
+                    f"{run.checkpoint_path}; rerun with --resume"
                 )
     if not metrics:  # resumed a checkpoint written after the last epoch
-        for name in ("train", "val"):
-            m, mats = evaluate(model, datasets[name], cfg, targets, feed.device, name)
-            metrics.update(m)
-            matrices.update(mats)
-    return _finish(cfg, run_dir, observers, splits, datasets, model, targets, feed.device,
-                   metrics, matrices, started, spent, identity)  # fmt: skip
+        metrics, matrices = _evaluate_train_val(state, run)
+    return _finish(state, run, observers, metrics, matrices)
 
 
 def _finish(
-    cfg: TrainConfig,
-    run_dir: Path,
+    state: TrainState,
+    run: Run,
     observers: Sequence[TrainingObserver],
-    splits: Splits,
-    datasets: Mapping[str, Dataset],
-    model: StereoNet,
-    targets: Targets,
-    device: torch.device,
-    metrics: dict[str, float],
-    matrices: dict[str, list[list[float]]],
-    started: tuple[float, float],
-    spent: list[float],
-    identity: dict[str, Any],
+    metrics: Metrics,
+    matrices: Matrices,
 ) -> dict[str, Any]:
     """Baselines, the observers' on_end, then result.json (last).
 
     The test split is not scored here: ``slamperf evaluate`` (slamperf.learn.evaluate) owns
     the held-out evaluation, so the final model meets the test frames exactly once.
     """
+    cfg = run.cfg
     metrics, matrices = dict(metrics), dict(matrices)
-    train_time = {
-        "cpu_s": time.process_time() - started[0] + spent[0],
-        "wall_s": time.perf_counter() - started[1] + spent[1],
-    }
+    cpu_s, wall_s = state.elapsed()
     if cfg.baselines:
-        m, mats = run_baselines(splits, cfg.K, cfg.model.input_size, cfg.seed)
+        m, mats = run_baselines(run.splits, cfg.K, cfg.model.input_size, cfg.seed)
         metrics.update(m)
         matrices.update(mats)
     # flat metric names at the top level (what MLflow logs); config is in config.resolved.yaml
     result = {
         **metrics,
         "matrices": matrices,
-        "model": identity,
+        "model": checkpoint.model_identity(cfg),
         "epochs": cfg.epochs,
-        "counts": {name: len(frame) for name, frame in splits.items()},
-        "time": train_time,
+        "counts": {name: len(frame) for name, frame in run.splits.items()},
+        "time": {"cpu_s": cpu_s, "wall_s": wall_s},
         "table": str(cfg.table),
-        "run_dir": str(run_dir),
+        "run_dir": str(run.run_dir),
     }
-    example = datasets["val"][0][0].unsqueeze(0).numpy()
+    example = run.datasets["val"][0][0].unsqueeze(0).numpy()
     for obs in observers:
-        obs.on_end(result, model, example)
+        obs.on_end(result, state.model, example)
     # Last, so a directory with result.json always has its run finished in every observer
     # too; a kill before this line resumes from the final checkpoint and ends again.
-    write_text(run_dir / "result.json", json.dumps(result, indent=1, sort_keys=True) + "\n")
+    write_text(run.run_dir / RESULT, json.dumps(result, indent=1, sort_keys=True) + "\n")
     return result

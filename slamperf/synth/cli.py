@@ -30,18 +30,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--trajectory", type=Path, help="KITTI poses file every sequence follows")
     p.add_argument("--preset", default="demo", help="demo (default) or kitti-like")
     p.add_argument(
-        "--poses-dir", type=Path,
+        "--poses-dir",
+        type=Path,
         help="KITTI ground-truth folder (XX.txt) the kitti-like preset follows when present",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--lidar-azimuth-step", type=float, default=LidarModel.azimuth_step_deg,
+        "--lidar-azimuth-step",
+        type=float,
+        default=LidarModel.azimuth_step_deg,
         help="lidar azimuth step in degrees (default 0.4, decimated; KITTI's HDL-64E: 0.09)",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--workers", type=int,
+        "--workers",
+        type=int,
         help="processes rendering frames (default: one per available core, at most 8; "
         "the output does not depend on it)",
-    )  # fmt: skip
+    )
     p.add_argument("--preview", action="store_true", help="also write preview/XX.png sheets")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)

@@ -125,9 +125,11 @@ def _is_lidar(condition: Condition) -> bool:
 
 
 def schedule(
-    n_frames: int, rng: np.random.Generator, order: list[Condition],
+    n_frames: int,
+    rng: np.random.Generator,
+    order: list[Condition],
     arclength: np.ndarray | None = None,
-) -> list[Event]:  # fmt: skip
+) -> list[Event]:
     """Events for one sequence, conditions taken from ``order`` cyclically.
 
     Gaps of 15–40 frames and spans of 25–50 frames (half that, and a shorter warm-up, in
@@ -195,8 +197,9 @@ def schedule(
     events: list[Event] = []
     # The corridor first: in an open field the distant street stays in view, and KISS-ICP,
     # once stalled there, smears it into its map and stays lost long after the field.
-    lidar_order = sorted((c for c in order if _is_lidar(c)),
-                         key=lambda c: c is not Condition.LIDAR_CORRIDOR)  # fmt: skip
+    lidar_order = sorted(
+        (c for c in order if _is_lidar(c)), key=lambda c: c is not Condition.LIDAR_CORRIDOR
+    )
     rest = list(order)
     if lidar_order and n_frames > 1:
         gap, span, strength = draw()

@@ -58,9 +58,13 @@ class LidarRenderer:
         self.grid = np.ascontiguousarray(dirs.reshape(64, self.n_cols, 3).transpose(2, 0, 1))
 
     def scan(
-        self, polys: Polygons, velo_from_world: np.ndarray, rng: np.random.Generator,
-        range_noise: float, drop_density: float = 0.0,
-    ) -> Scan:  # fmt: skip
+        self,
+        polys: Polygons,
+        velo_from_world: np.ndarray,
+        rng: np.random.Generator,
+        range_noise: float,
+        drop_density: float = 0.0,
+    ) -> Scan:
         """Cast every beam from the pose ``velo_from_world`` (4, 4); Gaussian range noise of
         ``range_noise`` m; ``drop_density`` (1/m) loses returns as fog does, with
         probability ``1 − exp(−density·range)``."""

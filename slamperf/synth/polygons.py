@@ -164,10 +164,18 @@ class PolygonBuilder:
         if not self.rows:
             z3 = np.zeros((0, 3))
             return Polygons(
-                np.zeros((0, 4, 3)), z3, np.zeros(0), z3, z3, z3,
-                np.zeros(0, np.int16), np.zeros((0, N_PARAMS)), np.zeros(0), np.zeros(0),
+                np.zeros((0, 4, 3)),
+                z3,
+                np.zeros(0),
+                z3,
+                z3,
+                z3,
+                np.zeros(0, np.int16),
+                np.zeros((0, N_PARAMS)),
+                np.zeros(0),
+                np.zeros(0),
                 np.zeros(0, bool),
-            )  # fmt: skip
+            )
         cols = list(zip(*self.rows, strict=True))
         return Polygons(
             verts=np.stack(cols[0]),

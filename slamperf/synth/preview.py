@@ -21,6 +21,7 @@ from slamperf.atomic import atomic_path  # noqa: E402
 from slamperf.kitti import load_image, load_velodyne, open_sequence  # noqa: E402
 
 _BEV_RANGE = 40.0  # metres either side of the sensor
+PDF_STAMPS = ("Creator", "Producer", "CreationDate")
 
 
 def _conditions(path: Path) -> tuple[list[str], np.ndarray]:
@@ -52,16 +53,20 @@ def write_preview(seq_dir: Path, out: Path) -> Path:
     names, table = _conditions(Path(seq_dir) / "conditions.csv")
     frames = _pick_frames(table, len(seq))
     fig = plt.figure(figsize=(15, 2.3 * len(frames) + 3.2))
-    grid = fig.add_gridspec(len(frames) + 1, 3, width_ratios=[3.3, 3.3, 1.0],
-                            height_ratios=[1] * len(frames) + [1.6])  # fmt: skip
+    grid = fig.add_gridspec(
+        len(frames) + 1, 3, width_ratios=[3.3, 3.3, 1.0], height_ratios=[1] * len(frames) + [1.6]
+    )
     for row, f in enumerate(frames):
         active = [f"{n} {table[f, i]:.2f}" for i, n in enumerate(names) if table[f, i] > 0]
         for col, files in enumerate((seq.image_0, seq.image_1)):
             ax = fig.add_subplot(grid[row, col])
             ax.imshow(load_image(files[f]), cmap="gray", vmin=0, vmax=255)
             ax.set_axis_off()
-            ax.set_title(f"frame {f} image_{col}" + (f" — {', '.join(active)}" if active else ""),
-                         fontsize=8, loc="left")  # fmt: skip
+            ax.set_title(
+                f"frame {f} image_{col}" + (f" — {', '.join(active)}" if active else ""),
+                fontsize=8,
+                loc="left",
+            )
         ax = fig.add_subplot(grid[row, 2])
         pts = load_velodyne(seq.velodyne[f])
         lim = [-_BEV_RANGE, _BEV_RANGE]
@@ -80,10 +85,10 @@ def write_preview(seq_dir: Path, out: Path) -> Path:
     fig.suptitle(f"{seq_dir}: {len(seq)} frames", fontsize=10)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
+    # no software names or dates stamped into the files
+    metadata = {".png": {"Software": None}, ".pdf": dict.fromkeys(PDF_STAMPS)}
     for target in (out, out.with_suffix(".pdf")):
         with atomic_path(target) as tmp:
-            fig.savefig(tmp, format=target.suffix[1:], dpi=90, metadata={"Software": None}
-                        if target.suffix == ".png" else {"Creator": None, "Producer": None,
-                                                         "CreationDate": None})  # fmt: skip
+            fig.savefig(tmp, format=target.suffix[1:], dpi=90, metadata=metadata[target.suffix])
     plt.close(fig)
     return out

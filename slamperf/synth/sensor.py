@@ -25,9 +25,13 @@ def fog_density(strength: float) -> float:
 
 
 def expose(
-    image: np.ndarray, depth: np.ndarray, strengths: dict[Condition, float],
-    rng: np.random.Generator, pixel_scale: float, blur_angle: float,
-) -> np.ndarray:  # fmt: skip
+    image: np.ndarray,
+    depth: np.ndarray,
+    strengths: dict[Condition, float],
+    rng: np.random.Generator,
+    pixel_scale: float,
+    blur_angle: float,
+) -> np.ndarray:
     """(H, W) uint8 image from (H, W) float32 intensity and depth (metres, inf for sky)."""
     img = image
     fog = strengths[Condition.FOG]

@@ -64,9 +64,15 @@ class SequenceSim:
     unless ``trajectory`` (a KITTI poses file) is given; ``order`` cycles the conditions."""
 
     def __init__(
-        self, seed: int, index: int, n_frames: int, resolution: Resolution,
-        lidar: LidarModel, order: list[Condition], trajectory: Path | None = None,
-    ) -> None:  # fmt: skip
+        self,
+        seed: int,
+        index: int,
+        n_frames: int,
+        resolution: Resolution,
+        lidar: LidarModel,
+        order: list[Condition],
+        trajectory: Path | None = None,
+    ) -> None:
         self.seed, self.index, self.n_frames = seed, index, n_frames
         self.rig: Rig = make_rig(resolution)
         self.pixel_scale = resolution.scale
@@ -111,9 +117,10 @@ class SequenceSim:
             seen = world_frame_strengths(stretches(self.events, s_final), s_final)
             walled = np.maximum(seen[Condition.LIDAR_CORRIDOR], seen[Condition.LIDAR_OPEN_FIELD])
             self.events = [
-                e for e in self.events
+                e
+                for e in self.events
                 if e.condition in LIDAR_CONDITIONS | IMAGE_ONLY or not walled[e.start : e.end].any()
-            ]  # fmt: skip
+            ]
         strengths = frame_strengths(self.events, n_frames)
         self.poses = traj.shake(base, strengths[Condition.FAST_ROTATION])
         self.arclength = traj.arclength(self.poses)
@@ -121,9 +128,12 @@ class SequenceSim:
         strengths.update(world_frame_strengths(world_events, self.arclength))
         self.strengths = strengths
         self.world: World = build_world(
-            self.poses, self.arclength, world_events, strengths[Condition.MOVING_OBJECTS],
+            self.poses,
+            self.arclength,
+            world_events,
+            strengths[Condition.MOVING_OBJECTS],
             _rng(seed, index, _WORLD),
-        )  # fmt: skip
+        )
         self.lidar = LidarRenderer(lidar)
         self.velo_from_cam0 = np.linalg.inv(self.rig.tr)
         self.cam1_from_cam0 = np.eye(4)
@@ -134,9 +144,11 @@ class SequenceSim:
         return np.stack([self.strengths[c] for c in Condition], axis=1)
 
     def render(
-        self, frame: int, pose: np.ndarray | None = None,
+        self,
+        frame: int,
+        pose: np.ndarray | None = None,
         strengths: dict[Condition, float] | None = None,
-    ) -> Frame:  # fmt: skip
+    ) -> Frame:
         """Render ``frame``; ``pose`` (4, 4) camera-0 → world and ``strengths`` (image and
         lidar conditions; world ones are fixed in the world) override the frame's own."""
         pose = self.poses[frame] if pose is None else pose
@@ -169,14 +181,19 @@ class SequenceSim:
         return self._scan(polys, np.linalg.inv(pose), s, rng)
 
     def _scan(
-        self, polys: Polygons, cam0_from_world: np.ndarray, s: dict[Condition, float],
+        self,
+        polys: Polygons,
+        cam0_from_world: np.ndarray,
+        s: dict[Condition, float],
         rng: np.random.Generator,
-    ) -> Scan:  # fmt: skip
+    ) -> Scan:
         return self.lidar.scan(
-            polys, self.velo_from_cam0 @ cam0_from_world, rng,
+            polys,
+            self.velo_from_cam0 @ cam0_from_world,
+            rng,
             range_noise=self.lidar.model.range_noise + 0.12 * s[Condition.SENSOR_NOISE],
             drop_density=0.5 * fog_density(s[Condition.FOG]),
-        )  # fmt: skip
+        )
 
 
 __all__ = ["WORLD_CONDITIONS", "Frame", "SequenceSim"]

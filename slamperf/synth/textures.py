@@ -159,9 +159,13 @@ _PATTERNS = {
 
 
 def shade_materials(
-    poly: np.ndarray, material: np.ndarray, params: np.ndarray,
-    u: np.ndarray, v: np.ndarray, footprint: np.ndarray,
-) -> np.ndarray:  # fmt: skip
+    poly: np.ndarray,
+    material: np.ndarray,
+    params: np.ndarray,
+    u: np.ndarray,
+    v: np.ndarray,
+    footprint: np.ndarray,
+) -> np.ndarray:
     """Intensity (0–255 scale, unclipped) of surface points, same shape as ``u``.
 
     ``poly``: index of each point's polygon; ``material`` (Q,) and ``params``

@@ -46,9 +46,12 @@ BRAKE = 0.7
 
 
 def procedural(
-    n_frames: int, rng: np.random.Generator, straight: np.ndarray | None = None,
-    brake: np.ndarray | None = None, through: bool = False,
-) -> np.ndarray:  # fmt: skip
+    n_frames: int,
+    rng: np.random.Generator,
+    straight: np.ndarray | None = None,
+    brake: np.ndarray | None = None,
+    through: bool = False,
+) -> np.ndarray:
     """(n_frames, 4, 4) poses of a procedural drive starting at the identity.
 
     ``straight`` (n_frames,) bool marks frames driven without turning (a lidar corridor is

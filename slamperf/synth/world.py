@@ -100,9 +100,14 @@ class World:
     """Static polygons (with a spatial index) plus traffic; :meth:`visible` gives one frame's."""
 
     def __init__(
-        self, path: StreetPath, static: Polygons, traffic: list[Vehicle], moving: np.ndarray,
-        cam_s: np.ndarray, no_traffic: list[tuple[float, float]] = (),
-    ) -> None:  # fmt: skip
+        self,
+        path: StreetPath,
+        static: Polygons,
+        traffic: list[Vehicle],
+        moving: np.ndarray,
+        cam_s: np.ndarray,
+        no_traffic: list[tuple[float, float]] = (),
+    ) -> None:
         self.path = path
         self.static = static
         centres = static.verts.mean(axis=1)
@@ -259,8 +264,13 @@ class _Builder:
             k1 = min(k + length, n)
             if open_:
                 for j in range(k, k1):
-                    self.strip(j, min(edge, edge + side * 40.0), max(edge, edge + side * 40.0),
-                               Material.GRASS, (95.0, 1.0))  # fmt: skip
+                    self.strip(
+                        j,
+                        min(edge, edge + side * 40.0),
+                        max(edge, edge + side * 40.0),
+                        Material.GRASS,
+                        (95.0, 1.0),
+                    )
                 if prev is not None:
                     self.side_wall(k, prev[0], side, prev[1], prev[2])
                 prev = None
@@ -328,13 +338,23 @@ class _Builder:
             if r.random() < 0.4 and r.random() >= calm:
                 size = (float(r.uniform(3.9, 4.8)), 1.8, float(r.uniform(1.4, 1.6)))
                 lateral = PARKING[0] if side > 0 else PARKING[1]
-                self.object(s + float(r.uniform(0, STEP / 2)), lateral, size, Material.VEHICLE,
-                            (float(r.uniform(50, 210)), d, size[2]))  # fmt: skip
+                self.object(
+                    s + float(r.uniform(0, STEP / 2)),
+                    lateral,
+                    size,
+                    Material.VEHICLE,
+                    (float(r.uniform(50, 210)), d, size[2]),
+                )
             if r.random() < 0.6 and r.random() >= calm:
                 # Bollards along the curb: near, upright, everywhere, as in real streets;
                 # lidar odometry needs such relief close to the sensor.
-                self.object(s + float(r.uniform(0, STEP / 2)), edge + side * 0.4,
-                            (0.18, 0.18, 1.0), Material.BARK, (90.0, d))  # fmt: skip
+                self.object(
+                    s + float(r.uniform(0, STEP / 2)),
+                    edge + side * 0.4,
+                    (0.18, 0.18, 1.0),
+                    Material.BARK,
+                    (90.0, d),
+                )
             if r.random() < 0.18 and r.random() >= calm:
                 s_obj = s + float(r.uniform(0, STEP / 2))
                 lateral = edge + side * 0.8
@@ -355,9 +375,12 @@ class _Builder:
 
 
 def build_world(
-    poses: np.ndarray, arclength: np.ndarray, stretches: list[Stretch], moving: np.ndarray,
+    poses: np.ndarray,
+    arclength: np.ndarray,
+    stretches: list[Stretch],
+    moving: np.ndarray,
     rng: np.random.Generator,
-) -> World:  # fmt: skip
+) -> World:
     """The street around ``poses`` (N, 4, 4) with ``arclength`` (N,), world ``stretches`` and
     the per-frame moving-objects strength ``moving`` (N,)."""
     path = street_path(poses, arclength)
@@ -376,7 +399,7 @@ def build_world(
                 ONCOMING_LANE,
                 (float(rng.uniform(3.9, 4.8)), 1.8, float(rng.uniform(1.4, 1.6))),
                 float(rng.uniform(50, 210)),
-            )  # fmt: skip
+            )
         )
         s += float(rng.uniform(40, 120))
     # Moving cars are the only structure a lidar stretch would have left (and it moves).

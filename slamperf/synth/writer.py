@@ -135,6 +135,9 @@ def _sha256(path: Path) -> str:
 
 def sequence_spec(spec: SynthSpec, p: SequencePlan) -> dict:
     """What determines a sequence's files (recorded in ``synth.json``, compared on reruns)."""
+    trajectory = None
+    if p.trajectory is not None:
+        trajectory = {"file": Path(p.trajectory).name, "sha256": _sha256(Path(p.trajectory))}
     return {
         "format": SYNTH_FORMAT,
         "seed": spec.seed,
@@ -142,11 +145,9 @@ def sequence_spec(spec: SynthSpec, p: SequencePlan) -> dict:
         "frames": p.frames,
         "resolution": spec.resolution.value,
         "preset": spec.preset.value,
-        "trajectory": None if p.trajectory is None else {
-            "file": Path(p.trajectory).name, "sha256": _sha256(Path(p.trajectory)),
-        },
+        "trajectory": trajectory,
         "lidar_azimuth_step_deg": spec.azimuth_step_deg,
-    }  # fmt: skip
+    }
 
 
 def condition_order(seed: int, index: int, frames: int) -> list[Condition]:
@@ -264,9 +265,12 @@ def _write_frames(sim: SequenceSim, folder: Path, bar: tqdm, workers: int) -> No
 
 
 def write_sequence(
-    root: Path, spec: SynthSpec, p: SequencePlan, progress: bool = True,
+    root: Path,
+    spec: SynthSpec,
+    p: SequencePlan,
+    progress: bool = True,
     workers: int | None = None,
-) -> Path:  # fmt: skip
+) -> Path:
     """Render and write one sequence under ``root``; returns ``root/sequences/XX``.
     ``workers`` None: :func:`default_workers`."""
     seq_root = root / "sequences"
@@ -279,10 +283,14 @@ def write_sequence(
         shutil.rmtree(stale, ignore_errors=True)
     lidar = LidarModel(azimuth_step_deg=spec.azimuth_step_deg)
     sim = SequenceSim(
-        spec.seed, p.index, p.frames, spec.resolution, lidar,
+        spec.seed,
+        p.index,
+        p.frames,
+        spec.resolution,
+        lidar,
         condition_order(spec.seed, p.index, p.frames),
         p.trajectory,
-    )  # fmt: skip
+    )
     with atomic_dir(seq_dir) as tmp:
         for sensor in Sensor:
             (tmp / sensor.value).mkdir()
@@ -301,23 +309,33 @@ def write_sequence(
             "version": __version__,
             "spec": wanted,
             "arguments": {
-                "sequences": spec.sequences, "frames": spec.frames, "seed": spec.seed,
-                "resolution": spec.resolution.value, "preset": spec.preset.value,
+                "sequences": spec.sequences,
+                "frames": spec.frames,
+                "seed": spec.seed,
+                "resolution": spec.resolution.value,
+                "preset": spec.preset.value,
                 "trajectory": None if spec.trajectory is None else str(spec.trajectory),
                 "poses_dir": None if spec.poses_dir is None else str(spec.poses_dir),
             },
             "lidar": {
-                "azimuth_step_deg": lidar.azimuth_step_deg, "beams": 64,
-                "elevation_deg": [2.0, -24.8], "max_range_m": lidar.max_range,
+                "azimuth_step_deg": lidar.azimuth_step_deg,
+                "beams": 64,
+                "elevation_deg": [2.0, -24.8],
+                "max_range_m": lidar.max_range,
                 "range_noise_m": lidar.range_noise,
                 "note": "HDL-64E fires every ~0.09°; the default step is decimated for speed",
             },
             "conditions": [c.value for c in Condition],
             "events": [
-                {"condition": e.condition.value, "start": e.start, "end": e.end,
-                 "strength": e.strength} for e in sim.events
+                {
+                    "condition": e.condition.value,
+                    "start": e.start,
+                    "end": e.end,
+                    "strength": e.strength,
+                }
+                for e in sim.events
             ],
-        }  # fmt: skip
+        }
         write_text(tmp / "synth.json", json.dumps(meta, indent=2, sort_keys=True) + "\n")
         # Temporary files are created private; a sequence is data for others (containers).
         tmp.chmod(0o755)
@@ -329,9 +347,12 @@ def write_sequence(
 
 
 def synthesize(
-    out: str | os.PathLike[str], spec: SynthSpec, preview: bool = False, progress: bool = True,
+    out: str | os.PathLike[str],
+    spec: SynthSpec,
+    preview: bool = False,
+    progress: bool = True,
     workers: int | None = None,
-) -> list[Path]:  # fmt: skip
+) -> list[Path]:
     """Write every sequence of ``spec`` under ``out`` (KITTI layout); returns their folders.
 
     With ``preview`` also writes ``out/preview/XX.png`` contact sheets. ``workers`` > 1

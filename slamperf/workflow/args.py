@@ -52,8 +52,15 @@ def point_tags(point: GridPoint) -> dict[str, str]:
     from slamperf.grid.manifest import ManifestRow
     from slamperf.grid.task import run_tags
 
-    row = ManifestRow(point.index, point.id, point.hypothesis, Path(), Path(),
-                      dict(point.overrides), dict(point.tags))  # fmt: skip
+    row = ManifestRow(
+        point.index,
+        point.id,
+        point.hypothesis,
+        Path(),
+        Path(),
+        dict(point.overrides),
+        dict(point.tags),
+    )
     return run_tags(row, point.config)
 
 
