@@ -31,11 +31,12 @@ rule all:
         expand(f"results/labels/{STUDY}/{{backend}}/table.parquet", backend=PLAN.backends),
 
 
-include: "workflow/rules/data.smk"
+include: "workflow/rules/synth.smk"
 include: "workflow/rules/slam.smk"
 include: "workflow/rules/label.smk"
 include: "workflow/rules/cache.smk"
+include: "workflow/rules/grid.smk"
 include: "workflow/rules/train.smk"
 include: "workflow/rules/evaluate.smk"
 include: "workflow/rules/figures.smk"
-include: "workflow/rules/report.smk"
+include: "workflow/rules/mlflow.smk"

@@ -34,7 +34,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("slamperf.learn.cli", "evaluate a finished training run on held-out data"),
     "weights": ("slamperf.learn.cli", "pretrained ImageNet weights (torch hub cache)"),
     "grid": ("slamperf.grid.cli", "training grids as SLURM array jobs"),
-    "mlflow": ("slamperf.tracking.cli", "MLflow store: init, serve, merge, launch"),
+    "mlflow": ("slamperf.tracking.cli", "MLflow store: init, serve, merge, launch, summary"),
     "figures": ("slamperf.tracking.cli", "rebuild the paper's figures from MLflow"),
     "predict": ("slamperf.infer.cli", "online per-frame prediction on a sequence"),
     "export": ("slamperf.infer.cli", "export a trained model to TorchScript or ONNX"),

@@ -19,8 +19,8 @@
 #SBATCH --open-mode=append
 set -euo pipefail
 : "${SLAMPERF_MANIFEST:?set by slamperf grid submit}"
-echo "slamperf grid task: job ${SLURM_JOB_ID} array ${SLURM_ARRAY_JOB_ID}_${SLURM_ARRAY_TASK_ID}" \
+echo "slamperf train: job ${SLURM_JOB_ID} array ${SLURM_ARRAY_JOB_ID}_${SLURM_ARRAY_TASK_ID}" \
   "restart ${SLURM_RESTART_COUNT:-0} on $(hostname) at $(date -u +%FT%TZ)"
 # exec: the batch shell becomes the task, so SIGUSR1/SIGTERM reach the training loop.
-exec "${SLAMPERF_PYTHON:-python3}" -m slamperf grid task "$SLAMPERF_MANIFEST" \
+exec "${SLAMPERF_PYTHON:-python3}" -m slamperf train --manifest "$SLAMPERF_MANIFEST" \
   --index "$SLURM_ARRAY_TASK_ID"

@@ -79,3 +79,48 @@ def test_ctrl_c_is_one_line_exit_130_and_leaves_no_sequence(tmp_path) -> None:
     assert "Traceback" not in err
     assert err.strip().splitlines()[-1] == "slamperf synth: interrupted"
     assert not (out / "poses" / "00.txt").exists()
+
+
+@pytest.mark.parametrize(
+    ("old", "new"),
+    [
+        (["grid", "task", "m.csv", "--index", "3"], "slamperf train --manifest MANIFEST --index N"),
+        (["grid", "images", "--runtime", "podman", "--out", "x.json"], "slamperf slam images"),
+        (["grid", "summary", "--study", "s", "--uri", "u"], "slamperf mlflow summary"),
+    ],
+)
+def test_moved_commands_refused_with_a_one_line_hint(old, new, capsys) -> None:
+    assert main(old) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"slamperf grid: error: 'slamperf grid {old[1]}' moved: use '{new}'"]
+
+
+@pytest.mark.parametrize(
+    ("argv", "named"),
+    [
+        (["train", "--manifest", "m.csv", "--index", "0", "--out", "r"], "--out"),
+        (["train", "--index", "0", "--out", "r"], "--index"),
+        (["train", "--config", "c.yaml"], "--out"),
+    ],
+)
+def test_train_modes_do_not_mix(argv, named, capsys) -> None:
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and named in err[0]
+
+
+def test_mlflow_summary_lists_the_figures(tmp_path, capsys) -> None:
+    figures = tmp_path / "figures"
+    (figures / "sub").mkdir(parents=True)
+    for name in ("fig3.png", "fig3.pdf", "sub/results.md", "notes.txt"):
+        (figures / name).write_text("x")
+    out = tmp_path / "summary.txt"
+    uri = "sqlite:////tmp/m.db"
+    argv = ["mlflow", "summary", "--study", "s1", "--uri", uri, "--figures", str(figures)]
+    assert main([*argv, "--out", str(out)]) == 0
+    lines = out.read_text().splitlines()
+    assert capsys.readouterr().out == out.read_text()
+    assert lines[0] == "study s1: done" and lines[1] == f"MLflow store: {uri}"
+    assert f"--backend-store-uri {uri}" in lines[2]
+    assert lines[4] == f"figures (3 files in {figures}):"
+    assert lines[5:] == [f"  {figures / n}" for n in ("fig3.pdf", "fig3.png", "sub/results.md")]

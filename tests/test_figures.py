@@ -2,7 +2,7 @@
 
 The stores hold runs tagged exactly as the paper grid's tasks tag them: the points of
 configs/experiments/paper.yaml expanded against configs/kitti.yaml, tags from
-``slamperf.grid.task.run_tags``.
+``slamperf.learn.task.run_tags``.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from slamperf.config import read_yaml, study_config
 from slamperf.errors import TrackingError
 from slamperf.grid.expand import expand_grid, grid_spec
 from slamperf.grid.manifest import ManifestRow
-from slamperf.grid.task import run_tags
+from slamperf.learn.task import run_tags
 from slamperf.tracking.figures import build_figures
 from slamperf.tracking.observer import MlflowObserver
 from slamperf.tracking.store import init_store
@@ -55,7 +55,7 @@ def _point(freeze: str, loss: str, split: str = "random"):
 
 
 def _log(info, tmp, seed, freeze, loss, split="random"):
-    """Simulated training of one paper grid point, observed with the grid task's tags."""
+    """Simulated training of one paper grid point, observed with the grid-point training's tags."""
     point = _point(freeze, loss, split)
     row = ManifestRow(
         point.index, point.id, point.hypothesis, tmp / "c.yaml", tmp, {}, dict(point.tags)

@@ -13,7 +13,7 @@ import pytest
 import yaml
 
 from slamperf.config import config_hash, load_study
-from slamperf.errors import ConfigError, WorkflowError
+from slamperf.errors import ConfigError, DatasetError, WorkflowError
 from slamperf.grid.expand import (
     GridSpec,
     expand_grid,
@@ -225,12 +225,12 @@ def test_cli_expand(tmp_path: Path) -> None:
 
 
 def test_task_observer_logs_label_plots_and_slam_run_json(tmp_path: Path, tmp_path_factory) -> None:
-    """The grid task hands the observer what the label table was made from."""
+    """The grid-point training hands the observer what the label table was made from."""
     from mlflow import MlflowClient
     from test_tracking_support import migrated_template, store_copy, write_sidecar
 
     from slamperf.grid.manifest import ManifestRow
-    from slamperf.grid.task import TrackingTarget, _observer, label_inputs
+    from slamperf.learn.task import TrackingTarget, _observer, label_inputs
     from slamperf.tracking.store import init_store
 
     backend = tmp_path / "labels" / "orbslam2"
@@ -268,5 +268,5 @@ def test_task_observer_logs_label_plots_and_slam_run_json(tmp_path: Path, tmp_pa
     bare = write_sidecar(tmp_path / "bare.json")
     assert label_inputs(bare) == ([], None)
     bare.write_text("{not json")
-    with pytest.raises(WorkflowError, match=r"bare.json: cannot read"):
+    with pytest.raises(DatasetError, match=r"bare.json: unreadable label sidecar"):
         label_inputs(bare)

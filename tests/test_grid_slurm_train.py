@@ -1,6 +1,6 @@
 """A real training grid through SLURM: SIGTERM mid-training → requeue → same MLflow run.
 
-The task is the project's own ``slurm/array.sbatch`` running ``slamperf grid task``
+The task is the project's own ``slurm/array.sbatch`` running ``slamperf train --manifest``
 (training from slamperf.learn, logging through slamperf.tracking), on a tiny label table.
 """
 

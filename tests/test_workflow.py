@@ -194,7 +194,7 @@ def test_slam_args_and_figures(tmp_path: Path) -> None:
 
 def test_slam_images_checked_before_any_slam_job(tmp_path: Path) -> None:
     from slamperf.errors import SlamError
-    from slamperf.grid.images import check_images
+    from slamperf.slam.images import check_images
     from slamperf.slam.runtimes import Runtime
 
     assert check_images(Runtime.NATIVE, {"orbslam2": "whatever"}) == {}
@@ -212,7 +212,7 @@ def test_missing_container_image_refused() -> None:
     import os
 
     from slamperf.errors import SlamError
-    from slamperf.grid.images import check_images
+    from slamperf.slam.images import check_images
     from slamperf.slam.runtimes import Runtime
 
     base = os.environ["SLAMPERF_BASE_IMAGE"]
@@ -282,7 +282,7 @@ def test_ambiguous_figure_refused_at_plan_time() -> None:
 
 
 def _log_point_run(client, exp_id: str, point) -> None:
-    """A FINISHED run tagged as the grid task tags this point, with what figures read."""
+    """A FINISHED run tagged as the grid-point training tags this point, with what figures read."""
     import json as json_
     import tempfile
 
@@ -303,7 +303,7 @@ def _log_point_run(client, exp_id: str, point) -> None:
 
 
 def test_figures_for_agrees_with_the_figure_builder(tmp_path: Path) -> None:
-    """The paper grid's runs, as tagged by the grid task, feed exactly figures_for's figures."""
+    """The paper grid's runs, as tagged by the grid-point training, feed exactly figures_for's figures."""
     from mlflow import MlflowClient
 
     from slamperf.errors import TrackingError

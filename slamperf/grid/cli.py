@@ -1,10 +1,9 @@
-"""``slamperf grid expand|submit|task``: training grids as one SLURM array job."""
+"""``slamperf grid expand|submit``: training grids as one SLURM array job."""
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import shlex
 from pathlib import Path
 
@@ -12,6 +11,13 @@ import yaml
 
 from slamperf.atomic import write_text
 from slamperf.errors import WorkflowError
+
+#: Former ``grid`` subcommands (before 0.2) -> the command that does it now.
+MOVED = {
+    "task": "slamperf train --manifest MANIFEST --index N",
+    "images": "slamperf slam images",
+    "summary": "slamperf mlflow summary",
+}
 
 #: ``sbatch`` option per resource flag of ``grid submit`` (values passed through as given).
 RESOURCE_FLAGS = {
@@ -74,54 +80,14 @@ def _submit(args: argparse.Namespace) -> int:
     return 0
 
 
-def _task(args: argparse.Namespace) -> int:
-    from slamperf.grid.submit import ENV_EXPERIMENT_ID, ENV_PARENT_RUN_ID, ENV_TRACKING_URI
-    from slamperf.grid.task import TaskOutcome, TrackingTarget, run_task
-    from slamperf.learn.train import REQUEUE_EXIT_CODE
-
-    index = args.index
-    if index is None:
-        if "SLURM_ARRAY_TASK_ID" not in os.environ:
-            raise WorkflowError("grid task: no --index and SLURM_ARRAY_TASK_ID is not set")
-        index = int(os.environ["SLURM_ARRAY_TASK_ID"])
-    uri = args.tracking_uri or os.environ.get(ENV_TRACKING_URI)
-    experiment = args.experiment_id or os.environ.get(ENV_EXPERIMENT_ID)
-    parent = args.parent_run_id or os.environ.get(ENV_PARENT_RUN_ID)
-    if bool(uri) != bool(experiment):
-        raise WorkflowError("grid task: a tracking URI needs an experiment id, and vice versa")
-    tracking = TrackingTarget(uri, experiment, parent) if uri and experiment else None
-    outcome = run_task(args.manifest, index, tracking)
-    return REQUEUE_EXIT_CODE if outcome is TaskOutcome.REQUEUED else 0
-
-
-def _summary(args: argparse.Namespace) -> int:
-    figures = sorted(p for p in args.figures.rglob("*") if p.suffix in {".png", ".pdf", ".md"})
-    lines = [
-        f"study {args.study}: done",
-        f"MLflow store: {args.uri}",
-        f"open the UI:  mlflow ui --backend-store-uri {args.uri} --host 127.0.0.1 --port 5000",
-        "              then browse http://127.0.0.1:5000 (from a cluster: ssh -L 5000:127.0.0.1:5000)",
-        f"figures ({len(figures)} files in {args.figures}):",
-        *(f"  {p}" for p in figures),
-    ]
-    text = "\n".join(lines) + "\n"
-    write_text(args.out, text)
-    print(text, end="")
-    return 0
-
-
-def _images(args: argparse.Namespace) -> int:
-    from slamperf.grid.images import check_images
-    from slamperf.slam.runtimes import Runtime
-
-    images = dict(item.split("=", 1) for item in args.image)
-    found = check_images(Runtime(args.runtime), images)
-    write_text(args.out, json.dumps(found, indent=2, sort_keys=True) + "\n")
-    return 0
+def _moved(args: argparse.Namespace) -> int:
+    raise WorkflowError(
+        f"'slamperf grid {args.grid_command}' moved: use '{MOVED[args.grid_command]}'"
+    )
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add ``grid`` with its ``expand``, ``submit`` and ``task`` subcommands."""
+    """Add ``grid`` with its ``expand`` and ``submit`` subcommands."""
     grid = subparsers.add_parser("grid", help="training grids as SLURM array jobs")
     sub = grid.add_subparsers(dest="grid_command", metavar="ACTION", required=True)
 
@@ -169,23 +135,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--summary", type=Path, help="JSON written when every task finished")
     p.set_defaults(func=_submit)
 
-    p = sub.add_parser("task", help="train one manifest row (run inside an array task)")
-    p.add_argument("manifest", type=Path)
-    p.add_argument("--index", type=int, help="row index (default: $SLURM_ARRAY_TASK_ID)")
-    p.add_argument("--tracking-uri", help="default: $SLAMPERF_MLFLOW_TRACKING_URI")
-    p.add_argument("--experiment-id", help="default: $SLAMPERF_MLFLOW_EXPERIMENT_ID")
-    p.add_argument("--parent-run-id", help="default: $SLAMPERF_MLFLOW_PARENT_RUN_ID")
-    p.set_defaults(func=_task)
-
-    p = sub.add_parser("images", help="check the SLAM backends' container images exist")
-    p.add_argument("--runtime", required=True, help="native | docker | podman | apptainer")
-    p.add_argument("--image", action="append", default=[], metavar="BACKEND=IMAGE")
-    p.add_argument("--out", type=Path, required=True, help="JSON: backend -> image id / .sif")
-    p.set_defaults(func=_images)
-
-    p = sub.add_parser("summary", help="print where the store, the UI and the figures are")
-    p.add_argument("--study", required=True)
-    p.add_argument("--uri", required=True, help="MLflow tracking URI")
-    p.add_argument("--figures", type=Path, required=True, help="figures folder")
-    p.add_argument("--out", type=Path, required=True, help="text file, also printed")
-    p.set_defaults(func=_summary)
+    for name, where in MOVED.items():  # refused with a hint, for one release
+        p = sub.add_parser(name, help=f"moved: {where}", add_help=False, prefix_chars="\0")
+        p.add_argument("rest", nargs="*", help=argparse.SUPPRESS)
+        p.set_defaults(func=_moved)

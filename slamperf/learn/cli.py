@@ -1,7 +1,11 @@
 """CLI: ``slamperf train``, ``slamperf evaluate``, ``slamperf weights fetch|path`` (thin wrappers).
 
-``slamperf train`` exits 0 when the run finished, 75 when a stop signal checkpointed it
-(requeue and rerun with ``--resume``), 2 on bad input.
+``slamperf train`` trains either one config (``--config``/``--table``/``--out``: a plain run
+directory, no tracking) or one grid point (``--manifest M --index N``: the row's resolved
+config into the row's run directory, logged to MLflow when a store is given; what the
+workflow's ``train`` rule and every SLURM array task run, :mod:`slamperf.learn.task`).
+It exits 0 when the run finished, 75 when a stop signal checkpointed it (requeue and rerun;
+a grid point requeues itself and resumes), 2 on bad input.
 """
 
 from __future__ import annotations
@@ -9,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+from pathlib import Path
 
 from slamperf.config import read_yaml
 from slamperf.errors import ConfigError
@@ -20,7 +25,43 @@ from slamperf.learn.train import TrainingInterrupted, train
 log = logging.getLogger(__name__)
 
 
+def _train_point(args: argparse.Namespace) -> int:
+    """``--manifest``: one grid point, tracked when a store is given (flags or environment)."""
+    import os
+
+    from slamperf.grid.submit import ENV_EXPERIMENT_ID, ENV_PARENT_RUN_ID, ENV_TRACKING_URI
+    from slamperf.learn.task import TrackingTarget, TrainOutcome, run_task
+    from slamperf.learn.train import REQUEUE_EXIT_CODE
+
+    plain = [flag for flag, value in (("--config", args.config), ("--table", args.table),
+             ("--cache", args.cache), ("--out", args.out)) if value]  # fmt: skip
+    if plain or args.resume or args.profile_steps is not None:
+        raise ConfigError(
+            f"train --manifest: the row gives config, table, cache and run directory "
+            f"(and always resumes); drop {plain or ['--resume/--profile-steps']}"
+        )
+    index = args.index
+    if index is None:
+        if "SLURM_ARRAY_TASK_ID" not in os.environ:
+            raise ConfigError("train --manifest: no --index and SLURM_ARRAY_TASK_ID is not set")
+        index = int(os.environ["SLURM_ARRAY_TASK_ID"])
+    uri = args.tracking_uri or os.environ.get(ENV_TRACKING_URI)
+    experiment = args.experiment_id or os.environ.get(ENV_EXPERIMENT_ID)
+    parent = args.parent_run_id or os.environ.get(ENV_PARENT_RUN_ID)
+    if bool(uri) != bool(experiment):
+        raise ConfigError("train --manifest: a tracking URI needs an experiment id, and vice versa")
+    tracking = TrackingTarget(uri, experiment, parent) if uri and experiment else None
+    outcome = run_task(args.manifest, index, tracking)
+    return REQUEUE_EXIT_CODE if outcome is TrainOutcome.REQUEUED else 0
+
+
 def _train(args: argparse.Namespace) -> int:
+    if args.manifest is not None:
+        return _train_point(args)
+    if args.index is not None or args.tracking_uri or args.experiment_id or args.parent_run_id:
+        raise ConfigError("train: --index and the MLflow flags go with --manifest")
+    if not args.out:
+        raise ConfigError("train: --out (the run directory) is required without --manifest")
     config = read_yaml(args.config) if args.config else {}
     section = dict(config.get("train", config) or {})
     if args.table:
@@ -89,7 +130,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--table", help="label table (.parquet/.csv); overrides train.table")
     p.add_argument("--cache", help="cache directory (slamperf cache build); overrides train.cache")
-    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--out", help="run directory (not with --manifest)")
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
     p.add_argument(
         "--profile-steps",
@@ -97,6 +138,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="N",
         help="only time N training steps (after one warm-up step): data wait vs compute "
         "seconds and shares, printed and written to RUN_DIR/profile.json; no checkpoint",
+    )
+    p.add_argument("--manifest", type=Path, help="grid manifest: train one of its rows")
+    p.add_argument("--index", type=int, help="row index (default: $SLURM_ARRAY_TASK_ID)")
+    p.add_argument("--tracking-uri", help="with --manifest; default: $SLAMPERF_MLFLOW_TRACKING_URI")
+    p.add_argument(
+        "--experiment-id", help="with --manifest; default: $SLAMPERF_MLFLOW_EXPERIMENT_ID"
+    )
+    p.add_argument(
+        "--parent-run-id", help="with --manifest; default: $SLAMPERF_MLFLOW_PARENT_RUN_ID"
     )
     p.set_defaults(func=_train)
 

@@ -231,7 +231,7 @@ def find_training_run(
     """The MLflow run that logged the training of ``run_dir``.
 
     As :mod:`slamperf.tracking.runs` finds a run again on resume: by the tag
-    ``slamperf.config_hash`` (the grid point's id, what the grid task tags) when given,
+    ``slamperf.config_hash`` (the grid point's id, what the grid-point training tags) when given,
     else by ``slamperf.run_dir`` (the run directory the observer recorded); ``run_id``
     skips the search.
     """
@@ -258,7 +258,7 @@ def find_training_run(
     if not found:
         raise TrackingError(
             f"{uri}: experiment {experiment!r} has no run with {tag}={value}; was the training "
-            "logged there (slamperf grid task --tracking-uri)? Or pass --run-id"
+            "logged there (slamperf train --manifest --tracking-uri)? Or pass --run-id"
         )
     if len(found) > 1:
         log.warning("%s=%s has %d runs; using the oldest", tag, value, len(found))

@@ -1,4 +1,4 @@
-"""``slamperf slam run|vocabulary|backends``: thin wrappers over :mod:`slamperf.slam`."""
+"""``slamperf slam run|vocabulary|backends|images``: thin wrappers over :mod:`slamperf.slam`."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ from typing import Any
 import yaml
 
 from slamperf import kitti
+from slamperf.atomic import write_text
 from slamperf.errors import SlamError
 from slamperf.slam.backends import BACKENDS
 from slamperf.slam.run import run_slam
@@ -57,6 +58,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     lst = sub.add_parser("backends", help="list the registered backends")
     lst.set_defaults(func=_backends)
+
+    img = sub.add_parser("images", help="check the SLAM backends' container images exist")
+    img.add_argument("--runtime", required=True, choices=[r.value for r in Runtime])
+    img.add_argument("--image", action="append", default=[], metavar="BACKEND=IMAGE")
+    img.add_argument("--out", type=Path, required=True, help="JSON: backend -> image id / .sif")
+    img.set_defaults(func=_images)
 
 
 def _options(args: argparse.Namespace) -> dict[str, Any]:
@@ -114,4 +121,13 @@ def _backends(args: argparse.Namespace) -> int:
     for name, cls in BACKENDS.items():
         where = "native or container" if cls.native else "container only (--image)"
         print(json.dumps({"name": name, "modality": cls.modality.value, "runs": where}))
+    return 0
+
+
+def _images(args: argparse.Namespace) -> int:
+    from slamperf.slam.images import check_images
+
+    images = dict(item.split("=", 1) for item in args.image)
+    found = check_images(Runtime(args.runtime), images)
+    write_text(args.out, json.dumps(found, indent=2, sort_keys=True) + "\n")
     return 0

@@ -70,6 +70,13 @@ def _launch(args: argparse.Namespace) -> int:
     return 0
 
 
+def _summary(args: argparse.Namespace) -> int:
+    from slamperf.tracking.summary import write_summary
+
+    print(write_summary(args.study, args.uri, args.figures, args.out), end="")
+    return 0
+
+
 def _figures(args: argparse.Namespace) -> int:
     from slamperf.tracking.figures import build_figures
 
@@ -93,8 +100,10 @@ def _tag(text: str) -> str:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add ``mlflow`` (with init/serve/merge/launch) and ``figures``."""
-    mlflow = subparsers.add_parser("mlflow", help="MLflow store: init, serve, merge, launch")
+    """Add ``mlflow`` (with init/serve/merge/launch/summary) and ``figures``."""
+    mlflow = subparsers.add_parser(
+        "mlflow", help="MLflow store: init, serve, merge, launch, summary"
+    )
     sub = mlflow.add_subparsers(dest="mlflow_command", metavar="ACTION", required=True)
 
     p = sub.add_parser("init", help="create the store and the experiment; print its id")
@@ -124,6 +133,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--name", help="run name of the parent")
     p.add_argument("--tag", action="append", default=[], type=_tag, help="KEY=VALUE tag")
     p.set_defaults(func=_launch)
+
+    p = sub.add_parser("summary", help="write where the store, the UI and the figures are")
+    p.add_argument("--study", required=True)
+    p.add_argument("--uri", required=True, help="MLflow tracking URI")
+    p.add_argument("--figures", type=Path, required=True, help="figures folder")
+    p.add_argument("--out", type=Path, required=True, help="text file, also printed")
+    p.set_defaults(func=_summary)
 
     p = subparsers.add_parser("figures", help="rebuild the paper's figures from MLflow")
     p.add_argument("--experiment", required=True, help="experiment name")

@@ -6,7 +6,7 @@ learning package). What lands in the run:
 - params: every resolved config value, flattened (:mod:`slamperf.tracking.params`);
   artifact ``config.resolved.json`` keeps the untruncated config.
 - tags: see :mod:`slamperf.tracking.tags` (config hash, git, SLURM, labels, SLAM,
-  ``slamperf.run_dir``, ``slamperf.checkpoint``) plus the ``tags`` given by the grid task,
+  ``slamperf.run_dir``, ``slamperf.checkpoint``) plus the ``tags`` given by the grid-point training,
   and ``mlflow.parentRunId`` when a parent is given.
 - metrics per epoch (step = epoch) named ``{split}.{head}.{metric}`` / ``{split}.loss``;
   at the end the numeric entries of ``result`` (including ``baseline.*``) at the last epoch.
@@ -19,7 +19,7 @@ learning package). What lands in the run:
   ``labels/``; the model as an MLflow PyTorch model named ``model`` with an input example.
 
 Retries: on start the run is looked up by config hash (:func:`runs.find_or_create_run`). A
-FINISHED run makes the observer inert (``skipped`` is True) — the grid task should check
+FINISHED run makes the observer inert (``skipped`` is True) — the grid-point training should check
 :meth:`MlflowObserver.existing_outcome` first and not train at all. A crashed run is
 resumed. Re-logging a metric at a step it already has is skipped, so after a resume each
 metric has exactly one value per epoch (the first one logged wins).
@@ -75,7 +75,7 @@ class MlflowObserver:
     """Log one configuration's training to MLflow; safe to use again on a retried task.
 
     ``tracking_uri``/``experiment_id``: from ``slamperf mlflow init`` (never created here).
-    ``parent_run_id``: the grid launch's run. ``tags``: from the grid task (hypothesis,
+    ``parent_run_id``: the grid launch's run. ``tags``: from the grid-point training (hypothesis,
     experiment_group, freeze, loss, split, …). Keyword-only extras: ``label_sidecar`` (the
     label table's JSON sidecar: provenance tags and quantile edges), ``label_plots`` (files
     logged under ``labels/``), ``slam_run_json`` (backend/image tags), ``run_name``,

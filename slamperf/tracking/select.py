@@ -1,6 +1,6 @@
 """Pick the runs a figure or table needs, by tags only (never by run ids typed by hand).
 
-Figures are chosen by what they show, from the tags the grid task sets on every
+Figures are chosen by what they show, from the tags the grid-point training sets on every
 configuration run (``slamperf.grid.task.run_tags``): ``slamperf.freeze`` (the freezing
 configuration, ``train.freeze.schedule``; ``new-only``, only the new
 layers train, is Experiment 1's frozen baseline; ``+conv5`` is the final

@@ -48,9 +48,9 @@ def slam_args(config: Mapping[str, Any], backend: str) -> str:
 
 
 def point_tags(point: GridPoint) -> dict[str, str]:
-    """The MLflow tags the grid task gives this point's run (slamperf.grid.task.run_tags)."""
+    """The MLflow tags the grid-point training gives this point's run (slamperf.learn.task.run_tags)."""
     from slamperf.grid.manifest import ManifestRow
-    from slamperf.grid.task import run_tags
+    from slamperf.learn.task import run_tags
 
     row = ManifestRow(
         point.index,

@@ -37,7 +37,7 @@ rule slam_images:
             f"--image {b}={i}" for b, i in (CFG["slam"].get("image") or {}).items() if b in PLAN.backends
         ),
     shell:
-        "slamperf grid images --runtime {params.runtime} {params.images} --out {output} > {log} 2>&1"
+        "slamperf slam images --runtime {params.runtime} {params.images} --out {output} > {log} 2>&1"
 
 
 rule slam:

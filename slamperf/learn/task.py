@@ -1,7 +1,8 @@
-"""One grid configuration: read its manifest row, train, log to MLflow, leave result.json.
+"""One grid point: read its manifest row, train, log to MLflow, leave result.json.
 
-Run by each SLURM array task (``slurm/array.sbatch``: row = ``$SLURM_ARRAY_TASK_ID``) or by
-one snakemake job per point. The task wires training to tracking
+``slamperf train --manifest M --index N``: run by each SLURM array task
+(``slurm/array.sbatch``: row = ``$SLURM_ARRAY_TASK_ID``) or by one snakemake job per point
+(the ``train`` rule). It wires training to tracking
 (``slamperf.learn.train.train`` with a ``slamperf.tracking.observer.MlflowObserver``); the
 MLflow run is found again by the row's id (tag ``slamperf.config_hash``), so a retried or
 requeued task continues the same run, and training continues from ``checkpoint.pt``.
@@ -14,7 +15,6 @@ preemption) after writing its checkpoint, the task asks SLURM to requeue itself
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import subprocess
@@ -26,12 +26,13 @@ from typing import Any
 
 from slamperf.errors import WorkflowError
 from slamperf.grid.manifest import ManifestRow, read_manifest
+from slamperf.label.table import read_sidecar
 
 log = logging.getLogger(__name__)
 
 
-class TaskOutcome(StrEnum):
-    """How a task ended."""
+class TrainOutcome(StrEnum):
+    """How training one grid point ended."""
 
     ALREADY_DONE = "already_done"
     TRAINED = "trained"
@@ -84,10 +85,7 @@ def label_inputs(sidecar: Path) -> tuple[list[Path], Path | None]:
     plots into ``plots/`` beside that table (workflow/rules/label.smk). Every sequence's
     ``run.json`` names the same backend and image, so the first sequence's stands for all.
     """
-    try:
-        data = json.loads(sidecar.read_text())
-    except (OSError, ValueError) as err:
-        raise WorkflowError(f"{sidecar}: cannot read the label table's sidecar: {err}") from err
+    data = read_sidecar(sidecar) or {}
     source = Path((data.get("resplit_from") or {}).get("table") or sidecar)
     plots_dir = source.parent / "plots"
     plots = sorted(p for p in plots_dir.iterdir() if p.is_file()) if plots_dir.is_dir() else []
@@ -125,14 +123,14 @@ def _requeue() -> None:
 
 def run_task(
     manifest_path: str | Path, index: int, tracking: TrackingTarget | None = None
-) -> TaskOutcome:
+) -> TrainOutcome:
     """Train row ``index`` of the manifest unless its result file already exists."""
     from slamperf.learn.train import TrainingInterrupted, train
 
     row = read_manifest(manifest_path).row(index)
     if row.result_path.is_file():
         log.info("row %d (%s): %s exists; nothing to do", index, row.id, row.result_path)
-        return TaskOutcome.ALREADY_DONE
+        return TrainOutcome.ALREADY_DONE
     config = row.load_config()
     observers = [_observer(row, config, tracking)] if tracking else []
     row.run_dir.mkdir(parents=True, exist_ok=True)
@@ -143,7 +141,7 @@ def run_task(
     except TrainingInterrupted:
         log.warning("row %d (%s): interrupted after checkpoint; requeueing", index, row.id)
         _requeue()
-        return TaskOutcome.REQUEUED
+        return TrainOutcome.REQUEUED
     if not row.result_path.is_file():
         raise WorkflowError(f"row {index} ({row.id}): training returned without {row.result_path}")
-    return TaskOutcome.TRAINED
+    return TrainOutcome.TRAINED

@@ -1,0 +1,81 @@
+# The training grid: expanded to a manifest, then run as ONE SLURM array job
+# (grid.executor: array, via `slamperf grid submit` on the submit host, each array task
+# running `slamperf train --manifest`) or as one `train` job per point (grid.executor: jobs,
+# train.smk; local runs, or the slurm plugin), collected here.
+TABLES = sorted(PLAN.tables)
+TRAIN = wf.rule_resources(CFG, "train")
+
+
+rule grid_expand:
+    localrule: True
+    input:
+        base=CONFIGFILE,
+        grid=[GRID["file"]] if "file" in GRID else [],
+    output:
+        manifest=MANIFEST,
+        configs=expand(f"results/grid/{STUDY}/configs/{{id}}.yaml", id=[p.id for p in PLAN.points]),
+    log:
+        f"{LOGS}/grid/expand.log",
+    benchmark:
+        f"{BENCH}/grid/expand.tsv"
+    params:
+        set_root=SET_ROOT,
+        sets=PLAN.set_flags(),
+        study=STUDY,
+    shell:
+        "slamperf grid expand --base {input.base} {params.set_root} {params.sets}"
+        " --out {output.manifest}"
+        " --runs results/train/{params.study} --tables results/labels/{params.study} > {log} 2>&1"
+
+
+if EXECUTOR == "array":
+
+    rule train_grid:
+        localrule: True
+        input:
+            manifest=MANIFEST,
+            tables=TABLES,
+            caches=list(PLAN.caches),
+        output:
+            GRID_DONE,
+        log:
+            f"{LOGS}/grid/submit.log",
+        benchmark:
+            f"{BENCH}/grid/submit.tsv"
+        params:
+            study=STUDY,
+            uri=MLFLOW_URI,
+            logs=LOGS,
+            max_parallel=GRID.get("max_parallel", 4),
+            template=GRID.get("template", "slurm/array.sbatch"),
+            poll=GRID.get("poll_seconds", 10),
+            sbatch=" ".join(
+                [
+                    f"--time={TRAIN['runtime']}",
+                    f"--mem={TRAIN['mem_mb']}M",
+                    f"--cpus-per-task={TRAIN['cpus_per_task']}",
+                    f"--gpus-per-node={TRAIN['gpus']}" if TRAIN["gpus"] else "",
+                ]
+            ),
+        shell:
+            "slamperf grid submit {input.manifest} --template {params.template}"
+            " --log-dir {params.logs}/grid --max-parallel {params.max_parallel}"
+            " --job-name {params.study}-grid --poll-seconds {params.poll} {params.sbatch}"
+            " --tracking-uri {params.uri} --experiment {params.study} --summary {output}"
+            " > {log} 2>&1"
+
+else:
+
+    rule train_grid:
+        localrule: True
+        input:
+            manifest=MANIFEST,
+            results=expand(f"results/train/{STUDY}/{{id}}/result.json", id=[p.id for p in PLAN.points]),
+        output:
+            GRID_DONE,
+        log:
+            f"{LOGS}/grid/submit.log",
+        benchmark:
+            f"{BENCH}/grid/submit.tsv"
+        shell:
+            "slamperf grid submit {input.manifest} --summary {output} > {log} 2>&1"

@@ -1,0 +1,36 @@
+# The MLflow store: the study's experiment (grid.executor: jobs; an array job's `grid submit`
+# creates it itself), and the closing summary: where the store is, how to open its UI, the figures.
+if EXECUTOR != "array":
+
+    rule mlflow_init:
+        localrule: True
+        output:
+            f"results/mlflow/{STUDY}.experiment_id",
+        log:
+            f"{LOGS}/mlflow/init.log",
+        benchmark:
+            f"{BENCH}/mlflow/init.tsv"
+        params:
+            study=STUDY,
+            uri=MLFLOW_URI,
+        shell:
+            "slamperf mlflow init --uri {params.uri} --experiment {params.study}"
+            " > {output} 2> {log}"
+
+
+rule summary:
+    localrule: True
+    input:
+        FIGURES,
+    output:
+        SUMMARY,
+    log:
+        f"{LOGS}/summary.log",
+    benchmark:
+        f"{BENCH}/summary.tsv"
+    params:
+        study=STUDY,
+        uri=MLFLOW_URI,
+    shell:
+        "slamperf mlflow summary --study {params.study} --uri {params.uri} --figures {input}"
+        " --out {output} 2> {log}"
