@@ -14,7 +14,6 @@ from slamperf import kitti
 from slamperf.errors import LabelError
 from slamperf.label.rpe import Anchor, frame_errors, label_files, rotation_angle_deg
 from slamperf.label.segments import path_lengths, segment_errors
-from slamperf.label.status import TrackState, read_status
 
 
 def _trajectory(n: int, seed: int = 0) -> np.ndarray:
@@ -251,43 +250,3 @@ def test_segment_errors_skip_gaps_and_short_runs():
     assert gapped.n_segments == full.n_segments - 3  # the 100, 200 and 300 m segments from 0
     short = segment_errors(gt[:50], est[:50])
     assert short.n_segments == 0 and math.isnan(short.t_err_percent)
-
-
-@pytest.mark.parametrize(
-    ("text", "match"),
-    [
-        ("", r"s.csv:1: header '\(empty file\)'"),
-        (
-            "frame,time,state,has_pose\n0,0,tracked,1\n",
-            r"s.csv:1: header 'frame,time,state,has_pose'",
-        ),
-        ("frame,timestamp,state,has_pose\n", r"s.csv: no rows after the header"),
-        ("frame,timestamp,state,has_pose\n0,0.0,tracked,yes\n", r"s.csv:2: has_pose 'yes'"),
-        ("frame,timestamp,state,has_pose\n0,0.0,tracked\n", r"s.csv:2: 3 fields, expected 4"),
-        (
-            "frame,timestamp,state,has_pose\n0,abc,tracked,1\n",
-            r"s.csv:2: frame '0' / timestamp 'abc'",
-        ),
-        (
-            "frame,timestamp,state,has_pose\n0,0.0,lost,0\n2,0.2,lost,0\n",
-            r"s.csv:3: frame 2, expected 1",
-        ),
-    ],
-)
-def test_malformed_status_files(tmp_path, text, match):
-    (tmp_path / "s.csv").write_text(text)
-    with pytest.raises(LabelError, match=match):
-        read_status(tmp_path / "s.csv")
-
-
-def test_status_reads_states(tmp_path):
-    path = tmp_path / "status.csv"
-    path.write_text(
-        "frame,timestamp,state,has_pose\n0,0.0,tracked,1\n1,0.1,lost,0\n2,0.2,reinitialised,true\n"
-    )
-    status = read_status(path)
-    assert status.states.tolist() == [TrackState.TRACKED, TrackState.LOST, TrackState.REINITIALISED]
-    np.testing.assert_array_equal(status.has_pose, [True, False, True])
-    np.testing.assert_array_equal(status.lost, [False, True, False])
-    np.testing.assert_array_equal(status.reinitialised, [False, False, True])
-    np.testing.assert_allclose(status.timestamps, [0.0, 0.1, 0.2])

@@ -84,7 +84,9 @@ def test_write_run_and_read_back(tmp_path: Path) -> None:
     np.testing.assert_array_equal(back.poses, poses)
     assert json.loads((tmp_path / "run.json").read_text()) == {"backend": "x"}
     (tmp_path / "status.csv").write_text("frame,timestamp,state,has_pose\n0,0.0,drifting,1\n")
-    with pytest.raises(SlamError, match=r"status.csv:2: row .*tracked\|lost\|reinitialised"):
+    with pytest.raises(
+        SlamError, match=r"status.csv:2: state 'drifting', expected tracked\|lost\|reinitialised"
+    ):
         read_status(tmp_path / "status.csv")
 
 
@@ -222,3 +224,43 @@ def test_slam_config_section_schema() -> None:
         load_config({"backends": ["orbslam9"]}, "slam")
     with pytest.raises(ConfigError, match="voxel"):
         load_config({"backends": ["kiss-icp"], "kiss-icp": {"voxel": 1}}, "slam")
+
+
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        ("", r"s.csv:1: header '\(empty file\)'"),
+        (
+            "frame,time,state,has_pose\n0,0,tracked,1\n",
+            r"s.csv:1: header 'frame,time,state,has_pose'",
+        ),
+        ("frame,timestamp,state,has_pose\n", r"s.csv: no rows after the header"),
+        ("frame,timestamp,state,has_pose\n0,0.0,tracked,yes\n", r"s.csv:2: has_pose 'yes'"),
+        ("frame,timestamp,state,has_pose\n0,0.0,tracked\n", r"s.csv:2: 3 fields, expected 4"),
+        (
+            "frame,timestamp,state,has_pose\n0,abc,tracked,1\n",
+            r"s.csv:2: frame '0' / timestamp 'abc'",
+        ),
+        (
+            "frame,timestamp,state,has_pose\n0,0.0,lost,0\n2,0.2,lost,0\n",
+            r"s.csv:3: frame 2, expected 1",
+        ),
+    ],
+)
+def test_malformed_status_files(tmp_path, text, match):
+    (tmp_path / "s.csv").write_text(text)
+    with pytest.raises(SlamError, match=match):
+        read_status(tmp_path / "s.csv")
+
+
+def test_status_reads_states(tmp_path):
+    path = tmp_path / "status.csv"
+    path.write_text(
+        "frame,timestamp,state,has_pose\n0,0.0,tracked,1\n1,0.1,lost,0\n2,0.2,reinitialised,true\n"
+    )
+    status = read_status(path)
+    assert status.states.tolist() == [FrameState.TRACKED, FrameState.LOST, FrameState.REINITIALISED]
+    np.testing.assert_array_equal(status.has_pose, [True, False, True])
+    np.testing.assert_array_equal(status.lost, [False, True, False])
+    np.testing.assert_array_equal(status.reinitialised, [False, False, True])
+    np.testing.assert_allclose(status.timestamps, [0.0, 0.1, 0.2])

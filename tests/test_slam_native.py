@@ -289,8 +289,8 @@ def test_cli_run_backends_vocabulary(
     ]
     assert main(args) == 0
     assert f"{N_FRAMES}/{N_FRAMES} frames with a pose" in capsys.readouterr().out
-    _, states, has = read_status(tmp_path / "run" / "status.csv")
-    assert has.all() and len(states) == N_FRAMES
+    status = read_status(tmp_path / "run" / "status.csv")
+    assert status.has_pose.all() and len(status.states) == N_FRAMES
     assert main(args[:-2] + ["--option", "voxel"]) == 2
     assert "--option 'voxel': expected KEY=VALUE" in capsys.readouterr().err
 

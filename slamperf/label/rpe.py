@@ -33,8 +33,8 @@ from typing import Any
 import numpy as np
 
 from slamperf import kitti
-from slamperf.errors import KittiFormatError, LabelError
-from slamperf.label.status import RunStatus, read_status
+from slamperf.errors import KittiFormatError, LabelError, SlamError
+from slamperf.slam.contract import RunStatus, read_status
 
 
 class Anchor(enum.Enum):
@@ -291,7 +291,10 @@ def load_run(
     gt_path, est_path = Path(gt_path), Path(est_path)
     gt_frames, gt_poses = _read(gt_path, "ground truth")
     est_frames, est_poses = _read(est_path, "estimate")
-    status = read_status(status_path) if status_path is not None else None
+    try:
+        status = read_status(status_path) if status_path is not None else None
+    except SlamError as err:  # the SLAM run's file: a labelling input here
+        raise LabelError(str(err)) from err
     est_frames = align_estimate(gt_path, gt_frames, est_path, est_frames, status)
     usable = new_map = None
     if status is not None:

@@ -160,33 +160,96 @@ def write_run(
     write_text(outdir / RUN_JSON, json.dumps(dict(run_info), indent=2, sort_keys=True) + "\n")
 
 
-def read_status(path: Path) -> tuple[np.ndarray, tuple[FrameState, ...], np.ndarray]:
-    """Read ``status.csv`` → (timestamps (N,) s, states, has_pose (N,) bool); strict."""
+_TRUE = frozenset({"1", "true", "True"})
+_FALSE = frozenset({"0", "false", "False"})
+
+
+@dataclass(frozen=True)
+class RunStatus:
+    """Per-frame status of one run (``status.csv``); all arrays (N,), N = input frames.
+
+    ``frames`` int64 (0..N-1), ``timestamps`` float64 seconds, ``states`` object array of
+    :class:`FrameState`, ``has_pose`` bool (the frame has a row in ``trajectory.txt``).
+    """
+
+    path: Path
+    frames: np.ndarray
+    timestamps: np.ndarray
+    states: np.ndarray
+    has_pose: np.ndarray
+
+    @property
+    def lost(self) -> np.ndarray:
+        """(N,) bool: frames the system reported as lost."""
+        return np.array([s is FrameState.LOST for s in self.states], dtype=bool)
+
+    @property
+    def reinitialised(self) -> np.ndarray:
+        """(N,) bool: frames on which a new map (a new world frame) was started."""
+        return np.array([s is FrameState.REINITIALISED for s in self.states], dtype=bool)
+
+
+def read_status(path: str | Path) -> RunStatus:
+    """Parse and validate ``status.csv`` (the one reader; labelling uses it too).
+
+    Raises :class:`SlamError` naming file, line and field. ``has_pose`` is written 0/1;
+    true/false are read as well.
+    """
+    path = Path(path)
     try:
-        rows = list(csv.reader(path.read_text().splitlines()))
-    except OSError as err:
-        raise SlamError(f"{path}: cannot read: {err}") from err
-    if not rows or tuple(rows[0]) != STATUS_COLUMNS:
-        raise SlamError(f"{path}:1: header {rows[:1]}, expected {','.join(STATUS_COLUMNS)}")
-    times, states, has = [], [], []
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise SlamError(f"{path}: cannot read status file: {err}") from err
+    rows = list(csv.reader(text.splitlines()))
+    if not rows or tuple(c.strip() for c in rows[0]) != STATUS_COLUMNS:
+        got = ",".join(rows[0]) if rows else "(empty file)"
+        raise SlamError(f"{path}:1: header {got!r}, expected {','.join(STATUS_COLUMNS)!r}")
+    frames, stamps, states, has = [], [], [], []
     for line, row in enumerate(rows[1:], start=2):
+        if not row:
+            continue
+        if len(row) != len(STATUS_COLUMNS):
+            raise SlamError(f"{path}:{line}: {len(row)} fields, expected {len(STATUS_COLUMNS)}")
+        frame, stamp, state, flag = (c.strip() for c in row)
         try:
-            if len(row) != 4 or int(row[0]) != line - 2 or row[3] not in ("0", "1"):
-                raise ValueError(row)
-            times.append(float(row[1]))
-            states.append(FrameState(row[2]))
-            has.append(row[3] == "1")
-        except ValueError as err:
+            frames.append(int(frame))
+            stamps.append(float(stamp))
+        except ValueError:
             raise SlamError(
-                f"{path}:{line}: row {row}; expected frame {line - 2},timestamp,"
-                f"tracked|lost|reinitialised,0|1"
-            ) from err
-    return np.array(times), tuple(states), np.array(has, dtype=bool)
+                f"{path}:{line}: frame {frame!r} / timestamp {stamp!r}: expected an integer "
+                "and a number"
+            ) from None
+        try:
+            states.append(FrameState(state))
+        except ValueError:
+            allowed = "|".join(s.value for s in FrameState)
+            raise SlamError(f"{path}:{line}: state {state!r}, expected {allowed}") from None
+        if flag not in _TRUE | _FALSE:
+            raise SlamError(f"{path}:{line}: has_pose {flag!r}, expected 0/1 or true/false")
+        has.append(flag in _TRUE)
+    if not frames:
+        raise SlamError(f"{path}: no rows after the header")
+    frame_arr = np.asarray(frames, dtype=np.int64)
+    bad = np.flatnonzero(frame_arr != np.arange(len(frame_arr), dtype=np.int64))
+    if len(bad):
+        i = int(bad[0])
+        raise SlamError(
+            f"{path}:{i + 2}: frame {frame_arr[i]}, expected {i} (one row per input frame, "
+            "in order)"
+        )
+    return RunStatus(
+        path=path,
+        frames=frame_arr,
+        timestamps=np.asarray(stamps, dtype=np.float64),
+        states=np.asarray(states, dtype=object),
+        has_pose=np.asarray(has, dtype=bool),
+    )
 
 
 def read_estimate(outdir: Path) -> Estimate:
     """Read a run directory's trajectory and status back and check they agree."""
-    _, states, has = read_status(outdir / STATUS)
+    status = read_status(outdir / STATUS)
+    states, has = tuple(status.states), status.has_pose
     traj = outdir / TRAJECTORY
     if traj.exists() and traj.stat().st_size == 0:
         frames, poses = np.zeros(0, np.int64), np.zeros((0, 4, 4))
