@@ -340,18 +340,19 @@ def config_hash(mapping: Mapping[str, Any]) -> str:
     return hashlib.sha256(canonical_json(mapping).encode()).hexdigest()[:16]
 
 
-def flatten(mapping: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+def flatten(mapping: Mapping[str, Any], prefix: str = "", *, strict: bool = True) -> dict[str, Any]:
     """``{"a": {"b": 1}, "c": [1, 2]}`` → ``{"a.b": 1, "c": [1, 2]}`` (values kept as they are).
 
     An empty mapping stays as ``{}`` so no key is lost; a key containing ``.`` would make the
-    result ambiguous and is refused.
+    result ambiguous and is refused, unless ``strict`` is False (for searching a document
+    such as a label sidecar, whose keys include file names, by key path).
     """
     out: dict[str, Any] = {}
     for key, value in mapping.items():
-        if not isinstance(key, str) or "." in key:
+        if strict and (not isinstance(key, str) or "." in key):
             raise ConfigError(f"{prefix}{key!r}: keys must be strings without '.' to flatten")
         if isinstance(value, Mapping) and value:
-            out.update(flatten(value, prefix=f"{prefix}{key}."))
+            out.update(flatten(value, prefix=f"{prefix}{key}.", strict=strict))
         else:
             out[f"{prefix}{key}"] = value
     return out

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -264,10 +265,11 @@ def test_config_hash_is_stable_and_order_free() -> None:
         config.config_hash({"a": float("nan")})
 
 
-def test_config_hash_matches_tracking_hash_for_plain_data() -> None:
-    runs = pytest.importorskip("slamperf.tracking.runs")
+def test_config_hash_is_sha256_of_the_sorted_compact_json() -> None:
+    # the text written out by hand: the hash of every existing run id and MLflow tag
     value = {"train": {"lrs": {"new": 1e-3}, "epochs": 3}, "grid": [1, "a", None, True]}
-    assert config.config_hash(value) == runs.config_hash(value)
+    text = b'{"grid":[1,"a",null,true],"train":{"epochs":3,"lrs":{"new":0.001}}}'
+    assert config.config_hash(value) == hashlib.sha256(text).hexdigest()[:16]
 
 
 def test_flatten() -> None:

@@ -20,7 +20,8 @@ from test_tracking_support import (
 )
 
 from slamperf.cli import main
-from slamperf.errors import TrackingError
+from slamperf.config import config_hash
+from slamperf.errors import DatasetError, TrackingError
 from slamperf.tracking import params, tags
 from slamperf.tracking.merge import MERGE_COMPLETE_TAG, MERGED_FROM_TAG, merge
 from slamperf.tracking.observer import FINAL_MATRICES, MlflowObserver
@@ -29,7 +30,6 @@ from slamperf.tracking.runs import (
     CONFIG_HASH_TAG,
     PARENT_TAG,
     Outcome,
-    config_hash,
     start_launch_run,
 )
 from slamperf.tracking.store import experiment_id, init_store, sqlite_uri
@@ -61,14 +61,14 @@ def test_offline_environment_is_set():
 
 
 def test_flatten_dotted_keys_json_lists_and_length_limit():
-    flat = params.flatten(CONFIG)
+    flat = params.config_params(CONFIG)
     assert flat["train.lrs"] == "[0.001,0.0001]"
     assert flat["train.none"] == "null"
     assert flat["labels.K"] == "5"
     limited = params.config_params(CONFIG)
     assert len(limited["labels.notes"]) == params.MAX_PARAM_VALUE
     assert limited["labels.notes"].endswith(params.TRUNCATED_MARK)
-    assert params.flatten({"a": {}}) == {"a": "{}"}
+    assert params.config_params({"a": {}}) == {"a": "{}"}
 
 
 def test_config_hash_ignores_key_order():
@@ -96,7 +96,7 @@ def test_slurm_and_label_tags(tmp_path):
     assert len(found["slamperf.labels_sha256"]) == 64
     bad = tmp_path / "bad.json"
     bad.write_text('{"provenance": ')
-    with pytest.raises(TrackingError, match=r"bad.json: line 1: label sidecar is not valid JSON"):
+    with pytest.raises(DatasetError, match=r"bad.json: unreadable label sidecar"):
         tags.label_tags(bad)
 
 

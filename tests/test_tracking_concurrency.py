@@ -18,8 +18,9 @@ import pytest
 from mlflow import MlflowClient
 from test_tracking_support import epoch_values, migrated_template, simulate_training, store_copy
 
+from slamperf.config import config_hash
 from slamperf.tracking.observer import FINAL_MATRICES, MlflowObserver
-from slamperf.tracking.runs import CONFIG_HASH_TAG, PARENT_TAG, config_hash, start_launch_run
+from slamperf.tracking.runs import CONFIG_HASH_TAG, PARENT_TAG, start_launch_run
 from slamperf.tracking.serve import ServerSpec, running
 from slamperf.tracking.store import init_store
 

@@ -31,10 +31,11 @@ from tqdm import tqdm
 from slamperf import __version__, kitti
 from slamperf.atomic import atomic_path
 from slamperf.config import config_hash
-from slamperf.errors import DatasetError, KittiFormatError, LabelError
+from slamperf.errors import DatasetError, KittiFormatError, LabelError, SlamError
 from slamperf.label.labelset import COMPONENTS, LabelConfig, apply_labels
 from slamperf.label.rpe import label_run, load_run
 from slamperf.label.segments import segment_errors
+from slamperf.slam.contract import read_run_info
 
 BASE_COLUMNS = (
     "sequence",
@@ -90,14 +91,12 @@ def sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-def _read_run_json(path: Path) -> dict[str, Any]:
+def _read_run_info(path: Path) -> dict[str, Any]:
+    """The run's ``run.json``, its error re-raised as a labelling input's."""
     try:
-        data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as err:
-        raise LabelError(f"{path}: cannot read run.json: {err}") from err
-    if not isinstance(data, dict):
-        raise LabelError(f"{path}: run.json must hold a JSON object, got {type(data).__name__}")
-    return data
+        return read_run_info(path)
+    except SlamError as err:
+        raise LabelError(str(err)) from err
 
 
 def _label_sequence(root: Path, run: RunInput, cfg: LabelConfig) -> tuple[pd.DataFrame, dict]:
@@ -157,7 +156,7 @@ def _label_sequence(root: Path, run: RunInput, cfg: LabelConfig) -> tuple[pd.Dat
             "status.csv": sha256(status_path),
             "ground_truth": sha256(gt_path),
         },
-        "run_json": _read_run_json(run.path / "run.json"),
+        "run_json": _read_run_info(run.path / "run.json"),
         "sensors": [s for s in ("image_0", "image_1", "velodyne") if getattr(seq, s)],
     }
     return rows, entry

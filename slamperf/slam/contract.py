@@ -246,6 +246,17 @@ def read_status(path: str | Path) -> RunStatus:
     )
 
 
+def read_run_info(path: str | Path) -> dict[str, Any]:
+    """A run's ``run.json`` (what :func:`write_run` wrote): one JSON object."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as err:
+        raise SlamError(f"{path}: cannot read run.json: {err}") from err
+    if not isinstance(data, dict):
+        raise SlamError(f"{path}: run.json must hold a JSON object, got {type(data).__name__}")
+    return data
+
+
 def read_estimate(outdir: Path) -> Estimate:
     """Read a run directory's trajectory and status back and check they agree."""
     status = read_status(outdir / STATUS)

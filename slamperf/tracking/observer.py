@@ -37,9 +37,11 @@ from pathlib import Path
 from typing import Any
 
 import slamperf.tracking  # noqa: F401  (offline environment before mlflow is imported)
+from slamperf.config import config_hash, flatten
 from slamperf.errors import TrackingError
+from slamperf.label.table import read_sidecar
 from slamperf.tracking import runs
-from slamperf.tracking.params import config_params, flatten
+from slamperf.tracking.params import config_params
 from slamperf.tracking.plots import split_figures
 from slamperf.tracking.tags import PREFIX, git_tags, label_tags, slam_tags, slurm_tags
 
@@ -120,7 +122,7 @@ class MlflowObserver:
 
     def config_hash(self, config: Mapping[str, Any]) -> str:
         """The grid's ``slamperf.config_hash`` tag if given, else the hash of ``config``."""
-        return self.tags.get(runs.CONFIG_HASH_TAG) or runs.config_hash(config)
+        return self.tags.get(runs.CONFIG_HASH_TAG) or config_hash(config)
 
     def existing_outcome(self, config: Mapping[str, Any]) -> runs.Outcome | None:
         """Status of this configuration's run before starting: None, or FINISHED/RESUMED-able."""
@@ -260,15 +262,12 @@ class MlflowObserver:
 
     def _log_labels(self) -> None:
         if self.label_sidecar:
-            data = json.loads(self.label_sidecar.read_text())
-            edges = {k: v for k, v in flatten(data).items() if "edges" in k}
+            data = read_sidecar(self.label_sidecar) or {}
+            flat = flatten(data, strict=False)
+            edges = {k: flat[k] for k in sorted(flat) if "edges" in k}
             self.client.log_artifact(self.run_id, str(self.label_sidecar), "labels")
             if edges:
-                self.client.log_dict(
-                    self.run_id,
-                    {k: json.loads(v) for k, v in edges.items()},
-                    "labels/quantile_edges.json",
-                )
+                self.client.log_dict(self.run_id, edges, "labels/quantile_edges.json")
         for plot in self.label_plots:
             if not plot.is_file():
                 raise TrackingError(f"{plot}: label plot not found")

@@ -12,6 +12,8 @@ import json
 from collections.abc import Mapping
 from typing import Any
 
+from slamperf.config import flatten
+
 MAX_PARAM_VALUE = 6000  # mlflow.utils.validation.MAX_PARAM_VAL_LENGTH in MLflow 3.18
 TRUNCATED_MARK = "…[truncated]"
 
@@ -26,22 +28,6 @@ def _text(value: Any) -> str:
     return json.dumps(value, sort_keys=True, separators=(",", ":"), default=str)
 
 
-def flatten(config: Mapping[str, Any], prefix: str = "") -> dict[str, str]:
-    """``{"a": {"b": 1}, "c": [1, 2]}`` → ``{"a.b": "1", "c": "[1,2]"}``, keys sorted.
-
-    Empty mappings are kept as ``"{}"`` so that a key present in the config is never lost.
-    """
-    out: dict[str, str] = {}
-    for key in sorted(config, key=str):
-        value = config[key]
-        name = f"{prefix}{key}"
-        if isinstance(value, Mapping) and value:
-            out.update(flatten(value, prefix=f"{name}."))
-        else:
-            out[name] = _text(value)
-    return out
-
-
 def limit(value: str, max_len: int = MAX_PARAM_VALUE) -> str:
     """``value`` if it fits, else its head and :data:`TRUNCATED_MARK` within ``max_len``."""
     if len(value) <= max_len:
@@ -50,5 +36,7 @@ def limit(value: str, max_len: int = MAX_PARAM_VALUE) -> str:
 
 
 def config_params(config: Mapping[str, Any]) -> dict[str, str]:
-    """Params for MLflow: :func:`flatten` then :func:`limit` every value."""
-    return {key: limit(value) for key, value in flatten(config).items()}
+    """Params for MLflow, keys sorted: :func:`slamperf.config.flatten`, then each value as
+    text (:func:`_text`) cut by :func:`limit`."""
+    flat = flatten(config)
+    return {key: limit(_text(flat[key])) for key in sorted(flat)}

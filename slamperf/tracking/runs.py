@@ -15,8 +15,9 @@ from enum import StrEnum
 from typing import Any
 
 import slamperf.tracking  # noqa: F401  (offline environment before mlflow is imported)
+from slamperf.config import config_hash
 from slamperf.errors import TrackingError
-from slamperf.tracking.tags import PREFIX, canonical_json, clean, sha256_text
+from slamperf.tracking.tags import PREFIX, clean
 
 log = logging.getLogger(__name__)
 
@@ -46,11 +47,6 @@ class Outcome(StrEnum):
 class RunHandle:
     run_id: str
     outcome: Outcome
-
-
-def config_hash(config: Mapping[str, Any]) -> str:
-    """First 16 hex digits of SHA-256 over the canonical JSON of the resolved config."""
-    return sha256_text(canonical_json(config))[:16]
 
 
 def _client(uri: str):

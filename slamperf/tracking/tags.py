@@ -3,7 +3,7 @@
 All slamperf tags are ``slamperf.*``; figures and the results table select runs by them:
 
 - ``slamperf.kind``: ``launch`` (a grid's parent run) or ``config`` (one configuration).
-- ``slamperf.config_hash``: :func:`slamperf.tracking.runs.config_hash` of the resolved config;
+- ``slamperf.config_hash``: :func:`slamperf.config.config_hash` of the resolved config;
   a requeued task finds its run by it.
 - ``slamperf.grid_hash``: the same for a grid launch (parent runs).
 - ``slamperf.experiment_group``: ``exp1`` | ``exp2`` | ``exp3`` (the paper's experiments).
@@ -20,7 +20,6 @@ All slamperf tags are ``slamperf.*``; figures and the results table select runs 
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 import socket
 import subprocess
@@ -28,7 +27,10 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from slamperf.config import canonical_json
 from slamperf.errors import TrackingError
+from slamperf.label.table import read_sidecar
+from slamperf.slam.contract import read_run_info
 
 PREFIX = "slamperf."
 MAX_TAG_VALUE = 8000  # MLflow 3.18 accepts 8000 characters per tag value
@@ -39,11 +41,6 @@ _SLURM_VARS = {
     "SLURMD_NODENAME": "node",
 }
 _REPO = Path(__file__).resolve().parents[2]
-
-
-def canonical_json(value: Any) -> str:
-    """Sorted-key compact JSON: the same data always gives the same text (and hash)."""
-    return json.dumps(value, sort_keys=True, separators=(",", ":"), default=str)
 
 
 def sha256_text(text: str) -> str:
@@ -81,20 +78,6 @@ def slurm_tags(environ: Mapping[str, str] | None = None) -> dict[str, str]:
     return tags
 
 
-def _read_json(path: Path, what: str) -> dict[str, Any]:
-    try:
-        data = json.loads(Path(path).read_text())
-    except FileNotFoundError as err:
-        raise TrackingError(f"{path}: {what} not found") from err
-    except json.JSONDecodeError as err:
-        raise TrackingError(
-            f"{path}: line {err.lineno}: {what} is not valid JSON: {err.msg}"
-        ) from err
-    if not isinstance(data, dict):
-        raise TrackingError(f"{path}: {what} must be a JSON object, got {type(data).__name__}")
-    return data
-
-
 def label_tags(sidecar: Path) -> dict[str, str]:
     """Provenance of the label set, from the label table's JSON sidecar.
 
@@ -102,7 +85,9 @@ def label_tags(sidecar: Path) -> dict[str, str]:
     ``label_provenance_sha256`` hashes its ``provenance`` object canonically; a
     ``provenance.dataset_sha256`` (or ``dataset_hash``) is copied as ``dataset_sha256``.
     """
-    data = _read_json(sidecar, "label sidecar")
+    data = read_sidecar(sidecar)
+    if data is None:
+        raise TrackingError(f"{sidecar}: label sidecar not found")
     tags = {f"{PREFIX}labels_sha256": hashlib.sha256(Path(sidecar).read_bytes()).hexdigest()}
     provenance = data.get("provenance")
     if isinstance(provenance, Mapping):
@@ -116,7 +101,7 @@ def label_tags(sidecar: Path) -> dict[str, str]:
 
 def slam_tags(run_json: Path) -> dict[str, str]:
     """SLAM backend, image and image digest from a SLAM run's ``run.json`` (keys as found)."""
-    data = _read_json(run_json, "SLAM run.json")
+    data = read_run_info(run_json)
     tags = {}
     for key in ("backend", "runtime", "image", "image_digest"):
         if data.get(key) not in (None, ""):
