@@ -31,7 +31,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "split": ("slamperf.label.cli", "re-split an existing label table"),
     "cache": ("slamperf.cache.cli", "preprocessing cache of resized stereo pairs"),
     "train": ("slamperf.learn.cli", "train the stereo CNN on a label table"),
-    "evaluate": ("slamperf.learn.cli", "evaluate a finished training run on held-out data"),
+    "evaluate": ("slamperf.evaluate.cli", "evaluate a finished training run on held-out data"),
     "weights": ("slamperf.learn.cli", "pretrained ImageNet weights (torch hub cache)"),
     "grid": ("slamperf.grid.cli", "training grids as SLURM array jobs"),
     "mlflow": ("slamperf.tracking.cli", "MLflow store: init, serve, merge, launch, summary"),

@@ -1,4 +1,4 @@
-"""CLI: ``slamperf train``, ``slamperf evaluate``, ``slamperf weights fetch|path`` (thin wrappers).
+"""CLI: ``slamperf train``, ``slamperf weights fetch|path`` (thin wrappers).
 
 ``slamperf train`` trains either one config (``--config``/``--table``/``--out``: a plain run
 directory, no tracking) or one grid point (``--manifest M --index N``: the row's resolved
@@ -82,31 +82,6 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _evaluate(args: argparse.Namespace) -> int:
-    from slamperf.learn.evaluate import evaluate_run, find_training_run, log_evaluation
-
-    if (args.tracking_uri is None) != (args.experiment is None):
-        raise ConfigError("evaluate: --tracking-uri and --experiment go together")
-    run_id = None
-    if args.tracking_uri:  # found before the work, so a wrong store fails fast
-        run_id = find_training_run(
-            args.tracking_uri,
-            args.experiment,
-            args.run_dir,
-            run_id=args.run_id,
-            config_hash=args.config_hash,
-        )
-    evaluation = evaluate_run(args.run_dir, args.out, table=args.table)
-    if run_id:
-        log_evaluation(args.tracking_uri, run_id, evaluation)
-    split = evaluation.split
-    summary = {k: v for k, v in evaluation.record.items() if k.startswith(f"{split}.")}
-    print(
-        json.dumps({"split": split, "mlflow_run_id": run_id, **summary}, indent=1, sort_keys=True)
-    )
-    return 0
-
-
 def _weights_fetch(args: argparse.Namespace) -> int:
     print(weights.fetch(Arch(args.arch)))
     return 0
@@ -149,22 +124,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--parent-run-id", help="with --manifest; default: $SLAMPERF_MLFLOW_PARENT_RUN_ID"
     )
     p.set_defaults(func=_train)
-
-    e = subparsers.add_parser(
-        "evaluate",
-        help="evaluate a finished training run on its held-out split",
-        description="Run a finished training run's final model on the test split (else val) "
-        "of its label table, with the baselines; write evaluation.json and confusion plots; "
-        "with --tracking-uri, log them into the training's MLflow run.",
-    )
-    e.add_argument("run_dir", help="training run directory (checkpoint.pt, result.json, ...)")
-    e.add_argument("--table", help="label table (default: the run's train.table)")
-    e.add_argument("--out", required=True, help="folder for evaluation.json and the plots")
-    e.add_argument("--tracking-uri", help="MLflow store holding the training's run")
-    e.add_argument("--experiment", help="MLflow experiment name of the study")
-    e.add_argument("--config-hash", help="find the run by tag slamperf.config_hash (grid id)")
-    e.add_argument("--run-id", help="the MLflow run id (skips the search)")
-    e.set_defaults(func=_evaluate)
 
     w = subparsers.add_parser("weights", help="pretrained ImageNet weights (torch hub cache)")
     wsub = w.add_subparsers(dest="weights_command", required=True)

@@ -1,5 +1,8 @@
 """The training <-> tracking contract (docs/design.md): what a run reports, and when.
 
+Training reports to :class:`TrainingObserver` s, the evaluation of a finished run
+(``slamperf evaluate``) to :class:`EvaluationObserver` s; one MLflow class implements both.
+
 ``slamperf.learn.train.train`` calls every observer it is given; the MLflow implementation
 lives in ``slamperf.tracking.observer.MlflowObserver``. Metric names are
 ``{split}.{head}.{metric}`` (split train|val, head t|r) and ``{split}.loss``; matrices are
@@ -8,7 +11,7 @@ lives in ``slamperf.tracking.observer.MlflowObserver``. Metric names are
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
@@ -37,3 +40,13 @@ class TrainingObserver(Protocol):
         self, result: Mapping[str, Any], model: torch.nn.Module, input_example: np.ndarray
     ) -> None:
         """After result.json is written; ``input_example``: (1, 2, H, W) uint8 stereo pair."""
+
+
+@runtime_checkable
+class EvaluationObserver(Protocol):
+    def on_evaluation(self, record: Mapping[str, Any], files: Sequence[Path]) -> None:
+        """After ``evaluation.json`` is written.
+
+        ``record``: its content (flat ``{split}.{head}.{metric}`` and ``baseline.*`` keys,
+        ``matrices``, ``split``, ``epochs``, ...); ``files``: the plots and the JSON.
+        """

@@ -396,7 +396,7 @@ def _finish(
 ) -> dict[str, Any]:
     """Baselines, the observers' on_end, then result.json (last).
 
-    The test split is not scored here: ``slamperf evaluate`` (slamperf.learn.evaluate) owns
+    The test split is not scored here: ``slamperf evaluate`` (slamperf.evaluate.evaluate) owns
     the held-out evaluation, so the final model meets the test frames exactly once.
     """
     cfg = run.cfg

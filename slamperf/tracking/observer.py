@@ -1,7 +1,7 @@
 """``MlflowObserver``: logs one training run to MLflow (the training ↔ tracking contract).
 
-Implements ``slamperf.learn.observer.TrainingObserver`` by duck typing (no import of the
-learning package). What lands in the run:
+Implements ``slamperf.learn.observer.TrainingObserver`` and ``EvaluationObserver`` by duck
+typing (no import of the learning package). What lands in the run:
 
 - params: every resolved config value, flattened (:mod:`slamperf.tracking.params`);
   artifact ``config.resolved.json`` keeps the untruncated config.
@@ -49,6 +49,10 @@ log = logging.getLogger(__name__)
 
 MODEL_NAME = "model"
 FINAL_MATRICES = "matrices/final.json"
+#: Evaluation (``slamperf evaluate``) in the training's run: metric prefix, artifact folder, tag.
+EVAL_PREFIX = "eval."
+EVAL_ARTIFACTS = "evaluation"
+EVALUATED_SPLIT_TAG = f"{PREFIX}evaluated_split"
 _BATCH = 100  # MLflow accepts at most 100 params/tags and 1000 metrics per log_batch
 
 
@@ -213,6 +217,39 @@ class MlflowObserver:
         if self.log_model and model is not None:
             self._log_model(model, input_example)
         self.client.set_terminated(self.run_id, status="FINISHED")
+
+    # -- EvaluationObserver -----------------------------------------------------------
+
+    @classmethod
+    def for_run(cls, tracking_uri: str, run_id: str) -> MlflowObserver:
+        """An observer of a training run that exists already (for its evaluation)."""
+        from mlflow import MlflowClient
+
+        run = MlflowClient(tracking_uri=tracking_uri).get_run(run_id)
+        observer = cls(tracking_uri, run.info.experiment_id)
+        observer.run_id = run_id
+        return observer
+
+    def on_evaluation(self, record: Mapping[str, Any], files: Sequence[Path]) -> None:
+        """Log the evaluation's numbers (prefix ``eval.``) and files into the training's run.
+
+        Step = the run's last epoch, like the final metrics of :meth:`on_end`. The run's
+        status is left as training ended it (FINISHED).
+        """
+        from mlflow.entities import Metric, RunTag
+
+        if self.run_id is None:
+            raise TrackingError(
+                "MlflowObserver: on_evaluation needs a run (MlflowObserver.for_run)"
+            )
+        step, stamp = max(int(record["epochs"]) - 1, 0), _now_ms()
+        numbers = numeric_items({k: v for k, v in record.items() if "." in k})
+        metrics = [Metric(f"{EVAL_PREFIX}{k}", v, stamp, step) for k, v in numbers.items()]
+        for chunk in _chunks(metrics, 1000):
+            self.client.log_batch(self.run_id, metrics=list(chunk))
+        self.client.log_batch(self.run_id, tags=[RunTag(EVALUATED_SPLIT_TAG, record["split"])])
+        for path in files:
+            self.client.log_artifact(self.run_id, str(path), EVAL_ARTIFACTS)
 
     # -- helpers ----------------------------------------------------------------------
 

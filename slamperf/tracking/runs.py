@@ -12,6 +12,7 @@ import logging
 from collections.abc import Mapping
 from dataclasses import dataclass
 from enum import StrEnum
+from pathlib import Path
 from typing import Any
 
 import slamperf.tracking  # noqa: F401  (offline environment before mlflow is imported)
@@ -137,3 +138,46 @@ def finish_run(uri: str, run_id: str, status: str = "FINISHED") -> None:
     if status not in {"FINISHED", "FAILED", "KILLED"}:
         raise TrackingError(f"run {run_id}: status {status!r}; expected FINISHED|FAILED|KILLED")
     _client(uri).set_terminated(run_id, status=status)
+
+
+def find_training_run(
+    uri: str,
+    experiment: str,
+    run_dir: str | Path,
+    *,
+    run_id: str | None = None,
+    config_hash: str | None = None,
+) -> str:
+    """The MLflow run that logged the training of ``run_dir``.
+
+    As a resumed training finds its run again: by the tag
+    ``slamperf.config_hash`` (the grid point's id, what the grid-point training tags) when given,
+    else by ``slamperf.run_dir`` (the run directory the observer recorded); ``run_id``
+    skips the search.
+    """
+    from mlflow import MlflowClient
+    from mlflow.exceptions import MlflowException
+
+    from slamperf.tracking.store import experiment_id
+
+    if run_id:
+        try:
+            MlflowClient(tracking_uri=uri).get_run(run_id)
+        except MlflowException as err:
+            raise TrackingError(f"{uri}: no run {run_id}: {err}") from err
+        return run_id
+    exp_id = experiment_id(uri, experiment)
+    tag, value = (
+        (CONFIG_HASH_TAG, config_hash)
+        if config_hash
+        else (f"{PREFIX}run_dir", str(Path(run_dir).resolve()))
+    )
+    found = find_runs(uri, exp_id, tag, value)
+    if not found:
+        raise TrackingError(
+            f"{uri}: experiment {experiment!r} has no run with {tag}={value}; was the training "
+            "logged there (slamperf train --manifest --tracking-uri)? Or pass --run-id"
+        )
+    if len(found) > 1:
+        log.warning("%s=%s has %d runs; using the oldest", tag, value, len(found))
+    return found[0].info.run_id

@@ -18,17 +18,19 @@ Output folder: ``evaluation.json`` (written last, so its presence means the fold
 complete) with flat keys as in result.json — ``{split}.{head}.{metric}``,
 ``{split}.loss``, ``baseline.{name}.{split}.{head}.{metric}`` and ``matrices`` — and
 ``confusion.png``/``confusion.pdf`` (rows: the model and each baseline, columns: heads).
-In MLflow the same numbers are logged with the prefix ``eval.`` (``eval.test.t.kappa``,
-``eval.baseline.features.test.t.kappa``) at the run's last epoch, so they never mix with
-the per-epoch histories training logged; files go under ``evaluation/``.
+Observers (:class:`slamperf.learn.observer.EvaluationObserver`) are told the record and
+files once both are written, as training tells its observers each epoch; in MLflow
+(:meth:`slamperf.tracking.observer.MlflowObserver.on_evaluation`) the same numbers land in
+the training's run with the prefix ``eval.`` (``eval.test.t.kappa``,
+``eval.baseline.features.test.t.kappa``) at its last epoch, so they never mix with the
+per-epoch histories training logged; files go under ``evaluation/``.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -38,12 +40,13 @@ import torch
 import yaml
 
 from slamperf.atomic import write_text
-from slamperf.errors import TrackingError, TrainingError
+from slamperf.errors import TrainingError
 from slamperf.learn import checkpoint
 from slamperf.learn.baselines import HEADS, run_baselines
 from slamperf.learn.config import Formulation, TrainConfig, parse_train_config
 from slamperf.learn.data import Splits, load_splits
 from slamperf.learn.model import build_model
+from slamperf.learn.observer import EvaluationObserver
 from slamperf.learn.targets import Targets
 from slamperf.learn.train import build_datasets, device_for, torch_settings
 from slamperf.learn.train import evaluate as evaluate_split
@@ -53,9 +56,6 @@ log = logging.getLogger(__name__)
 RUN_FILES = ("checkpoint.pt", "result.json", "config.resolved.yaml")
 EVALUATION_FILE = "evaluation.json"
 PLOT_STEM = "confusion"
-MLFLOW_PREFIX = "eval."
-ARTIFACT_DIR = "evaluation"
-SPLIT_TAG = "slamperf.evaluated_split"
 
 
 @dataclass(frozen=True)
@@ -169,7 +169,10 @@ def _confusion_figure(record: Mapping[str, Any], stem: Path) -> list[Path]:
 
 
 def evaluate_run(
-    run_dir: str | Path, out_dir: str | Path, table: str | Path | None = None
+    run_dir: str | Path,
+    out_dir: str | Path,
+    table: str | Path | None = None,
+    observers: Sequence[EvaluationObserver] = (),
 ) -> Evaluation:
     """Evaluate ``run_dir``'s final model on the held-out split of ``table``; write ``out_dir``.
 
@@ -217,72 +220,7 @@ def evaluate_run(
         record[f"{split}.r.kappa"],
         path,
     )
-    return Evaluation(record, [*files, path])
-
-
-def find_training_run(
-    uri: str,
-    experiment: str,
-    run_dir: str | Path,
-    *,
-    run_id: str | None = None,
-    config_hash: str | None = None,
-) -> str:
-    """The MLflow run that logged the training of ``run_dir``.
-
-    As :mod:`slamperf.tracking.runs` finds a run again on resume: by the tag
-    ``slamperf.config_hash`` (the grid point's id, what the grid-point training tags) when given,
-    else by ``slamperf.run_dir`` (the run directory the observer recorded); ``run_id``
-    skips the search.
-    """
-    from mlflow import MlflowClient
-    from mlflow.exceptions import MlflowException
-
-    from slamperf.tracking.runs import CONFIG_HASH_TAG, find_runs
-    from slamperf.tracking.store import experiment_id
-    from slamperf.tracking.tags import PREFIX
-
-    if run_id:
-        try:
-            MlflowClient(tracking_uri=uri).get_run(run_id)
-        except MlflowException as err:
-            raise TrackingError(f"{uri}: no run {run_id}: {err}") from err
-        return run_id
-    exp_id = experiment_id(uri, experiment)
-    tag, value = (
-        (CONFIG_HASH_TAG, config_hash)
-        if config_hash
-        else (f"{PREFIX}run_dir", str(Path(run_dir).resolve()))
-    )
-    found = find_runs(uri, exp_id, tag, value)
-    if not found:
-        raise TrackingError(
-            f"{uri}: experiment {experiment!r} has no run with {tag}={value}; was the training "
-            "logged there (slamperf train --manifest --tracking-uri)? Or pass --run-id"
-        )
-    if len(found) > 1:
-        log.warning("%s=%s has %d runs; using the oldest", tag, value, len(found))
-    return found[0].info.run_id
-
-
-def log_evaluation(uri: str, run_id: str, evaluation: Evaluation) -> None:
-    """Log the evaluation's numbers (prefix ``eval.``) and files into the training's run.
-
-    Step = the run's last epoch, like the observer's final metrics. The run's status is left
-    as training ended it (FINISHED).
-    """
-    from mlflow import MlflowClient
-    from mlflow.entities import Metric, RunTag
-
-    from slamperf.tracking.observer import numeric_items
-
-    client = MlflowClient(tracking_uri=uri)
-    record = evaluation.record
-    step, stamp = max(int(record["epochs"]) - 1, 0), int(time.time() * 1000)
-    numbers = numeric_items({k: v for k, v in record.items() if "." in k})
-    metrics = [Metric(f"{MLFLOW_PREFIX}{k}", v, stamp, step) for k, v in numbers.items()]
-    for start in range(0, len(metrics), 1000):
-        client.log_batch(run_id, metrics=metrics[start : start + 1000])
-    client.log_batch(run_id, tags=[RunTag(SPLIT_TAG, evaluation.split)])
-    for path in evaluation.files:
-        client.log_artifact(run_id, str(path), ARTIFACT_DIR)
+    evaluation = Evaluation(record, [*files, path])
+    for observer in observers:
+        observer.on_evaluation(evaluation.record, evaluation.files)
+    return evaluation

@@ -18,10 +18,12 @@ from mlflow import MlflowClient
 
 from slamperf.cli import main
 from slamperf.errors import TrackingError, TrainingError
+from slamperf.evaluate.evaluate import evaluate_run
 from slamperf.learn import checkpoint
-from slamperf.learn.evaluate import evaluate_run, find_training_run
+from slamperf.learn.observer import EvaluationObserver
 from slamperf.learn.train import train
 from slamperf.tracking.observer import MlflowObserver
+from slamperf.tracking.runs import find_training_run
 from slamperf.tracking.store import init_store, sqlite_uri
 
 METRICS = ("accuracy", "macro_f1", "kappa", "mae", "spearman")
@@ -45,8 +47,23 @@ def logged_run(tmp_path_factory):
             "uri": store.tracking_uri, "run_id": observer.run_id}  # fmt: skip
 
 
+class _Recorder:
+    """An EvaluationObserver that keeps what it was told."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple[dict, list]] = []
+
+    def on_evaluation(self, record, files) -> None:
+        self.calls.append((dict(record), list(files)))
+
+
 def test_val_evaluation_reproduces_training_and_scores_baselines(logged_run, tmp_path) -> None:
-    ev = evaluate_run(logged_run["run"], tmp_path / "eval")
+    recorder = _Recorder()
+    assert isinstance(recorder, EvaluationObserver)
+    ev = evaluate_run(logged_run["run"], tmp_path / "eval", observers=[recorder])
+    # the observer hears once, after the files exist, the record as written
+    assert recorder.calls == [(ev.record, ev.files)] and all(p.is_file() for p in ev.files)
+    assert json.loads((tmp_path / "eval" / "evaluation.json").read_text()) == ev.record
     record, result = ev.record, logged_run["result"]
     assert ev.split == "val" and record["counts"] == {"train": 16, "val": 8}
     # same final model, same split, deterministic CPU: training's last-epoch val numbers
