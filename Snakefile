@@ -28,7 +28,7 @@ rule all:
     input:
         SUMMARY,
         # labels (and so SLAM runs) of every backend, not only those the grid trains on
-        expand(f"results/labels/{STUDY}/{{backend}}/table.parquet", backend=PLAN.backends),
+        expand(f"{OUT.labels}/{{backend}}/table.parquet", backend=PLAN.backends),
 
 
 include: "workflow/rules/synth.smk"

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import slamperf.tracking  # noqa: F401  (offline environment before mlflow is imported)
 from slamperf.errors import TrackingError
+from slamperf.paths import MLFLOW_ARTIFACTS, MLFLOW_DB
 
 log = logging.getLogger(__name__)
 
@@ -22,8 +23,8 @@ log = logging.getLogger(__name__)
 # the GenAI tracing overview.
 EXPERIMENT_TAGS = {"mlflow.experimentKind": "custom_model_development"}
 
-DEFAULT_STORE = Path("results") / "mlflow" / "mlflow.db"
-DEFAULT_ARTIFACTS = Path("results") / "mlflow" / "artifacts"
+DEFAULT_STORE = Path(MLFLOW_DB)
+DEFAULT_ARTIFACTS = Path(MLFLOW_ARTIFACTS)
 
 
 def default_uri(root: Path | None = None) -> str:

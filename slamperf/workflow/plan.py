@@ -30,10 +30,7 @@ from typing import Any
 from slamperf.config import config_hash
 from slamperf.errors import ConfigError, KittiFormatError, WorkflowError
 from slamperf.grid.expand import GridPoint, expand_grid, grid_spec, set_dotted, table_path
-
-#: Folder names below ``results/``: fixed paths, one per stage.
-RESULTS = Path("results")
-
+from slamperf.paths import StudyPaths
 
 #: Sections the whole DAG needs.
 WORKFLOW_SECTIONS = ("study", "data", "slam", "labels", "train")
@@ -76,7 +73,7 @@ class Plan:
 
     @property
     def grid_dir(self) -> Path:
-        return RESULTS / "grid" / self.study
+        return Path(StudyPaths(self.study).grid)
 
     def point(self, point_id: str) -> GridPoint:
         """The grid point with id ``point_id``."""
@@ -107,14 +104,14 @@ def plan_study(config: Mapping[str, Any], source: str = "config") -> Plan:
         root = str(data["kitti_root"])
         check_kitti_root(root, sequences)
     else:
-        root = str(RESULTS / "data" / study)
+        root = StudyPaths(study).data
         expected = [f"{i:02d}" for i in range(len(sequences))]
         if sequences != expected:
             raise ConfigError(
                 f"{source}: data.sequences: synthetic sequences are numbered {expected}, "
                 f"got {sequences}"
             )
-    tables_dir = RESULTS / "labels" / study
+    tables_dir = Path(StudyPaths(study).labels)
     spec = grid_spec(config, source)
     points = expand_grid(spec, config, source, tables_dir=tables_dir)
     overrides, caches = cache_overrides(config, points)
@@ -170,10 +167,10 @@ def cache_overrides(
     }
     if len(combos) != 1:
         return {}, {}
-    (backend, (height, width)), study = combos.pop(), config["study"]["name"]
+    (backend, (height, width)), out = combos.pop(), StudyPaths(config["study"]["name"])
     size = f"{height}x{width}"
-    cache = str(RESULTS / "cache" / study / backend / size)
-    table = str(RESULTS / "labels" / study / backend / "table.parquet")
+    cache = f"{out.cache}/{backend}/{size}"
+    table = out.label_table(backend)
     return {"train.cache": cache}, {cache: (table, size)}
 
 

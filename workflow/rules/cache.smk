@@ -1,9 +1,9 @@
 # Each label table the grid trains on, decoded and resized once per model input size.
 rule cache:
     input:
-        lambda wildcards: PLAN.caches[f"results/cache/{STUDY}/{wildcards.backend}/{wildcards.size}"][0],
+        lambda wildcards: PLAN.caches[f"{OUT.cache}/{wildcards.backend}/{wildcards.size}"][0],
     output:
-        directory(f"results/cache/{STUDY}/{{backend}}/{{size}}"),
+        directory(f"{OUT.cache}/{{backend}}/{{size}}"),
     log:
         f"{LOGS}/cache/{{backend}}/{{size}}.log",
     benchmark:

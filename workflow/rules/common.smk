@@ -2,6 +2,7 @@
 import os
 
 from slamperf.config import study_config
+from slamperf.paths import MLFLOW_DB, StudyPaths
 from slamperf.workflow import args as wargs
 from slamperf.workflow import plan as wf
 
@@ -13,14 +14,16 @@ PLAN = wf.plan_study(CFG, str(CONFIGFILE))
 STUDY = PLAN.study
 ROOT = PLAN.root
 SEQS = PLAN.sequences
-LOGS = f"results/logs/{STUDY}"
-BENCH = f"results/benchmarks/{STUDY}"
-MANIFEST = f"results/grid/{STUDY}/manifest.csv"
-GRID_DONE = f"results/grid/{STUDY}/done.json"
-FIGURES = f"results/figures/{STUDY}"
-EVAL = f"results/eval/{STUDY}"
-SUMMARY = f"results/summary/{STUDY}.txt"
-MLFLOW_URI = "sqlite:///" + os.path.abspath("results/mlflow/mlflow.db")
+# Every output path below results/ comes from slamperf.paths (the planner uses the same).
+OUT = StudyPaths(STUDY)
+LOGS = OUT.logs
+BENCH = OUT.benchmarks
+MANIFEST = OUT.manifest
+GRID_DONE = OUT.grid_done
+FIGURES = OUT.figures
+EVAL = OUT.eval
+SUMMARY = OUT.summary
+MLFLOW_URI = "sqlite:///" + os.path.abspath(MLFLOW_DB)
 SET_ROOT = f"--set data.kitti_root={ROOT}" if "kitti_root" in CFG["data"] else ""
 SCALE = CFG.get("resources", {}).get("attempt_scale", 1.5)
 
@@ -66,10 +69,10 @@ BUILD_VOCAB = "orbslam3" in PLAN.backends and not VOCAB and not os.environ.get("
 def slam_inputs(wildcards):
     inputs = {
         "data": data_files(f"sequences/{wildcards.seq}/times.txt"),
-        "images": f"results/slam/{STUDY}/images.json",
+        "images": f"{OUT.slam}/images.json",
     }
     if wildcards.backend == "orbslam3" and BUILD_VOCAB:
-        inputs["vocabulary"] = f"results/slam/{STUDY}/vocabulary.txt"
+        inputs["vocabulary"] = f"{OUT.slam}/vocabulary.txt"
     return inputs
 
 
@@ -96,6 +99,6 @@ def evaluate_inputs(wildcards):
     done = (
         {"done": GRID_DONE}
         if EXECUTOR == "array"
-        else {"result": f"results/train/{STUDY}/{wildcards.id}/result.json"}
+        else {"result": f"{OUT.train}/{wildcards.id}/result.json"}
     )
     return {**done, **point_inputs(wildcards)}

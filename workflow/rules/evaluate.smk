@@ -17,7 +17,7 @@ rule evaluate:
     benchmark:
         f"{BENCH}/evaluate/{{id}}.tsv"
     params:
-        run=lambda wildcards: f"results/train/{STUDY}/{wildcards.id}",
+        run=lambda wildcards: f"{OUT.train}/{wildcards.id}",
         out=lambda wildcards, output: os.path.dirname(output.json),
         study=STUDY,
         uri=MLFLOW_URI,

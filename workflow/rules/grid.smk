@@ -13,7 +13,7 @@ rule grid_expand:
         grid=[GRID["file"]] if "file" in GRID else [],
     output:
         manifest=MANIFEST,
-        configs=expand(f"results/grid/{STUDY}/configs/{{id}}.yaml", id=[p.id for p in PLAN.points]),
+        configs=expand(f"{OUT.grid}/configs/{{id}}.yaml", id=[p.id for p in PLAN.points]),
     log:
         f"{LOGS}/grid/expand.log",
     benchmark:
@@ -21,11 +21,12 @@ rule grid_expand:
     params:
         set_root=SET_ROOT,
         sets=PLAN.set_flags(),
-        study=STUDY,
+        runs=OUT.train,
+        tables=OUT.labels,
     shell:
         "slamperf grid expand --base {input.base} {params.set_root} {params.sets}"
         " --out {output.manifest}"
-        " --runs results/train/{params.study} --tables results/labels/{params.study} > {log} 2>&1"
+        " --runs {params.runs} --tables {params.tables} > {log} 2>&1"
 
 
 if EXECUTOR == "array":
@@ -70,7 +71,7 @@ else:
         localrule: True
         input:
             manifest=MANIFEST,
-            results=expand(f"results/train/{STUDY}/{{id}}/result.json", id=[p.id for p in PLAN.points]),
+            results=expand(f"{OUT.train}/{{id}}/result.json", id=[p.id for p in PLAN.points]),
         output:
             GRID_DONE,
         log:

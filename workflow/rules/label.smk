@@ -1,12 +1,12 @@
 # Per-frame RPE labels per backend, then one re-split table per split the grid trains on.
 rule label:
     input:
-        runs=expand(f"results/slam/{STUDY}/{{{{backend}}}}/{{seq}}", seq=SEQS),
+        runs=expand(f"{OUT.slam}/{{{{backend}}}}/{{seq}}", seq=SEQS),
         data=data_files(*(f"poses/{s}.txt" for s in SEQS)),
     output:
-        table=f"results/labels/{STUDY}/{{backend}}/table.parquet",
+        table=f"{OUT.labels}/{{backend}}/table.parquet",
         plots=report(
-            directory(f"results/labels/{STUDY}/{{backend}}/plots"),
+            directory(f"{OUT.labels}/{{backend}}/plots"),
             patterns=["{name}.png"],
             caption="../report/labels.rst",
             category="Labels",
@@ -34,12 +34,12 @@ rule label:
 
 rule split:
     input:
-        table=f"results/labels/{STUDY}/{{backend}}/table.parquet",
+        table=f"{OUT.labels}/{{backend}}/table.parquet",
         config=lambda wildcards: PLAN.table_config(
-            f"results/labels/{STUDY}/{wildcards.backend}/{wildcards.split}/table.parquet"
+            f"{OUT.labels}/{wildcards.backend}/{wildcards.split}/table.parquet"
         ),
     output:
-        f"results/labels/{STUDY}/{{backend}}/{{split}}/table.parquet",
+        f"{OUT.labels}/{{backend}}/{{split}}/table.parquet",
     log:
         f"{LOGS}/split/{{backend}}/{{split}}.log",
     benchmark:

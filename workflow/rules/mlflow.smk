@@ -5,7 +5,7 @@ if EXECUTOR != "array":
     rule mlflow_init:
         localrule: True
         output:
-            f"results/mlflow/{STUDY}.experiment_id",
+            OUT.experiment_id,
         log:
             f"{LOGS}/mlflow/init.log",
         benchmark:

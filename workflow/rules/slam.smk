@@ -5,7 +5,7 @@ if BUILD_VOCAB:
         input:
             data_files(*(f"sequences/{s}/times.txt" for s in SEQS)),
         output:
-            f"results/slam/{STUDY}/vocabulary.txt",
+            f"{OUT.slam}/vocabulary.txt",
         log:
             f"{LOGS}/slam/vocabulary.log",
         benchmark:
@@ -26,7 +26,7 @@ if BUILD_VOCAB:
 rule slam_images:
     localrule: True
     output:
-        f"results/slam/{STUDY}/images.json",
+        f"{OUT.slam}/images.json",
     log:
         f"{LOGS}/slam/images.log",
     benchmark:
@@ -44,7 +44,7 @@ rule slam:
     input:
         unpack(slam_inputs),
     output:
-        directory(f"results/slam/{STUDY}/{{backend}}/{{seq}}"),
+        directory(f"{OUT.slam}/{{backend}}/{{seq}}"),
     log:
         f"{LOGS}/slam/{{backend}}/{{seq}}.log",
     benchmark:

@@ -7,9 +7,9 @@ if EXECUTOR != "array":
         input:
             unpack(point_inputs),
             manifest=MANIFEST,
-            experiment=f"results/mlflow/{STUDY}.experiment_id",
+            experiment=OUT.experiment_id,
         output:
-            f"results/train/{STUDY}/{{id}}/result.json",
+            f"{OUT.train}/{{id}}/result.json",
         log:
             f"{LOGS}/train/{{id}}.log",
         benchmark:

@@ -1,0 +1,95 @@
+"""Where every stage's outputs go: fixed paths under ``results/``, one folder per stage.
+
+The one place these paths are spelled: ``workflow/rules/common.smk`` builds the rules'
+inputs and outputs from :class:`StudyPaths`, and the Python side (the workflow planner,
+the MLflow store's default) reads the same values, so a rule's output and the path a
+stage computes for it cannot drift apart. Paths are relative to the working directory
+(the repository root, where Snakemake runs); every value is a ``str`` as the rules use them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+RESULTS = "results"
+#: The shared MLflow store and its artifacts (one per checkout, every study in it).
+MLFLOW_DB = f"{RESULTS}/mlflow/mlflow.db"
+MLFLOW_ARTIFACTS = f"{RESULTS}/mlflow/artifacts"
+
+
+@dataclass(frozen=True)
+class StudyPaths:
+    """The output folders and files of one study (``study.name``), stage by stage."""
+
+    study: str
+
+    def _under(self, stage: str) -> str:
+        return f"{RESULTS}/{stage}/{self.study}"
+
+    @property
+    def data(self) -> str:
+        """Synthetic sequences (``slamperf synth``): a KITTI root."""
+        return self._under("data")
+
+    @property
+    def slam(self) -> str:
+        """SLAM runs: ``<backend>/<seq>/``, plus ``images.json`` and ``vocabulary.txt``."""
+        return self._under("slam")
+
+    @property
+    def labels(self) -> str:
+        """Label tables: ``<backend>/table.parquet`` (+ ``plots/``), ``<backend>/<split>/``."""
+        return self._under("labels")
+
+    def label_table(self, backend: str) -> str:
+        """The full label table of one backend (re-split tables live below its folder)."""
+        return f"{self.labels}/{backend}/table.parquet"
+
+    @property
+    def cache(self) -> str:
+        """Preprocessing caches: ``<backend>/<H>x<W>/``."""
+        return self._under("cache")
+
+    @property
+    def grid(self) -> str:
+        """The grid's manifest, one resolved config per point, the done marker."""
+        return self._under("grid")
+
+    @property
+    def manifest(self) -> str:
+        return f"{self.grid}/manifest.csv"
+
+    @property
+    def grid_done(self) -> str:
+        return f"{self.grid}/done.json"
+
+    @property
+    def train(self) -> str:
+        """Training runs: ``<id>/`` (checkpoint, history, result.json)."""
+        return self._under("train")
+
+    @property
+    def eval(self) -> str:
+        """Evaluations: ``<id>/evaluation.json`` and plots."""
+        return self._under("eval")
+
+    @property
+    def figures(self) -> str:
+        return self._under("figures")
+
+    @property
+    def summary(self) -> str:
+        return f"{RESULTS}/summary/{self.study}.txt"
+
+    @property
+    def experiment_id(self) -> str:
+        """The study's MLflow experiment id, written by ``slamperf mlflow init``."""
+        return f"{RESULTS}/mlflow/{self.study}.experiment_id"
+
+    @property
+    def logs(self) -> str:
+        return self._under("logs")
+
+    @property
+    def benchmarks(self) -> str:
+        return self._under("benchmarks")
