@@ -1,4 +1,7 @@
-"""The run contract: alignment to frames, recorded ORB-SLAM2 / LOAM outputs, replay, files."""
+"""The run contract: alignment to frames, recorded ORB-SLAM2 output, replay, files.
+
+A-LOAM's output is tested on the real system in tests/test_slam_loam.py.
+"""
 
 from __future__ import annotations
 
@@ -13,7 +16,6 @@ import pytest
 
 from slamperf import kitti
 from slamperf.errors import SlamError
-from slamperf.slam.backends.loam import LoamFrame, align_loam
 from slamperf.slam.backends.orbslam2 import align_suffix, settings_file
 from slamperf.slam.contract import (
     Estimate,
@@ -119,40 +121,6 @@ def test_orbslam2_settings_by_sequence() -> None:
         "KITTI00-02.yaml", "KITTI00-02.yaml", "KITTI03.yaml", "KITTI04-12.yaml",
         "KITTI04-12.yaml", None, None,
     ]  # fmt: skip
-
-
-def _tum_rows(stamps: np.ndarray, poses: np.ndarray) -> str:
-    from scipy.spatial.transform import Rotation
-
-    quats = Rotation.from_matrix(poses[:, :3, :3]).as_quat()
-    return "".join(
-        f"{t:.9f} {' '.join(f'{x:.9f}' for x in p[:3, 3])} {' '.join(f'{q:.9f}' for q in qs)}\n"
-        for t, p, qs in zip(stamps, poses, quats, strict=True)
-    )
-
-
-@pytest.mark.parametrize("frame", list(LoamFrame))
-def test_loam_output_with_fewer_poses_aligns_by_timestamp(
-    kitti_root: Path, tmp_path: Path, frame: LoamFrame
-) -> None:
-    # A LOAM-style recording made from KITTI 00's real ground truth: poses in the LOAM world
-    # frame, every third scan dropped, stamps with a little ROS jitter.
-    n = 300
-    seq = kitti.open_sequence(make_sequence(tmp_path, kitti_root, n))
-    gt = kitti.read_poses(kitti_root / "poses" / "00.txt")[:n]
-    tr = seq.calib.Tr
-    velo = np.linalg.inv(tr) @ gt @ tr
-    if frame is LoamFrame.LOAM_CAMERA:
-        from slamperf.slam.backends.loam import LOAM_CAMERA_TO_VELO as M
-
-        velo = np.linalg.inv(M) @ velo @ M
-    keep = np.flatnonzero(np.arange(n) % 3 != 2)
-    stamps = seq.times[keep] + np.random.default_rng(0).uniform(-0.004, 0.004, len(keep))
-    (tmp_path / "odometry.tum").write_text(_tum_rows(stamps, velo[keep]))
-    est = align_loam(tmp_path / "odometry.tum", seq, frame)
-    np.testing.assert_array_equal(est.frames, keep)
-    np.testing.assert_allclose(est.poses, gt[keep], atol=1e-6)
-    assert est.states[:4] == (T, T, L, R)
 
 
 def test_replay_of_the_real_orbslam2_run(seq00: Path, kitti_root: Path, tmp_path: Path) -> None:

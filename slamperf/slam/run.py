@@ -44,6 +44,10 @@ from slamperf.slam.runtimes import (
 
 log = logging.getLogger(__name__)
 
+#: Image label with the version of the system an image was built from (it wins over the
+#: backend's own ``version()``, which cannot see into the image).
+VERSION_LABEL = "org.slamperf.version"
+
 
 def run_slam(
     backend: str,
@@ -113,7 +117,7 @@ def run_slam(
             raise
         record = {
             "backend": backend,
-            "version": be.version(),
+            "version": outcome.labels.get(VERSION_LABEL) or be.version(),
             "runtime": runtime.value,
             "image": outcome.image,
             "image_digest": outcome.image_digest,

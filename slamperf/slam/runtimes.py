@@ -18,8 +18,8 @@ import signal
 import subprocess
 import threading
 import time
-from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
@@ -69,6 +69,7 @@ class Outcome:
     image: str | None = None
     image_digest: str | None = None
     user: str | None = None  # uid:gid (or name) the job ran as
+    labels: Mapping[str, str] = field(default_factory=dict)  # the image's labels
 
 
 class JobTimeout(SlamError):
@@ -303,7 +304,8 @@ def run_docker(
                     container.kill()
                 with contextlib.suppress(Exception):
                     container.remove(force=True)
-    return Outcome(code, time.perf_counter() - start, image, digest, user)
+    labels = img.attrs.get("Config", {}).get("Labels") or {}
+    return Outcome(code, time.perf_counter() - start, image, digest, user, labels)
 
 
 # --------------------------------------------------------------------------- apptainer

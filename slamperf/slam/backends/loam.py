@@ -1,25 +1,25 @@
-"""A-LOAM / loam_velodyne in a user's image (``docker/loam/``).
+"""A-LOAM (HKUST-Aerial-Robotics/A-LOAM) in its image ``localhost/slamperf-loam:latest``.
 
-Entrypoint contract: the sequence is mounted read-only at ``/data/sequence``, ``/out`` holds
-``job.json`` (``sequence_id``, ``n_frames``); the entrypoint publishes every scan with its
-``times.txt`` stamp and records the mapped odometry topic (``/aft_mapped_to_init``) as
-``/out/odometry.tum`` (``stamp tx ty tz qx qy qz qw``, the LOAM world frame).
+The image (``docker/loam/``: A-LOAM built with catkin on Debian 12's ROS 1) runs its three nodes
+and a bridge that feeds the scans in lock step: scan k is published with its ``times.txt``
+stamp, its mapped pose (``/aft_mapped_to_init``) is awaited and recorded, then scan k+1 goes
+out. So there is exactly one pose per scan, whatever the machine's speed, and ``odometry.tum``
+holds ``stamp tx ty tz qx qy qz qw`` rows, one per scan.
 
-LOAM publishes fewer poses than scans (it drops scans while mapping is busy), so rows are
-matched to frames by timestamp and frames without a pose are marked lost. A-LOAM's world
-frame is the first scan's velodyne frame; loam_velodyne's is a rotated, camera-like one
-(x left, y up, z forward), undone with :data:`LOAM_CAMERA_TO_VELO` before the usual ``Tr``
-conjugation into camera 0.
+Frames, as measured on the real system's output (tests/test_slam_loam.py): A-LOAM's world
+frame ``/camera_init`` is, despite its name, the first scan's velodyne frame (x forward,
+y left, z up: on six real KITTI scans the car's ~0.70 m steps come out along +x; on a
+synthetic drive the poses match the velodyne ground truth ``Tr⁻¹·T·Tr``), and each pose is
+the scan's velodyne frame in it. The usual conjugation with ``Tr`` (velodyne → camera 0),
+``T_cam = Tr · T_velo · Tr⁻¹``, gives camera-0 poses.
 """
 
 from __future__ import annotations
 
-import enum
 import json
-from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import ClassVar
 
 import numpy as np
 
@@ -37,74 +37,67 @@ from slamperf.slam.backends.orbslam3 import _read_tum
 from slamperf.slam.contract import Estimate, align_by_timestamp, states_from_mask
 
 ODOMETRY = "odometry.tum"
-
-# loam_velodyne axes (x = velodyne y, y = velodyne z, z = velodyne x) → velodyne axes.
-LOAM_CAMERA_TO_VELO = np.array(
-    [[0.0, 0.0, 1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
-)
-
-
-class LoamFrame(enum.Enum):
-    """The world frame the LOAM variant publishes in."""
-
-    VELODYNE = "velodyne"  # A-LOAM
-    LOAM_CAMERA = "loam_camera"  # loam_velodyne
+IMAGE = "localhost/slamperf-loam:latest"  # docker/build.sh loam (make images)
 
 
 @dataclass(frozen=True)
 class LoamOptions:
-    frame: str = LoamFrame.VELODYNE.value
-    env: dict[str, str] = field(default_factory=dict)
+    """``scan_timeout_s``: how long the bridge waits for one scan's mapped pose before it
+    fails the run (A-LOAM maps a KITTI scan in ~0.1-0.3 s; a hung node must not hang the run).
+    """
+
+    scan_timeout_s: float = 60.0
 
 
 class Loam(OptionsBackend):
-    """``loam``: LOAM-family lidar odometry, only in a container."""
+    """``loam``: A-LOAM lidar odometry and mapping, only in its container."""
 
     name: ClassVar[str] = "loam"
     modality: ClassVar[Modality] = Modality.LIDAR
     native: ClassVar[bool] = False
-    image: ClassVar[str] = "localhost/slamperf-loam:latest"
+    image: ClassVar[str] = IMAGE
     options_type: ClassVar[type] = LoamOptions
     options: LoamOptions
 
-    def __init__(self, options: Mapping[str, Any]) -> None:
-        super().__init__(options)
-        try:
-            self.frame = LoamFrame(self.options.frame)
-        except ValueError as err:
-            raise SlamError(
-                f"slam.loam.frame: {self.options.frame!r}; expected one of "
-                f"{[f.value for f in LoamFrame]}"
-            ) from err
-
     def version(self) -> str:
-        return "LOAM (variant and version as built in the image)"
+        # The image's org.slamperf.version label (the A-LOAM commit) replaces this in run.json.
+        return "A-LOAM (commit as built in the image)"
 
     def check(self, seq: KittiSequence) -> None:
         check_lidar_input(seq, self.name)
+        if self.options.scan_timeout_s <= 0:
+            raise SlamError(
+                f"slam.loam.scan_timeout_s: {self.options.scan_timeout_s!r}; expected > 0 s"
+            )
 
     def job(self, seq: KittiSequence, raw: Path, paths: JobPaths) -> Job:
-        job = {"backend": self.name, "sequence_id": seq.sequence_id, "n_frames": len(seq)}
+        job = {
+            "backend": self.name,
+            "sequence_id": seq.sequence_id,
+            "n_frames": len(seq),
+            "scan_timeout_s": self.options.scan_timeout_s,
+        }
         (raw / JOB_JSON).write_text(json.dumps(job, indent=2) + "\n")
-        return Job((), dict(self.options.env))
+        return Job(())
 
     def collect(self, raw: Path, seq: KittiSequence) -> Estimate:
-        return align_loam(raw / ODOMETRY, seq, self.frame)
+        return align_loam(raw / ODOMETRY, seq)
 
 
-def align_loam(path: Path, seq: KittiSequence, frame: LoamFrame) -> Estimate:
-    """Timestamped LOAM poses → camera-0 poses at the matching frames; the rest are lost."""
-    if not path.is_file():
-        raise SlamError(f"{path}: LOAM recorded no odometry")
+def align_loam(path: Path, seq: KittiSequence) -> Estimate:
+    """A-LOAM's velodyne-frame poses, one per scan, → camera-0 poses of every frame."""
+    if not path.is_file() or path.stat().st_size == 0:
+        raise SlamError(f"{path}: A-LOAM recorded no odometry")
     stamps, poses = _read_tum(path)
     frames, poses = align_by_timestamp(stamps, poses, seq.times, str(path))
-    if frame is LoamFrame.LOAM_CAMERA:
-        m = LOAM_CAMERA_TO_VELO
-        poses = m @ poses @ np.linalg.inv(m)
+    if len(frames) != len(seq):
+        missing = sorted(set(range(len(seq))) - set(frames.tolist()))
+        raise SlamError(
+            f"{path}: {len(frames)} poses for {len(seq)} scans (none for frame {missing[0]}); "
+            "the lock-step bridge records one per scan"
+        )
     tr = seq.calib.Tr
     if tr is None:
         raise SlamError(f"{seq.path / 'calib.txt'}: no Tr line; needed for LOAM poses")
     poses = tr @ poses @ np.linalg.inv(tr)
-    has = np.zeros(len(seq), dtype=bool)
-    has[frames] = True
-    return Estimate(frames, poses, states_from_mask(has))
+    return Estimate(frames, poses, states_from_mask(np.ones(len(seq), dtype=bool)))
