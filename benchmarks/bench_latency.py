@@ -42,7 +42,7 @@ from slamperf.cache.cache import PreprocessParams, build_cache, parse_size  # no
 from slamperf.infer import quantize  # noqa: E402
 from slamperf.infer.export import ExportFormat  # noqa: E402
 from slamperf.infer.model_io import ModelInfo, load_trained  # noqa: E402
-from slamperf.infer.predictor import Backend, Precision, Predictor  # noqa: E402
+from slamperf.infer.predictor import InferenceBackend, Precision, Predictor  # noqa: E402
 from slamperf.infer.release import (  # noqa: E402
     AUTO_ORDER,
     ExportPrecision,
@@ -56,12 +56,12 @@ from slamperf.learn.model import build_model  # noqa: E402
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti" / "sequences" / "07"
 VARIANTS = (
-    (Backend.EAGER, Precision.FP32),
-    (Backend.EAGER, Precision.INT8),
-    (Backend.TORCHSCRIPT, Precision.FP32),
-    (Backend.ONNXRUNTIME, Precision.FP32),
-    (Backend.ONNXRUNTIME, Precision.INT8),
-    (Backend.ONNXRUNTIME, Precision.INT8_STATIC),
+    (InferenceBackend.EAGER, Precision.FP32),
+    (InferenceBackend.EAGER, Precision.INT8),
+    (InferenceBackend.TORCHSCRIPT, Precision.FP32),
+    (InferenceBackend.ONNXRUNTIME, Precision.FP32),
+    (InferenceBackend.ONNXRUNTIME, Precision.INT8),
+    (InferenceBackend.ONNXRUNTIME, Precision.INT8_STATIC),
 )
 REPORTED = ("frames", "fp32", "delta", "agreement", "max_abs_prob_diff", "failures", "negligible")
 
@@ -127,7 +127,7 @@ def quant_reports(model: Path, val, calibration: np.ndarray) -> dict[str, dict]:
 def noise_floor(model: Path, val, seed: int = 0) -> dict:
     """fp32 against itself on frames with +-1 grey level of noise (below any camera's): how
     many decisions the model changes on its own, the yardstick for int8's flips."""
-    fp32 = Predictor.load(model, Backend.ONNXRUNTIME, Precision.FP32, threads=1)
+    fp32 = Predictor.load(model, InferenceBackend.ONNXRUNTIME, Precision.FP32, threads=1)
     rng = np.random.default_rng(seed)
 
     def noisy(pairs: np.ndarray) -> np.ndarray:
@@ -167,7 +167,7 @@ def other_size(size: tuple[int, int], tmp: Path, frames, rounds: int) -> dict[st
     cal = np.stack([np.stack([cv2.resize(f, (size[1], size[0]), interpolation=cv2.INTER_AREA)
                               for f in pair]) for pair in frames])  # fmt: skip
     cal = np.clip(cal.astype(int) + rng.integers(-2, 3, cal.shape), 0, 255).astype(np.uint8)
-    preds = {f"onnxruntime_{p}": Predictor.load(run, Backend.ONNXRUNTIME, p, threads=1,
+    preds = {f"onnxruntime_{p}": Predictor.load(run, InferenceBackend.ONNXRUNTIME, p, threads=1,
                                                 calibration=cal).predict
              for p in (Precision.FP32, Precision.INT8, Precision.INT8_STATIC)}  # fmt: skip
     return time_round_robin(preds, frames, rounds)

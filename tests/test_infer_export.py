@@ -17,7 +17,7 @@ from slamperf.cli import main
 from slamperf.errors import InferenceError
 from slamperf.infer.export import ExportFormat, read_info, read_validation
 from slamperf.infer.model_io import load_trained
-from slamperf.infer.predictor import Backend, Precision, Predictor
+from slamperf.infer.predictor import InferenceBackend, Precision, Predictor
 from slamperf.infer.quantize import RULE, NegligibleRule, compare
 from slamperf.infer.release import (
     ExportPrecision,
@@ -105,8 +105,8 @@ def test_export_onnx_int8_from_cache(world: dict[str, Path]) -> None:
     assert summary["precision"] == "int8" and read_info(out)[1].precision == "int8"
     ops = {node.op_type for node in onnx.load(str(out)).graph.node}
     assert {"DynamicQuantizeLinear", "MatMulInteger"} <= ops
-    int8 = Predictor.load(out, Backend.ONNXRUNTIME, Precision.INT8, threads=1)
-    fp32 = Predictor.load(run, Backend.EAGER)
+    int8 = Predictor.load(out, InferenceBackend.ONNXRUNTIME, Precision.INT8, threads=1)
+    fp32 = Predictor.load(run, InferenceBackend.EAGER)
     rng = np.random.default_rng(0)
     pairs = rng.integers(0, 256, (3, 2, *SIZE), dtype=np.uint8)
     diff = np.abs(int8.predict_pairs(pairs) - fp32.predict_pairs(pairs)).max()
@@ -125,14 +125,14 @@ def test_export_onnx_auto_tries_static_int8_first(world: dict[str, Path]) -> Non
     assert next(iter(tried)) == "int8-static" and summary["calibration_frames"] == 6
     first_ok = tried["int8-static"]["negligible"]
     assert summary["precision"] == "int8-static" if first_ok else "int8" in tried
-    loaded = Predictor.load(out, Backend.ONNXRUNTIME)  # runs at the file's own precision
+    loaded = Predictor.load(out, InferenceBackend.ONNXRUNTIME)  # runs at the file's own precision
     assert loaded.info.precision == summary["precision"]
     if summary["precision"] == "int8-static":
         ops = [node.op_type for node in onnx.load(str(out)).graph.node]
         assert "QuantizeLinear" in ops and "DequantizeLinear" in ops
     frame = read_rows(world["table"])
     pairs = np.stack([load_pair(frame["image_0"][i], frame["image_1"][i], SIZE) for i in (7, 12)])
-    fp32 = Predictor.load(run, Backend.EAGER).predict_pairs(pairs)
+    fp32 = Predictor.load(run, InferenceBackend.EAGER).predict_pairs(pairs)
     got = loaded.predict_pairs(pairs)
     assert np.abs(got - fp32).max() < 0.2
     levels = np.unique(np.round(got * 255, 3))  # probabilities are not rounded to 1/255 steps
@@ -226,17 +226,17 @@ def test_predictor_auto_measures_on_the_runs_own_table(world: dict[str, Path]) -
     if not run.exists():
         _save_run(run, Arch.RESNET18, gain=3)
     with pytest.raises(InferenceError, match="config.resolved.yaml: cannot read train.table"):
-        Predictor.load(run, Backend.ONNXRUNTIME, Precision.AUTO)
+        Predictor.load(run, InferenceBackend.ONNXRUNTIME, Precision.AUTO)
     config = run / "config.resolved.yaml"
     config.write_text(yaml.safe_dump({"train": {"table": str(world["root"] / "gone.csv")}}))
     with pytest.raises(InferenceError, match="gone.csv does not exist; give the table"):
-        Predictor.load(run, Backend.ONNXRUNTIME, Precision.AUTO)
+        Predictor.load(run, InferenceBackend.ONNXRUNTIME, Precision.AUTO)
     config.write_text(yaml.safe_dump({"train": {"table": str(world["table"])}}))
-    auto = Predictor.load(run, Backend.ONNXRUNTIME, Precision.AUTO, threads=1)
+    auto = Predictor.load(run, InferenceBackend.ONNXRUNTIME, Precision.AUTO, threads=1)
     assert auto.validation["asked"] == "auto" and auto.validation["table"] == str(world["table"])
     assert auto.info.precision == auto.validation["precision"] != "fp32"
     assert auto.validation["quantization"][auto.info.precision]["negligible"]
-    assert Predictor.load(run, Backend.EAGER, Precision.AUTO).info.precision == "fp32"
+    assert Predictor.load(run, InferenceBackend.EAGER, Precision.AUTO).info.precision == "fp32"
 
 
 def test_dynamic_int8_keeps_heads_and_pooling_fp32_and_skips_resnets(

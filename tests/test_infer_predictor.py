@@ -18,7 +18,7 @@ from slamperf.errors import InferenceError
 from slamperf.infer.export import FP32_TOLERANCE, ExportFormat, export_model, read_info
 from slamperf.infer.fold import RawConv, RawInputNet, fold_pool_into_classifier
 from slamperf.infer.model_io import MatrixPool, fixed_size, load_trained
-from slamperf.infer.predictor import Backend, Precision, Predictor, expected_class
+from slamperf.infer.predictor import InferenceBackend, Precision, Predictor, expected_class
 from slamperf.kitti import load_image
 from slamperf.label.table import read_rows
 from slamperf.learn import checkpoint
@@ -54,7 +54,7 @@ def world(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 @pytest.fixture(scope="module")
 def eager(world: dict[str, Path]) -> Predictor:
-    return Predictor.load(world["run"], Backend.EAGER)
+    return Predictor.load(world["run"], InferenceBackend.EAGER)
 
 
 def _frames(world: dict[str, Path], n: int = 3) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -87,8 +87,8 @@ def test_predict_equals_the_model_on_training_preprocessing(
 
 
 def test_backends_give_the_eager_numbers(world: dict[str, Path], eager: Predictor) -> None:
-    others = {b: Predictor.load(world["run"], b, threads=1) for b in (Backend.TORCHSCRIPT,
-                                                                     Backend.ONNXRUNTIME)}  # fmt: skip
+    others = {b: Predictor.load(world["run"], b, threads=1) for b in (InferenceBackend.TORCHSCRIPT,
+                                                                     InferenceBackend.ONNXRUNTIME)}  # fmt: skip
     for left, right in _frames(world):
         want = eager.predict(left, right)
         for backend, predictor in others.items():
@@ -102,8 +102,8 @@ def test_exported_files_match_pytorch(world: dict[str, Path], eager: Predictor) 
     pairs = np.stack([[eager_resize(left), eager_resize(right)] for left, right in frames])
     want = np.stack([eager.predict(left, right) for left, right in frames])
     for fmt, backend, name in (
-        (ExportFormat.TORCHSCRIPT, Backend.TORCHSCRIPT, "model.ts"),
-        (ExportFormat.ONNX, Backend.ONNXRUNTIME, "model.onnx"),
+        (ExportFormat.TORCHSCRIPT, InferenceBackend.TORCHSCRIPT, "model.ts"),
+        (ExportFormat.ONNX, InferenceBackend.ONNXRUNTIME, "model.onnx"),
     ):
         out = export_model(net, info, fmt, world["root"] / name)
         assert read_info(out) == (fmt, info)
@@ -113,9 +113,9 @@ def test_exported_files_match_pytorch(world: dict[str, Path], eager: Predictor) 
         batched = loaded.predict_pairs(pairs)  # one batch of 4, not 4 calls
         assert np.abs(batched - want).max() <= FP32_TOLERANCE
     with pytest.raises(InferenceError, match="runs on backend onnxruntime, not eager"):
-        Predictor.load(world["root"] / "model.onnx", Backend.EAGER)
+        Predictor.load(world["root"] / "model.onnx", InferenceBackend.EAGER)
     with pytest.raises(InferenceError, match="exported as fp32; precision int8"):
-        Predictor.load(world["root"] / "model.onnx", Backend.ONNXRUNTIME, Precision.INT8)
+        Predictor.load(world["root"] / "model.onnx", InferenceBackend.ONNXRUNTIME, Precision.INT8)
     plain = onnx.load(str(world["root"] / "model.onnx"))
     del plain.metadata_props[:]
     onnx.save(plain, str(world["root"] / "plain.onnx"))
@@ -148,13 +148,13 @@ def test_unusable_checkpoints_are_refused(tmp_path: Path) -> None:
     identity = {"arch": "alexnet", "K": 3, "formulation": "regression", "input_size": [64, 192]}
     checkpoint.save(tmp_path / "reg.pt", {"model": {}, "identity": identity})
     with pytest.raises(InferenceError, match="formulation 'regression': .* classification model"):
-        Predictor.load(tmp_path / "reg.pt", Backend.EAGER)
+        Predictor.load(tmp_path / "reg.pt", InferenceBackend.EAGER)
     # weights of a K=5 head under an identity that says K=3
     state = {"head_t.weight": torch.zeros(5, 4096)}
     checkpoint.save(tmp_path / "k.pt", {"model": state, "identity": {**identity, "formulation":
                                                                        "classification"}})  # fmt: skip
     with pytest.raises(InferenceError, match="weights do not fit alexnet with K=3"):
-        Predictor.load(tmp_path / "k.pt", Backend.EAGER)
+        Predictor.load(tmp_path / "k.pt", InferenceBackend.EAGER)
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(InferenceError, match="not a readable checkpoint"):
         Predictor.load(tmp_path / "junk.pt")

@@ -29,7 +29,7 @@ from slamperf.tracking.offline import OFFLINE_ENV
 from slamperf.tracking.runs import (
     CONFIG_HASH_TAG,
     PARENT_TAG,
-    Outcome,
+    RunOutcome,
     start_launch_run,
 )
 from slamperf.tracking.store import experiment_id, init_store, sqlite_uri
@@ -183,9 +183,9 @@ def test_retry_resumes_without_duplicates_and_finished_run_is_skipped(store, tmp
     assert client.get_run(first.run_id).info.status == "RUNNING"
     # the requeued task re-runs epoch 1 (its checkpoint was from epoch 0) with other numbers
     retry = MlflowObserver(uri, exp, tags={"slamperf.slurm_job_id": "2"})
-    assert retry.existing_outcome(CONFIG) is Outcome.RESUMED
+    assert retry.existing_outcome(CONFIG) is RunOutcome.RESUMED
     second = simulate_training(retry, CONFIG, tmp_path / "run", seed=3, start_epoch=1)
-    assert retry.outcome is Outcome.RESUMED and second.run_id == first.run_id
+    assert retry.outcome is RunOutcome.RESUMED and second.run_id == first.run_id
     runs = client.search_runs([exp])
     assert len(runs) == 1
     run = runs[0]
@@ -200,7 +200,7 @@ def test_retry_resumes_without_duplicates_and_finished_run_is_skipped(store, tmp
     assert _history(client, run.info.run_id, "val.t.mae") == expected
     # a third try of a FINISHED run logs nothing
     third = MlflowObserver(uri, exp)
-    assert third.existing_outcome(CONFIG) is Outcome.FINISHED
+    assert third.existing_outcome(CONFIG) is RunOutcome.FINISHED
     simulate_training(third, CONFIG, tmp_path / "run", seed=4)
     assert third.skipped
     assert len(client.search_runs([exp])) == 1

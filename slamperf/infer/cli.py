@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from slamperf.infer.export import ExportFormat
-from slamperf.infer.predictor import Backend, Precision, Predictor
+from slamperf.infer.predictor import InferenceBackend, Precision, Predictor
 from slamperf.infer.release import ExportPrecision, export_release
 from slamperf.infer.stream import predict_sequence
 
@@ -17,7 +17,7 @@ from slamperf.infer.stream import predict_sequence
 def _predict(args: argparse.Namespace) -> int:
     predictor = Predictor.load(
         args.model,
-        Backend(args.backend),
+        InferenceBackend(args.backend),
         Precision(args.precision),
         threads=args.threads,
         table=Path(args.table) if args.table else None,
@@ -57,7 +57,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--model", required=True, help="training run directory, checkpoint or export")
     p.add_argument("--sequence", required=True, help="KITTI-layout sequence folder")
     p.add_argument("--out", required=True, help="per-frame table (.csv or .parquet)")
-    p.add_argument("--backend", choices=[v.value for v in Backend], default="onnxruntime")
+    p.add_argument("--backend", choices=[v.value for v in InferenceBackend], default="onnxruntime")
     p.add_argument(
         "--precision",
         choices=[v.value for v in Precision if v != Precision.INT8_STATIC],

@@ -6,7 +6,7 @@ sizes); they are resized to the model's input size with the same filter as train
 (cv2 INTER_AREA, :mod:`slamperf.cache.cache`) and the result is ``(2, K)`` float32, row 0
 the translational head, row 1 the rotational head, each row summing to 1.
 
-Backends (:class:`Backend`): PyTorch eager, TorchScript, ONNX Runtime (CPU, full graph
+Backends (:class:`InferenceBackend`): PyTorch eager, TorchScript, ONNX Runtime (CPU, full graph
 optimisation). ``model`` is a training run directory / checkpoint (any backend, exported in
 memory) or a file written by ``slamperf export`` (its own backend and precision). Precision
 ``auto`` (``slamperf predict``'s default) exports a run the way ``slamperf export
@@ -37,7 +37,7 @@ from slamperf.infer.model_io import ModelInfo, ProbabilityNet, load_trained
 from slamperf.infer.runners import Runner, ort_runner, ort_session, torch_runner
 
 
-class Backend(enum.StrEnum):
+class InferenceBackend(enum.StrEnum):
     EAGER = "eager"
     TORCHSCRIPT = "torchscript"
     ONNXRUNTIME = "onnxruntime"
@@ -66,7 +66,7 @@ class Predictor:
         self,
         runner: Runner,
         info: ModelInfo,
-        backend: Backend,
+        backend: InferenceBackend,
         validation: Mapping[str, Any] | None = None,
     ) -> None:
         self.runner = runner
@@ -79,7 +79,7 @@ class Predictor:
     def load(
         cls,
         model: str | Path,
-        backend: Backend = Backend.ONNXRUNTIME,
+        backend: InferenceBackend = InferenceBackend.ONNXRUNTIME,
         precision: Precision | None = None,
         threads: int | None = None,
         calibration: np.ndarray | None = None,
@@ -97,16 +97,16 @@ class Predictor:
         path = Path(model)
         if threads:  # resizing is part of predict: OpenCV gets the same budget
             cv2.setNumThreads(threads)
-        if threads and backend != Backend.ONNXRUNTIME:
+        if threads and backend != InferenceBackend.ONNXRUNTIME:
             torch.set_num_threads(threads)
         if path.is_file() and path.suffix == ".onnx":
             _, info = export_mod.read_info(path)
-            cls._check_file_backend(path, backend, Backend.ONNXRUNTIME, precision, info)
+            cls._check_file_backend(path, backend, InferenceBackend.ONNXRUNTIME, precision, info)
             validation = export_mod.read_validation(path)
             return cls(ort_runner(ort_session(path, threads)), info, backend, validation)
         if path.is_file() and _is_torchscript(path):
             _, info = export_mod.read_info(path)
-            cls._check_file_backend(path, backend, Backend.TORCHSCRIPT, precision, info)
+            cls._check_file_backend(path, backend, InferenceBackend.TORCHSCRIPT, precision, info)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", FutureWarning)
                 module = torch.jit.load(str(path), map_location="cpu")
@@ -118,14 +118,14 @@ class Predictor:
         precision = precision or Precision.FP32
         info = ModelInfo(info.arch, info.K, info.input_size, precision.value)
         if precision == Precision.INT8_STATIC and (
-            backend != Backend.ONNXRUNTIME or calibration is None
+            backend != InferenceBackend.ONNXRUNTIME or calibration is None
         ):
             raise InferenceError(
                 f"{path}: int8-static runs on onnxruntime and needs calibration pairs "
                 "(or export it once: slamperf export --format onnx --precision int8-static "
                 "--table TABLE)"
             )
-        if backend == Backend.ONNXRUNTIME:
+        if backend == InferenceBackend.ONNXRUNTIME:
             graph = export_mod.onnx_model(net, info)
             if precision == Precision.INT8:
                 graph = quantize.quantize_onnx(graph)
@@ -134,18 +134,22 @@ class Predictor:
             return cls(ort_runner(ort_session(graph, threads)), info, backend)
         if precision == Precision.INT8:
             net = quantize.quantize_torch(net)
-        if backend == Backend.TORCHSCRIPT:
+        if backend == InferenceBackend.TORCHSCRIPT:
             return cls(torch_runner(export_mod.torchscript_module(net, info)), info, backend)
         return cls(torch_runner(ProbabilityNet(net).eval()), info, backend)
 
     @classmethod
     def _auto(
-        cls, run: Path, backend: Backend, threads: int | None, table: Path | None
+        cls, run: Path, backend: InferenceBackend, threads: int | None, table: Path | None
     ) -> Predictor:
         """Export ``run`` with precision auto (in memory, via a temporary file) and load it."""
-        if backend == Backend.EAGER:  # the reference backend: int8 only when asked by name
+        if backend == InferenceBackend.EAGER:  # the reference backend: int8 only when asked by name
             return cls.load(run, backend, Precision.FP32, threads)
-        fmt = ExportFormat.ONNX if backend == Backend.ONNXRUNTIME else ExportFormat.TORCHSCRIPT
+        fmt = (
+            ExportFormat.ONNX
+            if backend == InferenceBackend.ONNXRUNTIME
+            else ExportFormat.TORCHSCRIPT
+        )
         table = table or release.run_table(run)
         with tempfile.TemporaryDirectory() as tmp:
             out = Path(tmp) / ("model.onnx" if fmt == ExportFormat.ONNX else "model.ts")
@@ -154,7 +158,11 @@ class Predictor:
 
     @staticmethod
     def _check_file_backend(
-        path: Path, asked: Backend, own: Backend, precision: Precision | None, info: ModelInfo
+        path: Path,
+        asked: InferenceBackend,
+        own: InferenceBackend,
+        precision: Precision | None,
+        info: ModelInfo,
     ) -> None:
         if asked != own:
             raise InferenceError(

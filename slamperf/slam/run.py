@@ -33,9 +33,9 @@ from slamperf.slam.backends.base import (
 )
 from slamperf.slam.contract import LOG, check_coverage, log_tail, write_run
 from slamperf.slam.runtimes import (
+    JobOutcome,
     Limits,
     Mount,
-    Outcome,
     Runtime,
     run_apptainer,
     run_docker,
@@ -171,7 +171,7 @@ def _launch(
     inputs: Mapping[str, Path],
     log_path: Path,
     limits: Limits,
-) -> Outcome:
+) -> JobOutcome:
     if runtime is Runtime.NATIVE:
         return run_native(job, log_path, limits)
     assert image is not None

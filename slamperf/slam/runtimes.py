@@ -61,7 +61,7 @@ class Mount:
 
 
 @dataclass(frozen=True)
-class Outcome:
+class JobOutcome:
     """How a job ended (exit code 0: success) and what ran it."""
 
     exit_code: int
@@ -84,7 +84,7 @@ def _timeout_error(what: str, limits: Limits, log_path: Path) -> JobTimeout:
 
 
 # ------------------------------------------------------------------------------ native
-def run_native(job: Job, log_path: Path, limits: Limits) -> Outcome:
+def run_native(job: Job, log_path: Path, limits: Limits) -> JobOutcome:
     """Run ``job.argv`` as a child process in its own process group."""
     if not job.argv:
         raise SlamError("native runtime: the backend has no native command (needs an image)")
@@ -107,7 +107,7 @@ def run_native(job: Job, log_path: Path, limits: Limits) -> Outcome:
         except BaseException:
             _kill_group(proc)
             raise
-    return Outcome(code, time.perf_counter() - start, user=_caller())
+    return JobOutcome(code, time.perf_counter() - start, user=_caller())
 
 
 def _caller() -> str:
@@ -232,7 +232,7 @@ def _pump(stream: Iterator[bytes], log: IO[bytes]) -> None:
 
 def run_docker(
     runtime: Runtime, image: str, job: Job, mounts: Sequence[Mount], log_path: Path, limits: Limits
-) -> Outcome:
+) -> JobOutcome:
     """Run the job in a container through the docker SDK; the container is always removed."""
     import docker.errors
     import requests
@@ -305,7 +305,7 @@ def run_docker(
                 with contextlib.suppress(Exception):
                     container.remove(force=True)
     labels = img.attrs.get("Config", {}).get("Labels") or {}
-    return Outcome(code, time.perf_counter() - start, image, digest, user, labels)
+    return JobOutcome(code, time.perf_counter() - start, image, digest, user, labels)
 
 
 # --------------------------------------------------------------------------- apptainer
@@ -345,7 +345,7 @@ def apptainer_argv(
 
 def run_apptainer(
     image: str, job: Job, mounts: Sequence[Mount], log_path: Path, limits: Limits
-) -> Outcome:
+) -> JobOutcome:
     """Run the job with ``apptainer exec`` (or ``run`` for the image's own entrypoint).
 
     ``image`` is a ``.sif`` file (its sha256 is recorded as the digest) or any URI Apptainer
@@ -365,4 +365,4 @@ def run_apptainer(
             digest = "sha256:" + hashlib.file_digest(fh, "sha256").hexdigest()
     argv = apptainer_argv(exe, image, job, mounts, limits)
     outcome = run_native(Job(tuple(argv)), log_path, limits)
-    return Outcome(outcome.exit_code, outcome.wall_s, image, digest, _caller())
+    return JobOutcome(outcome.exit_code, outcome.wall_s, image, digest, _caller())

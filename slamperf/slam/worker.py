@@ -16,7 +16,7 @@ from pathlib import Path
 from slamperf.errors import SlamperfError
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def run_worker(argv: Sequence[str] | None = None) -> int:
     """Parse the job's arguments and run it; returns the exit code (2 for known errors)."""
     parser = argparse.ArgumentParser(prog="python -m slamperf.slam.worker")
     sub = parser.add_subparsers(dest="backend", required=True)
@@ -47,7 +47,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             opts = KissIcpOptions(
                 args.voxel_size, args.max_range, args.min_range, args.max_points_per_voxel
             )
-            kissicp.register(args.sequence, args.out, opts)
+            kissicp.register_scans(args.sequence, args.out, opts)
         else:
             from slamperf.slam.backends import replay
 
@@ -59,4 +59,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_worker())

@@ -41,7 +41,7 @@ from slamperf.tracking.needs import FIGURE_NEEDS, FREEZE_TAG, LOSS_TAG
 from slamperf.tracking.plots import draw_matrix, new_figure, save_figure
 from slamperf.tracking.select import HEAD_TITLES, Head, Loss
 from slamperf.tracking.store import experiment_id
-from slamperf.tracking.tables import results_table, write_table
+from slamperf.tracking.tables import results_table, write_results_table
 
 
 @dataclass
@@ -190,7 +190,7 @@ def build_figures(
         result.files += save_figure(fig, out / name)
         result.data[name] = data
     table = results_table(client, exp_id)
-    result.files += write_table(table, out / "results")
+    result.files += write_results_table(table, out / "results")
     write_text(out / "figures.json", json.dumps(result.data, indent=1, sort_keys=True) + "\n")
     result.files.append(out / "figures.json")
     return result

@@ -114,7 +114,7 @@ class MlflowObserver:
         self.log_model = log_model
         self.client = MlflowClient(tracking_uri=tracking_uri)
         self.run_id: str | None = None
-        self.outcome: runs.Outcome | None = None
+        self.outcome: runs.RunOutcome | None = None
         self._logged: set[tuple[str, int]] = set()
         self._last_step = 0
         self._last_matrices: dict[str, list[list[float]]] = {}
@@ -122,13 +122,13 @@ class MlflowObserver:
     @property
     def skipped(self) -> bool:
         """True when the run was already FINISHED: nothing is logged."""
-        return self.outcome is runs.Outcome.FINISHED
+        return self.outcome is runs.RunOutcome.FINISHED
 
     def config_hash(self, config: Mapping[str, Any]) -> str:
         """The grid's ``slamperf.config_hash`` tag if given, else the hash of ``config``."""
         return self.tags.get(runs.CONFIG_HASH_TAG) or config_hash(config)
 
-    def existing_outcome(self, config: Mapping[str, Any]) -> runs.Outcome | None:
+    def existing_outcome(self, config: Mapping[str, Any]) -> runs.RunOutcome | None:
         """Status of this configuration's run before starting: None, or FINISHED/RESUMED-able."""
         found = runs.find_runs(
             self.tracking_uri, self.experiment_id, runs.CONFIG_HASH_TAG, self.config_hash(config)
@@ -136,7 +136,7 @@ class MlflowObserver:
         if not found:
             return None
         finished = found[0].info.status == "FINISHED"
-        return runs.Outcome.FINISHED if finished else runs.Outcome.RESUMED
+        return runs.RunOutcome.FINISHED if finished else runs.RunOutcome.RESUMED
 
     # -- TrainingObserver -------------------------------------------------------------
 
@@ -173,7 +173,7 @@ class MlflowObserver:
         if self.skipped:
             log.warning("run %s (config %s) is FINISHED; not logging again", self.run_id, digest)
             return
-        if self.outcome is runs.Outcome.RESUMED:
+        if self.outcome is runs.RunOutcome.RESUMED:
             log.info("resuming run %s (config %s)", self.run_id, digest)
             self._load_logged()
         self._log_params(config)

@@ -3,7 +3,7 @@
 A configuration's run is identified by the tag ``slamperf.config_hash`` within the study's
 experiment (not by the parent: a relaunched grid reuses the runs its configurations already
 have). A grid launch's parent run is identified the same way by ``slamperf.grid_hash``.
-What a task does with the run it finds depends on the run's status, see :class:`Outcome`.
+What a task does with the run it finds depends on the run's status, see :class:`RunOutcome`.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ class RunKind(StrEnum):
     CONFIG = "config"
 
 
-class Outcome(StrEnum):
+class RunOutcome(StrEnum):
     """What :func:`find_or_create_run` did."""
 
     CREATED = "created"  # no run had this hash: a new one, RUNNING
@@ -47,7 +47,7 @@ class Outcome(StrEnum):
 @dataclass(frozen=True)
 class RunHandle:
     run_id: str
-    outcome: Outcome
+    outcome: RunOutcome
 
 
 def _client(uri: str):
@@ -95,7 +95,7 @@ def find_or_create_run(
     found = find_runs(uri, experiment_id, tag, value)
     if not found:
         run = client.create_run(experiment_id, tags=all_tags, run_name=run_name)
-        return RunHandle(run.info.run_id, Outcome.CREATED)
+        return RunHandle(run.info.run_id, RunOutcome.CREATED)
     run = found[0]
     if len(found) > 1:
         others = ", ".join(r.info.run_id for r in found[1:])
@@ -108,10 +108,10 @@ def find_or_create_run(
             others,
         )
     if run.info.status == RunStatus.to_string(RunStatus.FINISHED):
-        return RunHandle(run.info.run_id, Outcome.FINISHED)
+        return RunHandle(run.info.run_id, RunOutcome.FINISHED)
     client.update_run(run.info.run_id, status="RUNNING")
     client.log_batch(run.info.run_id, tags=[RunTag(k, v) for k, v in all_tags.items()])
-    return RunHandle(run.info.run_id, Outcome.RESUMED)
+    return RunHandle(run.info.run_id, RunOutcome.RESUMED)
 
 
 def start_launch_run(

@@ -28,18 +28,18 @@ from slamperf.errors import TrackingError
 from slamperf.tracking.store import migrate
 
 
-class Backend(StrEnum):
-    """Backend stores ``slamperf mlflow serve`` supports."""
+class StoreBackend(StrEnum):
+    """StoreBackend stores ``slamperf mlflow serve`` supports."""
 
     SQLITE = "sqlite"
     POSTGRESQL = "postgresql"
 
 
-def backend_of(uri: str) -> Backend:
+def backend_of(uri: str) -> StoreBackend:
     """``sqlite:///…`` → SQLITE, ``postgresql[+driver]://…`` → POSTGRESQL, else an error."""
     scheme = uri.split(":", 1)[0].split("+", 1)[0]
     try:
-        return Backend(scheme)
+        return StoreBackend(scheme)
     except ValueError as err:
         raise TrackingError(
             f"backend store {uri!r}: scheme {scheme!r}; expected sqlite:/// or postgresql://"

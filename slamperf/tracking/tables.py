@@ -89,7 +89,7 @@ def to_markdown(frame: pd.DataFrame) -> str:
     return "\n".join([header, rule, *body]) + "\n"
 
 
-def write_table(frame: pd.DataFrame, stem: Path) -> list[Path]:
+def write_results_table(frame: pd.DataFrame, stem: Path) -> list[Path]:
     """``stem.csv`` (full precision) and ``stem.md`` (4 decimals), both atomic."""
     csv, md = stem.with_suffix(".csv"), stem.with_suffix(".md")
     with atomic_path(csv) as tmp:

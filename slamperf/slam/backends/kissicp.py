@@ -72,7 +72,7 @@ class KissIcp(OptionsBackend):
         return Estimate(frames, poses, states_from_mask(np.ones(len(seq), dtype=bool)))
 
 
-def register(seq_dir: Path, out: Path, options: KissIcpOptions) -> None:
+def register_scans(seq_dir: Path, out: Path, options: KissIcpOptions) -> None:
     """The job: register every scan with KISS-ICP; write velodyne-frame poses into ``out``."""
     from kiss_icp.config import KISSConfig
     from kiss_icp.kiss_icp import KissICP
