@@ -18,7 +18,8 @@ import hashlib
 import json
 import os
 import re
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +29,7 @@ from referencing import Registry, Resource
 from referencing.exceptions import Unresolvable
 from referencing.jsonschema import DRAFT202012
 
+from slamperf.atomic import write_text
 from slamperf.errors import ConfigError
 
 SCHEMA_DIR = Path(__file__).with_name("schemas")
@@ -35,6 +37,8 @@ SCHEMA_SUFFIX = ".schema.json"
 #: Schema files that hold shared definitions, not a section of a study config.
 SHARED_SCHEMAS = frozenset({"common"})
 _MAX_MESSAGE = 240
+#: Keys that are not keys, with what to write instead: each value has one name.
+RENAMED: dict[tuple[str, ...], str] = {}
 
 
 # ---------------------------------------------------------------------------------- YAML
@@ -140,33 +144,40 @@ def _key_path(parts: Iterable[Any]) -> str:
     return out or "(top level)"
 
 
-def _describe(error: jsonschema.ValidationError, prefix: tuple[Any, ...]) -> list[str]:
-    """One or more ``key.path: message`` lines for a validation error."""
+#: A problem found in a config: the key path it is at, and what is wrong there.
+Problem = tuple[tuple[Any, ...], str]
+
+
+def _describe(error: jsonschema.ValidationError, prefix: tuple[Any, ...]) -> list[Problem]:
+    """One or more (key path, message) problems for a validation error."""
     path = prefix + tuple(error.absolute_path)
     if error.validator == "additionalProperties" and isinstance(error.instance, dict):
         allowed = sorted(error.schema.get("properties", {}))
         patterns = list(error.schema.get("patternProperties", {}))
-        lines = []
+        problems: list[Problem] = []
         for key in error.instance:
             if key in allowed or any(re.search(p, str(key)) for p in patterns):
                 continue
+            at = (*path, key)
+            if at in RENAMED:
+                problems.append((at, f"not a key; {RENAMED[at]}"))
+                continue
             hint = difflib.get_close_matches(str(key), allowed, n=1)
             hint_text = f"did you mean {hint[0]!r}? " if hint else ""
-            lines.append(
-                f"{_key_path((*path, key))}: unknown key; {hint_text}"
-                f"allowed here: {', '.join(allowed) or 'none'}"
+            problems.append(
+                (at, f"unknown key; {hint_text}allowed here: {', '.join(allowed) or 'none'}")
             )
-        return lines
+        return problems
     if error.validator == "required" and isinstance(error.instance, dict):
         missing = [k for k in error.validator_value if k not in error.instance]
-        return [f"{_key_path((*path, key))}: required key is missing" for key in missing]
+        return [((*path, key), "required key is missing") for key in missing]
     if error.context:  # anyOf/oneOf: name every branch, or the nested one that came closest
         if all(not e.relative_path for e in error.context):
             branches = dict.fromkeys(e.message for e in error.context)
-            return [f"{_key_path(path)}: {_short('; or '.join(branches))}"]
+            return [(path, _short("; or ".join(branches)))]
         best = jsonschema.exceptions.best_match(error.context)
-        return [f"{_key_path(path + tuple(best.relative_path))}: {_short(best.message)}"]
-    return [f"{_key_path(path)}: {_short(error.message)}"]
+        return [(path + tuple(best.relative_path), _short(best.message))]
+    return [(path, _short(error.message))]
 
 
 def _short(message: str) -> str:
@@ -175,12 +186,12 @@ def _short(message: str) -> str:
 
 def _errors(
     instance: Any, schema: Mapping[str, Any], registry: Registry, prefix: tuple[Any, ...] = ()
-) -> list[str]:
+) -> list[Problem]:
     validator = jsonschema.Draft202012Validator(schema, registry=registry)
     try:
         found = sorted(validator.iter_errors(instance), key=lambda e: [str(p) for p in e.path])
         # one error per missing required key would repeat the same lines: keep each once
-        return list(dict.fromkeys(line for err in found for line in _describe(err, prefix)))
+        return list(dict.fromkeys(p for err in found for p in _describe(err, prefix)))
     except Unresolvable as err:
         raise ConfigError(f"{schema.get('$id', 'schema')}: unresolvable $ref {err}") from err
 
@@ -231,40 +242,66 @@ def _source(source: str | os.PathLike[str] | Mapping[str, Any]) -> tuple[str, di
 
 
 def _validated(
-    data: Any, schema: str, schema_dir: Path, defaults: bool, prefix: tuple[Any, ...] = ()
-) -> tuple[Any, list[str]]:
-    """``data`` (with defaults filled in when it is valid) and its problems, one per line."""
+    data: Any,
+    schema: str,
+    schema_dir: Path,
+    defaults: bool,
+    prefix: tuple[Any, ...] = (),
+    definition: str | None = None,
+) -> tuple[Any, list[Problem]]:
+    """``data`` (with defaults filled in when it is valid) and its problems.
+
+    ``definition``: validate against ``<schema>.schema.json#/$defs/<definition>`` instead of
+    the whole file (a grid file is the grid section's ``spec``).
+    """
     registry, contents = _schema(schema, schema_dir)
+    if definition is not None:
+        if definition not in contents.get("$defs", {}):
+            raise ConfigError(f"{schema}{SCHEMA_SUFFIX}: no $defs/{definition}")
+        contents = {"$ref": f"{schema}{SCHEMA_SUFFIX}#/$defs/{definition}"}
     problems = _errors(data, contents, registry, prefix)
     if problems or not defaults:
         return data, problems
     filled = apply_defaults(data, contents, registry)
     bad_defaults = _errors(filled, contents, registry, prefix)
-    return filled, [f"{line} (after filling in defaults of {schema})" for line in bad_defaults]
+    return filled, [
+        (path, f"{message} (after filling in defaults of {schema})")
+        for path, message in bad_defaults
+    ]
 
 
-def _raise(name: str, problems: list[str]) -> None:
-    if problems:
-        head = f"{name}: {problems[0]}"
-        more = "".join(f"\n{name}: {line}" for line in problems[1:])
-        count = f" ({len(problems)} errors)" if len(problems) > 1 else ""
-        raise ConfigError(head + count + more)
+#: Names a study config's problem after where its value came from (see :func:`resolve_study`).
+Origin = Callable[[tuple[Any, ...]], str]
+
+
+def _raise(origin: str | Origin, problems: list[Problem]) -> None:
+    """Raise one ConfigError with every problem, one ``SOURCE: key.path: message`` a line."""
+    if not problems:
+        return
+    name = origin if callable(origin) else (lambda _path: origin)
+    lines = [f"{name(path)}: {_key_path(path)}: {message}" for path, message in problems]
+    count = f" ({len(lines)} errors)" if len(lines) > 1 else ""
+    raise ConfigError(lines[0] + count + "".join(f"\n{line}" for line in lines[1:]))
 
 
 def load_config(
     source: str | os.PathLike[str] | Mapping[str, Any],
     schema: str,
     *,
+    definition: str | None = None,
     schema_dir: str | os.PathLike[str] = SCHEMA_DIR,
     defaults: bool = True,
+    prefix: tuple[Any, ...] = (),
 ) -> dict[str, Any]:
     """Read a YAML file (or take a mapping) and validate it against ``<schema>.schema.json``.
 
     Returns a new plain dict, with schema defaults filled in unless ``defaults`` is False.
+    ``definition`` picks ``$defs/<definition>`` of the schema; ``prefix`` is the key path
+    of ``source`` inside a study config, for messages (``("slam", "kiss-icp")``).
     Raises :class:`ConfigError` listing every problem, one ``FILE: key.path: message`` a line.
     """
     name, data = _source(source)
-    data, problems = _validated(data, schema, Path(schema_dir), defaults)
+    data, problems = _validated(data, schema, Path(schema_dir), defaults, prefix, definition)
     _raise(name, problems)
     return data
 
@@ -275,44 +312,149 @@ def load_study(
     required: Iterable[str] = (),
     schema_dir: str | os.PathLike[str] = SCHEMA_DIR,
     defaults: bool = True,
+    origin: Origin | None = None,
 ) -> dict[str, Any]:
     """Validate a study config: each top-level section ``X`` against ``X.schema.json``.
 
     A top-level key without a section schema is an unknown key; sections in ``required``
-    must be present. Errors of all sections are reported together.
+    must be present. Errors of all sections are reported together, each named after
+    ``origin(key path)`` when given, else the file (``<mapping>`` for a mapping).
     """
     name, data = _source(source)
     schema_dir = Path(schema_dir)
     sections = [s for s in available_schemas(schema_dir) if s not in SHARED_SCHEMAS]
-    problems = [f"{s}: required section is missing" for s in required if s not in data]
+    problems: list[Problem] = [
+        ((s,), "required section is missing") for s in required if s not in data
+    ]
     out: dict[str, Any] = {}
     for key, value in data.items():
         if key not in sections:
             hint = difflib.get_close_matches(str(key), sections, n=1)
             hint_text = f"did you mean {hint[0]!r}? " if hint else ""
-            problems.append(f"{key}: unknown section; {hint_text}known: {', '.join(sections)}")
+            problems.append(((key,), f"unknown section; {hint_text}known: {', '.join(sections)}"))
             continue
         out[key], found = _validated(value, key, schema_dir, defaults, (key,))
         problems += found
-    _raise(name, problems)
+    _raise(origin or name, problems)
     return out
+
+
+# ------------------------------------------------------------------- layered study configs
+#: How Snakemake's ``--config KEY=VALUE`` values are named in error messages.
+COMMAND_LINE = "--config"
+
+
+@dataclass(frozen=True)
+class Layer:
+    """One source of a study config: a YAML file, or the command line's ``--config`` values."""
+
+    source: str
+    data: Mapping[str, Any]
+
+
+def read_layers(
+    files: Iterable[str | os.PathLike[str]], overrides: Mapping[str, Any]
+) -> list[Layer]:
+    """The layers of a workflow's config: each ``--configfile`` (read strictly, in order),
+    then the ``--config`` values when there are any."""
+    layers = [Layer(str(f), read_yaml(f)) for f in files]
+    if overrides:
+        layers.append(Layer(COMMAND_LINE, copy.deepcopy(dict(overrides))))
+    return layers
+
+
+def merged(base: Mapping[str, Any], update: Mapping[str, Any]) -> dict[str, Any]:
+    """``base`` updated by ``update`` as Snakemake merges config layers: mappings key by key
+    (recursively), anything else replaced."""
+    out = copy.deepcopy(dict(base))
+    for key, value in update.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+            out[key] = merged(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def _fold_kitti_root(data: Mapping[str, Any]) -> dict[str, Any]:
+    """A top-level ``kitti_root`` (what ``--config kitti_root=DIR`` sets) goes to data."""
+    out = copy.deepcopy(dict(data))
+    root = out.pop("kitti_root", None)
+    if root is not None:
+        data_section = out.get("data")
+        out["data"] = {**(data_section if isinstance(data_section, Mapping) else {})}
+        out["data"]["kitti_root"] = str(root)
+    return out
+
+
+def _has(data: Any, path: tuple[Any, ...]) -> int:
+    """How many leading keys of ``path`` exist in ``data``."""
+    depth = 0
+    for part in path:
+        if not isinstance(data, Mapping) or part not in data:
+            break
+        data, depth = data[part], depth + 1
+    return depth
+
+
+def _origin(layers: list[Layer]) -> Origin:
+    """The layer a key path's value came from: the last one holding the whole path (or, for
+    a missing key, the most of it)."""
+
+    def name(path: tuple[Any, ...]) -> str:
+        depth = [_has(layer.data, path) for layer in layers]
+        best = max(depth)
+        return next(layers[i].source for i in reversed(range(len(layers))) if depth[i] == best)
+
+    return name
+
+
+def resolve_study(layers: list[Layer], required: Iterable[str] = ()) -> dict[str, Any]:
+    """Merge ``layers`` (later ones win, see :func:`merged`) and validate the result.
+
+    Each problem is named after the layer its value came from: ``overrides.yaml:
+    train.epochs: ...`` or ``--config: study.seed: ...``.
+    """
+    layers = [Layer(layer.source, _fold_kitti_root(layer.data)) for layer in layers]
+    data: dict[str, Any] = {}
+    for layer in layers:
+        data = merged(data, layer.data)
+    return load_study(data, required=required, origin=_origin(layers) if layers else None)
 
 
 def study_config(
     raw: Mapping[str, Any], source: str = "config", required: Iterable[str] = ()
 ) -> dict[str, Any]:
-    """Validate a study config; a top-level ``kitti_root`` (from ``--config``) goes to data.
+    """Validate one study config mapping (``kitti_root`` at the top goes to data).
 
     ``source`` names the config in error messages (its file, when it came from one).
     """
-    data = copy.deepcopy(dict(raw))
-    root = data.pop("kitti_root", None)
-    if root is not None:
-        data.setdefault("data", {})["kitti_root"] = str(root)
+    return resolve_study([Layer(source, raw)], required)
+
+
+def write_resolved(config: Mapping[str, Any], path: Path, sources: list[Layer]) -> Path:
+    """Write the resolved study config ``config`` to ``path`` for every stage to read.
+
+    Rewritten only when its text changes, and stamped with the newest mtime of the source
+    files: a stage that takes it as input reruns when a config file is edited (as when it
+    took the file itself) but not merely because the workflow was parsed again.
+    """
+    files = [layer.source for layer in sources if layer.source != COMMAND_LINE]
+    header = f"# resolved by the workflow from {', '.join(s.source for s in sources)}\n"
+    text = header + yaml.safe_dump(dict(config), sort_keys=False)
+    if not path.exists() or path.read_text() != text:
+        write_text(path, text)
+    stamp = max((Path(f).stat().st_mtime for f in files), default=None)
+    if stamp is not None and path.stat().st_mtime != stamp:
+        os.utime(path, (stamp, stamp))
+    return path
+
+
+def parse_value(text: str) -> Any:
+    """A value given on a command line (``--set KEY=VALUE``), read as YAML as files are."""
     try:
-        return load_study(data, required=required)
-    except ConfigError as err:
-        raise ConfigError(str(err).replace("<mapping>", source)) from err
+        return yaml.load(text, Loader=_Loader)
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{text!r}: not a YAML value: {err}") from err
 
 
 # ----------------------------------------------------------------------- hashing, params

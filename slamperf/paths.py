@@ -56,6 +56,11 @@ class StudyPaths:
         return self._under("grid")
 
     @property
+    def config(self) -> str:
+        """The study config as the workflow resolved it, the one every stage reads."""
+        return f"{RESULTS}/config/{self.study}.yaml"
+
+    @property
     def manifest(self) -> str:
         return f"{self.grid}/manifest.csv"
 

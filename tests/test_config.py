@@ -310,3 +310,73 @@ def test_an_edited_schema_is_never_served_from_the_cache(schema_dir: Path) -> No
     (schema_dir / "study.schema.json").write_text("{not json")
     with pytest.raises(ConfigError, match="study.schema.json: not a readable JSON"):
         config.load_config({"name": "a"}, "study", schema_dir=schema_dir)
+
+
+def _demo_layers(tmp_path: Path, override: dict) -> list[config.Layer]:
+    demo = Path(__file__).resolve().parents[1] / "configs" / "demo.yaml"
+    layer = tmp_path / "overrides.yaml"
+    layer.write_text(json.dumps(override))  # JSON is YAML
+    return config.read_layers([demo, layer], {})
+
+
+def test_layers_merge_as_snakemake_merges_them(tmp_path: Path) -> None:
+    """Later layers win key by key; sections the override does not name stay whole."""
+    from snakemake.utils import update_config
+
+    override = {"train": {"epochs": 3, "model": {"input_size": [32, 96]}}}
+    layers = _demo_layers(tmp_path, override)
+    want = config.read_yaml(layers[0].source)
+    update_config(want, override)  # Snakemake's own merge, the reference
+    assert config.merged(layers[0].data, layers[1].data) == want
+    resolved = config.resolve_study(layers)
+    assert resolved["train"]["epochs"] == 3 and resolved["train"]["batch_size"] == 8
+    assert resolved["train"]["model"]["input_size"] == [32, 96]
+    assert resolved["train"]["model"]["arch"] == "alexnet"  # from demo.yaml, under the override
+    assert resolved["slam"]["backends"] == ["orbslam3", "kiss-icp"]
+    kitti = config.Layer("--config", {"kitti_root": "/k"})  # what --config kitti_root=/k gives
+    resolved = config.resolve_study(
+        [config.Layer("s.yaml", {"data": {"sequences": ["00"]}}), kitti]
+    )
+    assert resolved == {"data": {"sequences": ["00"], "kitti_root": "/k"}}
+
+
+def test_a_bad_value_is_blamed_on_the_layer_that_gave_it(tmp_path: Path) -> None:
+    layers = _demo_layers(tmp_path, {"train": {"epochs": 0}})
+    with pytest.raises(ConfigError) as err:
+        config.resolve_study(layers)
+    assert str(err.value) == f"{layers[1].source}: train.epochs: 0 is less than the minimum of 1"
+    layers = [*layers[:1], config.Layer(config.COMMAND_LINE, {"study": {"seed": "x"}})]
+    with pytest.raises(ConfigError, match=r"^--config: study.seed: 'x' is not of type 'integer'$"):
+        config.resolve_study(layers)
+    # a key missing everywhere is named after the last layer that holds most of its path
+    layers = [config.Layer("a.yaml", {"study": {"seed": 1}}), config.Layer("b.yaml", {"data": {}})]
+    with pytest.raises(ConfigError, match=r"^a.yaml: study.name: required key is missing"):
+        config.resolve_study(layers)
+    # an unknown key in two layers: the later one is named, with both errors counted
+    layers = _demo_layers(tmp_path, {"slam": {"backend": ["x"]}, "train": {"epoch": 1}})
+    message = str(pytest.raises(ConfigError, config.resolve_study, layers).value)
+    assert message.count("overrides.yaml: ") == 2 and "(2 errors)" in message
+    assert "demo.yaml" not in message
+
+
+def test_resolved_file_rewritten_only_on_change_and_dated_by_its_sources(tmp_path: Path) -> None:
+    layers = _demo_layers(tmp_path, {"train": {"epochs": 2}})
+    resolved = config.resolve_study(layers)
+    out = tmp_path / "results" / "config.yaml"
+    source_mtime = max(Path(layer.source).stat().st_mtime for layer in layers)
+    config.write_resolved(resolved, out, layers)
+    assert out.stat().st_mtime == source_mtime  # as old as its newest source file
+    assert config.load_study(out) == resolved  # the stages read back the same config
+    inode = out.stat().st_ino
+    config.write_resolved(resolved, out, layers)
+    assert out.stat().st_ino == inode  # same text: not written again
+    changed = config.resolve_study([*layers, config.Layer("--config", {"study": {"seed": 4}})])
+    config.write_resolved(changed, out, layers)
+    assert out.stat().st_ino != inode and config.read_yaml(out)["study"]["seed"] == 4
+
+
+def test_command_line_values_read_as_yaml_files_are() -> None:
+    assert config.parse_value("1e-3") == 0.001  # YAML 1.2, as in files; PyYAML says '1e-3'
+    assert config.parse_value("[1, 2]") == [1, 2] and config.parse_value("'00'") == "00"
+    with pytest.raises(ConfigError, match=r"'\[1': not a YAML value"):
+        config.parse_value("[1")

@@ -116,7 +116,7 @@ def test_bad_key_and_value_named(tmp_path: Path) -> None:
     bad = _write(tmp_path / "g.yaml", {"product": {"study.seed": []}, "hypothesis": []})
     with pytest.raises(ConfigError) as err:
         load_spec(bad)
-    assert f"{bad}: (top level): Additional properties" in str(err.value)
+    assert f"{bad}: hypothesis: unknown key; did you mean 'hypotheses'?" in str(err.value)
     assert f"{bad}: product.study.seed:" in str(err.value)
 
 

@@ -307,7 +307,7 @@ def test_cli_init_and_launch(tmp_path, capsys, migrated_db):
         )
         == 2
     )
-    assert "nope.yaml: cannot read the grid" in capsys.readouterr().err
+    assert "nope.yaml: cannot read: " in capsys.readouterr().err
     target = store_copy(migrated_db, tmp_path / "merged.db")
     assert main(["mlflow", "merge", str(tmp_path / "cli.db"), "--into", target]) == 0
     assert "1 runs copied (0 redone), 0 already present" in capsys.readouterr().out

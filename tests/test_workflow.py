@@ -8,6 +8,7 @@ that planning reads no image.
 from __future__ import annotations
 
 import re
+import shlex
 import shutil
 import subprocess
 import sys
@@ -331,3 +332,56 @@ def test_figures_for_agrees_with_the_figure_builder(tmp_path: Path) -> None:
     for name in sorted(set(FIGURES) - set(expected)):
         with pytest.raises(TrackingError, match="no FINISHED run"):
             build_figures(store.tracking_uri, "fig", tmp_path / name, only=[name], where=where)
+
+
+def test_layered_configfiles_and_config_reach_every_stage_as_one_resolved_file(
+    tmp_path: Path,
+) -> None:
+    """`--configfile demo.yaml overrides.yaml`: every stage gets the merged config.
+
+    grid expand used to get the last file only (no study, slam, ... sections) and failed.
+    """
+    overrides = tmp_path / "overrides.yaml"
+    overrides.write_text("study: {name: layered-test}\ntrain: {epochs: 2}\n")
+    layered = ("--configfile", str(REPO / "configs/demo.yaml"), str(overrides))
+    done = _snakemake("-n", "-p", *layered, "--config", "grid={executor: array}")
+    assert done.returncode == 0, done.stderr + done.stdout
+    resolved = REPO / "results/config/layered-test.yaml"
+    config = read_yaml(resolved)
+    assert config["train"]["epochs"] == 2 and config["train"]["batch_size"] == 8  # both layers
+    assert config["grid"]["executor"] == "array"  # --config, merged into demo.yaml's grid
+    assert config["grid"]["hypotheses"][0]["name"] == "final"
+    shell = [
+        c.split("Shell command: ")[1] for c in done.stdout.splitlines() if "Shell command: " in c
+    ]
+    commands = [c for c in shell if "label build" in c or "grid expand" in c]
+    assert len(commands) == 3  # label build (2 backends) and grid expand
+    assert all(" results/config/layered-test.yaml " in c for c in commands)
+    assert not any("demo.yaml" in c for c in shell)  # split gets its point's resolved config
+    assert not any(str(overrides) in c for c in shell)
+    # the grid expand command the rule runs succeeds on that file, with the planner's ids
+    (expand,) = (c for c in commands if "grid expand" in c)
+    flags = shlex.split(expand.split("slamperf grid expand", 1)[1].split(">")[0])
+    out = tmp_path / "manifest.csv"
+    flags[flags.index("--out") + 1] = str(out)
+    from slamperf.cli import main
+    from slamperf.grid.manifest import read_manifest
+
+    assert main(["grid", "expand", *flags]) == 0
+    rows = read_manifest(out).rows
+    plan = wf.plan_study(config)
+    assert {r.id for r in rows} == {p.id for p in plan.points} and len(rows) == 2
+    assert all(r.load_config()["train"]["epochs"] == 2 for r in rows)
+    resolved.unlink()
+
+
+def test_a_bad_value_from_the_command_line_is_blamed_on_it(tmp_path: Path) -> None:
+    done = _snakemake("-n", "--configfile", "configs/demo.yaml", "--config", "study={seed: x}")
+    out = done.stdout + done.stderr
+    assert done.returncode != 0 and "--config: study.seed: 'x' is not of type 'integer'" in out
+    assert "demo.yaml: study.seed" not in out
+    overrides = tmp_path / "overrides.yaml"
+    overrides.write_text("train: {epochs: 0}\n")
+    done = _snakemake("-n", "--configfile", "configs/demo.yaml", str(overrides))
+    out = done.stdout + done.stderr
+    assert f"{overrides}: train.epochs: 0 is less than the minimum of 1" in out

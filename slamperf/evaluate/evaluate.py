@@ -37,10 +37,10 @@ from typing import Any
 
 import numpy as np
 import torch
-import yaml
 
 from slamperf.atomic import write_text
-from slamperf.errors import TrainingError
+from slamperf.config import read_yaml
+from slamperf.errors import ConfigError, TrainingError
 from slamperf.learn import checkpoint
 from slamperf.learn.baselines import HEADS, run_baselines
 from slamperf.learn.config import Formulation, TrainConfig, parse_train_config
@@ -79,9 +79,9 @@ def _read_run(run_dir: Path) -> tuple[dict[str, Any], dict[str, Any]]:
             f"({', '.join(RUN_FILES)}; result.json is written when training ends)"
         )
     try:
-        config = yaml.safe_load((run_dir / "config.resolved.yaml").read_text())
+        config = read_yaml(run_dir / "config.resolved.yaml")
         result = json.loads((run_dir / "result.json").read_text())
-    except (OSError, ValueError, yaml.YAMLError) as err:
+    except (OSError, ValueError, ConfigError) as err:
         raise TrainingError(f"{run_dir}: unreadable run files: {err}") from err
     if not isinstance(config, Mapping) or "train" not in config:
         raise TrainingError(

@@ -7,8 +7,6 @@ import json
 import shlex
 from pathlib import Path
 
-import yaml
-
 from slamperf.atomic import write_text
 from slamperf.errors import WorkflowError
 
@@ -31,7 +29,7 @@ RESOURCE_FLAGS = {
 
 
 def _expand(args: argparse.Namespace) -> int:
-    from slamperf.config import read_yaml, study_config
+    from slamperf.config import parse_value, read_yaml, study_config
     from slamperf.grid.expand import expand_grid, grid_spec, load_spec, set_dotted
     from slamperf.grid.manifest import write_manifest
 
@@ -40,7 +38,7 @@ def _expand(args: argparse.Namespace) -> int:
         key, sep, value = item.partition("=")
         if not sep:
             raise WorkflowError(f"--set {item!r}: expected KEY=VALUE")
-        set_dotted(raw, key, yaml.safe_load(value), "--set")
+        set_dotted(raw, key, parse_value(value), "--set")
     base = study_config(raw, str(args.base), required=("study",))
     spec = load_spec(args.grid) if args.grid is not None else grid_spec(base, str(args.base))
     source = str(args.grid or (base.get("grid") or {}).get("file") or args.base)

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from slamperf.config import canonical_json, config_hash, load_study
+from slamperf.config import canonical_json, config_hash, load_config, load_study
 from slamperf.errors import ConfigError, WorkflowError
 
 #: Sections of a study config that say how/where to run, not what to train.
@@ -207,10 +207,8 @@ def expand_grid(
 
 def load_spec(path: str | Path) -> GridSpec:
     """Read and validate a grid file (``grid.schema.json#/$defs/spec``)."""
-    from slamperf.grid.schema import validate_spec
-
     path = Path(path)
-    return GridSpec.from_dict(validate_spec(path), str(path))
+    return GridSpec.from_dict(load_config(path, "grid", definition="spec"), str(path))
 
 
 def grid_spec(config: Mapping[str, Any], source: str = "config") -> GridSpec:

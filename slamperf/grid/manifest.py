@@ -25,6 +25,7 @@ import pandas as pd
 import yaml
 
 from slamperf.atomic import atomic_path, write_text
+from slamperf.config import read_yaml
 from slamperf.errors import WorkflowError
 from slamperf.grid.expand import GridPoint
 
@@ -67,8 +68,7 @@ class ManifestRow:
 
     def load_config(self) -> dict[str, Any]:
         """The resolved config this row trains."""
-        with self.config_path.open() as fh:
-            return yaml.safe_load(fh)
+        return read_yaml(self.config_path)
 
 
 def _rel(path: Path, start: Path) -> str:

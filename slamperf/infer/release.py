@@ -22,12 +22,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 from torch.utils.data import Dataset
 
 from slamperf.atomic import write_text
 from slamperf.cache.dataset import CachedStereoDataset
-from slamperf.errors import InferenceError
+from slamperf.config import read_yaml
+from slamperf.errors import ConfigError, InferenceError
 from slamperf.infer import export as ex
 from slamperf.infer import quantize
 from slamperf.infer.model_io import ModelInfo, checkpoint_path, load_trained
@@ -99,8 +99,8 @@ def run_table(run: Path) -> Path:
     """The label table a training run was trained on (``config.resolved.yaml``: train.table)."""
     config = checkpoint_path(run).parent / "config.resolved.yaml"
     try:
-        table = Path(yaml.safe_load(config.read_text())["train"]["table"])
-    except (OSError, KeyError, TypeError, yaml.YAMLError) as err:
+        table = Path(read_yaml(config)["train"]["table"])
+    except (ConfigError, KeyError, TypeError) as err:
         raise InferenceError(
             f"{config}: cannot read train.table ({err}); precision auto measures int8 on a "
             "label table's val split: give one (--table) or choose --precision fp32"

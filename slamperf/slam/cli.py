@@ -7,10 +7,9 @@ import json
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from slamperf import kitti
 from slamperf.atomic import write_text
+from slamperf.config import parse_value
 from slamperf.errors import SlamError
 from slamperf.slam.backends import BACKENDS
 from slamperf.slam.run import run_slam
@@ -72,7 +71,7 @@ def _options(args: argparse.Namespace) -> dict[str, Any]:
         key, sep, value = item.partition("=")
         if not sep or not key:
             raise SlamError(f"--option {item!r}: expected KEY=VALUE")
-        options[key] = yaml.safe_load(value)
+        options[key] = parse_value(value)
     if args.vocabulary:
         options["vocabulary"] = str(args.vocabulary)
     if args.trajectory:

@@ -10,10 +10,6 @@ import argparse
 import os
 from pathlib import Path
 
-import yaml
-
-from slamperf.errors import TrackingError
-
 
 def _default_uri() -> str:
     from slamperf.tracking.store import default_uri
@@ -56,12 +52,10 @@ def _merge(args: argparse.Namespace) -> int:
 
 
 def _launch(args: argparse.Namespace) -> int:
+    from slamperf.config import read_yaml
     from slamperf.tracking.runs import start_launch_run
 
-    try:
-        grid = yaml.safe_load(Path(args.grid_file).read_text())
-    except (OSError, yaml.YAMLError) as err:
-        raise TrackingError(f"{args.grid_file}: cannot read the grid: {err}") from err
+    grid = read_yaml(args.grid_file)
     tags = dict(tag.split("=", 1) for tag in args.tag)
     handle = start_launch_run(
         args.uri or _default_uri(), args.experiment_id, grid, name=args.name, tags=tags

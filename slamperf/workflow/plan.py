@@ -27,13 +27,30 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from slamperf.config import config_hash
+from slamperf.config import config_hash, read_layers, resolve_study, write_resolved
 from slamperf.errors import ConfigError, KittiFormatError, WorkflowError
 from slamperf.grid.expand import GridPoint, expand_grid, grid_spec, set_dotted, table_path
 from slamperf.paths import StudyPaths
 
 #: Sections the whole DAG needs.
 WORKFLOW_SECTIONS = ("study", "data", "slam", "labels", "train")
+
+
+def resolve_config(
+    files: list[str | Path], overrides: Mapping[str, Any]
+) -> tuple[dict[str, Any], Path]:
+    """The study config of one ``snakemake`` call, checked, and the file every stage reads.
+
+    ``files`` are the ``--configfile``s in order (or the Snakefile's default), ``overrides``
+    the ``--config`` values: merged as Snakemake merges them, each file read through
+    :func:`slamperf.config.read_yaml` (strict: duplicate keys refused, ``1e-3`` a number),
+    so the planner and every stage see the same values. Errors name the file or
+    ``--config`` that gave the bad value. Writes ``results/config/<study>.yaml``.
+    """
+    layers = read_layers(files, overrides)
+    config = resolve_study(layers, required=WORKFLOW_SECTIONS)
+    path = Path(StudyPaths(config["study"]["name"]).config)
+    return config, write_resolved(config, path, layers)
 
 
 def check_kitti_root(root: str | Path, sequences: list[str], need_poses: bool = True) -> None:

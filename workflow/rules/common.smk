@@ -1,16 +1,19 @@
 # Parse-time facts of the study; the logic lives in slamperf.workflow (tested there).
 import os
 
-from slamperf.config import study_config
 from slamperf.paths import MLFLOW_DB, StudyPaths
 from slamperf.workflow import args as wargs
 from slamperf.workflow import plan as wf
 
 
-CONFIGFILE = (workflow.overwrite_configfiles or workflow.configfiles)[-1]
-# Schema validation of every section (key path named on error), kitti_root folded into data.
-CFG = study_config(config, str(CONFIGFILE), required=wf.WORKFLOW_SECTIONS)
-PLAN = wf.plan_study(CFG, str(CONFIGFILE))
+# The study config resolved once: every --configfile in order, then --config, merged as
+# Snakemake merges them (`config`), read strictly and checked (errors name the file or
+# --config that gave a bad value; kitti_root folded into data). Every stage reads the
+# resolved file STUDY_CONFIG, never one of the layers.
+CFG, STUDY_CONFIG = wf.resolve_config(
+    workflow.overwrite_configfiles or workflow.configfiles, workflow.config_settings.config
+)
+PLAN = wf.plan_study(CFG, str(STUDY_CONFIG))
 STUDY = PLAN.study
 ROOT = PLAN.root
 SEQS = PLAN.sequences
@@ -24,7 +27,6 @@ FIGURES = OUT.figures
 EVAL = OUT.eval
 SUMMARY = OUT.summary
 MLFLOW_URI = "sqlite:///" + os.path.abspath(MLFLOW_DB)
-SET_ROOT = f"--set data.kitti_root={ROOT}" if "kitti_root" in CFG["data"] else ""
 SCALE = CFG.get("resources", {}).get("attempt_scale", 1.5)
 
 

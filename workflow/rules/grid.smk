@@ -9,7 +9,7 @@ TRAIN = wf.rule_resources(CFG, "train")
 rule grid_expand:
     localrule: True
     input:
-        base=CONFIGFILE,
+        base=STUDY_CONFIG,
         grid=[GRID["file"]] if "file" in GRID else [],
     output:
         manifest=MANIFEST,
@@ -19,12 +19,11 @@ rule grid_expand:
     benchmark:
         f"{BENCH}/grid/expand.tsv"
     params:
-        set_root=SET_ROOT,
         sets=PLAN.set_flags(),
         runs=OUT.train,
         tables=OUT.labels,
     shell:
-        "slamperf grid expand --base {input.base} {params.set_root} {params.sets}"
+        "slamperf grid expand --base {input.base} {params.sets}"
         " --out {output.manifest}"
         " --runs {params.runs} --tables {params.tables} > {log} 2>&1"
 

@@ -18,7 +18,7 @@ rule label:
         f"{BENCH}/label/{{backend}}.tsv"
     params:
         root=lambda wildcards, input: data_root(input.data),
-        config=CONFIGFILE,
+        config=STUDY_CONFIG,
         runs=lambda wildcards, input: " ".join(
             f"--run {seq}={run}" for seq, run in zip(SEQS, input.runs)
         ),

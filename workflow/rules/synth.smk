@@ -4,7 +4,7 @@ if "synth" in CFG["data"]:
     rule synth:
         input:
             # a trajectory to follow is an input: a changed file re-synthesises
-            CONFIGFILE,
+            STUDY_CONFIG,
             CFG["data"]["synth"].get("trajectory", []),
         output:
             # the whole root: synth writes it atomically and refuses folders it did not make
