@@ -38,7 +38,10 @@ SCHEMA_SUFFIX = ".schema.json"
 SHARED_SCHEMAS = frozenset({"common"})
 _MAX_MESSAGE = 240
 #: Keys that are not keys, with what to write instead: each value has one name.
-RENAMED: dict[tuple[str, ...], str] = {}
+RENAMED: dict[tuple[str, ...], str] = {
+    ("train", "K"): "the class count is labels.classes (the labels are cut into that many "
+    "classes and the model gets one output per class); set it there",
+}
 
 
 # ---------------------------------------------------------------------------------- YAML
@@ -247,18 +250,21 @@ def _validated(
     schema_dir: Path,
     defaults: bool,
     prefix: tuple[Any, ...] = (),
-    definition: str | None = None,
+    pointer: str = "",
 ) -> tuple[Any, list[Problem]]:
     """``data`` (with defaults filled in when it is valid) and its problems.
 
-    ``definition``: validate against ``<schema>.schema.json#/$defs/<definition>`` instead of
-    the whole file (a grid file is the grid section's ``spec``).
+    ``pointer``: validate against the part ``<schema>.schema.json#<pointer>`` of the file
+    (``/$defs/spec``: a grid file; ``/properties/kiss-icp``: one backend's options).
     """
     registry, contents = _schema(schema, schema_dir)
-    if definition is not None:
-        if definition not in contents.get("$defs", {}):
-            raise ConfigError(f"{schema}{SCHEMA_SUFFIX}: no $defs/{definition}")
-        contents = {"$ref": f"{schema}{SCHEMA_SUFFIX}#/$defs/{definition}"}
+    if pointer:
+        uri = f"{schema}{SCHEMA_SUFFIX}#{pointer}"
+        try:
+            registry.resolver().lookup(uri)
+        except Unresolvable:
+            raise ConfigError(f"no {uri} in {schema_dir}") from None
+        contents = {"$ref": uri}
     problems = _errors(data, contents, registry, prefix)
     if problems or not defaults:
         return data, problems
@@ -288,21 +294,22 @@ def load_config(
     source: str | os.PathLike[str] | Mapping[str, Any],
     schema: str,
     *,
-    definition: str | None = None,
+    pointer: str = "",
     schema_dir: str | os.PathLike[str] = SCHEMA_DIR,
     defaults: bool = True,
     prefix: tuple[Any, ...] = (),
+    name: str | None = None,
 ) -> dict[str, Any]:
     """Read a YAML file (or take a mapping) and validate it against ``<schema>.schema.json``.
 
     Returns a new plain dict, with schema defaults filled in unless ``defaults`` is False.
-    ``definition`` picks ``$defs/<definition>`` of the schema; ``prefix`` is the key path
-    of ``source`` inside a study config, for messages (``("slam", "kiss-icp")``).
+    ``pointer`` picks a part of the schema (``/$defs/spec``); ``prefix`` is the key path of
+    ``source`` inside a study config and ``name`` what to call it, for messages.
     Raises :class:`ConfigError` listing every problem, one ``FILE: key.path: message`` a line.
     """
-    name, data = _source(source)
-    data, problems = _validated(data, schema, Path(schema_dir), defaults, prefix, definition)
-    _raise(name, problems)
+    found, data = _source(source)
+    data, problems = _validated(data, schema, Path(schema_dir), defaults, prefix, pointer)
+    _raise(name or found, problems)
     return data
 
 

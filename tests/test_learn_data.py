@@ -10,7 +10,7 @@ import pytest
 import torch
 from learn_tables import TEST_SIZE, make_table
 
-from slamperf.errors import DatasetError
+from slamperf.errors import ConfigError, DatasetError
 from slamperf.learn.augment import augment
 from slamperf.learn.config import AugmentConfig, parse_train_config
 from slamperf.learn.data import StereoDataset, load_splits
@@ -123,12 +123,17 @@ def test_sidecar_class_count_must_match_k(tmp_path) -> None:
     path.with_suffix(".json").write_text(json.dumps({"config": {"classes": 5}}))
     assert len(load_splits(path, K=5).train) == 16
     with pytest.raises(
-        DatasetError, match=r"labels.json: labels were cut into 5 classes but train.K is 6"
+        DatasetError,
+        match=r"labels.json: labels were cut into 5 classes but the config's labels.classes is 6",
     ):
         load_splits(path, K=6)
 
 
-def test_study_config_labels_classes_sets_k() -> None:
+def test_the_class_count_has_one_name_labels_classes() -> None:
     study = {"labels": {"classes": 3}, "train": {"table": "t.csv", "epochs": 2}}
     assert parse_train_config(study).K == 3
-    assert parse_train_config({**study, "train": {**study["train"], "K": 4}}).K == 4
+    assert parse_train_config(study["train"]).K == 5  # a lone train section: the default
+    with pytest.raises(
+        ConfigError, match=r"^<mapping>: train.K: not a key; the class count is labels.classes"
+    ):
+        parse_train_config({**study, "train": {**study["train"], "K": 4}})

@@ -179,7 +179,7 @@ def test_checkpoint_of_another_model_is_refused_before_training(reference, tmp_p
     ):
         train({**config, "model": model}, run, resume=True)
     with pytest.raises(TrainingError, match=r"checkpoint has K=5 but the config asks for 6"):
-        train({**config, "K": 6}, run, resume=True)
+        train({"labels": {"classes": 6}, "train": config}, run, resume=True)
     assert (run / "checkpoint.pt").stat().st_mtime_ns == before
     assert sorted(p.name for p in run.iterdir()) == ["checkpoint.pt"]
 
@@ -191,7 +191,7 @@ def test_bad_input_fails_before_anything_is_written(reference, tmp_path, monkeyp
     with pytest.raises(TrainingError, match=r"slamperf weights fetch --arch alexnet"):
         train(pretrained, tmp_path / "a")
     with pytest.raises(DatasetError, match=r"class 4 outside 0..3"):
-        train({**config, "K": 4}, tmp_path / "b")
+        train({"labels": {"classes": 4}, "train": config}, tmp_path / "b")
     with pytest.raises(ConfigError, match=r"train.freeze.schedule: 'sometimes' is not one of"):
         train({**config, "freeze": {"schedule": "sometimes"}}, tmp_path / "c")
     with pytest.raises(ConfigError, match=r"train.lr: unknown key; did you mean 'lrs'\?"):

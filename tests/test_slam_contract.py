@@ -185,11 +185,9 @@ def test_slam_config_section_schema() -> None:
     assert section["runtime"] == "native" and section["timeout_s"] == 3600
     assert section["min_coverage"] == 0.5 and section["orbslam3"]["pace"] is True
     # the schema's backend sections are exactly the backends' typed options
-    assert parse_options(OrbSlam3Options, section["orbslam3"], "slam.orbslam3").n_features == 900
+    assert parse_options(OrbSlam3Options, "orbslam3", section["orbslam3"]).n_features == 900
     kiss = load_config({"backends": ["kiss-icp"], "kiss-icp": {"voxel_size": 0.5}}, "slam")
-    assert parse_options(KissIcpOptions, kiss["kiss-icp"], "slam.kiss-icp").voxel_size == 0.5
-    with pytest.raises(ConfigError, match="backends"):
-        load_config({"backends": ["orbslam9"]}, "slam")
+    assert parse_options(KissIcpOptions, "kiss-icp", kiss["kiss-icp"]).voxel_size == 0.5
     with pytest.raises(ConfigError, match="voxel"):
         load_config({"backends": ["kiss-icp"], "kiss-icp": {"voxel": 1}}, "slam")
 

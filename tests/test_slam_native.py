@@ -15,7 +15,7 @@ from slam_scene import write_sequence
 
 from slamperf import kitti
 from slamperf.cli import main
-from slamperf.errors import KittiFormatError, SlamError
+from slamperf.errors import ConfigError, KittiFormatError, SlamError
 from slamperf.slam.backends.base import Job
 from slamperf.slam.contract import FrameState, read_estimate, read_status
 from slamperf.slam.run import run_slam
@@ -244,7 +244,9 @@ def test_container_only_backend_refuses_native(scene: Path, tmp_path: Path) -> N
         run_slam("orbslam2", scene, tmp_path / "run")
     with pytest.raises(SlamError, match=r"unknown; expected one of"):
         run_slam("orbslam9", scene, tmp_path / "run")
-    with pytest.raises(SlamError, match=r"unknown option\(s\) \['voxel'\]"):
+    with pytest.raises(
+        ConfigError, match=r"slam.kiss-icp.voxel: unknown key; did you mean 'voxel_size'"
+    ):
         run_slam("kiss-icp", scene, tmp_path / "run", options={"voxel": 1})
 
 

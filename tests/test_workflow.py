@@ -19,7 +19,7 @@ import pytest
 import yaml
 
 from slamperf.config import read_yaml, study_config
-from slamperf.errors import KittiFormatError, WorkflowError
+from slamperf.errors import ConfigError, KittiFormatError, WorkflowError
 from slamperf.grid.expand import grid_spec
 from slamperf.workflow import args as wargs
 from slamperf.workflow import plan as wf
@@ -385,3 +385,11 @@ def test_a_bad_value_from_the_command_line_is_blamed_on_it(tmp_path: Path) -> No
     done = _snakemake("-n", "--configfile", "configs/demo.yaml", str(overrides))
     out = done.stdout + done.stderr
     assert f"{overrides}: train.epochs: 0 is less than the minimum of 1" in out
+
+
+def test_grid_ids_of_existing_studies_are_unchanged() -> None:
+    """Ids as the code before the class count had one name computed them (af6f664 on main:
+    train.K, a schema default, was hashed with every point), so finished runs are found."""
+    assert [p.id for p in _demo_plan().points] == ["9856712bc09da6f5", "d7b10baabcd15c71"]
+    with pytest.raises(ConfigError, match=r"train.K: not a key; the class count is labels.classes"):
+        _demo_plan(lambda c: c["train"].update(K=5))

@@ -138,6 +138,18 @@ def _validated(
     return {name: copy.deepcopy(cache[key]) for name, key in keys.items()}
 
 
+def point_id(config: Mapping[str, Any]) -> str:
+    """A grid point's id: the hash of its resolved config (without the run sections).
+
+    Hashed with ``train.K`` = ``labels.classes``, as the train section spelled the class
+    count before it had one name, so the runs of existing studies keep their ids.
+    """
+    hashed = dict(config)
+    if "train" in hashed and "labels" in hashed:
+        hashed["train"] = {**hashed["train"], "K": hashed["labels"]["classes"]}
+    return config_hash(hashed)
+
+
 def _product(axes: Mapping[str, list[Any]]) -> list[dict[str, Any]]:
     keys = list(axes)
     return [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*axes.values())]
@@ -191,16 +203,16 @@ def expand_grid(
                 config = _validated(config, f"{source}: point {len(points)} ({hyp.name})", cache)
                 if tables_dir is not None:
                     config.setdefault("train", {})["table"] = table_path(tables_dir, config)
-                point_id = config_hash(config)
-                point = GridPoint(len(points), point_id, hyp.name, overrides, config, hyp.tags)
-                if point_id in seen:
-                    other = seen[point_id]
+                id_ = point_id(config)
+                point = GridPoint(len(points), id_, hyp.name, overrides, config, hyp.tags)
+                if id_ in seen:
+                    other = seen[id_]
                     raise WorkflowError(
                         f"{source}: duplicate configuration: point {point.index} "
                         f"({hyp.name} {overrides}) resolves to the same config as point "
-                        f"{other.index} ({other.hypothesis} {dict(other.overrides)}), id {point_id}"
+                        f"{other.index} ({other.hypothesis} {dict(other.overrides)}), id {id_}"
                     )
-                seen[point_id] = point
+                seen[id_] = point
                 points.append(point)
     return points
 
@@ -208,7 +220,7 @@ def expand_grid(
 def load_spec(path: str | Path) -> GridSpec:
     """Read and validate a grid file (``grid.schema.json#/$defs/spec``)."""
     path = Path(path)
-    return GridSpec.from_dict(load_config(path, "grid", definition="spec"), str(path))
+    return GridSpec.from_dict(load_config(path, "grid", pointer="/$defs/spec"), str(path))
 
 
 def grid_spec(config: Mapping[str, Any], source: str = "config") -> GridSpec:

@@ -143,9 +143,6 @@ def resolve_section(config: Mapping[str, Any]) -> dict[str, Any]:
     if not isinstance(section, Mapping):
         raise ConfigError(f"train: expected a mapping, got {type(section).__name__}")
     section = dict(section)
-    labels = config.get("labels") if "train" in config else None
-    if isinstance(labels, Mapping) and "classes" in labels and "K" not in section:
-        section["K"] = labels["classes"]  # a study's labels decide the class count
     resolved = load_study({"train": section})["train"]
     if "table" not in resolved:
         raise ConfigError("train.table: missing; give the label table (CLI: --table)")
@@ -167,15 +164,24 @@ def resolve_section(config: Mapping[str, Any]) -> dict[str, Any]:
     return resolved
 
 
+def class_count(config: Mapping[str, Any]) -> int:
+    """``labels.classes`` of a study config (its schema default for a lone train section)."""
+    labels = config.get("labels") if "train" in config else None
+    return int(load_study({"labels": labels or {}})["labels"]["classes"])
+
+
 def parse_train_config(config: Mapping[str, Any]) -> TrainConfig:
-    """Validate and type the train section; see :func:`resolve_section`."""
+    """Validate and type the train section; see :func:`resolve_section`.
+
+    The class count ``K`` is the study's ``labels.classes``: the labels decide it.
+    """
     r = resolve_section(config)
     others = {k: v for k, v in config.items() if k != "train"} if "train" in config else {}
     m, loss, opt, sch, aug = r["model"], r["loss"], r["optimizer"], r["scheduler"], r["augment"]
     return TrainConfig(
         table=Path(r["table"]),
         cache=Path(r["cache"]) if r["cache"] else None,
-        K=r["K"],
+        K=class_count(config),
         fold=r["fold"],
         model=ModelConfig(
             arch=Arch(m["arch"]),

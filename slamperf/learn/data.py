@@ -81,8 +81,8 @@ def _check_sidecar(path: Path, K: int) -> None:
     classes = (sidecar.get("config") or {}).get("classes")
     if classes is not None and classes != K:
         raise DatasetError(
-            f"{path.with_suffix('.json')}: labels were cut into {classes} classes but train.K "
-            f"is {K}; set train.K to match (or relabel)"
+            f"{path.with_suffix('.json')}: labels were cut into {classes} classes but the "
+            f"config's labels.classes is {K}; set labels.classes to match (or relabel)"
         )
 
 

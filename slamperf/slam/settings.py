@@ -1,8 +1,10 @@
 """Typed backend options, and the ORB-SLAM stereo settings file written from ``calib.txt``.
 
-Options come from the ``slam`` config section (or the CLI) as plain mappings; each backend
-turns its own mapping into one of these frozen dataclasses, refusing unknown keys, so the
-full resolved settings can be stored in ``run.json``.
+Options come from the ``slam`` config section (or the CLI) as plain mappings; each backend's
+mapping is validated against its part of ``slam.schema.json`` (``slam.<backend>``: unknown
+keys and wrong types refused, defaults filled in) and turned into one of these frozen
+dataclasses, so the full resolved settings can be stored in ``run.json``. The defaults are
+written once, in the schema; the dataclasses read theirs from it.
 """
 
 from __future__ import annotations
@@ -15,29 +17,36 @@ from typing import Any, TypeVar
 import numpy as np
 
 from slamperf.atomic import write_text
+from slamperf.config import load_config
 from slamperf.errors import SlamError
 from slamperf.kitti import Calib
 
 T = TypeVar("T")
 
 
-def parse_options(cls: type[T], options: Mapping[str, Any], where: str) -> T:
-    """Build dataclass ``cls`` from ``options``; unknown keys or wrong types are errors."""
-    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
-    unknown = sorted(set(options) - set(fields))
-    if unknown:
-        raise SlamError(f"{where}: unknown option(s) {unknown}; expected some of {sorted(fields)}")
-    values = {}
-    for name, value in options.items():
-        default = getattr(cls, name, None)
-        if isinstance(default, bool) and not isinstance(value, bool):
-            raise SlamError(f"{where}.{name}: {value!r}, expected true or false")
-        if isinstance(default, int | float) and not isinstance(default, bool):
-            if isinstance(value, bool) or not isinstance(value, int | float):
-                raise SlamError(f"{where}.{name}: {value!r}, expected a number")
-            value = type(default)(value) if isinstance(default, float) else value
-        values[name] = value
+def backend_section(backend: str, options: Mapping[str, Any]) -> dict[str, Any]:
+    """``options`` checked against the schema of ``slam.<backend>``, defaults filled in."""
+    where = ("slam", backend)
+    return load_config(
+        options, "slam", pointer=f"/properties/{backend}", prefix=where, name="options"
+    )
+
+
+def parse_options(cls: type[T], backend: str, options: Mapping[str, Any]) -> T:
+    """Dataclass ``cls`` from ``backend``'s ``options``, validated (ConfigError names the key).
+
+    Numbers the schema takes as ``number`` become floats where ``cls`` says float (an
+    integer in YAML is a valid number).
+    """
+    values = backend_section(backend, options)
+    for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+        if f.type in (float, "float") and isinstance(values.get(f.name), int):
+            values[f.name] = float(values[f.name])
     return cls(**values)
+
+
+_ORBSLAM3 = backend_section("orbslam3", {})
+_KISS_ICP = backend_section("kiss-icp", {})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,23 +54,23 @@ class OrbSlam3Options:
     """ORB-SLAM3 stereo options (feature extractor as in the KITTI examples)."""
 
     vocabulary: str = ""  # path; empty: $PYORBSLAM3_VOCAB, else an error
-    n_features: int = 1200
-    scale_factor: float = 1.2
-    n_levels: int = 8
-    ini_th_fast: int = 20
-    min_th_fast: int = 7
-    th_depth: float = 35.0  # close/far point threshold, in baselines
-    pace: bool = True  # feed frames no faster than their timestamps (as ORB-SLAM's examples)
+    n_features: int = _ORBSLAM3["n_features"]
+    scale_factor: float = _ORBSLAM3["scale_factor"]
+    n_levels: int = _ORBSLAM3["n_levels"]
+    ini_th_fast: int = _ORBSLAM3["ini_th_fast"]
+    min_th_fast: int = _ORBSLAM3["min_th_fast"]
+    th_depth: float = _ORBSLAM3["th_depth"]  # close/far point threshold, in baselines
+    pace: bool = _ORBSLAM3["pace"]  # feed frames no faster than their timestamps
 
 
 @dataclasses.dataclass(frozen=True)
 class KissIcpOptions:
     """KISS-ICP options; the voxel size must be set (None fails in its constructor)."""
 
-    voxel_size: float = 1.0  # metres; KISS-ICP's own default is max_range / 100
-    max_range: float = 100.0  # metres
-    min_range: float = 0.0  # metres
-    max_points_per_voxel: int = 20
+    voxel_size: float = _KISS_ICP["voxel_size"]  # metres; KISS-ICP's own: max_range / 100
+    max_range: float = _KISS_ICP["max_range"]  # metres
+    min_range: float = _KISS_ICP["min_range"]  # metres
+    max_points_per_voxel: int = _KISS_ICP["max_points_per_voxel"]
 
 
 def write_orbslam_settings(

@@ -17,41 +17,26 @@ from slamperf.errors import SlamperfError
 
 
 def run_worker(argv: Sequence[str] | None = None) -> int:
-    """Parse the job's arguments and run it; returns the exit code (2 for known errors)."""
+    """Parse the job's arguments and run it; returns the exit code (2 for known errors).
+
+    One subcommand per native backend of the registry, with the flags the backend's
+    ``worker_arguments`` declares (what its job passes); the backend's ``work`` runs it.
+    """
+    from slamperf.slam.backends import BACKENDS
+
     parser = argparse.ArgumentParser(prog="python -m slamperf.slam.worker")
     sub = parser.add_subparsers(dest="backend", required=True)
-    for name in ("orbslam3", "kiss-icp", "replay"):
+    for name, cls in BACKENDS.items():
+        if not cls.native:
+            continue
         p = sub.add_parser(name)
         p.add_argument("--sequence", type=Path, required=True)
         p.add_argument("--out", type=Path, required=True)
-        if name == "orbslam3":
-            p.add_argument("--vocabulary", type=Path, required=True)
-            p.add_argument("--pace", action="store_true", help="no faster than the timestamps")
-        elif name == "kiss-icp":
-            for opt in ("voxel-size", "max-range", "min-range"):
-                p.add_argument(f"--{opt}", type=float, required=True)
-            p.add_argument("--max-points-per-voxel", type=int, required=True)
-        else:
-            p.add_argument("--trajectory", type=Path, required=True)
+        cls.worker_arguments(p)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
-        if args.backend == "orbslam3":
-            from slamperf.slam.backends import orbslam3
-
-            orbslam3.track(args.sequence, args.out, args.vocabulary, args.pace)
-        elif args.backend == "kiss-icp":
-            from slamperf.slam.backends import kissicp
-            from slamperf.slam.settings import KissIcpOptions
-
-            opts = KissIcpOptions(
-                args.voxel_size, args.max_range, args.min_range, args.max_points_per_voxel
-            )
-            kissicp.register_scans(args.sequence, args.out, opts)
-        else:
-            from slamperf.slam.backends import replay
-
-            replay.copy(args.trajectory, args.out)
+        BACKENDS[args.backend].work(args)
     except SlamperfError as err:
         print(f"slamperf worker {args.backend}: error: {err}", file=sys.stderr)
         return 2

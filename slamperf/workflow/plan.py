@@ -27,10 +27,18 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from slamperf.config import config_hash, read_layers, resolve_study, write_resolved
+from slamperf.config import read_layers, resolve_study, write_resolved
 from slamperf.errors import ConfigError, KittiFormatError, WorkflowError
-from slamperf.grid.expand import GridPoint, expand_grid, grid_spec, set_dotted, table_path
+from slamperf.grid.expand import (
+    GridPoint,
+    expand_grid,
+    grid_spec,
+    point_id,
+    set_dotted,
+    table_path,
+)
 from slamperf.paths import StudyPaths
+from slamperf.slam.backends import check_names
 
 #: Sections the whole DAG needs.
 WORKFLOW_SECTIONS = ("study", "data", "slam", "labels", "train")
@@ -128,6 +136,7 @@ def plan_study(config: Mapping[str, Any], source: str = "config") -> Plan:
                 f"{source}: data.sequences: synthetic sequences are numbered {expected}, "
                 f"got {sequences}"
             )
+    check_names(config["slam"], source)
     tables_dir = Path(StudyPaths(study).labels)
     spec = grid_spec(config, source)
     points = expand_grid(spec, config, source, tables_dir=tables_dir)
@@ -144,6 +153,7 @@ def plan_study(config: Mapping[str, Any], source: str = "config") -> Plan:
                 f"other than labels.split ({dict(point.overrides)}); one label table per "
                 "backend holds the RPE and classes, so vary only labels.split.*"
             )
+        check_names(point.config["slam"], f"{source}: grid point {point.index}")
         for backend in point.config["slam"]["backends"][:1]:
             if backend not in backends:
                 backends.append(backend)
@@ -163,7 +173,7 @@ def _overridden(point: GridPoint, overrides: Mapping[str, Any], source: str) -> 
     config = copy.deepcopy(dict(point.config))
     for key, value in overrides.items():
         set_dotted(config, key, value, source)
-    return replace(point, id=config_hash(config), config=config)
+    return replace(point, id=point_id(config), config=config)
 
 
 def cache_overrides(

@@ -22,6 +22,24 @@ BACKENDS: dict[str, type[Backend]] = {
 }
 
 
+def check_names(slam: Mapping[str, Any], where: str) -> None:
+    """Refuse a ``slam`` section naming a backend this registry does not have.
+
+    The registry is the one list of backend names: the schema takes any string for
+    ``slam.backends`` and the keys of ``slam.image``, and this check names the bad one.
+    """
+    problems = [
+        f"slam.backends[{i}]: {name!r}"
+        for i, name in enumerate(slam.get("backends") or ())
+        if name not in BACKENDS
+    ]
+    problems += [f"slam.image.{name}" for name in slam.get("image") or {} if name not in BACKENDS]
+    if problems:
+        raise SlamError(
+            f"{where}: {', '.join(problems)}: not a SLAM backend; known: {', '.join(BACKENDS)}"
+        )
+
+
 def make_backend(name: str, options: Mapping[str, Any] | None = None) -> Backend:
     """Instantiate backend ``name`` with its options; unknown names are an error."""
     try:

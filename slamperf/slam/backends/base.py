@@ -11,6 +11,7 @@ vocabulary) read-only under :data:`CONTAINER_INPUTS`.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import enum
 import json
@@ -115,6 +116,17 @@ class Backend(Protocol):
         """Parse the job's raw output and align it to the sequence's frames."""
         ...
 
+    @staticmethod
+    def worker_arguments(parser: argparse.ArgumentParser) -> None:
+        """Add the flags its :func:`worker_job` passes to ``python -m slamperf.slam.worker``."""
+        ...
+
+    @staticmethod
+    def work(args: argparse.Namespace) -> None:
+        """The job itself, in ``slamperf.slam.worker``: run the system on ``args.sequence``
+        and write its raw output into ``args.out`` (native backends only)."""
+        ...
+
 
 class OptionsBackend:
     """The members most backends share: typed options parsed from ``slam.<name>``, settings.
@@ -128,13 +140,21 @@ class OptionsBackend:
     options_type: ClassVar[type]
 
     def __init__(self, options: Mapping[str, Any]) -> None:
-        self.options = parse_options(self.options_type, options, f"slam.{self.name}")
+        self.options = parse_options(self.options_type, self.name, options)
 
     def settings(self) -> dict[str, Any]:
         return dataclasses.asdict(self.options)
 
     def inputs(self) -> dict[str, Path]:
         return {}
+
+    @staticmethod
+    def worker_arguments(parser: argparse.ArgumentParser) -> None:
+        """None: a backend with its own image has no job in ``slamperf.slam.worker``."""
+
+    @classmethod
+    def work(cls, args: argparse.Namespace) -> None:
+        raise SlamError(f"{cls.name}: runs in its own container image, not in the worker")
 
 
 def worker_job(backend: str, paths: JobPaths, *args: str) -> Job:

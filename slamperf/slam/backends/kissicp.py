@@ -8,6 +8,7 @@ and without per-point times (zero times with deskew on give NaN poses).
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import time
 from importlib import metadata
@@ -54,6 +55,19 @@ class KissIcp(OptionsBackend):
 
     def check(self, seq: KittiSequence) -> None:
         check_lidar_input(seq, self.name)
+
+    @staticmethod
+    def worker_arguments(parser: argparse.ArgumentParser) -> None:
+        for opt in ("voxel-size", "max-range", "min-range"):
+            parser.add_argument(f"--{opt}", type=float, required=True)
+        parser.add_argument("--max-points-per-voxel", type=int, required=True)
+
+    @staticmethod
+    def work(args: argparse.Namespace) -> None:
+        opts = KissIcpOptions(
+            args.voxel_size, args.max_range, args.min_range, args.max_points_per_voxel
+        )
+        register_scans(args.sequence, args.out, opts)
 
     def job(self, seq: KittiSequence, raw: Path, paths: JobPaths) -> Job:
         options = [

@@ -14,6 +14,7 @@ blank ones: the KITTI file had 20 rows, the TUM file the 10 frames of the new ma
 
 from __future__ import annotations
 
+import argparse
 import csv
 import logging
 import os
@@ -83,6 +84,15 @@ class OrbSlam3(OptionsBackend):
 
     def inputs(self) -> dict[str, Path]:
         return {"vocabulary.txt": self.vocabulary()}
+
+    @staticmethod
+    def worker_arguments(parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("--vocabulary", type=Path, required=True)
+        parser.add_argument("--pace", action="store_true", help="no faster than the timestamps")
+
+    @staticmethod
+    def work(args: argparse.Namespace) -> None:
+        track(args.sequence, args.out, args.vocabulary, args.pace)
 
     def job(self, seq: KittiSequence, raw: Path, paths: JobPaths) -> Job:
         height, width = kitti.load_image(seq.image_0[0]).shape

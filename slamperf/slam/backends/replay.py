@@ -7,6 +7,7 @@ The job copies the file into the raw directory, so a run records exactly what it
 
 from __future__ import annotations
 
+import argparse
 import shutil
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -66,6 +67,14 @@ class Replay(OptionsBackend):
 
     def inputs(self) -> dict[str, Path]:
         return {"trajectory.txt": Path(self.options.trajectory)}
+
+    @staticmethod
+    def worker_arguments(parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("--trajectory", type=Path, required=True)
+
+    @staticmethod
+    def work(args: argparse.Namespace) -> None:
+        copy(args.trajectory, args.out)
 
     def job(self, seq: KittiSequence, raw: Path, paths: JobPaths) -> Job:
         return worker_job(self.name, paths, "--trajectory", paths.inputs["trajectory.txt"])
