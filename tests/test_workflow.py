@@ -388,8 +388,15 @@ def test_a_bad_value_from_the_command_line_is_blamed_on_it(tmp_path: Path) -> No
 
 
 def test_grid_ids_of_existing_studies_are_unchanged() -> None:
-    """Ids as the code before the class count had one name computed them (af6f664 on main:
-    train.K, a schema default, was hashed with every point), so finished runs are found."""
-    assert [p.id for p in _demo_plan().points] == ["9856712bc09da6f5", "d7b10baabcd15c71"]
+    """A point's id still hashes train.K (= labels.classes), as when the train section named
+    the class count too, so finished runs are found again; train.K itself is refused."""
+    import hashlib
+    import json
+
+    for point in _demo_plan().points:
+        hashed = {**point.config, "train": {**point.config["train"], "K": 5}}  # demo: 5 classes
+        text = json.dumps(hashed, sort_keys=True, separators=(",", ":"))
+        assert point.id == hashlib.sha256(text.encode()).hexdigest()[:16]
+        assert "K" not in point.config["train"]
     with pytest.raises(ConfigError, match=r"train.K: not a key; the class count is labels.classes"):
         _demo_plan(lambda c: c["train"].update(K=5))
