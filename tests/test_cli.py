@@ -116,7 +116,7 @@ def test_mlflow_summary_lists_the_figures(tmp_path, capsys) -> None:
         (figures / name).write_text("x")
     out = tmp_path / "summary.txt"
     uri = "sqlite:////tmp/m.db"
-    argv = ["mlflow", "summary", "--study", "s1", "--uri", uri, "--figures", str(figures)]
+    argv = ["mlflow", "summary", "--study", "s1", "--tracking-uri", uri, "--figures", str(figures)]
     assert main([*argv, "--out", str(out)]) == 0
     lines = out.read_text().splitlines()
     assert capsys.readouterr().out == out.read_text()
@@ -124,3 +124,28 @@ def test_mlflow_summary_lists_the_figures(tmp_path, capsys) -> None:
     assert f"--backend-store-uri {uri}" in lines[2]
     assert lines[4] == f"figures (3 files in {figures}):"
     assert lines[5:] == [f"  {figures / n}" for n in ("fig3.pdf", "fig3.png", "sub/results.md")]
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["mlflow", "init", "--experiment", "s"],
+        ["mlflow", "serve", "--artifacts", "a"],
+        ["mlflow", "launch", "--experiment-id", "1", "--grid-file", "g.yaml"],
+        ["mlflow", "summary", "--study", "s", "--figures", "f", "--out", "o"],
+        ["figures", "--experiment", "s", "--out", "o"],
+        ["grid", "submit", "m.csv", "--experiment", "s"],
+        ["train", "--manifest", "m.csv", "--index", "0"],
+        ["evaluate", "run", "--out", "o", "--experiment", "s"],
+    ],
+)
+@pytest.mark.parametrize("old", ["--uri", "--backend-store-uri"])
+def test_old_store_flags_refused_with_the_new_spelling(argv, old, capsys) -> None:
+    """Every command that takes the MLflow store spells it --tracking-uri; the spellings
+    used before exit 2 with one line naming it, before any work."""
+    with pytest.raises(SystemExit) as done:
+        main([*argv, old, "sqlite:////tmp/x.db"])
+    assert done.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    prog = " ".join(["slamperf", *argv[: 2 if argv[0] in ("mlflow", "grid") else 1]])
+    assert err == [f"{prog}: error: {old} is now --tracking-uri; use --tracking-uri"]

@@ -186,7 +186,14 @@ def test_missing_or_ambiguous_runs_are_refused(tmp_path, tmp_path_factory):
     )
     assert narrowed.data["fig6"]["run_id"] == _point_run_id(info, "+conv5", "ce", "random")
     cli = ["figures", "--experiment", "part", "--out", str(tmp_path / "cli")]
-    cli += ["--uri", info.tracking_uri, "--only", "fig6", "--where", "slamperf.split=random"]
+    cli += [
+        "--tracking-uri",
+        info.tracking_uri,
+        "--only",
+        "fig6",
+        "--where",
+        "slamperf.split=random",
+    ]
     assert main(cli) == 0
     assert (tmp_path / "cli" / "fig6.pdf").is_file()
     with pytest.raises(
@@ -196,7 +203,7 @@ def test_missing_or_ambiguous_runs_are_refused(tmp_path, tmp_path_factory):
     with pytest.raises(TrackingError, match="no experiment named 'nope'"):
         build_figures(info.tracking_uri, "nope", tmp_path / "out")
     cli = ["figures", "--experiment", "part", "--out", str(tmp_path / "cli")]
-    assert main([*cli, "--uri", info.tracking_uri, "--only", "fig5"]) == 2
+    assert main([*cli, "--tracking-uri", info.tracking_uri, "--only", "fig5"]) == 2
 
 
 def _point_run_id(info, freeze, loss, split):

@@ -25,7 +25,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "slamperf"
 LAYERS: tuple[frozenset[str], ...] = tuple(
     frozenset(layer.split())
     for layer in (
-        "__init__ __main__ errors atomic config paths cli schemas",
+        "__init__ __main__ errors atomic config paths flags cli schemas",
         "kitti synth",  # sequences
         "slam",
         "label",

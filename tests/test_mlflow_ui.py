@@ -82,7 +82,7 @@ def _cli_ui(uri: str, artifacts: Path):
         "mlflow",
         "serve",
         "--ui",
-        "--backend-store-uri",
+        "--tracking-uri",
         uri,
         "--artifacts",
         str(artifacts),

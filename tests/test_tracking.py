@@ -282,31 +282,18 @@ def test_merge_copies_everything_once(tmp_path, migrated_db):
 
 def test_cli_init_and_launch(tmp_path, capsys, migrated_db):
     uri = store_copy(migrated_db, tmp_path / "cli.db")
-    assert main(["mlflow", "init", "--uri", uri, "--experiment", "s"]) == 0
+    assert main(["mlflow", "init", "--tracking-uri", uri, "--experiment", "s"]) == 0
     exp = capsys.readouterr().out.strip()
     assert exp == experiment_id(uri, "s")
     grid = tmp_path / "grid.yaml"
     grid.write_text("freeze: [frozen, fc]\n")
-    args = ["mlflow", "launch", "--uri", uri, "--experiment-id", exp, "--grid-file", str(grid)]
+    args = ["mlflow", "launch", "--tracking-uri", uri, "--experiment-id", exp, "--grid-file"]
+    args.append(str(grid))
     assert main(args) == 0
     first = capsys.readouterr().out.strip()
     assert main(args) == 0
     assert capsys.readouterr().out.strip() == first  # a relaunch finds the same parent
-    assert (
-        main(
-            [
-                "mlflow",
-                "launch",
-                "--uri",
-                uri,
-                "--experiment-id",
-                exp,
-                "--grid-file",
-                str(tmp_path / "nope.yaml"),
-            ]
-        )
-        == 2
-    )
+    assert main([*args[:-1], str(tmp_path / "nope.yaml")]) == 2
     assert "nope.yaml: cannot read: " in capsys.readouterr().err
     target = store_copy(migrated_db, tmp_path / "merged.db")
     assert main(["mlflow", "merge", str(tmp_path / "cli.db"), "--into", target]) == 0

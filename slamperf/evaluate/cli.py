@@ -11,6 +11,7 @@ import argparse
 import json
 
 from slamperf.errors import ConfigError
+from slamperf.flags import add_tracking_uri
 
 
 def _evaluate(args: argparse.Namespace) -> int:
@@ -52,7 +53,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     e.add_argument("run_dir", help="training run directory (checkpoint.pt, result.json, ...)")
     e.add_argument("--table", help="label table (default: the run's train.table)")
     e.add_argument("--out", required=True, help="folder for evaluation.json and the plots")
-    e.add_argument("--tracking-uri", help="MLflow store holding the training's run")
+    add_tracking_uri(e, "MLflow store holding the training's run")
     e.add_argument("--experiment", help="MLflow experiment name of the study")
     e.add_argument("--config-hash", help="find the run by tag slamperf.config_hash (grid id)")
     e.add_argument("--run-id", help="the MLflow run id (skips the search)")

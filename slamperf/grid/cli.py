@@ -9,6 +9,7 @@ from pathlib import Path
 
 from slamperf.atomic import write_text
 from slamperf.errors import WorkflowError
+from slamperf.flags import add_tracking_uri
 
 #: Former ``grid`` subcommands (before 0.2) -> the command that does it now.
 MOVED = {
@@ -127,7 +128,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=[],
         help="more sbatch options, e.g. '--qos=normal' (repeatable)",
     )
-    p.add_argument("--tracking-uri", help="MLflow store; created with the experiment first")
+    add_tracking_uri(p, "MLflow store; created with the experiment first")
     p.add_argument("--experiment", help="MLflow experiment name")
     p.add_argument("--poll-seconds", type=float, default=10.0)
     p.add_argument("--summary", type=Path, help="JSON written when every task finished")

@@ -17,6 +17,7 @@ from pathlib import Path
 
 from slamperf.config import read_yaml
 from slamperf.errors import ConfigError
+from slamperf.flags import add_tracking_uri
 from slamperf.learn import weights
 from slamperf.learn.config import Arch
 from slamperf.learn.profile import profile_training
@@ -116,7 +117,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--manifest", type=Path, help="grid manifest: train one of its rows")
     p.add_argument("--index", type=int, help="row index (default: $SLURM_ARRAY_TASK_ID)")
-    p.add_argument("--tracking-uri", help="with --manifest; default: $SLAMPERF_MLFLOW_TRACKING_URI")
+    add_tracking_uri(p, "with --manifest; default: $SLAMPERF_MLFLOW_TRACKING_URI")
     p.add_argument(
         "--experiment-id", help="with --manifest; default: $SLAMPERF_MLFLOW_EXPERIMENT_ID"
     )

@@ -1,7 +1,9 @@
 """``slamperf mlflow init|serve|merge|launch`` and ``slamperf figures``.
 
-``--uri`` defaults to ``$MLFLOW_TRACKING_URI`` or the SQLite store
-``results/mlflow/mlflow.db`` under the current directory.
+``--tracking-uri`` defaults to ``$MLFLOW_TRACKING_URI`` or the SQLite store
+``results/mlflow/mlflow.db`` under the current directory (``--uri`` and
+``--backend-store-uri``, the spellings before, are refused with a hint: see
+:mod:`slamperf.flags`).
 """
 
 from __future__ import annotations
@@ -9,6 +11,8 @@ from __future__ import annotations
 import argparse
 import os
 from pathlib import Path
+
+from slamperf.flags import add_tracking_uri
 
 
 def _default_uri() -> str:
@@ -20,7 +24,7 @@ def _default_uri() -> str:
 def _init(args: argparse.Namespace) -> int:
     from slamperf.tracking.store import init_store
 
-    info = init_store(args.uri or _default_uri(), args.experiment, args.artifact_location)
+    info = init_store(args.tracking_uri or _default_uri(), args.experiment, args.artifact_location)
     print(info.experiment_id)  # alone on stdout, so a launcher can capture it
     return 0
 
@@ -29,7 +33,7 @@ def _serve(args: argparse.Namespace) -> int:
     from slamperf.tracking.serve import ServerSpec, serve
 
     spec = ServerSpec(
-        backend_uri=args.backend_store_uri or _default_uri(),
+        backend_uri=args.tracking_uri or _default_uri(),
         artifacts=Path(args.artifacts),
         host=args.host,
         port=args.port,
@@ -58,7 +62,7 @@ def _launch(args: argparse.Namespace) -> int:
     grid = read_yaml(args.grid_file)
     tags = dict(tag.split("=", 1) for tag in args.tag)
     handle = start_launch_run(
-        args.uri or _default_uri(), args.experiment_id, grid, name=args.name, tags=tags
+        args.tracking_uri or _default_uri(), args.experiment_id, grid, name=args.name, tags=tags
     )
     print(handle.run_id)
     return 0
@@ -67,7 +71,7 @@ def _launch(args: argparse.Namespace) -> int:
 def _summary(args: argparse.Namespace) -> int:
     from slamperf.tracking.summary import write_summary
 
-    print(write_summary(args.study, args.uri, args.figures, args.out), end="")
+    print(write_summary(args.study, args.tracking_uri, args.figures, args.out), end="")
     return 0
 
 
@@ -75,7 +79,7 @@ def _figures(args: argparse.Namespace) -> int:
     from slamperf.tracking.figures import build_figures
 
     result = build_figures(
-        args.uri or _default_uri(),
+        args.tracking_uri or _default_uri(),
         args.experiment,
         Path(args.out),
         split=args.split,
@@ -101,13 +105,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sub = mlflow.add_subparsers(dest="mlflow_command", metavar="ACTION", required=True)
 
     p = sub.add_parser("init", help="create the store and the experiment; print its id")
-    p.add_argument("--uri", help="tracking URI (sqlite:////abs.db, postgresql://…, http://…)")
+    add_tracking_uri(p, "tracking URI (sqlite:////abs.db, postgresql://…, http://…)")
     p.add_argument("--experiment", required=True, help="experiment name (one per study)")
     p.add_argument("--artifact-location", help="artifact directory or URI (made absolute)")
     p.set_defaults(func=_init)
 
     p = sub.add_parser("serve", help="run a tracking server (binds 127.0.0.1 by default)")
-    p.add_argument("--backend-store-uri", help="sqlite:////abs.db or postgresql+psycopg://…")
+    add_tracking_uri(p, "the store: sqlite:////abs.db or postgresql+psycopg://…")
     p.add_argument("--artifacts", required=True, help="artifact directory (shared filesystem)")
     p.add_argument("--host", default="127.0.0.1", help="interface to bind (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=5000, help="port (0 = any free port)")
@@ -121,7 +125,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_merge)
 
     p = sub.add_parser("launch", help="find or create a grid launch's parent run; print its id")
-    p.add_argument("--uri", help="tracking URI")
+    add_tracking_uri(p, "tracking URI")
     p.add_argument("--experiment-id", required=True, help="from `slamperf mlflow init`")
     p.add_argument("--grid-file", required=True, help="the grid YAML (its hash names the launch)")
     p.add_argument("--name", help="run name of the parent")
@@ -130,7 +134,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("summary", help="write where the store, the UI and the figures are")
     p.add_argument("--study", required=True)
-    p.add_argument("--uri", required=True, help="MLflow tracking URI")
+    add_tracking_uri(p, "MLflow tracking URI", required=True)
     p.add_argument("--figures", type=Path, required=True, help="figures folder")
     p.add_argument("--out", type=Path, required=True, help="text file, also printed")
     p.set_defaults(func=_summary)
@@ -138,7 +142,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("figures", help="rebuild the paper's figures from MLflow")
     p.add_argument("--experiment", required=True, help="experiment name")
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--uri", help="tracking URI")
+    add_tracking_uri(p, "tracking URI")
     p.add_argument("--split", default="val", choices=["train", "val"], help="matrices' split")
     p.add_argument("--only", nargs="+", metavar="FIG", help="subset, e.g. fig2 fig5")
     p.add_argument(

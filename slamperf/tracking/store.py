@@ -159,6 +159,6 @@ def experiment_id(uri: str, name: str) -> str:
     if found is None or found.lifecycle_stage != "active":
         raise TrackingError(
             f"{uri}: no experiment named {name!r}; create it first with "
-            f"`slamperf mlflow init --uri {uri} --experiment {name}`"
+            f"`slamperf mlflow init --tracking-uri {uri} --experiment {name}`"
         )
     return found.experiment_id

@@ -25,5 +25,5 @@ rule figures:
         runtime=res("figures", "runtime"),
         cpus_per_task=res("figures", "cpus_per_task"),
     shell:
-        "slamperf figures --experiment {params.study} --uri {params.uri} --out {output}"
+        "slamperf figures --experiment {params.study} --tracking-uri {params.uri} --out {output}"
         " {params.flags} > {log} 2>&1"

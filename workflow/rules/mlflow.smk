@@ -14,7 +14,7 @@ if EXECUTOR != "array":
             study=STUDY,
             uri=MLFLOW_URI,
         shell:
-            "slamperf mlflow init --uri {params.uri} --experiment {params.study}"
+            "slamperf mlflow init --tracking-uri {params.uri} --experiment {params.study}"
             " > {output} 2> {log}"
 
 
@@ -32,5 +32,5 @@ rule summary:
         study=STUDY,
         uri=MLFLOW_URI,
     shell:
-        "slamperf mlflow summary --study {params.study} --uri {params.uri} --figures {input}"
+        "slamperf mlflow summary --study {params.study} --tracking-uri {params.uri} --figures {input}"
         " --out {output} 2> {log}"

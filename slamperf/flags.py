@@ -1,0 +1,42 @@
+"""Command-line flags shared by several stages: one spelling each.
+
+The MLflow store is ``--tracking-uri`` and the experiment ``--experiment`` everywhere. The
+spellings used before (``--uri``, ``--backend-store-uri``) are refused for one release with a
+one-line hint naming the new one (exit 2), so a script written for them fails loudly
+instead of having its value ignored; :func:`retire` is removed with them in 0.2.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+from typing import Any
+
+TRACKING_URI = "--tracking-uri"
+EXPERIMENT = "--experiment"
+#: old spelling -> the one to use; refused until 0.2
+RETIRED = {"--uri": TRACKING_URI, "--backend-store-uri": TRACKING_URI}
+
+
+class _Retired(argparse.Action):
+    """Exit 2 with one line naming the new spelling when an old one is given."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str, **kwargs: Any) -> None:
+        super().__init__(option_strings, dest, nargs="?", help=argparse.SUPPRESS, **kwargs)
+
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: Any,
+        option_string: str | None = None,
+    ) -> None:
+        new = RETIRED[str(option_string)]
+        parser.exit(2, f"{parser.prog}: error: {option_string} is now {new}; use {new}\n")
+
+
+def add_tracking_uri(parser: argparse.ArgumentParser, help_text: str, **kwargs: Any) -> None:
+    """``--tracking-uri`` (``dest="tracking_uri"``), with the retired spellings refused."""
+    parser.add_argument(TRACKING_URI, help=help_text, **kwargs)
+    for old in RETIRED:
+        parser.add_argument(old, action=_Retired, dest=f"retired_{old.strip('-')}")
