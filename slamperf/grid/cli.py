@@ -10,6 +10,7 @@ from pathlib import Path
 from slamperf.atomic import write_text
 from slamperf.errors import WorkflowError
 from slamperf.flags import add_tracking_uri
+from slamperf.paths import RESULTS
 
 #: Former ``grid`` subcommands (before 0.2) -> the command that does it now.
 MOVED = {
@@ -117,7 +118,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = sub.add_parser("submit", help="submit unfinished rows as ONE sbatch --array and wait")
     p.add_argument("manifest", type=Path)
     p.add_argument("--template", type=Path, default=Path("slurm/array.sbatch"))
-    p.add_argument("--log-dir", type=Path, default=Path("results/logs/grid"))
+    p.add_argument("--log-dir", type=Path, default=Path(RESULTS) / "logs" / "grid")
     p.add_argument("--max-parallel", type=int, help="array throttle (%%N)")
     p.add_argument("--job-name", default="slamperf-grid")
     for name, flag in RESOURCE_FLAGS.items():
