@@ -13,7 +13,11 @@ family's conditions at strength >= 0.5; clean: all of them 0), and per condition
 frames at >= 0.5 over frames with no condition at all), so a family ratio is never read
 without the conditions behind it.
 
+A-LOAM (``--backends kiss-icp loam``) runs in its image with podman, fed in lock step: its
+frames/s are scans/s of the lock-step loop, independent of any pacing.
+
     python benchmarks/bench_slam.py [--sequence ROOT/sequences/XX ...] [--frames 400]
+        [--backends orbslam3 kiss-icp loam] [--name slam]
 """
 
 from __future__ import annotations
@@ -49,7 +53,9 @@ LIDAR_CONDITIONS = ("lidar_corridor", "lidar_open_field", "fast_rotation", "movi
 FAMILIES = {
     "orbslam3": {"camera": CAMERA_CONDITIONS},
     "kiss-icp": {"lidar": LIDAR_CONDITIONS, "lidar_world": LIDAR_CONDITIONS[:2]},
+    "loam": {"lidar": LIDAR_CONDITIONS, "lidar_world": LIDAR_CONDITIONS[:2]},
 }
+NATIVE = ("orbslam3", "kiss-icp")
 
 
 def _ratio(err: np.ndarray, hard: np.ndarray, clean: np.ndarray) -> float | None:
@@ -100,6 +106,7 @@ def accuracy(
     rot = np.degrees(Rotation.from_matrix(delta[:, :3, :3]).magnitude())
     figures: dict[str, Any] = {
         "frames_with_pose": int(has.sum()),
+        "frames_lost": int(len(seq) - has.sum()),
         "t_err_median_m": float(np.median(trans)),
         "t_err_mean_m": float(trans.mean()),
         "t_err_p95_m": float(np.percentile(trans, 95)),
@@ -126,25 +133,33 @@ def containers_ready() -> bool:
     return True
 
 
-def bench_sequence(seq_dir: Path, tmp: Path, with_containers: bool, label: str) -> dict[str, Any]:
-    """Figures of both backends on one sequence, keys prefixed with ``label``."""
+def bench_sequence(
+    seq_dir: Path, tmp: Path, with_containers: bool, label: str, backends: list[str]
+) -> dict[str, Any]:
+    """Figures of ``backends`` on one sequence, keys prefixed with ``label``.
+
+    The native backends run natively (and, with containers, in the project image too); a
+    container-only backend (loam) runs in its own image with podman, in lock step.
+    """
     seq = kitti.open_sequence(seq_dir)
-    images = [kitti.load_image(p) for p in seq.image_0[:: max(1, len(seq) // 100)]]
-    voc = tmp / f"voc-{label}.txt"
-    build_vocabulary(orb_descriptors(images), voc)
-    os.chmod(voc, 0o644)
+    options_of: dict[str, dict[str, Any]] = {b: {} for b in backends}
+    if "orbslam3" in backends:
+        images = [kitti.load_image(p) for p in seq.image_0[:: max(1, len(seq) // 100)]]
+        voc = tmp / f"voc-{label}.txt"
+        build_vocabulary(orb_descriptors(images), voc)
+        os.chmod(voc, 0o644)
+        options_of["orbslam3"] = {"vocabulary": str(voc), "pace": False}
     figures: dict[str, Any] = {f"{label}.frames": len(seq)}
-    for backend, options in (
-        ("orbslam3", {"vocabulary": str(voc), "pace": False}),
-        ("kiss-icp", {}),
-    ):
-        out = tmp / f"{label}-{backend}-native"
-        native = run_slam(backend, seq_dir, out, options=options)
+    for backend in backends:
+        options = options_of[backend]
+        native_runtime = Runtime.NATIVE if backend in NATIVE else Runtime.PODMAN
+        out = tmp / f"{label}-{backend}-{native_runtime.value}"
+        native = run_slam(backend, seq_dir, out, runtime=native_runtime, options=options)
         figures[f"{label}.{backend}.frames_per_s"] = native["frames_per_s"]
         figures[f"{label}.{backend}.processing_frames_per_s"] = native["processing_frames_per_s"]
         for key, value in accuracy(out, seq, FAMILIES[backend]).items():
             figures[f"{label}.{backend}.{key}"] = value
-        if with_containers:
+        if with_containers and backend in NATIVE:
             inside = run_slam(
                 backend, seq_dir, tmp / f"{label}-{backend}-podman", runtime=Runtime.PODMAN,
                 options=options,
@@ -166,6 +181,11 @@ def main() -> None:
     )
     parser.add_argument("--frames", type=int, default=400, help="frames of the synthetic sequence")
     parser.add_argument("--no-containers", action="store_true", help="native runs only")
+    parser.add_argument(
+        "--backends", nargs="+", default=list(NATIVE), choices=sorted(FAMILIES),
+        help="default: orbslam3 kiss-icp; loam runs in its image (make images) with podman",
+    )  # fmt: skip
+    parser.add_argument("--name", default="slam", help="results/bench/NAME.json (default slam)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
@@ -177,9 +197,11 @@ def main() -> None:
         with_containers = not args.no_containers and containers_ready()
         figures: dict[str, Any] = {}
         for seq_dir in seq_dirs:
-            figures.update(bench_sequence(seq_dir, tmp, with_containers, seq_dir.name))
+            figures.update(
+                bench_sequence(seq_dir, tmp, with_containers, seq_dir.name, args.backends)
+            )
         figures["load_average_1min"] = os.getloadavg()[0]
-    write_result("slam", figures)
+    write_result(args.name, figures)
 
 
 if __name__ == "__main__":

@@ -93,7 +93,7 @@ def test_real_scans_six_poses_forward_in_camera_frame(
     rel = steps(est.poses)
     # camera 0 looks along +z: the car's ~0.70 m steps appear there, not along x or y
     assert (rel[:, 2, 3] > 0.6).all() and (rel[:, 2, 3] < 0.8).all(), rel[:, :3, 3]
-    assert np.abs(rel[:, :2, 3]).max() < 0.08, rel[:, :3, 3]
+    assert np.abs(rel[:, :2, 3]).max() < 0.05, rel[:, :3, 3]  # measured: 0.017 m
     np.testing.assert_allclose(est.poses[0], np.eye(4), atol=1e-6)  # world = first scan
     # an independent estimate of the same scans: KISS-ICP, natively
     run_slam("kiss-icp", real_scans, tmp_path / "kiss")
