@@ -1,5 +1,6 @@
 # The embedded demo: a small synthetic KITTI-format world, two real SLAM systems, a
-# two-point grid, CPU only. `make demo` runs it locally on 2 cores.
+# two-point grid (CE vs EMD², every layer trained from scratch), CPU only. `make demo`
+# runs it locally on 2 cores.
 study:
   name: demo
   seed: 0
@@ -15,15 +16,29 @@ slam:
 labels:
   delta: 1
   classes: 5
-  split: {kind: random, val_fraction: 0.2, seed: 0}
+  # sequence 02 held out: a random frame split would leak near-duplicate neighbours into
+  # validation (the label sidecar's leakage report), flattering every model
+  split: {kind: sequence, val_sequences: ["02"]}
 train:
-  epochs: 1
-  batch_size: 8
+  # 8 epochs of the ~680 frames of sequences 00-01: loss curves, and a CNN that passes the
+  # majority and prior baselines, inside the demo's 20 minutes on 2 cores (README)
+  epochs: 8
+  batch_size: 32
   device: cpu
   workers: 0
-  threads: 2
+  # the two grid points train side by side, one core each (resources.train below)
+  threads: 1
   model: {arch: alexnet, pretrained: false, input_size: [64, 208]}
-  freeze: {schedule: +conv5}
+  # No ImageNet weights offline: every layer starts random, so every layer trains (a
+  # schedule that freezes some, e.g. the paper's +conv5, would keep them random filters;
+  # training warns about it). The paper's per-group learning rates assume pretrained
+  # filters; from scratch one rate for all, Adam, as benchmarks/_trained_model.py (SGD 1e-2
+  # was still at chance after 4 of 8 epochs here: train.loss 3.207 vs ln 5 x 2 = 3.219).
+  freeze: {schedule: all}
+  optimizer: {name: adam, weight_decay: 0.0}
+  lrs: {new: 1.0e-4, classifier: 1.0e-4, conv5: 1.0e-4, conv: 1.0e-4}
+  scheduler: {name: cosine}
+  augment: {brightness: 0.1, contrast: 0.1}
 grid:
   executor: jobs
   hypotheses:
@@ -33,4 +48,4 @@ grid:
       tags: {experiment_group: exp3}
 resources:
   default: {mem_mb: 1500, runtime: 20, cpus_per_task: 1}
-  train: {mem_mb: 3000, runtime: 30, cpus_per_task: 2}
+  train: {mem_mb: 3000, runtime: 30, cpus_per_task: 1}

@@ -92,6 +92,11 @@ class StudyPaths:
         return f"{RESULTS}/mlflow/{self.study}.experiment_id"
 
     @property
+    def parent_run_id(self) -> str:
+        """The grid launch's parent run id (``grid.executor: jobs``), by ``slamperf grid launch``."""
+        return f"{RESULTS}/mlflow/{self.study}.parent_run_id"
+
+    @property
     def logs(self) -> str:
         return self._under("logs")
 

@@ -144,9 +144,86 @@ def test_results_table_has_every_metric_and_baseline(study, tmp_path):
         final["baseline.majority.val.r.accuracy"]
     )
     assert (row["experiment_group"], row["freeze"], row["loss_fn"]) == ("exp3", "+conv5", "ce")
+    # results.md is the compact table (its content: the test below), also as HTML
     markdown = (tmp_path / "results.md").read_text().splitlines()
-    assert markdown[0].startswith("| run_id | run_name | experiment_group |")
-    assert len(markdown) == 2 + len(table)
+    assert markdown[0].startswith("| model | loss_fn | freeze | val t QWK | val t Spearman |")
+    assert (tmp_path / "results.html").read_text().startswith("<!DOCTYPE html>")
+
+
+def _known_run(client, exp_id: str, name: str, loss: str, metrics: dict[str, float]) -> str:
+    """A FINISHED configuration run tagged as the grid task tags it, with given metrics."""
+    run = client.create_run(
+        exp_id,
+        run_name=name,
+        tags={"slamperf.kind": "config", "slamperf.loss": loss, "slamperf.freeze": "all"},
+    )
+    for key, value in metrics.items():
+        client.log_metric(run.info.run_id, key, value, step=0)
+    client.set_terminated(run.info.run_id, "FINISHED")
+    return run.info.run_id
+
+
+def test_compact_table_on_a_store_with_known_metrics(tmp_path, tmp_path_factory):
+    """Rows per run and per baseline, headline columns per split and head, best marked."""
+    from mlflow import MlflowClient
+
+    from slamperf.tracking.summary import comparison_lines
+    from slamperf.tracking.tables import best_rows, compact_markdown, compact_table, results_table
+
+    info = init_store(store_copy(migrated_template(tmp_path_factory), tmp_path / "k.db"), "known")
+    client = MlflowClient(info.tracking_uri)
+    base = {  # the same label table: the same baseline numbers in both runs
+        "baseline.majority.val.t.kappa": 0.0, "baseline.majority.val.r.kappa": 0.0,
+        "baseline.prior.val.t.kappa": -0.02, "baseline.prior.val.r.kappa": 0.01,
+        "baseline.features.val.t.kappa": 0.25, "baseline.features.val.r.kappa": 0.35,
+        "baseline.features.val.t.mae": 0.8, "baseline.features.test.t.kappa": 0.2,
+    }  # fmt: skip
+    _known_run(client, info.experiment_id, "ce-run", "ce", {
+        **base, "val.t.kappa": 0.31, "val.r.kappa": 0.30, "val.t.mae": 0.7, "val.t.accuracy": 0.4,
+        "val.t.spearman": 0.33, "val.loss": 1.2, "train.t.kappa": 0.9,
+        "eval.test.t.kappa": 0.28, "eval.baseline.features.test.t.kappa": 0.2})  # fmt: skip
+    _known_run(client, info.experiment_id, "emd2-run", "emd2", {
+        **base, "val.t.kappa": 0.27, "val.r.kappa": 0.41, "val.t.mae": 0.9,
+        "val.t.accuracy": 0.4})  # fmt: skip
+    compact = compact_table(results_table(client, info.experiment_id))
+    assert compact["model"].tolist() == [
+        "ce-run", "emd2-run", "baseline: majority", "baseline: prior", "baseline: features"]  # fmt: skip
+    assert compact.columns[:5].tolist() == [
+        "model", "loss_fn", "freeze", "val t QWK", "val t Spearman"]  # fmt: skip
+    assert "test t QWK" in compact.columns and "train t QWK" not in compact.columns
+    by = compact.set_index("model")
+    assert by.loc["ce-run", "val t QWK"] == pytest.approx(0.31)
+    assert by.loc["ce-run", "test t QWK"] == pytest.approx(0.28)
+    assert np.isnan(by.loc["emd2-run", "test t QWK"])  # evaluated on val only
+    assert by.loc["baseline: features", "val r QWK"] == pytest.approx(0.35)
+    assert by.loc["baseline: features", "test t QWK"] == pytest.approx(0.2)
+    assert by.loc["emd2-run", "loss_fn"] == "emd2"
+    best = best_rows(compact)
+    assert best["val t QWK"] == [0] and best["val r QWK"] == [1]
+    assert best["val t MAE"] == [0]  # lower is better: 0.7 < 0.8 < 0.9
+    assert best["val t acc"] == [0, 1]  # a tie marks both
+    lines = compact_markdown(compact).splitlines()
+    assert lines[2].split(" | ")[3] == "**0.310**"
+    assert lines[3].split(" | ")[3] == "0.270"
+    assert lines[6].startswith("| baseline: features |")
+    # the summary compares on the held-out split: test where a run has it
+    assert comparison_lines(compact) == [
+        "test QWK t: best CNN ce-run 0.280 beats features 0.200",
+        "test QWK r: no CNN run has it",
+    ]
+    without_test = compact.drop(columns=[c for c in compact.columns if c.startswith("test")])
+    assert comparison_lines(without_test) == [
+        "val QWK t: best CNN ce-run 0.310 beats majority 0.000; beats prior -0.020; "
+        "beats features 0.250",
+        "val QWK r: best CNN emd2-run 0.410 beats majority 0.000; beats prior 0.010; "
+        "beats features 0.350",
+    ]
+    # runs on different label tables: a baseline's differing numbers get a row each
+    _known_run(client, info.experiment_id, "other-table", "ce",
+               {"val.t.kappa": 0.1, "baseline.features.val.t.kappa": 0.5})  # fmt: skip
+    again = compact_table(results_table(client, info.experiment_id))
+    features = [m for m in again["model"] if m.startswith("baseline: features")]
+    assert features == ["baseline: features (ce-run)", "baseline: features (other-table)"]
 
 
 def test_same_store_gives_byte_identical_pngs(study, tmp_path):

@@ -322,6 +322,40 @@ def test_cli_rpe_build_split_plot(world, tmp_path, capsys):
     assert not (tmp_path / "x.csv").exists() and not (tmp_path / "y.csv").exists()
 
 
+def test_error_plot_breaks_at_lost_frames_and_shades_conditions(world, tmp_path):
+    """Sequence 01 lost frames 30-31, so pairs from 29 to 31 have no label: the line breaks
+    between frames 28 and 32 and the gap is hatched; its fog (frames 10-19) is shaded."""
+    from matplotlib.patches import Rectangle
+
+    from slamperf.label.plots import UNLABELLED, errors_figure
+
+    root, runs = world
+    fog = np.zeros(80)
+    fog[10:20] = np.linspace(0.5, 1.0, 10)
+    rows = "\n".join(f"{i},{v:.4f},0.0000" for i, v in enumerate(fog))
+    (root / "sequences/01/conditions.csv").write_text(f"frame,fog,sensor_noise\n{rows}\n")
+    table, sidecar = build_table(root, runs, LabelConfig(), tmp_path / "t.parquet")
+    fig = errors_figure(table, sidecar)
+    axes = np.array(fig.axes).reshape(3, 2)
+    for ax in axes[1]:  # sequence 01, both components
+        (line,) = ax.lines[:1]
+        x, y = line.get_xdata(), line.get_ydata()
+        gap = int(np.flatnonzero(np.isnan(x))[0])
+        assert (x[gap - 1], x[gap + 1]) == (28, 32) and np.isnan(y[gap])
+        assert np.isnan(x).sum() == 1  # no other break
+        boxes = [(p.get_x(), p.get_x() + p.get_width(), p.get_hatch()) for p in ax.patches
+                 if isinstance(p, Rectangle)]  # fmt: skip
+        # fog (sensor_noise is never on: no box), the unlabelled frames 29-31 and the last
+        # frame (no pair after it), hatched
+        assert sorted(boxes, key=lambda b: b[0]) == [
+            (9.5, 19.5, None), (28.5, 31.5, "////"), (78.5, 79.5, "////")]  # fmt: skip
+    for ax in axes[0]:  # sequence 00: every frame labelled but the last, no conditions file
+        assert not np.isnan(ax.lines[0].get_xdata()).any()
+        assert [p.get_x() for p in ax.patches] == [119 - 0.5]
+    labels = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert labels == ["fog", UNLABELLED]
+
+
 def test_real_orbslam2_run_kitti00(kitti_root, tmp_path):
     """Real ORB-SLAM2 output as a replayed run of the first 300 frames of KITTI 00."""
     root = tmp_path / "root"

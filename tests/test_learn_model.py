@@ -118,6 +118,20 @@ def test_freezing_schedules_by_name_and_gradual_stages() -> None:
     assert stages == ["new-only"] * 2 + ["+fc-last"] * 2 + ["+fc-all"] * 2 + ["+conv5"] * 4
 
 
+def test_schedules_that_freeze_random_layers_are_named() -> None:
+    """Without pretrained weights every group is random; a frozen one is reported."""
+    G = Group
+    assert freezing.random_frozen("+conv5", 1, 8, pretrained=False) == [G.CONV]
+    assert freezing.random_frozen("new-only", 1, 8, pretrained=False) == [
+        G.FC_LAST, G.FC_REST, G.CONV5, G.CONV]  # fmt: skip
+    # gradual over 3 epochs reaches +fc-all: conv5 and conv stay frozen throughout, the fc
+    # layers in the first epochs
+    assert freezing.random_frozen("gradual", 1, 3, pretrained=False) == [
+        G.FC_LAST, G.FC_REST, G.CONV5, G.CONV]  # fmt: skip
+    assert freezing.random_frozen("all", 1, 8, pretrained=False) == []
+    assert freezing.random_frozen("+conv5", 1, 8, pretrained=True) == []
+
+
 def test_frozen_layers_do_not_move_and_lrs_follow_groups(tmp_path) -> None:
     cfg = parse_train_config({"table": "x.csv"}).optim  # defaults: the paper's final LRs
     assert dict(cfg.lrs) == {"new": 1e-3, "classifier": 1e-4, "conv5": 1e-5, "conv": 1e-5}

@@ -204,6 +204,23 @@ def test_bad_input_fails_before_anything_is_written(reference, tmp_path, monkeyp
     assert main(["train", "--config", str(bad), "--table", str(tmp_path / "no.csv"), "--out", str(tmp_path / "f")]) == 2  # fmt: skip
 
 
+def test_freezing_random_layers_warns_once_and_all_does_not(tmp_path, caplog) -> None:
+    """A schedule that keeps randomly initialised layers frozen is allowed but warned about."""
+    table = make_table(tmp_path / "data", {"train": 8, "val": 4})
+    config = tiny_config(table, epochs=1, baselines=False, freeze={"schedule": "+conv5"})
+    with caplog.at_level("WARNING", logger="slamperf.learn.freezing"):
+        train(config, tmp_path / "frozen")
+    warned = [r.getMessage() for r in caplog.records if r.name == "slamperf.learn.freezing"]
+    assert warned == [
+        "train.freeze.schedule '+conv5' freezes conv while model.pretrained is false: those "
+        "layers keep their random initial weights; use schedule 'all' to train every layer"
+    ]
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="slamperf.learn.freezing"):
+        train({**config, "freeze": {"schedule": "all"}}, tmp_path / "all")
+    assert not [r for r in caplog.records if r.name == "slamperf.learn.freezing"]
+
+
 def test_regression_formulation_trains_and_reports_class_metrics(tmp_path) -> None:
     table = make_table(tmp_path / "data", {"train": 12, "val": 6})
     config = tiny_config(

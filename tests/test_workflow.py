@@ -95,12 +95,13 @@ def test_demo_dry_run_jobs_and_array_executor() -> None:
     assert done.returncode == 0, done.stderr + done.stdout
     assert _job_counts(done.stdout) == {
         "synth": 1, "vocabulary": 1, "slam_images": 1, "slam": 6, "label": 2, "split": 1, "grid_expand": 1,
-        "cache": 1, "mlflow_init": 1, "train": 2, "evaluate": 2, "train_grid": 1, "figures": 1,
-        "summary": 1, "all": 1}  # fmt: skip
+        "cache": 1, "mlflow_init": 1, "grid_launch": 1, "train": 2, "evaluate": 2, "train_grid": 1,
+        "figures": 1, "summary": 1, "all": 1}  # fmt: skip
     array = _snakemake("-n", "--config", "grid={executor: array}")
     assert array.returncode == 0, array.stderr + array.stdout
     counts = _job_counts(array.stdout)
     assert counts["train_grid"] == 1 and "train" not in counts and "mlflow_init" not in counts
+    assert "grid_launch" not in counts  # grid submit makes the parent run itself
     assert counts["evaluate"] == 2
     assert "slamperf grid submit" in _snakemake("-n", "-p", "--config", "grid={executor: array}",
                                                 "--forcerun", "train_grid").stdout  # fmt: skip
@@ -183,9 +184,12 @@ def test_slam_args_and_figures(tmp_path: Path) -> None:
     extra = study_config({**raw, "data": {**raw["data"], "synth": {"frames": 9, "workers": 2}}})
     assert wargs.synth_args(extra) == "--sequences 3 --seed 0 --frames 9 --workers 2"
     points = wf.plan_study(demo).points
-    # the CE point of the demo feeds the loss curves too (one line each)
-    assert wargs.figures_for(points) == ["fig3", "fig4", "fig5", "fig6"]
-    assert wargs.figures_args(demo, points) == "--only fig3 fig4 fig5 fig6"
+    # the CE point of the demo feeds the loss curves too (one line each); its final
+    # configuration trains every layer (no pretrained weights), not the paper's +conv5
+    assert wargs.final_freeze(points) == "all"
+    assert wargs.figures_for(points) == ["fig3", "fig4"]
+    assert wargs.figures_for(points, final="all") == ["fig3", "fig4", "fig5", "fig6"]
+    assert wargs.figures_args(demo, points) == "--only fig3 fig4 fig5 fig6 --final-freeze all"
     root = str(_fake_kitti(tmp_path / "kitti"))
     paper = wf.plan_study({**config, "data": {**config["data"], "kitti_root": root}}, "kitti")
     assert wargs.figures_args(config, paper.points) == (
@@ -279,7 +283,7 @@ def test_ambiguous_figure_refused_at_plan_time() -> None:
     # a grid without any CE run feeds only Figure 5
     emd = _demo_plan(lambda c: c["grid"]["hypotheses"][0]["product"].update(
         {"train.loss.kind": ["emd2"]})).points  # fmt: skip
-    assert wargs.figures_for(emd) == ["fig5"]
+    assert wargs.figures_for(emd, final=wargs.final_freeze(emd)) == ["fig5"]
 
 
 def _log_point_run(client, exp_id: str, point) -> None:

@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch.utils.data import Dataset
 
 from slamperf.atomic import write_text
 from slamperf.config import read_yaml
@@ -125,9 +126,16 @@ def held_out(splits: Splits) -> str:
 
 
 def _baselines(
-    splits: Splits, split: str, cfg: TrainConfig, result: Mapping[str, Any]
+    splits: Splits,
+    split: str,
+    cfg: TrainConfig,
+    result: Mapping[str, Any],
+    datasets: Mapping[str, Dataset],
 ) -> tuple[dict[str, float], dict[str, list[list[float]]], str]:
-    """Baselines on ``split``: from result.json when training computed them, else fitted."""
+    """Baselines on ``split``: from result.json when training computed them, else fitted.
+
+    ``datasets``: the run's Datasets by split (its cache when it had one), for the features.
+    """
 
     def of_split(key: str) -> bool:
         parts = key.split(".")
@@ -144,7 +152,7 @@ def _baselines(
         val=splits.val if split == "val" else empty,
         test=splits.test if split == "test" else empty,
     )
-    metrics, matrices = run_baselines(subset, cfg.K, cfg.model.input_size, cfg.seed)
+    metrics, matrices = run_baselines(subset, cfg.K, cfg.seed, datasets)
     keep = {k: v for k, v in metrics.items() if of_split(k)}
     return keep, {k: v for k, v in matrices.items() if of_split(k)}, "computed"
 
@@ -191,9 +199,9 @@ def evaluate_run(
         model, targets = _final_model(cfg, run_dir / "checkpoint.pt")
         model = model.to(device)
         frame = getattr(splits, split)
-        dataset = build_datasets(cfg, splits)[split]  # the run's train.cache when it had one
-        metrics, matrices = evaluate_split(model, dataset, cfg, targets, device, split)
-    base_metrics, base_matrices, source = _baselines(splits, split, cfg, result)
+        datasets = build_datasets(cfg, splits)  # the run's train.cache when it had one
+        metrics, matrices = evaluate_split(model, datasets[split], cfg, targets, device, split)
+    base_metrics, base_matrices, source = _baselines(splits, split, cfg, result, datasets)
     names = sorted({k.split(".")[1] for k in base_metrics})
     record: dict[str, Any] = {
         **metrics,

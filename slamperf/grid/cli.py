@@ -80,6 +80,14 @@ def _submit(args: argparse.Namespace) -> int:
     return 0
 
 
+def _launch(args: argparse.Namespace) -> int:
+    from slamperf.grid.manifest import read_manifest
+    from slamperf.grid.submit import launch_run
+
+    print(launch_run(args.tracking_uri, args.experiment_id, read_manifest(args.manifest)))
+    return 0
+
+
 def _moved(args: argparse.Namespace) -> int:
     raise WorkflowError(
         f"'slamperf grid {args.grid_command}' moved: use '{MOVED[args.grid_command]}'"
@@ -134,6 +142,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--poll-seconds", type=float, default=10.0)
     p.add_argument("--summary", type=Path, help="JSON written when every task finished")
     p.set_defaults(func=_submit)
+
+    p = sub.add_parser("launch", help="find or create the grid launch's parent run; print its id")
+    p.add_argument("manifest", type=Path)
+    p.add_argument("--tracking-uri", required=True, help="MLflow store (already initialised)")
+    p.add_argument("--experiment-id", required=True, help="from `slamperf mlflow init`")
+    p.set_defaults(func=_launch)
 
     for name, where in MOVED.items():  # refused with a hint, for one release
         p = sub.add_parser(name, help=f"moved: {where}", add_help=False, prefix_chars="\0")

@@ -143,20 +143,29 @@ def _cancel_on_signal(job: list[str]) -> Iterator[None]:
             signal.signal(s, h)
 
 
+def launch_run(uri: str, experiment_id: str, manifest: Manifest) -> str:
+    """Id of the grid launch's parent run, created on first use.
+
+    Found again by the hash of the manifest's name and point ids, so the array launcher,
+    the per-point jobs of ``grid.executor: jobs`` (``slamperf grid launch``) and a rerun
+    all name the same parent.
+    """
+    from slamperf.tracking.runs import start_launch_run
+
+    grid = {"manifest": manifest.path.name, "ids": sorted(r.id for r in manifest.rows)}
+    return start_launch_run(uri, experiment_id, grid, name=manifest.path.parent.name).run_id
+
+
 def _prepare_tracking(tracking: Tracking, manifest: Manifest) -> dict[str, str]:
     """Create store, experiment and the launch's parent run; return the tasks' env vars."""
-    from slamperf.tracking.runs import start_launch_run
     from slamperf.tracking.store import init_store
 
     info = init_store(tracking.uri, tracking.experiment, tracking.artifact_location)
-    grid = {"manifest": manifest.path.name, "ids": sorted(r.id for r in manifest.rows)}
-    parent = start_launch_run(
-        info.tracking_uri, info.experiment_id, grid, name=manifest.path.parent.name
-    )
+    parent_id = launch_run(info.tracking_uri, info.experiment_id, manifest)
     return {
         ENV_TRACKING_URI: info.tracking_uri,
         ENV_EXPERIMENT_ID: info.experiment_id,
-        ENV_PARENT_RUN_ID: parent.run_id,
+        ENV_PARENT_RUN_ID: parent_id,
     }
 
 
@@ -212,6 +221,13 @@ def submit_grid(
     report.already_done = [r.index for r in manifest.rows if r.result_path.is_file()]
     if not todo:
         log.info("%s: all %d configurations finished", manifest.path, len(manifest.rows))
+        if tracking is not None:
+            # points trained elsewhere (grid.executor: jobs) under this launch: close it
+            from slamperf.tracking.runs import finish_run
+
+            env_ = _prepare_tracking(tracking, manifest)
+            report.parent_run_id = env_[ENV_PARENT_RUN_ID]
+            finish_run(env_[ENV_TRACKING_URI], report.parent_run_id, "FINISHED")
         return report
     indices = [r.index for r in todo]
     slurm.check_array_size(indices)

@@ -10,11 +10,15 @@
 
 All are fitted on the training split only and evaluated on every split with the same
 metric functions as the network; names follow ``baseline.{name}.{split}.{head}.{metric}``.
+The features are computed on the same stereo pairs the network sees (the training's
+Datasets: the preprocessing cache when ``train.cache`` is set, else the resized PNGs), so a
+grid point with a cache decodes no PNG for its baselines either.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
+from typing import Protocol
 
 import cv2
 import numpy as np
@@ -23,7 +27,7 @@ from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 from tqdm import tqdm
 
-from slamperf.learn.data import Splits, load_pair
+from slamperf.learn.data import Splits
 from slamperf.learn.metrics import class_metrics
 
 HEADS = ("t", "r")
@@ -44,12 +48,20 @@ def image_features(image: np.ndarray, orb: cv2.ORB) -> tuple[float, float, float
     return float(count), energy, entropy
 
 
-def pair_features(left: list[str], right: list[str], size: tuple[int, int]) -> np.ndarray:
-    """Features of each stereo pair at the model's input size -> (N, 6) float64."""
+class PairSource(Protocol):
+    """A Dataset whose item ``i`` starts with the stereo pair (2, H, W) uint8 (left, right)."""
+
+    def __len__(self) -> int: ...
+
+    def __getitem__(self, index: int) -> tuple: ...
+
+
+def pair_features(pairs: PairSource) -> np.ndarray:
+    """Features of each stereo pair, at the size the Dataset gives them -> (N, 6) float64."""
     orb = cv2.ORB_create(nfeatures=2000, edgeThreshold=15, patchSize=15)
-    out = np.empty((len(left), len(FEATURE_NAMES)))
-    for i, (lp, rp) in enumerate(tqdm(list(zip(left, right, strict=True)), desc="features")):
-        pair = load_pair(lp, rp, size)
+    out = np.empty((len(pairs), len(FEATURE_NAMES)))
+    for i in tqdm(range(len(pairs)), desc="features"):
+        pair = np.ascontiguousarray(np.asarray(pairs[i][0], dtype=np.uint8))
         out[i] = image_features(pair[0], orb) + image_features(pair[1], orb)
     return out
 
@@ -86,13 +98,13 @@ def _features_model(
 
 
 def run_baselines(
-    splits: Splits, K: int, size: tuple[int, int], seed: int
+    splits: Splits, K: int, seed: int, pairs: Mapping[str, PairSource]
 ) -> tuple[dict[str, float], dict[str, list[list[float]]]]:
-    """Fit every baseline on ``splits.train``; metrics and matrices on every non-empty split."""
-    features = {
-        name: pair_features(frame["image_0"].tolist(), frame["image_1"].tolist(), size)
-        for name, frame in splits.items()
-    }
+    """Fit every baseline on ``splits.train``; metrics and matrices on every non-empty split.
+
+    ``pairs``: split name -> the Dataset of that split's rows (same order as ``splits``).
+    """
+    features = {name: pair_features(pairs[name]) for name, _ in splits.items()}
     metrics: dict[str, float] = {}
     matrices: dict[str, list[list[float]]] = {}
     for h, head in enumerate(HEADS):

@@ -9,6 +9,12 @@ final model); ``all`` trains everything. ``gradual`` walks through the first fou
 Frozen parameters keep ``requires_grad=False``; they stay in the optimiser (their
 gradients are None, so SGD and Adam skip them), which keeps optimiser state and resume
 identical whatever the stage.
+
+The schedules assume ImageNet weights: without them (``model.pretrained: false``) every
+layer starts random, and a frozen random layer is a fixed random filter bank that never
+learns (the demo's ``+conv5`` once froze conv1-conv4 that way and learned next to nothing).
+Such a schedule is allowed, since a frozen random projection is a legitimate control, but
+training warns once (:func:`warn_random_frozen`), naming the groups that stay random.
 """
 
 from __future__ import annotations
@@ -45,6 +51,33 @@ def stage_name(schedule: str, epoch: int, every: int = 1) -> str:
 def trainable_groups(schedule: str, epoch: int, every: int = 1) -> frozenset[Group]:
     """Groups that train at ``epoch`` under ``schedule``."""
     return SCHEDULES[stage_name(schedule, epoch, every)]
+
+
+def random_frozen(schedule: str, every: int, epochs: int, pretrained: bool) -> list[Group]:
+    """Groups that stay frozen in some epoch although nothing pretrained is loaded into them.
+
+    Every group is randomly initialised when ``pretrained`` is false (the new layers always
+    are, but they train under every schedule). Ordered as :class:`Group`.
+    """
+    if pretrained:
+        return []
+    frozen: set[Group] = set()
+    for epoch in range(max(epochs, 1)):
+        frozen |= set(Group) - trainable_groups(schedule, epoch, every)
+    return [g for g in Group if g in frozen]
+
+
+def warn_random_frozen(schedule: str, every: int, epochs: int, pretrained: bool) -> list[Group]:
+    """Log one warning when ``schedule`` freezes randomly initialised groups; return them."""
+    groups = random_frozen(schedule, every, epochs, pretrained)
+    if groups:
+        log.warning(
+            "train.freeze.schedule %r freezes %s while model.pretrained is false: those layers "
+            "keep their random initial weights; use schedule 'all' to train every layer",
+            schedule,
+            ", ".join(g.value for g in groups),
+        )
+    return groups
 
 
 def apply(model: StereoNet, groups: frozenset[Group]) -> int:

@@ -323,6 +323,8 @@ def train(
     ckpt = (
         checkpoint.load(ckpt_path, checkpoint.model_identity(cfg)) if ckpt_path.exists() else None
     )
+    freezing.warn_random_frozen(cfg.freeze.schedule, cfg.freeze.every, cfg.epochs,
+                                cfg.model.pretrained)  # fmt: skip
     pretrained = pretrained_state(cfg)
     with torch_settings(cfg, device):
         feed = Feed.for_device(device, cfg.workers, cfg.amp)
@@ -403,7 +405,7 @@ def _finish(
     metrics, matrices = dict(metrics), dict(matrices)
     cpu_s, wall_s = state.elapsed()
     if cfg.baselines:
-        m, mats = run_baselines(run.splits, cfg.K, cfg.model.input_size, cfg.seed)
+        m, mats = run_baselines(run.splits, cfg.K, cfg.seed, run.datasets)
         metrics.update(m)
         matrices.update(mats)
     # flat metric names at the top level (what MLflow logs); config is in config.resolved.yaml

@@ -9,10 +9,13 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 from pathlib import Path
 
+from slamperf.errors import TrackingError
 from slamperf.flags import add_tracking_uri
+from slamperf.tracking.needs import FINAL
 
 
 def _default_uri() -> str:
@@ -71,7 +74,13 @@ def _launch(args: argparse.Namespace) -> int:
 def _summary(args: argparse.Namespace) -> int:
     from slamperf.tracking.summary import write_summary
 
-    print(write_summary(args.study, args.tracking_uri, args.figures, args.out), end="")
+    parent = None
+    if args.grid_done is not None:  # grid submit --summary: names the launch's parent run
+        try:
+            parent = json.loads(args.grid_done.read_text()).get("parent_run_id")
+        except (OSError, ValueError, AttributeError) as err:
+            raise TrackingError(f"{args.grid_done}: cannot read the grid's summary: {err}") from err
+    print(write_summary(args.study, args.tracking_uri, args.figures, args.out, parent), end="")
     return 0
 
 
@@ -85,6 +94,7 @@ def _figures(args: argparse.Namespace) -> int:
         split=args.split,
         only=args.only,
         where=dict(tag.split("=", 1) for tag in args.where),
+        final=args.final_freeze,
     )
     for path in result.files:
         print(path)
@@ -136,6 +146,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--study", required=True)
     add_tracking_uri(p, "MLflow tracking URI", required=True)
     p.add_argument("--figures", type=Path, required=True, help="figures folder")
+    p.add_argument("--grid-done", type=Path,
+                   help="the grid's done.json (grid submit --summary): link its launch's runs")  # fmt: skip
     p.add_argument("--out", type=Path, required=True, help="text file, also printed")
     p.set_defaults(func=_summary)
 
@@ -152,5 +164,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         type=_tag,
         metavar="TAG=VALUE",
         help="tags every figure's runs must have, e.g. slamperf.split=random",
+    )
+    p.add_argument(
+        "--final-freeze",
+        default=FINAL,
+        metavar="SCHEDULE",
+        help="freezing schedule of the final configuration (Figures 5-6); default %(default)s",
     )
     p.set_defaults(func=_figures)

@@ -37,7 +37,7 @@ import slamperf.tracking  # noqa: F401  (offline environment before mlflow is im
 from slamperf.atomic import write_text
 from slamperf.errors import TrackingError
 from slamperf.tracking import select
-from slamperf.tracking.needs import FIGURE_NEEDS, FREEZE_TAG, LOSS_TAG
+from slamperf.tracking.needs import FINAL, FREEZE_TAG, LOSS_TAG, FigureNeed, figure_needs
 from slamperf.tracking.plots import draw_matrix, new_figure, save_figure
 from slamperf.tracking.select import HEAD_TITLES, Head, Loss
 from slamperf.tracking.store import experiment_id
@@ -69,10 +69,16 @@ def _matrices_figure(client, exp_id: str, tags: dict[str, str], split: str, labe
 
 @dataclass(frozen=True)
 class Selection:
-    """What every figure shares: the matrices' split and extra tags all its runs must have."""
+    """What every figure shares: the matrices' split, extra tags all its runs must have, and
+    the final configuration's freezing schedule (Figures 5-6; ``all`` without pretraining)."""
 
     split: str = "val"
     where: Mapping[str, str] = field(default_factory=dict)
+    final: str = FINAL
+
+    def need(self, name: str) -> FigureNeed:
+        """The tags figure ``name`` selects its runs by (:mod:`slamperf.tracking.needs`)."""
+        return figure_needs(self.final)[name]
 
     def tags(
         self, label: str, fixed: Mapping[str, str], default: Mapping[str, str] | None = None
@@ -94,14 +100,14 @@ class Selection:
 def figure2(client, exp_id: str, sel: Selection):
     """Experiment 1, frozen baseline: aggregated probabilities per RPE component."""
     label = f"Figure 2: frozen baseline ({sel.split})"
-    need = FIGURE_NEEDS["fig2"]
+    need = sel.need("fig2")
     tags = sel.tags(label, need.fixed, need.default)
     return _matrices_figure(client, exp_id, tags, sel.split, label)
 
 
 def _loss_figure(client, exp_id: str, sel: Selection, split: str, number: int):
     label = f"Figure {number}: {'training' if split == 'train' else 'validation'} loss"
-    need = FIGURE_NEEDS[f"fig{number}"]
+    need = sel.need(f"fig{number}")
     tags = sel.tags(label, need.fixed, need.default)
     described = ", ".join(f"{k}={v}" for k, v in tags.items())
     runs = select.finished_runs(client, exp_id, tags)
@@ -130,9 +136,8 @@ def _loss_figure(client, exp_id: str, sel: Selection, split: str, number: int):
     fig = new_figure(5.0, 3.4)
     ax = fig.add_subplot()
     for freeze in sorted(curves):
-        ax.plot(curves[freeze]["epochs"], curves[freeze]["loss"], marker="o", ms=3, label=freeze)
-    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-    ax.set_xlabel("epoch")
+        ax.plot(curves[freeze]["epochs"], curves[freeze]["loss"], marker="o", ms=4, label=freeze)
+    _epoch_axis(ax, [e for c in curves.values() for e in c["epochs"]])
     ax.set_ylabel(f"{split}.loss ({tags[LOSS_TAG]})")
     ax.set_title(label)
     ax.grid(True, alpha=0.3)
@@ -140,10 +145,21 @@ def _loss_figure(client, exp_id: str, sel: Selection, split: str, number: int):
     return fig, {"loss": tags[LOSS_TAG], "curves": {k: curves[k] for k in sorted(curves)}}
 
 
+def _epoch_axis(ax, epochs: list[int]) -> None:
+    """Integer epoch ticks, half an epoch of margin each side (one epoch reads as one tick).
+
+    Epochs are MLflow's steps, 0 = the first epoch.
+    """
+    first, last = min(epochs), max(epochs)
+    ax.set_xlim(first - 0.5, last + 0.5)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True, min_n_ticks=1))
+    ax.set_xlabel("epoch (0 = first)")
+
+
 def _final_figure(client, exp_id: str, sel: Selection, number: int):
-    need = FIGURE_NEEDS[f"fig{number}"]
+    need = sel.need(f"fig{number}")
     name = "EMD²" if need.fixed[LOSS_TAG] == Loss.EMD2 else "CE"
-    label = f"Figure {number}: final configuration, {name} ({sel.split})"
+    label = f"Figure {number}: final configuration ({sel.final}), {name} ({sel.split})"
     tags = sel.tags(label, need.fixed, need.default)
     return _matrices_figure(client, exp_id, tags, sel.split, label)
 
@@ -165,11 +181,13 @@ def build_figures(
     split: str = "val",
     only: list[str] | None = None,
     where: Mapping[str, str] | None = None,
+    final: str = FINAL,
 ) -> FigureSet:
     """Write the figures (``only`` a subset of :data:`FIGURES`) and the results table to ``out``.
 
     ``split``: whose matrices Figures 2, 5 and 6 show (``val`` by default). ``where``: tags
-    every figure's runs must also have (the results table lists all runs). Every figure
+    every figure's runs must also have (the results table lists all runs). ``final``: the
+    freezing schedule of the final configuration that Figures 5 and 6 show. Every figure
     needs its runs: a missing or ambiguous run raises :class:`TrackingError` before anything
     of that figure is written.
     """
@@ -184,7 +202,7 @@ def build_figures(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     result = FigureSet()
-    sel = Selection(split, dict(where or {}))
+    sel = Selection(split, dict(where or {}), final)
     for name in names:
         fig, data = FIGURES[name](client, exp_id, sel)
         result.files += save_figure(fig, out / name)

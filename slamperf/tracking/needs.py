@@ -17,7 +17,7 @@ FREEZE_TAG = f"{PREFIX}freeze"
 LOSS_TAG = f"{PREFIX}loss"
 #: ``train.freeze.schedule`` of Experiment 1's frozen baseline (only the new layers train).
 FROZEN = "new-only"
-#: ``train.freeze.schedule`` of the final configuration (Experiment 3).
+#: ``train.freeze.schedule`` of the paper's final configuration (Experiment 3).
 FINAL = "+conv5"
 
 
@@ -36,10 +36,20 @@ class FigureNeed:
     one: bool = True
 
 
-FIGURE_NEEDS: dict[str, FigureNeed] = {
-    "fig2": FigureNeed({FREEZE_TAG: FROZEN}, {LOSS_TAG: "ce"}),
-    "fig3": FigureNeed({}, {LOSS_TAG: "ce"}, one=False),
-    "fig4": FigureNeed({}, {LOSS_TAG: "ce"}, one=False),
-    "fig5": FigureNeed({FREEZE_TAG: FINAL, LOSS_TAG: "emd2"}),
-    "fig6": FigureNeed({FREEZE_TAG: FINAL, LOSS_TAG: "ce"}),
-}
+def figure_needs(final: str = FINAL) -> dict[str, FigureNeed]:
+    """The table, with ``final`` as the final configuration's freezing (Figures 5 and 6).
+
+    The paper's final configuration fine-tunes from ``+conv5`` down; a study without
+    pretrained weights trains every layer (``all``, see :mod:`slamperf.learn.freezing`), so
+    its final configuration is that schedule instead.
+    """
+    return {
+        "fig2": FigureNeed({FREEZE_TAG: FROZEN}, {LOSS_TAG: "ce"}),
+        "fig3": FigureNeed({}, {LOSS_TAG: "ce"}, one=False),
+        "fig4": FigureNeed({}, {LOSS_TAG: "ce"}, one=False),
+        "fig5": FigureNeed({FREEZE_TAG: final, LOSS_TAG: "emd2"}),
+        "fig6": FigureNeed({FREEZE_TAG: final, LOSS_TAG: "ce"}),
+    }
+
+
+FIGURE_NEEDS: dict[str, FigureNeed] = figure_needs()

@@ -16,12 +16,13 @@ from pathlib import Path
 import slamperf.tracking  # noqa: F401  (offline environment before mlflow is imported)
 from slamperf.errors import TrackingError
 from slamperf.paths import MLFLOW_ARTIFACTS, MLFLOW_DB
+from slamperf.tracking.views import KIND_TAG, experiment_tags
 
 log = logging.getLogger(__name__)
 
-# Makes the MLflow 3 UI open the experiment on its runs table ("Model training") instead of
-# the GenAI tracing overview.
-EXPERIMENT_TAGS = {"mlflow.experimentKind": "custom_model_development"}
+# The MLflow 3 UI opens such an experiment on its runs table ("Model training") with the
+# headline metrics as columns, instead of the GenAI tracing overview (slamperf.tracking.views).
+EXPERIMENT_TAGS = experiment_tags()
 
 DEFAULT_STORE = Path(MLFLOW_DB)
 DEFAULT_ARTIFACTS = Path(MLFLOW_ARTIFACTS)
@@ -139,7 +140,9 @@ def init_store(uri: str, experiment: str, artifact_location: str | Path | None =
             "with `mlflow experiments restore` or choose another name"
         )
     for key, value in EXPERIMENT_TAGS.items():
-        if key not in found.tags:
+        # a kind the user chose in the UI stays; the view is ours, a newer one replaces it
+        keep = key == KIND_TAG and key in found.tags
+        if not keep and found.tags.get(key) != value:
             client.set_experiment_tag(found.experiment_id, key, value)
     if artifact and not created and found.artifact_location != artifact:
         log.warning(

@@ -1,30 +1,122 @@
-"""The study's closing summary: where the MLflow store is, how to open its UI, the figures.
+"""The closing summary of a study: where the store is, links into the UI, the compact table.
 
 Written by the workflow's last rule (``slamperf mlflow summary``, workflow/rules/mlflow.smk)
-so that a finished ``make demo`` or cluster run ends by saying where to look.
+so that a finished ``make demo`` or cluster run ends by saying where to look and what came
+out. What a person needs without opening anything: how to open the MLflow UI,
+the direct links to the grid's runs (the saved headline-metrics view,
+:mod:`slamperf.tracking.views`) and to MLflow's side-by-side comparison of them, the
+compact results table (:func:`slamperf.tracking.tables.compact_table`), and one line per
+head saying whether the CNN beats the baselines on the held-out split (test when the runs
+have one, else val), the hand-feature baseline named explicitly.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from slamperf.atomic import write_text
+import pandas as pd
 
+import slamperf.tracking  # noqa: F401  (offline environment before mlflow is imported)
+from slamperf.atomic import write_text
+from slamperf.tracking import select
+from slamperf.tracking.runs import PARENT_TAG
+from slamperf.tracking.store import experiment_id
+from slamperf.tracking.tables import (
+    BASELINES,
+    COMPACT_SPLITS,
+    HEADS,
+    compact_markdown,
+    compact_table,
+    headline_column,
+    results_table,
+)
+from slamperf.tracking.views import compare_url, runs_url
+
+UI = "http://127.0.0.1:5000"
 #: Files of the figures folder the summary lists.
 FIGURE_SUFFIXES = frozenset({".png", ".pdf", ".md"})
 
 
-def write_summary(study: str, uri: str, figures: Path, out: Path) -> str:
-    """Write the summary text to ``out`` (atomically) and return it."""
-    files = sorted(p for p in figures.rglob("*") if p.suffix in FIGURE_SUFFIXES)
+def comparison_lines(compact: pd.DataFrame) -> list[str]:
+    """Per head: the best CNN's QWK on the held-out split against each baseline's.
+
+    Held-out split: ``test`` when the table has its columns with a value, else ``val``.
+    """
+    split = next(
+        (
+            s
+            for s in reversed(COMPACT_SPLITS)
+            if headline_column(s, "t", "kappa") in compact
+            and compact[headline_column(s, "t", "kappa")].notna().any()
+        ),
+        None,
+    )
+    if split is None:
+        return ["no QWK to compare (no finished run with validation metrics)"]
+    is_base = compact["model"].str.startswith("baseline: ")
+    models, bases = compact[~is_base], compact[is_base]
+    lines = []
+    for head in HEADS:
+        column = headline_column(split, head, "kappa")
+        scores = models[column].dropna()
+        if scores.empty:
+            lines.append(f"{split} QWK {head}: no CNN run has it")
+            continue
+        best = models.loc[scores.idxmax()]
+        parts = []
+        for name in BASELINES:
+            rows = bases[bases["model"].str.startswith(f"baseline: {name}")][column].dropna()
+            if rows.empty:
+                continue
+            value = float(rows.max())
+            verdict = "beats" if best[column] > value else "does not beat"
+            parts.append(f"{verdict} {name} {value:.3f}")
+        lines.append(
+            f"{split} QWK {head}: best CNN {best['model']} {best[column]:.3f} "
+            + ("; ".join(parts) if parts else "(no baselines logged)")
+        )
+    return lines
+
+
+def _grid_runs(client, exp_id: str, parent_run_id: str | None) -> list:
+    """FINISHED configuration runs of the launch ``parent_run_id`` (all of them without one)."""
+    runs = select.finished_runs(client, exp_id)
+    if parent_run_id:
+        runs = [r for r in runs if r.data.tags.get(PARENT_TAG) == parent_run_id]
+    return runs
+
+
+def study_summary(
+    uri: str, study: str, figures: Path, parent_run_id: str | None = None, ui: str = UI
+) -> str:
+    """The summary text (ends with a newline); see the module docstring."""
+    from mlflow import MlflowClient
+
+    client = MlflowClient(tracking_uri=uri)
+    exp_id = experiment_id(uri, study)
+    run_ids = [r.info.run_id for r in _grid_runs(client, exp_id, parent_run_id)]
+    compact = compact_table(results_table(client, exp_id))
+    files = sorted(p for p in Path(figures).rglob("*") if p.suffix in FIGURE_SUFFIXES)
     lines = [
         f"study {study}: done",
         f"MLflow store: {uri}",
         f"open the UI:  mlflow ui --backend-store-uri {uri} --host 127.0.0.1 --port 5000",
-        "              then browse http://127.0.0.1:5000 (from a cluster: ssh -L 5000:127.0.0.1:5000)",
-        f"figures ({len(files)} files in {figures}):",
-        *(f"  {p}" for p in files),
+        "              (from a cluster: ssh -L 5000:127.0.0.1:5000 first), then",
+        f"  the grid's runs with the headline metrics: {runs_url(ui, exp_id)}",
     ]
-    text = "\n".join(lines) + "\n"
+    if run_ids:
+        lines.append(f"  the {len(run_ids)} runs side by side: {compare_url(ui, exp_id, run_ids)}")
+    lines += ["", "results (best per column in bold; full dump: results.csv):", ""]
+    lines += compact_markdown(compact).rstrip("\n").splitlines()
+    lines += ["", *comparison_lines(compact), ""]
+    lines += [f"figures ({len(files)} files in {figures}):", *(f"  {p}" for p in files)]
+    return "\n".join(lines) + "\n"
+
+
+def write_summary(
+    study: str, uri: str, figures: Path, out: Path, parent_run_id: str | None = None
+) -> str:
+    """Write :func:`study_summary` to ``out`` (atomically) and return it."""
+    text = study_summary(uri, study, figures, parent_run_id)
     write_text(out, text)
     return text

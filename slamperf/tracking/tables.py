@@ -1,4 +1,6 @@
-"""The results table: every final metric and baseline of every configuration, per split.
+"""The results tables: the full metric dump (CSV) and the compact table a person reads.
+
+Full table (``results.csv``), every final metric and baseline of every configuration, per split.
 
 Rows: one per (FINISHED configuration run, split). Columns: the run's identity (run id and
 name, ``experiment_group``, ``hypothesis``, ``freeze``, ``loss_fn`` (tag ``slamperf.loss``),
@@ -8,13 +10,23 @@ column per metric: ``{head}.{metric}`` and ``loss`` from ``{split}.{head}.{metri
 ``baseline.{name}.{split}.{head}.{metric}``. Values are the runs' latest logged values.
 Metrics with no split in their name go in rows with split ``all``; the ``eval.`` metrics of
 ``slamperf evaluate`` go in their split's row (the test split is scored only there).
+
+Compact table (``results.md``, :func:`compact_table`): one row per configuration run and
+one per baseline, one column per headline metric (:data:`HEADLINE`: QWK, Spearman,
+accuracy, macro-MAE) per head and split (val, test; a split no run has is left out), the
+best value of each column in bold (highest, lowest for MAE). Baselines are fitted per run
+on that run's training split; runs on the same label table give them the same numbers, so
+a baseline is one row unless runs disagree (then one row per distinct set of numbers,
+named after its first run).
 """
 
 from __future__ import annotations
 
+import html
 import math
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 from slamperf.atomic import atomic_path, write_text
@@ -75,24 +87,171 @@ def results_table(client, experiment_id: str) -> pd.DataFrame:
     return frame.sort_values(order, kind="stable").reset_index(drop=True)
 
 
+#: Headline metrics of the compact table: metric name -> (column label, higher is better).
+HEADLINE = {
+    "kappa": ("QWK", True),
+    "spearman": ("Spearman", True),
+    "accuracy": ("acc", True),
+    "mae": ("MAE", False),
+}
+HEADS = ("t", "r")
+BASELINES = ("majority", "prior", "features")
+COMPACT_SPLITS = ("val", "test")
+NAME_COLUMNS = ["model", "loss_fn", "freeze"]
+
+
+def headline_column(split: str, head: str, metric: str) -> str:
+    """``val t QWK``: the compact table's column of ``{split}.{head}.{metric}``."""
+    return f"{split} {head} {HEADLINE[metric][0]}"
+
+
+def _headline(row: pd.Series, prefix: str) -> dict[str, float]:
+    """``{metric: value}`` of ``{prefix}{head}.{metric}`` in a full-table row (NaN if absent)."""
+    return {
+        f"{head}.{metric}": float(row.get(f"{prefix}{head}.{metric}", math.nan))
+        for head in HEADS
+        for metric in HEADLINE
+    }
+
+
+def compact_table(full: pd.DataFrame) -> pd.DataFrame:
+    """The compact table from :func:`results_table`'s frame; see the module docstring.
+
+    Columns: ``model`` (run name, or ``baseline: NAME``), ``loss_fn``, ``freeze``, then
+    :func:`headline_column` per split, head and metric. Rows: runs in the full table's
+    order, then the baselines in :data:`BASELINES` order.
+    """
+    splits = [s for s in COMPACT_SPLITS if s in set(full.get("split", []))]
+    columns = NAME_COLUMNS + [
+        headline_column(split, head, metric)
+        for split in splits
+        for head in HEADS
+        for metric in HEADLINE
+    ]
+    rows: list[dict[str, object]] = []
+    baselines: dict[str, list[tuple[str, dict[str, float]]]] = {n: [] for n in BASELINES}
+    for run_id in dict.fromkeys(full["run_id"]) if len(full) else []:
+        of_run = full[full["run_id"] == run_id].set_index("split")
+        first = of_run.iloc[0]
+        row: dict[str, object] = {
+            "model": first["run_name"],
+            "loss_fn": first["loss_fn"],
+            "freeze": first["freeze"],
+        }
+        found: dict[str, dict[str, float]] = {n: {} for n in BASELINES}
+        for split in splits:
+            values = of_run.loc[split] if split in of_run.index else pd.Series(dtype=float)
+            for key, value in _headline(values, "").items():
+                head, metric = key.split(".")
+                row[headline_column(split, head, metric)] = value
+            for name in BASELINES:
+                for key, value in _headline(values, f"baseline.{name}.").items():
+                    head, metric = key.split(".")
+                    found[name][headline_column(split, head, metric)] = value
+        rows.append(row)
+        for name, values in found.items():
+            if any(not math.isnan(v) for v in values.values()):
+                baselines[name].append((str(first["run_name"]), values))
+    for name in BASELINES:
+        distinct: list[tuple[str, dict[str, float]]] = []
+        for run_name, values in baselines[name]:
+            if not any(_same(values, seen) for _, seen in distinct):
+                distinct.append((run_name, values))
+        for run_name, values in distinct:
+            label = f"baseline: {name}" + (f" ({run_name})" if len(distinct) > 1 else "")
+            rows.append({"model": label, "loss_fn": "", "freeze": "", **values})
+    return pd.DataFrame(rows, columns=columns)
+
+
+def _same(a: dict[str, float], b: dict[str, float]) -> bool:
+    return a.keys() == b.keys() and all(
+        (math.isnan(a[k]) and math.isnan(b[k])) or math.isclose(a[k], b[k], abs_tol=1e-12)
+        for k in a
+    )
+
+
+def best_rows(compact: pd.DataFrame) -> dict[str, list[int]]:
+    """Column -> row positions holding its best value (ties all count; NaN never)."""
+    best: dict[str, list[int]] = {}
+    for column in compact.columns[len(NAME_COLUMNS) :]:
+        higher = HEADLINE[_metric_of(column)][1]
+        values = pd.to_numeric(compact[column], errors="coerce").to_numpy(dtype=float)
+        if np.isnan(values).all():
+            continue
+        target = np.nanmax(values) if higher else np.nanmin(values)
+        best[column] = [int(i) for i in np.flatnonzero(np.isclose(values, target, atol=5e-5))]
+    return best
+
+
+def _metric_of(column: str) -> str:
+    label = column.rsplit(" ", 1)[-1]
+    return next(m for m, (text, _) in HEADLINE.items() if text == label)
+
+
+def compact_markdown(compact: pd.DataFrame) -> str:
+    """The compact table as a pipe table, 3 decimals, each column's best in bold."""
+    best = best_rows(compact)
+    header = "| " + " | ".join(compact.columns) + " |"
+    rule = "|" + "|".join("---" if c in NAME_COLUMNS else "---:" for c in compact.columns) + "|"
+    body = []
+    for i, row in enumerate(compact.itertuples(False)):
+        cells = []
+        for column, value in zip(compact.columns, row, strict=True):
+            if column in NAME_COLUMNS:
+                cells.append(_cell(value))
+                continue
+            text = "" if pd.isna(value) else f"{float(value):.3f}"
+            cells.append(f"**{text}**" if i in best.get(column, []) else text)
+        body.append("| " + " | ".join(cells) + " |")
+    note = (
+        "\nQWK: quadratic weighted kappa; MAE: macro-averaged class error (lower is better); "
+        "t/r: translational/rotational RPE head. Bold: best in its column.\n"
+    )
+    return "\n".join([header, rule, *body]) + "\n" + note
+
+
+def compact_html(compact: pd.DataFrame, title: str = "Results") -> str:
+    """The compact table as a small self-contained HTML page (for ``snakemake --report``)."""
+    best = best_rows(compact)
+    head = "".join(f"<th>{html.escape(str(c))}</th>" for c in compact.columns)
+    body = []
+    for i, row in enumerate(compact.itertuples(False)):
+        cells = []
+        for column, value in zip(compact.columns, row, strict=True):
+            if column in NAME_COLUMNS:
+                cells.append(f"<td>{html.escape(str(value))}</td>")
+                continue
+            text = "" if pd.isna(value) else f"{float(value):.3f}"
+            bold = i in best.get(column, [])
+            cells.append(f'<td class="num">{"<b>" + text + "</b>" if bold else text}</td>')
+        body.append("<tr>" + "".join(cells) + "</tr>")
+    style = (
+        "table{border-collapse:collapse;font:13px sans-serif}"
+        "th,td{border:1px solid #ccc;padding:3px 6px}td.num{text-align:right}"
+    )
+    return (
+        f'<!DOCTYPE html><html><head><meta charset="utf-8"><title>{html.escape(title)}'
+        f"</title><style>{style}</style></head><body><table><tr>{head}</tr>"
+        + "".join(body)
+        + "</table><p>QWK: quadratic weighted kappa; MAE: macro-averaged class error (lower "
+        "is better); t/r: translational/rotational RPE head. Bold: best in its column.</p>"
+        "</body></html>\n"
+    )
+
+
 def _cell(value: object) -> str:
     if isinstance(value, float):
         return "" if math.isnan(value) else f"{value:.4f}"
     return str(value).replace("|", "\\|")
 
 
-def to_markdown(frame: pd.DataFrame) -> str:
-    """A GitHub-style pipe table (no extra dependency)."""
-    header = "| " + " | ".join(frame.columns) + " |"
-    rule = "|" + "|".join("---" for _ in frame.columns) + "|"
-    body = ["| " + " | ".join(_cell(v) for v in row) + " |" for row in frame.itertuples(False)]
-    return "\n".join([header, rule, *body]) + "\n"
-
-
 def write_results_table(frame: pd.DataFrame, stem: Path) -> list[Path]:
-    """``stem.csv`` (full precision) and ``stem.md`` (4 decimals), both atomic."""
-    csv, md = stem.with_suffix(".csv"), stem.with_suffix(".md")
+    """``stem.csv`` (the full dump, full precision), ``stem.md`` and ``stem.html`` (the
+    compact table; the HTML one is what ``snakemake --report`` embeds)."""
+    csv, md, page = (stem.with_suffix(s) for s in (".csv", ".md", ".html"))
     with atomic_path(csv) as tmp:
         frame.to_csv(tmp, index=False, float_format="%.10g")
-    write_text(md, to_markdown(frame))
-    return [csv, md]
+    compact = compact_table(frame)
+    write_text(md, compact_markdown(compact))
+    write_text(page, compact_html(compact))
+    return [csv, md, page]

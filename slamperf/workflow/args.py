@@ -7,13 +7,14 @@ tests/test_workflow.py and tests/test_figures.py against the real commands.
 
 from __future__ import annotations
 
+import shlex
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 from slamperf.errors import WorkflowError
 from slamperf.grid.expand import GridPoint
-from slamperf.tracking.needs import FIGURE_NEEDS, FREEZE_TAG
+from slamperf.tracking.needs import FIGURE_NEEDS, FINAL, FREEZE_TAG, figure_needs
 
 
 def synth_args(config: Mapping[str, Any]) -> str:
@@ -70,7 +71,21 @@ def figure_where(config: Mapping[str, Any], points: list[GridPoint]) -> dict[str
     return {"slamperf.split": config["labels"]["split"]["kind"]} if len(kinds) > 1 else {}
 
 
-def figures_for(points: list[GridPoint], where: Mapping[str, str] | None = None) -> list[str]:
+def final_freeze(points: list[GridPoint]) -> str:
+    """Freezing schedule of the grid's final configuration (Figures 5-6).
+
+    The paper's ``+conv5`` when a point trains it; else the one schedule every point shares
+    (a study without pretrained weights trains ``all``); else ``+conv5`` all the same.
+    """
+    schedules = {p.config["train"]["freeze"]["schedule"] for p in points}
+    if FINAL in schedules or len(schedules) != 1:
+        return FINAL
+    return schedules.pop()
+
+
+def figures_for(
+    points: list[GridPoint], where: Mapping[str, str] | None = None, final: str = FINAL
+) -> list[str]:
     """The figures the grid's runs can feed, selected as ``slamperf figures`` selects runs.
 
     Refuses a grid whose runs would make a figure ambiguous (two runs for a one-run figure,
@@ -80,7 +95,7 @@ def figures_for(points: list[GridPoint], where: Mapping[str, str] | None = None)
     where = dict(where or {})
     tagged = [(p, point_tags(p)) for p in points]
     names = []
-    for name, need in FIGURE_NEEDS.items():
+    for name, need in figure_needs(final).items():
         clash = {k: v for k, v in need.fixed.items() if where.get(k, v) != v}
         if clash:
             raise WorkflowError(f"{name}: figure tags {clash} contradict the selection {where}")
@@ -105,7 +120,8 @@ def figures_args(config: Mapping[str, Any], points: list[GridPoint]) -> str:
     show the runs of the study's own ``labels.split.kind``; the results table has them all.
     """
     where = figure_where(config, points)
-    figures = figures_for(points, where)
+    final = final_freeze(points)
+    figures = figures_for(points, where, final)
     if not figures:
         raise WorkflowError(
             "the grid feeds none of the paper's figures (slamperf.tracking.figures); "
@@ -113,4 +129,6 @@ def figures_args(config: Mapping[str, Any], points: list[GridPoint]) -> str:
         )
     args = ["--only " + " ".join(figures)]
     args += [f"--where {key}={value}" for key, value in where.items()]
+    if final != FINAL:
+        args.append(f"--final-freeze {shlex.quote(final)}")
     return " ".join(args)

@@ -7,7 +7,7 @@ rule figures:
     output:
         report(
             directory(FIGURES),
-            patterns=["{name}.png"],
+            patterns=["{name}.png", "{name}.html"],
             caption="../report/figures.rst",
             category="Figures",
         ),

@@ -77,5 +77,10 @@ else:
             f"{LOGS}/grid/submit.log",
         benchmark:
             f"{BENCH}/grid/submit.tsv"
+        params:
+            study=STUDY,
+            uri=MLFLOW_URI,
         shell:
-            "slamperf grid submit {input.manifest} --summary {output} > {log} 2>&1"
+            # every point trained: closes the launch's parent run (found by the manifest)
+            "slamperf grid submit {input.manifest} --summary {output}"
+            " --tracking-uri {params.uri} --experiment {params.study} > {log} 2>&1"

@@ -8,6 +8,7 @@ if EXECUTOR != "array":
             unpack(point_inputs),
             manifest=MANIFEST,
             experiment=OUT.experiment_id,
+            parent=OUT.parent_run_id,
         output:
             f"{OUT.train}/{{id}}/result.json",
         log:
@@ -25,4 +26,5 @@ if EXECUTOR != "array":
             gpus=res("train", "gpus"),
         shell:
             "slamperf train --manifest {input.manifest} --index {params.index}"
-            " --tracking-uri {params.uri} --experiment-id $(cat {input.experiment}) > {log} 2>&1"
+            " --tracking-uri {params.uri} --experiment-id $(cat {input.experiment})"
+            " --parent-run-id $(cat {input.parent}) > {log} 2>&1"
