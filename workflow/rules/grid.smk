@@ -28,6 +28,27 @@ rule grid_expand:
         " --runs {params.runs} --tables {params.tables} > {log} 2>&1"
 
 
+if EXECUTOR != "array":
+
+    # the launch's parent run, made once before the points (each point's run is its child)
+    rule grid_launch:
+        localrule: True
+        input:
+            manifest=MANIFEST,
+            experiment=OUT.experiment_id,
+        output:
+            OUT.parent_run_id,
+        log:
+            f"{LOGS}/grid/launch.log",
+        benchmark:
+            f"{BENCH}/grid/launch.tsv"
+        params:
+            uri=MLFLOW_URI,
+        shell:
+            "slamperf grid launch {input.manifest} --tracking-uri {params.uri}"
+            " --experiment-id $(cat {input.experiment}) > {output} 2> {log}"
+
+
 if EXECUTOR == "array":
 
     rule train_grid:

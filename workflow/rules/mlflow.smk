@@ -1,6 +1,6 @@
-# The MLflow store: the study's experiment and the launch's parent run (grid.executor: jobs; an
-# array job's `grid submit` creates both itself), and the closing summary: where the store is,
-# the links into its UI, the compact results table, the figures.
+# The MLflow store: the study's experiment (grid.executor: jobs; an array job's `grid submit`
+# creates it itself), and the closing summary: where the store is, the links into its UI, the
+# compact results table, the figures.
 if EXECUTOR != "array":
 
     rule mlflow_init:
@@ -17,24 +17,6 @@ if EXECUTOR != "array":
         shell:
             "slamperf mlflow init --tracking-uri {params.uri} --experiment {params.study}"
             " > {output} 2> {log}"
-
-    # the launch's parent run, made once before the points (each point's run is its child)
-    rule grid_launch:
-        localrule: True
-        input:
-            manifest=MANIFEST,
-            experiment=OUT.experiment_id,
-        output:
-            OUT.parent_run_id,
-        log:
-            f"{LOGS}/mlflow/launch.log",
-        benchmark:
-            f"{BENCH}/mlflow/launch.tsv"
-        params:
-            uri=MLFLOW_URI,
-        shell:
-            "slamperf grid launch {input.manifest} --tracking-uri {params.uri}"
-            " --experiment-id $(cat {input.experiment}) > {output} 2> {log}"
 
 
 rule summary:
