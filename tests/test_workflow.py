@@ -352,7 +352,8 @@ def test_layered_configfiles_and_config_reach_every_stage_as_one_resolved_file(
     assert done.returncode == 0, done.stderr + done.stdout
     resolved = REPO / "results/config/layered-test.yaml"
     config = read_yaml(resolved)
-    assert config["train"]["epochs"] == 2 and config["train"]["batch_size"] == 8  # both layers
+    demo_batch = read_yaml(REPO / "configs/demo.yaml")["train"]["batch_size"]
+    assert config["train"]["epochs"] == 2 and config["train"]["batch_size"] == demo_batch  # both
     assert config["grid"]["executor"] == "array"  # --config, merged into demo.yaml's grid
     assert config["grid"]["hypotheses"][0]["name"] == "final"
     shell = [
