@@ -110,20 +110,28 @@ def test_train_modes_do_not_mix(argv, named, capsys) -> None:
 
 
 def test_mlflow_summary_lists_the_figures(tmp_path, capsys) -> None:
+    from slamperf.tracking.store import init_store
+    from slamperf.tracking.views import runs_url
+
     figures = tmp_path / "figures"
     (figures / "sub").mkdir(parents=True)
     for name in ("fig3.png", "fig3.pdf", "sub/results.md", "notes.txt"):
         (figures / name).write_text("x")
     out = tmp_path / "summary.txt"
-    uri = "sqlite:////tmp/m.db"
+    uri = f"sqlite:///{tmp_path}/m.db"
+    info = init_store(uri, "s1")  # a study whose grid has not finished a run yet
     argv = ["mlflow", "summary", "--study", "s1", "--tracking-uri", uri, "--figures", str(figures)]
     assert main([*argv, "--out", str(out)]) == 0
     lines = out.read_text().splitlines()
     assert capsys.readouterr().out == out.read_text()
     assert lines[0] == "study s1: done" and lines[1] == f"MLflow store: {uri}"
     assert f"--backend-store-uri {uri}" in lines[2]
-    assert lines[4] == f"figures (3 files in {figures}):"
-    assert lines[5:] == [f"  {figures / n}" for n in ("fig3.pdf", "fig3.png", "sub/results.md")]
+    assert runs_url("http://127.0.0.1:5000", info.experiment_id) in lines[4]
+    assert "val QWK" not in out.read_text()  # nothing to compare without runs
+    at = lines.index(f"figures (3 files in {figures}):")
+    assert lines[at + 1 :] == [
+        f"  {figures / n}" for n in ("fig3.pdf", "fig3.png", "sub/results.md")
+    ]
 
 
 @pytest.mark.parametrize(
