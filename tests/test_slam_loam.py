@@ -18,7 +18,7 @@ import pytest
 
 from slamperf import kitti
 from slamperf.cli import main
-from slamperf.errors import SlamError
+from slamperf.errors import ConfigError, SlamError
 from slamperf.label.rpe import label_files
 from slamperf.slam.backends.loam import IMAGE, Loam
 from slamperf.slam.contract import FrameState, read_estimate
@@ -169,6 +169,11 @@ def test_sequence_without_velodyne_is_refused(real_scans: Path, tmp_path: Path) 
     with pytest.raises(SlamError, match=rf"{real_scans}: no velodyne folder; loam needs lidar"):
         run_slam("loam", real_scans, tmp_path / "run", runtime=Runtime.PODMAN)
     assert not (tmp_path / "run").exists()
+
+
+def test_scan_timeout_must_be_positive() -> None:
+    with pytest.raises(ConfigError, match=r"slam.loam.scan_timeout_s: 0 is less than or equal"):
+        Loam({"scan_timeout_s": 0})
 
 
 def test_no_or_short_odometry_is_a_clear_error(real_scans: Path, tmp_path: Path) -> None:

@@ -64,11 +64,7 @@ class Loam(OptionsBackend):
         return "A-LOAM (commit as built in the image)"
 
     def check(self, seq: KittiSequence) -> None:
-        check_lidar_input(seq, self.name)
-        if self.options.scan_timeout_s <= 0:
-            raise SlamError(
-                f"slam.loam.scan_timeout_s: {self.options.scan_timeout_s!r}; expected > 0 s"
-            )
+        check_lidar_input(seq, self.name)  # scan_timeout_s > 0: slam.schema.json checks it
 
     def job(self, seq: KittiSequence, raw: Path, paths: JobPaths) -> Job:
         job = {
