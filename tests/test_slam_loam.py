@@ -9,8 +9,9 @@ with ground truth (the project's RPE code, through ``slamperf label build``).
 from __future__ import annotations
 
 import json
-import os
 import shutil
+import subprocess
+import time
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +24,7 @@ from slamperf.label.rpe import label_files
 from slamperf.slam.backends.loam import IMAGE, Loam
 from slamperf.slam.contract import FrameState, read_estimate
 from slamperf.slam.run import run_slam
-from slamperf.slam.runtimes import Runtime, docker_client
+from slamperf.slam.runtimes import Runtime
 from slamperf.synth.writer import SynthSpec, synthesize
 
 REPO = Path(__file__).resolve().parents[1]
@@ -32,13 +33,17 @@ N_SYNTH = 150
 
 @pytest.fixture(scope="module")
 def loam_image() -> str:
-    """The A-LOAM image; CI builds it before the tests (make images), so there it must exist."""
-    client = docker_client(Runtime.PODMAN)
-    if not client.images.list(name=IMAGE):
-        message = f"{IMAGE} not built: run `make images` (docker/build.sh loam)"
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail(message)
-        pytest.skip(message)
+    """The A-LOAM image, as `make images` builds it (skipped when up to date; from scratch
+    ~16 min on a loaded 2-core machine, docker/README.md)."""
+    start = time.monotonic()
+    proc = subprocess.run(
+        ["bash", str(REPO / "docker" / "build.sh"), "loam"],
+        capture_output=True,
+        text=True,
+        timeout=2400,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    print(f"A-LOAM image ready in {time.monotonic() - start:.0f} s")
     return IMAGE
 
 
