@@ -61,8 +61,9 @@ services-down:
 
 # The SLAM images (ORB-SLAM2, A-LOAM, the project's own) built with podman from the local
 # base and the pinned sources in ../shared/vendor; each is skipped when its inputs are unchanged.
+IMAGES ?= orbslam2 loam project
 images:
-	bash docker/build.sh
+	bash docker/build.sh $(IMAGES)
 
 # pytest exit 5 means nothing was collected: a broken suite, never a pass.
 test: install lint services-up
