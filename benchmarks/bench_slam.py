@@ -14,10 +14,12 @@ frames at >= 0.5 over frames with no condition at all), so a family ratio is nev
 without the conditions behind it.
 
 A-LOAM (``--backends kiss-icp loam``) runs in its image with podman, fed in lock step: its
-frames/s are scans/s of the lock-step loop, independent of any pacing.
+frames/s are scans/s of the lock-step loop, independent of any pacing. ORB-SLAM2
+(``--backends orbslam2 orbslam3``) runs in its image with podman, unpaced, with the same
+vocabulary as orbslam3 (built from the sequence).
 
     python benchmarks/bench_slam.py [--sequence ROOT/sequences/XX ...] [--frames 400]
-        [--backends orbslam3 kiss-icp loam] [--name slam]
+        [--backends orbslam2 orbslam3 kiss-icp loam] [--name slam]
 """
 
 from __future__ import annotations
@@ -51,6 +53,7 @@ CAMERA_CONDITIONS = (
 LIDAR_CONDITIONS = ("lidar_corridor", "lidar_open_field", "fast_rotation", "moving_objects")
 #: Condition families per backend: name -> the conditions whose frames count as hard.
 FAMILIES = {
+    "orbslam2": {"camera": CAMERA_CONDITIONS},
     "orbslam3": {"camera": CAMERA_CONDITIONS},
     "kiss-icp": {"lidar": LIDAR_CONDITIONS, "lidar_world": LIDAR_CONDITIONS[:2]},
     "loam": {"lidar": LIDAR_CONDITIONS, "lidar_world": LIDAR_CONDITIONS[:2]},
@@ -139,16 +142,18 @@ def bench_sequence(
     """Figures of ``backends`` on one sequence, keys prefixed with ``label``.
 
     The native backends run natively (and, with containers, in the project image too); a
-    container-only backend (loam) runs in its own image with podman, in lock step.
+    container-only backend (orbslam2, loam) runs in its own image with podman.
     """
     seq = kitti.open_sequence(seq_dir)
     options_of: dict[str, dict[str, Any]] = {b: {} for b in backends}
-    if "orbslam3" in backends:
+    orbslams = [b for b in ("orbslam2", "orbslam3") if b in backends]
+    if orbslams:
         images = [kitti.load_image(p) for p in seq.image_0[:: max(1, len(seq) // 100)]]
         voc = tmp / f"voc-{label}.txt"
         build_vocabulary(orb_descriptors(images), voc)
         os.chmod(voc, 0o644)
-        options_of["orbslam3"] = {"vocabulary": str(voc), "pace": False}
+        for backend in orbslams:
+            options_of[backend] = {"vocabulary": str(voc), "pace": False}
     figures: dict[str, Any] = {f"{label}.frames": len(seq)}
     for backend in backends:
         options = options_of[backend]
@@ -183,7 +188,7 @@ def main() -> None:
     parser.add_argument("--no-containers", action="store_true", help="native runs only")
     parser.add_argument(
         "--backends", nargs="+", default=list(NATIVE), choices=sorted(FAMILIES),
-        help="default: orbslam3 kiss-icp; loam runs in its image (make images) with podman",
+        help="default: orbslam3 kiss-icp; orbslam2 and loam run in their images (make images)",
     )  # fmt: skip
     parser.add_argument("--name", default="slam", help="results/bench/NAME.json (default slam)")
     args = parser.parse_args()

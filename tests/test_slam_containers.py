@@ -111,12 +111,15 @@ def test_container_timeout_kills_and_removes_it(client, probe, scene, tmp_path) 
 
 
 def test_missing_image_and_container_only_backend(scene, tmp_path) -> None:
+    voc = tmp_path / "voc.txt"
+    build_vocabulary(orb_descriptors([kitti.load_image(scene / "image_0" / "000000.png")]), voc)
     with pytest.raises(
         SlamError, match=r"image 'localhost/nope:1' not found \(build it with `make images`"
     ):
         run_slam(
-            "orbslam2", scene, tmp_path / "run", runtime=Runtime.PODMAN, image="localhost/nope:1"
-        )
+            "orbslam2", scene, tmp_path / "run", runtime=Runtime.PODMAN, image="localhost/nope:1",
+            options={"vocabulary": str(voc)},
+        )  # fmt: skip
     with pytest.raises(SlamError, match=r"orbslam2: --runtime apptainer needs --image FILE.sif"):
         run_slam("orbslam2", scene, tmp_path / "run", runtime=Runtime.APPTAINER)
     with pytest.raises(SlamError, match=r"orbslam2: runs only in a container"):

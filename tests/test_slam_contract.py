@@ -1,4 +1,4 @@
-"""The run contract: alignment to frames, recorded ORB-SLAM2 output, replay, files.
+"""The run contract: alignment to frames, replayed ORB-SLAM2 output, files.
 
 A-LOAM's output is tested on the real system in tests/test_slam_loam.py.
 """
@@ -16,7 +16,6 @@ import pytest
 
 from slamperf import kitti
 from slamperf.errors import SlamError
-from slamperf.slam.backends.orbslam2 import align_suffix, settings_file
 from slamperf.slam.contract import (
     Estimate,
     FrameState,
@@ -95,32 +94,6 @@ def test_write_run_and_read_back(tmp_path: Path) -> None:
 def test_estimate_refuses_frames_outside_the_sequence() -> None:
     with pytest.raises(SlamError, match=r"increasing within 0..2"):
         Estimate(np.array([1, 3]), np.tile(np.eye(4), (2, 1, 1)), (T, T, T))
-
-
-def test_orbslam2_full_recorded_output_aligns_by_index(kitti_root: Path) -> None:
-    path = kitti_root / "estimates" / "00_orbslam2_stereo.txt"
-    est = align_suffix(path, 4541)
-    assert len(est.frames) == 4541 and set(est.states) == {T}
-    np.testing.assert_array_equal(est.poses, kitti.read_poses(path))
-
-
-def test_orbslam2_output_after_a_reset_aligns_to_the_end(kitti_root: Path, tmp_path: Path) -> None:
-    # ORB-SLAM2's saver after a reset: only the frames since re-initialisation (the last rows).
-    rows = (kitti_root / "estimates" / "00_orbslam2_stereo.txt").read_text().splitlines()
-    (tmp_path / "CameraTrajectory.txt").write_text("\n".join(rows[120:]) + "\n")
-    est = align_suffix(tmp_path / "CameraTrajectory.txt", 4541)
-    np.testing.assert_array_equal(est.frames, np.arange(120, 4541))
-    assert est.states[:120] == (L,) * 120 and est.states[120] is R and est.states[121] is T
-    (tmp_path / "CameraTrajectory.txt").write_text("\n".join(rows + rows[:3]) + "\n")
-    with pytest.raises(SlamError, match=r"4544 rows for a sequence of 4541 frames"):
-        align_suffix(tmp_path / "CameraTrajectory.txt", 4541)
-
-
-def test_orbslam2_settings_by_sequence() -> None:
-    assert [settings_file(s) for s in ("00", "02", "03", "04", "12", "13", "synth")] == [
-        "KITTI00-02.yaml", "KITTI00-02.yaml", "KITTI03.yaml", "KITTI04-12.yaml",
-        "KITTI04-12.yaml", None, None,
-    ]  # fmt: skip
 
 
 def test_replay_of_the_real_orbslam2_run(seq00: Path, kitti_root: Path, tmp_path: Path) -> None:

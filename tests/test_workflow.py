@@ -60,13 +60,14 @@ def test_paper_dry_run_lists_every_job(tmp_path: Path) -> None:
     root = _fake_kitti(tmp_path / "kitti")
     done = _snakemake("-n", "--configfile", "configs/kitti.yaml", "--config", f"kitti_root={root}")
     assert done.returncode == 0, done.stderr + done.stdout
-    # 11 sequences x {orbslam2, loam}; labels per backend; the grid trains on orbslam2's
+    # 11 sequences x {orbslam2, loam}; one vocabulary for orbslam2 built from the sequences
+    # (the config gives none); labels per backend; the grid trains on orbslam2's
     # labels re-split two ways (random 80/20, sequence-held-out); one array submission.
     # one preprocessing cache (orbslam2's labels at 128x416) serves both splits; every
     # point evaluated after the array job
     assert _job_counts(done.stdout) == {
-        "slam_images": 1, "slam": 22, "label": 2, "split": 2, "grid_expand": 1, "cache": 1,
-        "train_grid": 1, "evaluate": 18, "figures": 1, "summary": 1, "all": 1}  # fmt: skip
+        "vocabulary": 1, "slam_images": 1, "slam": 22, "label": 2, "split": 2, "grid_expand": 1,
+        "cache": 1, "train_grid": 1, "evaluate": 18, "figures": 1, "summary": 1, "all": 1}  # fmt: skip
     assert f"--sequence {root}/sequences/10" in done.stdout or "sequences/10" in done.stdout
 
 

@@ -27,12 +27,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     run.add_argument("--sequence", required=True, type=Path, help="ROOT/sequences/XX")
     run.add_argument("--out", required=True, type=Path, help="run directory to create")
     run.add_argument("--runtime", default=Runtime.NATIVE.value, choices=[r.value for r in Runtime])
-    run.add_argument("--image", help="container image (default: the project's own image)")
+    run.add_argument(
+        "--image", help="container image (default: the backend's own, else the project's image)"
+    )
     run.add_argument("--timeout", type=float, default=Limits.timeout_s, help="seconds")
     run.add_argument("--cpus", type=float, default=Limits.cpus, help="container CPU limit")
     run.add_argument("--memory", default=Limits.memory, help="container memory limit, e.g. 8g")
     run.add_argument("--user", default=Limits.user, help="auto | image | UID:GID")
-    run.add_argument("--vocabulary", type=Path, help="orbslam3: DBoW2 text vocabulary")
+    run.add_argument("--vocabulary", type=Path, help="orbslam2, orbslam3: DBoW2 text vocabulary")
     run.add_argument("--trajectory", type=Path, help="replay: trajectory file (12/13 columns)")
     run.add_argument(
         "--option",

@@ -70,7 +70,7 @@ def run_slam(
     limits = limits or Limits()
     seq = kitti.open_sequence(sequence)
     be = make_backend(backend, options)
-    be.check(seq)
+    # where it can run first: a container-only backend's input errors are moot natively
     if runtime is Runtime.NATIVE and not be.native:
         raise SlamError(
             f"{backend}: runs only in a container; use --runtime podman|docker|apptainer"
@@ -79,6 +79,7 @@ def run_slam(
         if runtime is Runtime.APPTAINER:
             raise SlamError(f"{backend}: --runtime apptainer needs --image FILE.sif")
         image = be.image
+    be.check(seq)
     out = Path(out)
     failed_log = out.with_name(out.name + ".failed-log.txt")
     started = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")

@@ -63,9 +63,16 @@ def data_root(files):
     return files[0] if SYNTH else os.path.dirname(os.path.dirname(files[0]))
 
 
-# slam rules: orbslam3 needs a vocabulary; build one from the sequences unless one is given.
-VOCAB = CFG["slam"].get("orbslam3", {}).get("vocabulary")
-BUILD_VOCAB = "orbslam3" in PLAN.backends and not VOCAB and not os.environ.get("PYORBSLAM3_VOCAB")
+# slam rules: orbslam2 and orbslam3 need a vocabulary; one is built from the sequences for
+# those given none (slam.BACKEND.vocabulary; orbslam3 also takes $PYORBSLAM3_VOCAB).
+VOCAB_BACKENDS = [
+    b
+    for b in ("orbslam2", "orbslam3")
+    if b in PLAN.backends
+    and not (CFG["slam"].get(b) or {}).get("vocabulary")
+    and not (b == "orbslam3" and os.environ.get("PYORBSLAM3_VOCAB"))
+]
+BUILD_VOCAB = bool(VOCAB_BACKENDS)
 
 
 def slam_inputs(wildcards):
@@ -73,7 +80,7 @@ def slam_inputs(wildcards):
         "data": data_files(f"sequences/{wildcards.seq}/times.txt"),
         "images": f"{OUT.slam}/images.json",
     }
-    if wildcards.backend == "orbslam3" and BUILD_VOCAB:
+    if wildcards.backend in VOCAB_BACKENDS:
         inputs["vocabulary"] = f"{OUT.slam}/vocabulary.txt"
     return inputs
 

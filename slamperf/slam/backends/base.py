@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Protocol
 
+from slamperf import kitti
 from slamperf.errors import SlamError
 from slamperf.kitti import KittiSequence
 from slamperf.slam.contract import Estimate
@@ -50,10 +51,17 @@ def check_lidar_input(seq: KittiSequence, backend: str) -> None:
 
 
 def check_stereo_input(seq: KittiSequence, backend: str) -> None:
-    """Refuse a sequence a stereo backend cannot run on: no left or no right images."""
+    """Refuse a sequence a stereo backend cannot run on: no left or no right images, or a
+    first pair of two sizes (the systems assume one rectified size and fail obscurely)."""
     for name, frames in (("image_0", seq.image_0), ("image_1", seq.image_1)):
         if not frames:
             raise SlamError(f"{seq.path}: no {name} folder; {backend} needs stereo pairs")
+    left, right = (kitti.load_image(p).shape for p in (seq.image_0[0], seq.image_1[0]))
+    if left != right:
+        raise SlamError(
+            f"{seq.image_1[0]}: {right[1]}x{right[0]} pixels but {seq.image_0[0]} is "
+            f"{left[1]}x{left[0]}; {backend} needs rectified stereo pairs of one size"
+        )
 
 
 class Modality(enum.Enum):

@@ -33,7 +33,7 @@ from slamperf.slam.backends.base import (
     OptionsBackend,
     check_lidar_input,
 )
-from slamperf.slam.backends.orbslam3 import _read_tum
+from slamperf.slam.backends.orbslam3 import read_tum
 from slamperf.slam.contract import Estimate, align_by_timestamp, states_from_mask
 
 ODOMETRY = "odometry.tum"
@@ -84,7 +84,7 @@ def align_loam(path: Path, seq: KittiSequence) -> Estimate:
     """A-LOAM's velodyne-frame poses, one per scan, → camera-0 poses of every frame."""
     if not path.is_file() or path.stat().st_size == 0:
         raise SlamError(f"{path}: A-LOAM recorded no odometry")
-    stamps, poses = _read_tum(path)
+    stamps, poses = read_tum(path)
     frames, poses = align_by_timestamp(stamps, poses, seq.times, str(path))
     if len(frames) != len(seq):
         missing = sorted(set(range(len(seq))) - set(frames.tolist()))

@@ -103,7 +103,7 @@ class OrbSlam3(OptionsBackend):
 
     def collect(self, raw: Path, seq: KittiSequence) -> Estimate:
         ok = _read_ok(raw / STATES_CSV, len(seq))
-        stamps, poses = _read_tum(raw / TUM)
+        stamps, poses = read_tum(raw / TUM)
         # The saver writes one row per frame since initialisation; a lost frame repeats the
         # previous row's timestamp (and a guessed pose), so only first occurrences are estimates.
         _, first = np.unique(stamps, return_index=True)
@@ -132,9 +132,11 @@ def _read_ok(path: Path, n: int) -> np.ndarray:
     return np.array([row["state"] in _OK for row in rows], dtype=bool)
 
 
-def _read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
+def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """TUM rows ``t tx ty tz qx qy qz qw`` → (stamps (M,) s, poses (M, 4, 4))."""
     try:
+        if path.stat().st_size == 0:  # a run that ended without a map
+            return np.zeros(0), np.zeros((0, 4, 4))
         table = np.loadtxt(path, ndmin=2)
     except (OSError, ValueError) as err:
         raise SlamError(f"{path}: not a TUM trajectory (t tx ty tz qx qy qz qw): {err}") from err
