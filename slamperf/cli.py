@@ -1,9 +1,13 @@
 """The ``slamperf`` command: one subcommand per pipeline stage.
 
 Each stage module exposes ``register(subparsers)``, which adds its parser(s) and sets
-``func`` to a thin wrapper over a plain Python function. Known errors
-(:class:`~slamperf.errors.SlamperfError`) are printed as one line with exit code 2;
-anything else is a bug and keeps its traceback.
+``func`` to a thin wrapper over a plain Python function. :func:`main` is the one place that
+turns failures into one line: known errors (:class:`~slamperf.errors.SlamperfError`), any
+``OSError`` on a path (permission, not a directory, no space left, ...) and any failure of a
+tracking store the command names (corrupt SQLite file, unreachable server) exit 2; Ctrl-C
+exits 130, from parsing and the stage's import to the interpreter's shutdown. Anything else
+is a bug and keeps its traceback. Before a command runs, its paths are checked against the
+output rule of :mod:`slamperf.outputs` (table: :mod:`slamperf.command_paths`).
 
 Stage modules pull in heavy libraries (torch, mlflow, OpenCV), so only the module of
 the command being run is imported; the others appear in ``--help`` from the registry
@@ -16,10 +20,23 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
+import signal
 import sys
 from collections.abc import Sequence
+from pathlib import Path
+from types import FrameType
+from typing import NoReturn
 
 from slamperf import __version__
+from slamperf.command_paths import (
+    bound_numbers,
+    check_command,
+    leaf,
+    leaves,
+    output_paths,
+    store_uris,
+)
 from slamperf.errors import SlamperfError
 
 # Explicit registry, in pipeline order: command → (stage module, one-line help).
@@ -49,9 +66,17 @@ def _command_in(argv: Sequence[str]) -> str | None:
     return None
 
 
+class _Parser(argparse.ArgumentParser):
+    """A usage error is one line as well (``--help`` still prints the usage); subcommands'
+    parsers are of this class too, since argparse makes them of their parent's class."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
     """Build the top-level parser, loading only the stage that ``argv`` asks for."""
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="slamperf",
         description="Learn per-frame SLAM performance from raw sensor data.",
     )
@@ -61,30 +86,115 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
     command = _command_in(argv)
     if command is not None:
         importlib.import_module(COMMANDS[command][0]).register(subparsers)
+        for name, leaf_parser in leaves(command, subparsers.choices[command]):
+            bound_numbers(name, leaf_parser)
     for name, (_, help_text) in COMMANDS.items():
         if name not in subparsers.choices:
             subparsers.add_parser(name, help=help_text, add_help=False)
     return parser
 
 
+def _root_cause(err: BaseException) -> BaseException:
+    """The innermost exception of ``err``'s ``__cause__``/``__context__`` chain."""
+    seen = {id(err)}
+    while (nxt := err.__cause__ or err.__context__) is not None and id(nxt) not in seen:
+        seen.add(id(nxt))
+        err = nxt
+    return err
+
+
+_STORE_LIBRARIES = ("mlflow", "sqlalchemy", "alembic", "requests", "urllib3", "psycopg", "sqlite3")
+
+
+def _is_store_failure(err: BaseException) -> bool:
+    """Raised by the tracking libraries (or caused by an error they raised)."""
+    chain = [err, _root_cause(err), err.__cause__, err.__context__]
+    return any(e is not None and type(e).__module__.startswith(_STORE_LIBRARIES) for e in chain)
+
+
+def _reason(err: BaseException) -> str:
+    root = _root_cause(err)
+    lines = str(root).strip().splitlines() or [type(root).__name__]
+    text = lines[0]
+    return text if len(text) <= 300 else text[:297] + "..."
+
+
+def _os_error(err: OSError, outputs: Sequence[object]) -> str:
+    """One line for an OSError: the path(s) it names, else the command's outputs, and why."""
+    reason = err.strerror or str(err)
+    if err.errno is None and any(_full(Path(str(out))) for out in outputs):
+        # numpy's tofile and others report a short write without errno: say why it was short
+        reason = f"No space left on device ({reason})"
+    if err.filename is not None:
+        paths = str(err.filename) + (f" -> {err.filename2}" if err.filename2 is not None else "")
+        return f"{paths}: {reason}"
+    if outputs:
+        return f"writing {', '.join(map(str, outputs))}: {reason}"
+    return reason
+
+
+def _prog(name: str) -> str:
+    """``slamperf label`` for ``label rpe``: how every one-line message starts."""
+    return f"slamperf {name.split()[0]}" if name else "slamperf"
+
+
+def _full(path: Path) -> bool:
+    """The file system ``path`` would be on has less than 1 MiB left."""
+    for folder in (path, *path.parents):
+        if folder.exists():
+            stat = os.statvfs(folder)
+            return stat.f_bavail * stat.f_frsize < 2**20
+    return False
+
+
+def _exit_on_interrupt(signum: int, frame: FrameType | None) -> None:
+    """After main has its exit code: a Ctrl-C during shutdown exits at once, quietly."""
+    os.write(2, b"slamperf: interrupted\n")
+    os._exit(130)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the console script; returns the process exit code."""
+    """Entry point of the console script; returns the process exit code.
+
+    Called without ``argv`` (as the program), a Ctrl-C after the command finished (while
+    the interpreter joins threads and runs exit handlers) also ends in one line and 130.
+    """
+    as_program = argv is None
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = build_parser(argv).parse_args(argv)
-    logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.INFO,
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-    )
+    name = _command_in(argv) or ""
+    args: argparse.Namespace | None = None
     try:
-        result = args.func(args)
+        parser = build_parser(argv)
+        args = parser.parse_args(argv)
+        name = leaf(parser, args)[0]
+        logging.basicConfig(
+            level=logging.DEBUG if args.verbose else logging.INFO,
+            format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        )
+        check_command(parser, args)
+        return int(args.func(args) or 0)
     except SlamperfError as err:
-        print(f"slamperf {args.command}: error: {err}", file=sys.stderr)
+        print(f"{_prog(name)}: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         # Stages clean up in their own finally blocks; the user needs one line, not a trace.
-        print(f"slamperf {args.command}: interrupted", file=sys.stderr)
+        print(f"{_prog(name)}: interrupted", file=sys.stderr)
         return 130
-    return int(result or 0)
+    except Exception as err:
+        uris = [uri for _, uri in store_uris(name, args)] if args is not None else []
+        if uris and (_is_store_failure(err) or isinstance(err, ConnectionError)):
+            what = f"tracking store {', '.join(uris)}: {_reason(err)}"
+        elif isinstance(err, OSError):
+            what = _os_error(err, output_paths(name, args) if args is not None else [])
+        else:
+            raise
+        if args is not None and args.verbose:
+            logging.getLogger(__name__).debug("%s failed", name, exc_info=err)
+        print(f"{_prog(name)}: error: {what}", file=sys.stderr)
+        return 2
+    finally:
+        if as_program:
+            signal.signal(signal.SIGINT, _exit_on_interrupt)
 
 
 if __name__ == "__main__":

@@ -48,3 +48,7 @@ class WorkflowError(SlamperfError):
 
 class InferenceError(SlamperfError):
     """A model, exported file or input pair cannot be used for prediction or export."""
+
+
+class OutputError(SlamperfError):
+    """An output path would overwrite an input, or replace what slamperf did not make."""

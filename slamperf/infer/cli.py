@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from slamperf.errors import InferenceError
 from slamperf.infer.export import ExportFormat
 from slamperf.infer.predictor import InferenceBackend, Precision, Predictor
 from slamperf.infer.release import ExportPrecision, export_release
@@ -38,10 +39,15 @@ def _predict(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
+    fmt, out = ExportFormat(args.format), Path(args.out)
+    if (fmt == ExportFormat.ONNX) != (out.suffix == ".onnx"):
+        # predict tells the formats apart by this suffix: ONNX under another name is misread
+        want = "a .onnx name" if fmt == ExportFormat.ONNX else "a name not ending in .onnx"
+        raise InferenceError(f"--out {out}: --format {fmt.value} needs {want}")
     summary = export_release(
         Path(args.model),
-        ExportFormat(args.format),
-        Path(args.out),
+        fmt,
+        out,
         ExportPrecision(args.precision),
         Path(args.table) if args.table else None,
         Path(args.cache) if args.cache else None,

@@ -163,6 +163,11 @@ def frame_errors(
             f"(frames {gt_frames[0]}..{gt_frames[-1]}, {len(gt_frames)} poses) does not have"
         )
     size = int(gt_frames[-1]) + 1
+    if delta >= size:
+        raise LabelError(
+            f"{where}: delta = {delta} frames, but the ground truth covers {size} frames "
+            f"(0..{size - 1}), so no pair (i, i+{delta}) exists; expected delta <= {size - 1}"
+        )
     for name, mask in (("usable", usable), ("new_map", new_map)):
         if mask is not None and mask.shape != (size,):
             raise LabelError(

@@ -16,7 +16,7 @@ import logging
 from pathlib import Path
 
 from slamperf.config import read_yaml
-from slamperf.errors import ConfigError
+from slamperf.errors import ConfigError, TrainingError
 from slamperf.flags import add_tracking_uri
 from slamperf.learn import weights
 from slamperf.learn.config import Arch
@@ -73,6 +73,11 @@ def _train(args: argparse.Namespace) -> int:
         profile = profile_training(section, args.out, args.profile_steps)
         print(json.dumps(profile, indent=1, sort_keys=True))
         return 0
+    done = [Path(args.out) / name for name in ("checkpoint.pt", "result.json")]
+    if args.resume and not any(path.exists() for path in done):
+        # train() itself starts afresh then (a requeued grid task always resumes); a user
+        # who asks to continue a run that is not there has the wrong directory.
+        raise TrainingError(f"--resume: {done[0]} does not exist; nothing to continue")
     try:
         result = train(section, args.out, resume=args.resume)
     except TrainingInterrupted as err:

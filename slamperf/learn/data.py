@@ -36,6 +36,15 @@ def _check_classes(path: Path, table: pd.DataFrame, K: int) -> None:
                 f"{path}: row {row}, column {column}: class {table[column].tolist()[row]!r} "
                 f"outside 0..{K - 1} (K={K}); {int(bad.sum())} row(s) affected"
             )
+        # Quantile classes give every class its share; fewer distinct ones means the errors
+        # were degenerate (every frame tied), and a model would learn nothing from them.
+        present = sorted(int(v) for v in values.unique())
+        if len(present) < K:
+            raise DatasetError(
+                f"{path}: column {column} has {len(present)} distinct class(es) {present}, "
+                f"expected all {K} (K={K}); the labels are degenerate (rebuild them with a "
+                "smaller labels.classes or from a run with varied errors)"
+            )
 
 
 def _check_errors(path: Path, table: pd.DataFrame) -> None:

@@ -34,6 +34,7 @@ from slamperf.synth.conditions import Condition
 from slamperf.synth.rig import LidarModel, Resolution
 from slamperf.synth.sequence import SequenceSim
 from slamperf.synth.trajectory import DT
+from slamperf.workers import sigint_to_parent_only
 
 log = logging.getLogger(__name__)
 
@@ -257,7 +258,9 @@ def _write_frames(sim: SequenceSim, folder: Path, bar: tqdm, workers: int) -> No
         # spawn, not fork: a forked child of a process whose OpenCV/BLAS thread pools have
         # run can deadlock on a lock some other thread held at the fork.
         ctx = multiprocessing.get_context("spawn")
-        with ctx.Pool(workers, initializer=_init_worker, initargs=(sim,)) as pool:
+        with sigint_to_parent_only():  # Ctrl-C: one line from the parent, none from workers
+            pool = ctx.Pool(workers, initializer=_init_worker, initargs=(sim,))
+        with pool:
             for _ in pool.imap_unordered(_write_frame, jobs, chunksize=4):
                 bar.update()
     finally:

@@ -1,0 +1,138 @@
+"""Bad input that used to pass silently or end in a traceback: one line, exit 2, nothing written.
+
+File-system faults are real ones: a read-only and a full file system are tmpfs mounts the test
+makes (root only, as ``make test`` runs), a directory where a file is read, a file where a
+directory is wanted.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import subprocess
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from slamperf import kitti
+from slamperf.cli import main
+from tests.learn_tables import make_table, tiny_config
+
+
+def _one_line(capsys: pytest.CaptureFixture[str], *names: object) -> str:
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1, lines
+    for name in names:
+        assert str(name) in lines[0], lines[0]
+    return lines[0]
+
+
+def _drive(n: int) -> np.ndarray:
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, 2, 3] = np.arange(n) * 1.0
+    return poses
+
+
+def test_label_rpe_delta_longer_than_the_run(tmp_path: Path, capsys) -> None:
+    """Was: a header-only CSV and exit 0."""
+    gt, est, out = tmp_path / "gt.txt", tmp_path / "est.txt", tmp_path / "rpe.csv"
+    kitti.write_poses(gt, _drive(40))
+    kitti.write_poses(est, _drive(40))
+    assert main(["label", "rpe", str(gt), str(est), "--delta", "100", "--out", str(out)]) == 2
+    _one_line(capsys, "delta = 100", "40 frames", "delta <= 39")
+    assert not out.exists()
+    assert main(["label", "rpe", str(gt), str(est), "--delta", "39", "--out", str(out)]) == 0
+    assert len(pd.read_csv(out)) == 1  # the one pair (0, 39)
+
+
+def test_a_table_with_fewer_classes_than_declared_is_refused(tmp_path: Path, capsys) -> None:
+    """Was: training ran to result.json on a table whose every frame is class 0."""
+    table = make_table(tmp_path / "data", {"train": 10, "val": 5})
+    rows = pd.read_csv(table)
+    rows["class_t"] = 0
+    rows.to_csv(table, index=False)
+    config = tmp_path / "train.yaml"
+    config.write_text(__import__("yaml").safe_dump({"train": tiny_config(table)}))
+    run = tmp_path / "run"
+    assert main(["train", "--config", str(config), "--out", str(run)]) == 2
+    _one_line(capsys, table, "class_t has 1 distinct class(es) [0]", "expected all 5")
+    assert not (run / "result.json").exists()
+
+
+def test_resume_without_a_checkpoint_is_refused(tmp_path: Path, capsys) -> None:
+    """Was: a silent fresh start."""
+    run = tmp_path / "run"
+    argv = ["train", "--table", str(tmp_path / "t.csv"), "--out", str(run), "--resume"]
+    assert main(argv) == 2
+    _one_line(capsys, run / "checkpoint.pt", "nothing to continue")
+    assert not run.exists()
+
+
+@pytest.mark.parametrize(("fmt", "name"), [("onnx", "m.pt"), ("torchscript", "m.onnx")])
+def test_export_name_must_match_the_format(fmt: str, name: str, tmp_path: Path, capsys) -> None:
+    """Was: ONNX written to m.pt, which predict then read as TorchScript."""
+    out = tmp_path / name
+    argv = ["export", "--model", str(tmp_path / "run"), "--format", fmt, "--out", str(out)]
+    assert main(argv) == 2
+    _one_line(capsys, out, f"--format {fmt} needs")
+    assert not out.exists()
+
+
+def test_a_directory_where_a_file_is_read(tmp_path: Path, capsys) -> None:
+    gt = tmp_path / "gt"
+    gt.mkdir()
+    est = tmp_path / "est.txt"
+    kitti.write_poses(est, _drive(5))
+    assert main(["label", "rpe", str(gt), str(est), "--out", str(tmp_path / "o.csv")]) == 2
+    _one_line(capsys, gt)
+
+
+def test_a_file_where_a_directory_is_read(tmp_path: Path, capsys) -> None:
+    seq = tmp_path / "seq"
+    seq.write_text("not a folder\n")
+    argv = ["slam", "run", "--backend", "replay", "--sequence", str(seq), "--out",
+            str(tmp_path / "run")]  # fmt: skip
+    assert main(argv) == 2
+    _one_line(capsys, seq)
+    assert not (tmp_path / "run").exists()
+
+
+@contextlib.contextmanager
+def _tmpfs(where: Path, options: str) -> Iterator[Path]:
+    if os.geteuid() != 0:
+        pytest.skip("mounting a tmpfs needs root (make test runs as root)")
+    where.mkdir()
+    subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(where)], check=True)
+    try:
+        yield where
+    finally:
+        subprocess.run(["umount", "-l", str(where)], check=True)
+
+
+def test_a_read_only_file_system(tmp_path: Path, capsys) -> None:
+    gt = tmp_path / "gt.txt"
+    kitti.write_poses(gt, _drive(5))
+    with _tmpfs(tmp_path / "ro", "ro,size=1m") as ro:
+        out = ro / "rpe.csv"
+        assert main(["label", "rpe", str(gt), str(gt), "--out", str(out)]) == 2
+        _one_line(capsys, ro, "Read-only file system")
+
+
+def test_a_full_file_system_during_synth(tmp_path: Path, capsys) -> None:
+    """The disk fills up mid-sequence: one line, no sequence that looks finished, and the
+    same command completes once there is room."""
+    with _tmpfs(tmp_path / "small", "size=600k") as small:
+        out = small / "world"
+        argv = ["synth", "--out", str(out), "--sequences", "1", "--frames", "40",
+                "--no-progress", "--workers", "1"]  # fmt: skip
+        assert main(argv) == 2
+        line = _one_line(capsys)
+        assert "No space left on device" in line or "could not write" in line, line
+        assert not (out / "poses" / "00.txt").exists()
+        assert list((out / "sequences").iterdir()) == []  # the temporary folder is gone
+        subprocess.run(["mount", "-o", "remount,size=64m", str(small)], check=True)
+        assert main(argv) == 0
+        assert len(kitti.open_sequence(out / "sequences" / "00")) == 40
