@@ -156,10 +156,16 @@ def _exit_on_interrupt(signum: int, frame: FrameType | None) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the console script; returns the process exit code.
 
-    Called without ``argv`` (as the program), a Ctrl-C after the command finished (while
-    the interpreter joins threads and runs exit handlers) also ends in one line and 130.
+    Called without ``argv`` (as the program), SIGINT always interrupts, even when the
+    process inherited it ignored, and a Ctrl-C after the command finished (while the
+    interpreter joins threads and runs exit handlers) also ends in one line and 130.
     """
     as_program = argv is None
+    if as_program:
+        # A background job of a non-interactive shell (`make test &`, a script's `cmd &`)
+        # starts with SIGINT ignored, and Python keeps that: the command then never stops on
+        # Ctrl-C or `kill -INT`, which is how the SIGINT tests once hung. Ask for it.
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     argv = list(sys.argv[1:] if argv is None else argv)
     name = _command_in(argv) or ""
     args: argparse.Namespace | None = None

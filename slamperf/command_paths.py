@@ -126,8 +126,9 @@ class Paths:
         return {*self.inputs, *self.outputs, *self.stores, *self.values}
 
 
-def _v(*names: str) -> frozenset[str]:
-    return frozenset(names)
+def _v(names: str) -> frozenset[str]:
+    """``"delta anchor"`` -> the dests of a command's plain (non-path) flags."""
+    return frozenset(names.split())
 
 
 _TABLE = {"table": _table_and_sidecar}
@@ -135,102 +136,135 @@ _SIDE = {"out": (_sidecar, "label sidecar")}
 
 COMMAND_PATHS: dict[str, Paths] = {
     "synth": Paths(
-        {"trajectory": _paths, "poses_dir": _paths}, {"out": "sequence root"},
-        values=_v("sequences", "frames", "seed", "resolution", "preset", "lidar_azimuth_step",
-                  "workers", "preview", "no_progress"),
-        bounds={"sequences": COUNT, "frames": COUNT, "seed": NATURAL, "workers": COUNT,
-                "lidar_azimuth_step": POSITIVE},
+        {"trajectory": _paths, "poses_dir": _paths},
+        {"out": "sequence root"},
+        values=_v(
+            "sequences frames seed resolution preset lidar_azimuth_step workers preview no_progress"
+        ),
+        bounds={
+            "sequences": COUNT,
+            "frames": COUNT,
+            "seed": NATURAL,
+            "workers": COUNT,
+            "lidar_azimuth_step": POSITIVE,
+        },
     ),
     "slam run": Paths(
-        {"sequence": _paths, "vocabulary": _paths, "trajectory": _paths}, {"out": "SLAM run"},
-        values=_v("backend", "runtime", "image", "timeout", "cpus", "memory", "user", "option",
-                  "min_coverage", "seed"),
-        bounds={"timeout": POSITIVE, "cpus": POSITIVE, "min_coverage": Bound(0, 1),
-                "seed": NATURAL},
+        {"sequence": _paths, "vocabulary": _paths, "trajectory": _paths},
+        {"out": "SLAM run"},
+        values=_v("backend runtime image timeout cpus memory user option min_coverage seed"),
+        bounds={
+            "timeout": POSITIVE,
+            "cpus": POSITIVE,
+            "min_coverage": Bound(0, 1),
+            "seed": NATURAL,
+        },
     ),
     "slam vocabulary": Paths(
-        {"images": _paths}, {"out": "DBoW2 vocabulary"},
-        values=_v("k", "levels", "features", "max_images", "seed"),
-        bounds={"k": Bound(2, 20), "levels": Bound(1, 10), "features": COUNT,
-                "max_images": COUNT, "seed": NATURAL},
+        {"images": _paths},
+        {"out": "DBoW2 vocabulary"},
+        values=_v("k levels features max_images seed"),
+        bounds={
+            "k": Bound(2, 20),
+            "levels": Bound(1, 10),
+            "features": COUNT,
+            "max_images": COUNT,
+            "seed": NATURAL,
+        },
     ),
     "slam backends": Paths(),
     "label rpe": Paths(
-        {"gt": _paths, "est": _paths, "status": _paths}, {"out": "rpe CSV"},
-        values=_v("delta", "anchor"), bounds={"delta": COUNT},
+        {"gt": _paths, "est": _paths, "status": _paths},
+        {"out": "rpe CSV"},
+        values=_v("delta anchor"),
+        bounds={"delta": COUNT},
     ),
     "label build": Paths(
         {"root": _paths, "run": _run_dirs, "config": _paths},
-        {"out": "label table", "plots": "label plots"}, beside=_SIDE,
+        {"out": "label table", "plots": "label plots"},
+        beside=_SIDE,
     ),
     "label plot": Paths(_TABLE, {"out": "label plots"}),
     "split": Paths(
         {**_TABLE, "config": _paths}, {"out": "label table", "plots": "label plots"}, beside=_SIDE
     ),
     "cache build": Paths(
-        _TABLE, {"out": "preprocessing cache"}, values=_v("size", "interpolation", "workers"),
+        _TABLE,
+        {"out": "preprocessing cache"},
+        values=_v("size interpolation workers"),
         bounds={"workers": COUNT},
     ),
     "train": Paths(
-        {"config": _paths, **_TABLE, "cache": _paths}, {"out": "training run"},
-        values=_v("resume", "profile_steps"), extra_inputs=_train_config_inputs,
-        bounds={"profile_steps": COUNT},
+        {"config": _paths, **_TABLE, "cache": _paths, "manifest": _paths},
+        {"out": "training run"},
+        stores={"tracking_uri": Store(creates=False)},
+        values=_v("resume profile_steps index experiment_id parent_run_id"),
+        extra_inputs=_train_config_inputs,
+        bounds={"profile_steps": COUNT, "index": NATURAL},
     ),
     "evaluate": Paths(
-        {"run_dir": _paths, **_TABLE}, {"out": "evaluation"},
+        {"run_dir": _paths, **_TABLE},
+        {"out": "evaluation"},
         stores={"tracking_uri": Store(creates=False)},
-        values=_v("experiment", "config_hash", "run_id"),
+        values=_v("experiment config_hash run_id"),
     ),
     "weights fetch": Paths(values=_v("arch")),
     "weights path": Paths(values=_v("arch")),
     "grid expand": Paths(
-        {"grid": _paths, "base": _paths, "tables": _paths}, {"out": "grid manifest"},
-        values=_v("runs", "set"),  # --runs is only recorded in the manifest, not written
+        {"grid": _paths, "base": _paths, "tables": _paths},
+        {"out": "grid manifest"},
+        values=_v("runs set"),  # --runs is only recorded in the manifest, not written
     ),
     "grid submit": Paths(
         {"manifest": _paths, "template": _paths},
         {"log_dir": "grid logs", "summary": "grid summary JSON"},
         stores={"tracking_uri": Store(creates=True)},
-        values=_v("max_parallel", "job_name", "partition", "account", "time", "mem",
-                  "cpus_per_task", "gpus_per_node", "sbatch_arg", "experiment", "poll_seconds"),
+        values=_v(
+            "max_parallel job_name partition account time mem cpus_per_task gpus_per_node sbatch_arg experiment poll_seconds"
+        ),
         bounds={"max_parallel": COUNT, "poll_seconds": POSITIVE},
     ),
-    "grid task": Paths(
-        {"manifest": _paths}, stores={"tracking_uri": Store(creates=False)},
-        values=_v("index", "experiment_id", "parent_run_id"), bounds={"index": NATURAL},
-    ),
-    "grid images": Paths(outputs={"out": "image check JSON"}, values=_v("runtime", "image")),
-    "grid summary": Paths(
-        {"figures": _paths}, {"out": "study summary"}, values=_v("study", "uri")
-    ),
+    # retired names, kept only to answer with the new command's name
+    "grid task": Paths(values=_v("rest")),
+    "grid images": Paths(values=_v("rest")),
+    "grid summary": Paths(values=_v("rest")),
+    "slam images": Paths(outputs={"out": "image check JSON"}, values=_v("runtime image")),
+    "mlflow summary": Paths({"figures": _paths}, {"out": "study summary"}, values=_v("study uri")),
     "mlflow init": Paths(
         outputs={"artifact_location": "artifact store"},
-        stores={"uri": Store(creates=True, default=True)}, values=_v("experiment"),
+        stores={"uri": Store(creates=True, default=True)},
+        values=_v("experiment"),
     ),
     "mlflow serve": Paths(
         outputs={"artifacts": "artifact store"},
         stores={"backend_store_uri": Store(creates=True, default=True)},
-        values=_v("host", "port", "workers", "ui"),
+        values=_v("host port workers ui"),
         bounds={"port": Bound(0, 65535), "workers": COUNT},
     ),
     "mlflow merge": Paths(stores={"sources": Store(creates=False), "into": Store(creates=True)}),
     "mlflow launch": Paths(
-        {"grid_file": _paths}, stores={"uri": Store(creates=False, default=True)},
-        values=_v("experiment_id", "name", "tag"),
+        {"grid_file": _paths},
+        stores={"uri": Store(creates=False, default=True)},
+        values=_v("experiment_id name tag"),
     ),
     "figures": Paths(
-        outputs={"out": "figures"}, stores={"uri": Store(creates=False, default=True)},
-        values=_v("experiment", "split", "only", "where"),
+        outputs={"out": "figures"},
+        stores={"uri": Store(creates=False, default=True)},
+        values=_v("experiment split only where"),
     ),
     "predict": Paths(
-        {"model": _paths, "sequence": _paths, **_TABLE}, {"out": "prediction table"},
-        values=_v("backend", "precision", "threads"), bounds={"threads": COUNT},
+        {"model": _paths, "sequence": _paths, **_TABLE},
+        {"out": "prediction table"},
+        values=_v("backend precision threads"),
+        bounds={"threads": COUNT},
     ),
     "export": Paths(
-        {"model": _paths, **_TABLE, "cache": _paths}, {"out": "model export"},
-        values=_v("format", "precision"),
+        {"model": _paths, **_TABLE, "cache": _paths},
+        {"out": "model export"},
+        values=_v("format precision"),
+        beside={"out": (_sidecar, "export summary JSON")},
     ),
-}  # fmt: skip
+}
 
 
 def leaves(name: str, parser: argparse.ArgumentParser) -> list[tuple[str, argparse.ArgumentParser]]:
@@ -238,8 +272,11 @@ def leaves(name: str, parser: argparse.ArgumentParser) -> list[tuple[str, argpar
     subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
     if not subs:
         return [(name, parser)]
-    return [found for choice, child in subs[0].choices.items()
-            for found in leaves(f"{name} {choice}", child)]  # fmt: skip
+    return [
+        found
+        for choice, child in subs[0].choices.items()
+        for found in leaves(f"{name} {choice}", child)
+    ]
 
 
 def bound_numbers(name: str, parser: argparse.ArgumentParser) -> None:
@@ -295,10 +332,12 @@ def check_command(parser: argparse.ArgumentParser, args: argparse.Namespace) -> 
     """Apply :func:`slamperf.outputs.check` and the store rules to one parsed command."""
     name, sub = leaf(parser, args)
     spec = COMMAND_PATHS[name]
-    shown = {a.dest: a.option_strings[0] if a.option_strings else a.dest.upper()
-             for a in sub._actions}  # fmt: skip
-    inputs = [Input(shown[d], p) for d, conv in spec.inputs.items()
-              for p in conv(getattr(args, d, None))]  # fmt: skip
+    shown = {
+        a.dest: a.option_strings[0] if a.option_strings else a.dest.upper() for a in sub._actions
+    }
+    inputs = [
+        Input(shown[d], p) for d, conv in spec.inputs.items() for p in conv(getattr(args, d, None))
+    ]
     if spec.extra_inputs is not None:
         inputs += spec.extra_inputs(args)
     outputs = []

@@ -136,3 +136,67 @@ def test_a_full_file_system_during_synth(tmp_path: Path, capsys) -> None:
         subprocess.run(["mount", "-o", "remount,size=64m", str(small)], check=True)
         assert main(argv) == 0
         assert len(kitti.open_sequence(out / "sequences" / "00")) == 40
+
+
+@pytest.fixture(scope="module")
+def stereo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A rendered 4-frame sequence and a DBoW2 vocabulary built from it."""
+    import cv2
+
+    from slamperf.slam.vocabulary import build_vocabulary, orb_descriptors
+    from tests.slam_scene import write_sequence
+
+    root = tmp_path_factory.mktemp("stereo")
+    seq = write_sequence(root / "root", 4)
+    images = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in sorted(seq.glob("image_0/*"))]
+    vocabulary = root / "voc.txt"
+    build_vocabulary(orb_descriptors(images), vocabulary)
+    return seq, vocabulary
+
+
+def _broken_copy(seq: Path, where: Path, frame: str, write) -> tuple[Path, Path]:
+    import shutil
+
+    copy = where / "sequences" / "00"
+    shutil.copytree(seq, copy)
+    bad = copy / "image_1" / frame
+    write(bad)
+    return copy, bad
+
+
+def _wider(path: Path) -> None:
+    import cv2
+
+    image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    cv2.imwrite(str(path), np.hstack([image, image[:, :8]]))
+
+
+def _cut(path: Path) -> None:
+    path.write_bytes(path.read_bytes()[:-100])
+
+
+def _colour(path: Path) -> None:
+    import cv2
+
+    cv2.imwrite(str(path), cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB))
+
+
+@pytest.mark.parametrize(
+    ("write", "reason"),
+    [(_wider, "488x160 pixels, but"), (_cut, "truncated PNG"),
+     (lambda p: p.write_text("not an image\n"), "not a PNG image"),
+     (_colour, "8-bit RGB PNG, expected 8-bit greyscale")],
+    ids=["other-size", "truncated", "not-png", "colour"],
+)  # fmt: skip
+def test_a_bad_stereo_frame_is_named_before_orbslam3_starts(
+    stereo: tuple[Path, Path], write, reason: str, tmp_path: Path, capsys
+) -> None:
+    """Was: ORB-SLAM3 aborting natively with vector::_M_default_append, no file named."""
+    seq, vocabulary = stereo
+    copy, bad = _broken_copy(seq, tmp_path, "000002.png", write)
+    out = tmp_path / "run"
+    argv = ["slam", "run", "--backend", "orbslam3", "--sequence", str(copy), "--out", str(out),
+            "--vocabulary", str(vocabulary)]  # fmt: skip
+    assert main(argv) == 2
+    _one_line(capsys, bad, reason)
+    assert not out.exists() and not (tmp_path / "run.failed-log.txt").exists()

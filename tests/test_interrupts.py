@@ -100,3 +100,25 @@ def test_synth_workers_print_nothing(tmp_path: Path, when: str) -> None:
     _assert_one_line(code, err, "synth")
     assert not (tmp_path / "w" / "poses" / "00.txt").exists()
     assert (list(seq.glob(".00.*.tmp")) if seq.exists() else []) == []  # atomic_dir cleaned up
+
+
+def test_sigint_stops_a_command_started_with_sigint_ignored(tmp_path: Path) -> None:
+    """What a background job of a non-interactive shell inherits (``make test &``): SIGINT
+    ignored. The SIGINT-to-child tests hung there (the child ran on); reproduced with
+    ``bash -c 'pytest tests/test_cli.py -k ctrl_c & wait'``, whatever the dependency pins."""
+    out = tmp_path / "w"
+
+    def ignore_sigint() -> None:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "slamperf.cli", *_synth(tmp_path, 1)],
+        stderr=subprocess.PIPE, text=True, preexec_fn=ignore_sigint,
+    )  # fmt: skip
+    deadline = time.monotonic() + 240
+    while not any(out.glob("sequences/.00.*.tmp/image_0/*.png")):
+        assert proc.poll() is None and time.monotonic() < deadline, proc.stderr
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    _assert_one_line(proc.returncode, err, "synth")

@@ -4,8 +4,10 @@
 so Chromium runs with a virtual-time budget before dumping the DOM. The runs table nests
 children under their (collapsed) parent, so the experiment page shows the parent and the
 count of matching runs, and a child's own page shows its parent link. The UI is started
-through ``slamperf mlflow serve --ui``, bound to 127.0.0.1. The screenshots are
-kept under ``results/test-artifacts/mlflow_ui/`` for people to look at.
+through ``slamperf mlflow serve --ui``, bound to 127.0.0.1. The screenshots stay in the test's
+tmp_path (pytest keeps the last three runs' folders), and are also copied into
+``$SLAMPERF_TEST_ARTIFACTS/mlflow_ui/`` when that is set: a test never writes the checkout's
+results/, which belongs to the user's runs.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from slamperf.tracking.runs import PARENT_TAG, start_launch_run
 from slamperf.tracking.serve import free_port, wait_healthy
 from slamperf.tracking.store import init_store
 
-ARTIFACTS = Path(__file__).resolve().parents[1] / "results" / "test-artifacts" / "mlflow_ui"
+ARTIFACTS = os.environ.get("SLAMPERF_TEST_ARTIFACTS")
 CHROMIUM = "/usr/bin/chromium"
 
 
@@ -114,7 +116,6 @@ def test_ui_lists_parent_and_child_runs(tmp_path, tmp_path_factory):
         )
         children[f"config-{i}"] = simulate_training(observer, {"i": i}, tmp_path, seed=i).run_id
 
-    ARTIFACTS.mkdir(parents=True, exist_ok=True)
     with _cli_ui(uri, tmp_path / "artifacts") as url:
         runs = _search(url, info.experiment_id)
         tags = {
@@ -141,4 +142,6 @@ def test_ui_lists_parent_and_child_runs(tmp_path, tmp_path_factory):
         assert re.search(r"Parent run\s+grid-launch", child)
     for shot in ("experiment.png", "child.png"):
         assert (tmp_path / shot).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-        shutil.copyfile(tmp_path / shot, ARTIFACTS / shot)
+        if ARTIFACTS:
+            (Path(ARTIFACTS) / "mlflow_ui").mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(tmp_path / shot, Path(ARTIFACTS) / "mlflow_ui" / shot)

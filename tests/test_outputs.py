@@ -166,32 +166,24 @@ def _outputs() -> list[tuple[str, str, str]]:
     return found
 
 
-@pytest.mark.parametrize(("name", "out", "kind"), _outputs())
-def test_an_existing_output_of_another_kind_is_refused_and_kept(
-    name: str, out: str, kind: str, tmp_path: Path, capsys
-) -> None:
-    target = tmp_path / "existing"
-    if KINDS[kind].directory:  # a file where a directory goes
-        target.write_text("a user's notes\n")
-    else:  # a directory where a file goes
-        target.mkdir()
-        (target / "notes.txt").write_text("a user's notes\n")
-    before = _digest(tmp_path)
-    argv = _argv(name, tmp_path, {out: _as_value(name, out, target)})
-    _refused(argv, capsys, target)
-    assert _digest(tmp_path) == before
+def _user_file(path: Path) -> None:
+    path.write_bytes(b"\x00\x01 a user's binary file\n")
 
 
+def _user_folder(path: Path) -> None:
+    path.mkdir()
+    (path / "thesis.tex").write_text("\\documentclass{article}\n")
+
+
+@pytest.mark.parametrize("existing", ["of the other type", "of the same type, not slamperf's"])
 @pytest.mark.parametrize(("name", "out", "kind"), _outputs())
-def test_what_slamperf_did_not_make_is_never_replaced(
-    name: str, out: str, kind: str, tmp_path: Path, capsys
+def test_an_existing_output_not_of_its_kind_is_refused_and_kept(
+    name: str, out: str, kind: str, existing: str, tmp_path: Path, capsys
 ) -> None:
+    """A file where a directory goes and the reverse; a user's own file or folder."""
     target = tmp_path / "existing"
-    if KINDS[kind].directory:
-        target.mkdir()
-        (target / "thesis.tex").write_text("\\documentclass{article}\n")
-    else:
-        target.write_bytes(b"\x00\x01 a user's binary file\n")
+    same_type = existing != "of the other type"
+    (_user_folder if KINDS[kind].directory == same_type else _user_file)(target)
     before = _digest(tmp_path)
     _refused(_argv(name, tmp_path, {out: _as_value(name, out, target)}), capsys, target)
     assert _digest(tmp_path) == before
@@ -226,6 +218,9 @@ MAKERS = {
     "grid manifest": lambda p: p.write_text("index,id,hypothesis,config,run_dir\n"),
     "DBoW2 vocabulary": lambda p: p.write_text("10 3 0 0\n"),
     "model export": lambda p: _torch_zip(p, ["m/code/__torch__.py", "m/data.pkl"]),
+    "export summary JSON": lambda p: p.write_text(
+        '{"model": "m.onnx", "format": "onnx", "precision": "int8", "quantization": {}}\n'
+    ),
     "training checkpoint": lambda p: _torch_zip(p, ["checkpoint/data.pkl"]),
     "image check JSON": lambda p: p.write_text('{"kiss-icp": "sha256:ab"}\n'),
     "grid summary JSON": lambda p: p.write_text(
@@ -250,7 +245,7 @@ MAKERS = {
 def test_every_kind_has_an_example_that_it_and_only_it_recognises(tmp_path: Path) -> None:
     assert set(MAKERS) == set(KINDS)
     for i, (name, make) in enumerate(MAKERS.items()):
-        path = tmp_path / f"{i}{'.onnx' if name == 'model export' else ''}"
+        path = tmp_path / str(i)
         make(path)
         assert KINDS[name].recognise(path), name
         others = [k for k, kind in KINDS.items()
@@ -300,6 +295,25 @@ def test_export_over_a_checkpoint_names_it(tmp_path: Path, capsys) -> None:
     line = _refused(argv, capsys, ckpt)
     assert "is a training checkpoint file" in line and "model export file" in line
     assert ckpt.read_bytes() == before
+
+
+def test_real_exports_and_checkpoints_are_told_apart(tmp_path: Path) -> None:
+    """Files written by torch and onnx themselves, not by slamperf's own code."""
+    import onnx
+    import torch
+
+    scripted, onnx_file, ckpt = tmp_path / "m.ts", tmp_path / "m.onnx", tmp_path / "c.pt"
+    torch.jit.save(torch.jit.script(torch.nn.Linear(2, 1)), scripted)
+    node = onnx.helper.make_node("Identity", ["x"], ["y"])
+    value = onnx.helper.make_tensor_value_info
+    graph = onnx.helper.make_graph([node], "g", [value("x", onnx.TensorProto.FLOAT, [1])],
+                                   [value("y", onnx.TensorProto.FLOAT, [1])])  # fmt: skip
+    onnx.save(onnx.helper.make_model(graph), onnx_file)
+    torch.save({"model": torch.nn.Linear(2, 1).state_dict()}, ckpt)
+    export, checkpoint = KINDS["model export"], KINDS["training checkpoint"]
+    assert export.recognise(scripted) and export.recognise(onnx_file)
+    assert not checkpoint.recognise(scripted) and not checkpoint.recognise(onnx_file)
+    assert checkpoint.recognise(ckpt) and not export.recognise(ckpt)
 
 
 def _poses(n: int) -> np.ndarray:
@@ -446,7 +460,10 @@ def _bound_cases() -> list[tuple[str, str, str, bool]]:
     cases = []
     for name, spec in COMMAND_PATHS.items():
         for dest, bound in spec.bounds.items():
-            step = 1 if _action(name, dest).type.__name__ == "int" else 1e-3
+            action = next((a for a in LEAVES[name]._actions if a.dest == dest), None)
+            if action is None:  # test_every_numeric_flag_has_a_range... names it
+                continue
+            step = 1 if action.type.__name__ == "int" else 1e-3
             cases.append((name, dest, f"{bound.low:g}", not bound.open_low))
             cases.append((name, dest, f"{bound.low - step:g}", False))
             cases.append((name, dest, "nan", False))

@@ -12,6 +12,7 @@ import shlex
 import shutil
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -41,9 +42,19 @@ def _fake_kitti(root: Path, seqs: list[str] = PAPER_SEQS) -> Path:
     return root
 
 
-def _snakemake(*args: str) -> subprocess.CompletedProcess[str]:
-    cmd = [str(SNAKEMAKE), "--nolock", *args]
-    return subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
+def _snakemake(*args: str, repo: Path = REPO) -> subprocess.CompletedProcess[str]:
+    """Snakemake on ``repo``'s Snakefile in a fresh, empty working directory.
+
+    Never in the checkout: after ``make demo`` its results/ holds finished outputs, which
+    would drop their jobs from the plan (and a run would write there). The working directory
+    sees the configs and the SLURM template through links, read-only as the rules use them.
+    """
+    with tempfile.TemporaryDirectory(prefix="slamperf-workflow-") as work:
+        for name in ("configs", "slurm"):
+            (Path(work) / name).symlink_to(repo / name)
+        cmd = [str(SNAKEMAKE), "--nolock", "--snakefile", str(repo / "Snakefile"),
+               "--directory", work, *args]  # fmt: skip
+        return subprocess.run(cmd, cwd=work, capture_output=True, text=True, timeout=300)
 
 
 def _job_counts(output: str) -> dict[str, int]:
@@ -92,20 +103,43 @@ def test_paper_grid_plan() -> None:
 
 
 def test_demo_dry_run_jobs_and_array_executor() -> None:
-    done = _snakemake("-n")
+    _check_demo_plan(REPO)
+
+
+def test_dry_runs_ignore_what_a_demo_left_in_the_checkout(tmp_path: Path) -> None:
+    """The README's order, ``make demo`` then ``make test``: a checkout whose results/ holds
+    the demo's outputs (here those of mlflow_init and slam_images, which went missing from the
+    plan when the tests ran in the checkout) still gets the full plan."""
+    checkout = tmp_path / "checkout"
+    checkout.mkdir()
+    for name in ("Snakefile", "workflow", "configs", "slurm"):
+        (checkout / name).symlink_to(REPO / name)
+    for done in ("results/mlflow/demo.experiment_id", "results/slam/demo/images.json"):
+        (checkout / done).parent.mkdir(parents=True, exist_ok=True)
+        (checkout / done).write_text("1\n")
+    inside = subprocess.run([str(SNAKEMAKE), "--nolock", "-n"], cwd=checkout,
+                            capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert inside.returncode == 0, inside.stderr + inside.stdout
+    # the old way (cwd = checkout) loses both jobs: what this test guards against
+    assert not {"mlflow_init", "slam_images"} & set(_job_counts(inside.stdout))
+    _check_demo_plan(checkout)
+
+
+def _check_demo_plan(repo: Path) -> None:
+    done = _snakemake("-n", repo=repo)
     assert done.returncode == 0, done.stderr + done.stdout
     assert _job_counts(done.stdout) == {
         "synth": 1, "vocabulary": 1, "slam_images": 1, "slam": 6, "label": 2, "split": 1, "grid_expand": 1,
         "cache": 1, "mlflow_init": 1, "grid_launch": 1, "train": 2, "evaluate": 2, "train_grid": 1,
         "figures": 1, "summary": 1, "all": 1}  # fmt: skip
-    array = _snakemake("-n", "--config", "grid={executor: array}")
+    array = _snakemake("-n", "--config", "grid={executor: array}", repo=repo)
     assert array.returncode == 0, array.stderr + array.stdout
     counts = _job_counts(array.stdout)
     assert counts["train_grid"] == 1 and "train" not in counts and "mlflow_init" not in counts
     assert "grid_launch" not in counts  # grid submit makes the parent run itself
     assert counts["evaluate"] == 2
     assert "slamperf grid submit" in _snakemake("-n", "-p", "--config", "grid={executor: array}",
-                                                "--forcerun", "train_grid").stdout  # fmt: skip
+                                                "--forcerun", "train_grid", repo=repo).stdout  # fmt: skip
 
 
 def test_lint_clean() -> None:

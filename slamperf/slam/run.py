@@ -22,6 +22,7 @@ from typing import Any
 from slamperf import kitti
 from slamperf.atomic import atomic_dir
 from slamperf.errors import SlamError
+from slamperf.frames import check_stereo_frames
 from slamperf.slam.backends import make_backend
 from slamperf.slam.backends.base import (
     CONTAINER_INPUTS,
@@ -30,6 +31,7 @@ from slamperf.slam.backends.base import (
     TIMING_JSON,
     Job,
     JobPaths,
+    Modality,
 )
 from slamperf.slam.contract import LOG, check_coverage, log_tail, write_run
 from slamperf.slam.runtimes import (
@@ -80,6 +82,8 @@ def run_slam(
             raise SlamError(f"{backend}: --runtime apptainer needs --image FILE.sif")
         image = be.image
     be.check(seq)
+    if be.modality is Modality.STEREO:
+        check_stereo_frames(seq)  # a bad frame named here, not a native abort mid-run
     out = Path(out)
     failed_log = out.with_name(out.name + ".failed-log.txt")
     started = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
