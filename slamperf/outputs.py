@@ -189,7 +189,7 @@ _KINDS = (
         True,
         _has("checkpoint.pt", "history.jsonl", "result.json", "config.resolved.yaml"),
         reuse_flag="resume",
-    ),  # fmt: skip
+    ),
     Kind("evaluation", True, _has("evaluation.json")),
     Kind("label plots", True, _children(r".+_(errors|hist)\.(png|pdf)")),
     Kind("figures", True, _has("results.csv", "results.md")),
