@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from slamperf.outputs import KINDS, Input, Output, check, check_store, store_path
+from slamperf.paths import MLFLOW_DB
 
 
 def _paths(value: Any) -> list[Path]:
@@ -302,9 +303,10 @@ def leaf(
 
 
 def _default_store() -> str:
-    from slamperf.tracking.store import default_uri
-
-    return os.environ.get("MLFLOW_TRACKING_URI") or default_uri()
+    """What the tracking commands use without ``--uri`` (as ``tracking.store.default_uri``)."""
+    return (
+        os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{(Path.cwd() / MLFLOW_DB).resolve()}"
+    )
 
 
 def store_uris(name: str, args: argparse.Namespace) -> list[tuple[str, str]]:

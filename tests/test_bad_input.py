@@ -200,3 +200,47 @@ def test_a_bad_stereo_frame_is_named_before_orbslam3_starts(
     assert main(argv) == 2
     _one_line(capsys, bad, reason)
     assert not out.exists() and not (tmp_path / "run.failed-log.txt").exists()
+
+
+def test_a_lidar_only_sequence_runs_labels_and_is_refused_by_image_stages(
+    tmp_path: Path, capsys
+) -> None:
+    """KITTI's velodyne download alone (velodyne, calib.txt, times.txt): KISS-ICP runs on it,
+    it is labelled and plotted; the cache and the stereo model, which need images, say so
+    naming the sequence (the cache read the missing path as 'nan')."""
+    import shutil
+
+    from scipy.spatial.transform import Rotation
+
+    from tests.slam_scene import write_sequence
+
+    seq = write_sequence(tmp_path / "root", 12)
+    shutil.rmtree(seq / "image_0")
+    shutil.rmtree(seq / "image_1")
+    assert main(["slam", "run", "--backend", "kiss-icp", "--sequence", str(seq), "--out",
+                 str(tmp_path / "kiss")]) == 0  # fmt: skip
+    gt = kitti.read_poses(tmp_path / "root" / "poses" / "00.txt")
+    rng = np.random.default_rng(0)
+    noisy = gt.copy()
+    noisy[:, :3, 3] += np.cumsum(rng.normal(0, 0.05, (len(gt), 3)), axis=0)
+    turn = Rotation.from_rotvec(np.cumsum(rng.normal(0, 0.01, (len(gt), 3)), axis=0))
+    noisy[:, :3, :3] = turn.as_matrix() @ gt[:, :3, :3]
+    kitti.write_poses(tmp_path / "noisy.txt", noisy)
+    run = tmp_path / "run"
+    assert main(["slam", "run", "--backend", "replay", "--sequence", str(seq), "--trajectory",
+                 str(tmp_path / "noisy.txt"), "--out", str(run)]) == 0  # fmt: skip
+    table = tmp_path / "labels" / "table.csv"
+    assert main(["label", "build", "--root", str(tmp_path / "root"), "--run", f"00={run}",
+                 "--out", str(table)]) == 0  # fmt: skip
+    rows = pd.read_csv(table)
+    assert rows["image_0"].isna().all() and rows["velodyne"].notna().all()
+    assert main(["label", "plot", str(table), "--out", str(tmp_path / "plots")]) == 0
+    capsys.readouterr()
+    cache = ["cache", "build", "--table", str(table), "--out", str(tmp_path / "c"), "--size",
+             "32x96"]  # fmt: skip
+    assert main(cache) == 2
+    _one_line(capsys, table, "sequence(s) 00 have no image_0", "preprocessing cache")
+    config = tmp_path / "train.yaml"
+    config.write_text(__import__("yaml").safe_dump({"train": tiny_config(table)}))
+    assert main(["train", "--config", str(config), "--out", str(tmp_path / "t")]) == 2
+    _one_line(capsys, "sequence(s) 00 have no image_0", "stereo model")

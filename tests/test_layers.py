@@ -25,8 +25,10 @@ PACKAGE = Path(__file__).resolve().parents[1] / "slamperf"
 LAYERS: tuple[frozenset[str], ...] = tuple(
     frozenset(layer.split())
     for layer in (
-        "__init__ __main__ errors atomic config paths flags cli schemas",
-        "kitti synth",  # sequences
+        # the output rule cli.main applies (outputs, command_paths); quiet workers
+        "__init__ __main__ errors atomic config paths flags cli schemas outputs command_paths"
+        " workers",
+        "kitti frames synth",  # sequences; stereo frames checked before SLAM
         "slam",
         "label",
         "cache",

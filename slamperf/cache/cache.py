@@ -37,7 +37,7 @@ from tqdm import tqdm
 
 from slamperf.atomic import atomic_path, write_text
 from slamperf.errors import DatasetError
-from slamperf.label.table import read_rows
+from slamperf.label.table import read_rows, require_stereo
 
 log = logging.getLogger(__name__)
 
@@ -322,6 +322,7 @@ def build_cache(
 ) -> list[SequenceBuild]:
     """Cache every (sequence, frame) of the label table under ``out``; returns what was done."""
     table = read_rows(Path(table_path))
+    require_stereo(table, Path(table_path), "the preprocessing cache")
     per_sequence = table_sources(table, str(table_path))
     total = sum(len(v) for v in per_sequence.values())
     workers = workers or min(4, os.cpu_count() or 1)

@@ -186,6 +186,21 @@ def write_table(table: pd.DataFrame, sidecar: dict[str, Any], out: Path) -> Path
     return out
 
 
+def require_stereo(table: pd.DataFrame, path: Path, use: str) -> None:
+    """Refuse, naming the sequence, rows without both camera images (a lidar-only sequence's
+    labels: KITTI ships velodyne and the images as separate downloads). ``use``: what needs
+    the images, for the message."""
+    for column in ("image_0", "image_1"):
+        missing = table[column].isna() | (table[column].astype(str) == "")
+        if missing.any():
+            seqs = sorted(set(table.loc[missing, "sequence"]))
+            raise DatasetError(
+                f"{path}: sequence(s) {', '.join(seqs)} have no {column} ({int(missing.sum())} "
+                f"rows): their labels come from a sequence without camera images, and {use} "
+                "needs stereo pairs; label a sequence with image_0 and image_1 for it"
+            )
+
+
 def read_rows(path: str | os.PathLike[str]) -> pd.DataFrame:
     """The table's rows (the one parser of the file); ``sequence`` is str.
 

@@ -20,7 +20,7 @@ import torch
 from torch.utils.data import Dataset
 
 from slamperf.errors import DatasetError
-from slamperf.label.table import read_rows, read_sidecar
+from slamperf.label.table import read_rows, read_sidecar, require_stereo
 
 NAMED_SPLITS = ("train", "val", "test")
 UNUSED_SPLITS = ("guard",)  # block splits: frames too close to validation to train on
@@ -60,6 +60,7 @@ def _check_errors(path: Path, table: pd.DataFrame) -> None:
 
 
 def _check_images(path: Path, table: pd.DataFrame) -> None:
+    require_stereo(table, path, "the stereo model")
     for column in ("image_0", "image_1"):
         exists = np.fromiter((os.path.isfile(p) for p in table[column]), bool, len(table))
         if not exists.all():
