@@ -291,7 +291,12 @@ def _check_existing(command: str, out: Output, flags: dict[str, Any]) -> None:
                 f"--{kind.reuse_flag.replace('_', '-')} to continue it or choose another path"
             )
         return
-    empty = not any(path.iterdir()) if path.is_dir() else path.stat().st_size == 0
+    # Nothing to lose: an empty file, or folders holding no file (what a run that failed
+    # early, e.g. on a full disk, leaves), are taken over.
+    if path.is_dir():
+        empty = not any(not p.is_dir() or p.is_symlink() for p in path.rglob("*"))
+    else:
+        empty = path.stat().st_size == 0
     if empty:
         return
     raise OutputError(

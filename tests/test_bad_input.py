@@ -244,3 +244,47 @@ def test_a_lidar_only_sequence_runs_labels_and_is_refused_by_image_stages(
     config.write_text(__import__("yaml").safe_dump({"train": tiny_config(table)}))
     assert main(["train", "--config", str(config), "--out", str(tmp_path / "t")]) == 2
     _one_line(capsys, "sequence(s) 00 have no image_0", "stereo model")
+
+
+def test_a_full_file_system_during_cache_build(tmp_path: Path, capsys) -> None:
+    """Was: SIGBUS (exit 135, no message, a temporary .npy left): the memory-mapped array was
+    sparse, and its pages found no room only when written."""
+    table = make_table(tmp_path / "data", {"train": 16, "val": 8})
+    with _tmpfs(tmp_path / "small", "size=64k") as small:
+        argv = ["cache", "build", "--table", str(table), "--out", str(small / "cache"),
+                "--size", "32x96"]  # fmt: skip
+        assert main(argv) == 2
+        _one_line(capsys, small / "cache", "No space left on device")
+        assert [p for p in (small / "cache").rglob("*") if p.is_file()] == []
+        subprocess.run(["mount", "-o", "remount,size=8m", str(small)], check=True)
+        assert main(argv) == 0
+        arrays = list((small / "cache").rglob("pairs-*.npy"))
+        assert sum(np.load(a, mmap_mode="r").shape[0] for a in arrays) == 24
+
+
+def test_a_full_file_system_during_a_slam_run(tmp_path: Path, capsys) -> None:
+    """A replayed 3,000-frame run (its trajectory alone ~450 kB) into a 128 kB file system."""
+    seq = tmp_path / "root" / "sequences" / "00"
+    (seq / "velodyne").mkdir(parents=True)
+    n = 3000
+    for i in range(n):
+        kitti.write_velodyne(seq / "velodyne" / f"{i:06d}.bin", np.zeros((1, 4), np.float32))
+    kitti.write_times(seq / "times.txt", np.arange(n) * 0.1)
+    (seq / "calib.txt").write_text(
+        "".join(f"P{i}: 1 0 0 0 0 1 0 0 0 0 1 0\n" for i in range(4))
+        + "Tr: 1 0 0 0 0 1 0 0 0 0 1 0\n"
+    )
+    traj = tmp_path / "traj.txt"
+    kitti.write_poses(traj, _drive(n))
+    with _tmpfs(tmp_path / "small", "size=128k") as small:
+        out = small / "run"
+        argv = ["slam", "run", "--backend", "replay", "--sequence", str(seq), "--trajectory",
+                str(traj), "--out", str(out)]  # fmt: skip
+        assert main(argv) == 2
+        line = capsys.readouterr().err.strip().splitlines()[-1]
+        assert "No space left on device" in line, line
+        assert not out.exists()
+        assert not [p for p in small.iterdir() if p.name.startswith(".run.")]  # no temporary
+        subprocess.run(["mount", "-o", "remount,size=16m", str(small)], check=True)
+        assert main(argv) == 0
+        assert (out / "run.json").is_file()

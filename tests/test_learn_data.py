@@ -110,10 +110,14 @@ def test_mirroring_swaps_left_and_right() -> None:
 
 def test_loso_tables_use_the_folds_own_classes(tmp_path) -> None:
     path = make_table(tmp_path, {"0": 6, "1": 4})
-    columns = {"class_t_f0": 0, "class_r_f0": 1, "class_t_f1": 4, "class_r_f1": 3}
-    _rewrite(path, lambda t: [t.__setitem__(c, v) for c, v in columns.items()])
+    # fold 1's classes: the table's own shifted by one (t) and two (r), every class present
+    shifts = {"class_t_f0": ("class_t", 0), "class_r_f0": ("class_r", 0),
+              "class_t_f1": ("class_t", 1), "class_r_f1": ("class_r", 2)}  # fmt: skip
+    _rewrite(path, lambda t: [t.__setitem__(c, (t[src] + k) % 5) for c, (src, k) in shifts.items()])
+    rows = pd.read_csv(path)
     splits = load_splits(path, K=5, fold=1)
-    assert set(splits.train.class_t) == {4} and set(splits.val.class_r) == {3}
+    assert list(splits.train.class_t) == list((rows.class_t[rows.split != 1] + 1) % 5)
+    assert list(splits.val.class_r) == list((rows.class_r[rows.split == 1] + 2) % 5)
     with pytest.raises(DatasetError, match=r"no fold 2 in this table"):
         load_splits(path, K=5, fold=2)
 

@@ -283,6 +283,10 @@ def build_sequence(
         out = np.lib.format.open_memmap(
             tmp, mode="w+", dtype=np.uint8, shape=(len(sources), 2, height, width)
         )
+        # The new file is sparse: on a full disk, writing its pages kills the process with
+        # SIGBUS (no message, a temporary left behind). Claim the blocks now: ENOSPC instead.
+        with open(tmp, "r+b") as fh:
+            os.posix_fallocate(fh.fileno(), 0, os.fstat(fh.fileno()).st_size)
         for i, key in enumerate(keys):
             j = reusable.get(json.dumps(key))
             if j is None:
