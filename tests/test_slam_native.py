@@ -187,9 +187,10 @@ def test_missing_and_unequal_images_are_refused(scene: Path, tmp_path: Path) -> 
 def test_unreadable_image_fails_the_run(scene: Path, vocabulary: Path, tmp_path: Path) -> None:
     seq = copy_scene(scene, tmp_path)
     (seq / "image_0" / "000004.png").write_bytes(b"not a png")
-    with pytest.raises(SlamError, match=r"code 2(.|\n)*000004.png: cannot read as an image"):
+    # named before ORB-SLAM3 starts (slamperf.frames), no run and no failed-run log
+    with pytest.raises(KittiFormatError, match=r"000004.png: not a PNG image \(9 bytes\)"):
         run_slam("orbslam3", seq, tmp_path / "run", options={"vocabulary": str(vocabulary)})
-    assert not (tmp_path / "run").exists()
+    assert not (tmp_path / "run").exists() and not (tmp_path / "run.failed-log.txt").exists()
 
 
 def test_malformed_vocabulary_never_reaches_the_core(scene: Path, tmp_path: Path) -> None:

@@ -42,19 +42,29 @@ def _fake_kitti(root: Path, seqs: list[str] = PAPER_SEQS) -> Path:
     return root
 
 
-def _snakemake(*args: str, repo: Path = REPO) -> subprocess.CompletedProcess[str]:
+def _snakemake(
+    *args: str, repo: Path = REPO, workdir: Path | None = None
+) -> subprocess.CompletedProcess[str]:
     """Snakemake on ``repo``'s Snakefile in a fresh, empty working directory.
 
     Never in the checkout: after ``make demo`` its results/ holds finished outputs, which
     would drop their jobs from the plan (and a run would write there). The working directory
     sees the configs and the SLURM template through links, read-only as the rules use them.
     """
+    if workdir is not None:  # the caller reads what the dry run wrote (resolved configs)
+        workdir.mkdir(parents=True, exist_ok=True)
+        return _snakemake_in(str(workdir), args, repo)
     with tempfile.TemporaryDirectory(prefix="slamperf-workflow-") as work:
-        for name in ("configs", "slurm"):
+        return _snakemake_in(work, args, repo)
+
+
+def _snakemake_in(work: str, args: tuple[str, ...], repo: Path) -> subprocess.CompletedProcess[str]:
+    for name in ("configs", "slurm"):
+        if not (Path(work) / name).exists():
             (Path(work) / name).symlink_to(repo / name)
-        cmd = [str(SNAKEMAKE), "--nolock", "--snakefile", str(repo / "Snakefile"),
-               "--directory", work, *args]  # fmt: skip
-        return subprocess.run(cmd, cwd=work, capture_output=True, text=True, timeout=300)
+    cmd = [str(SNAKEMAKE), "--nolock", "--snakefile", str(repo / "Snakefile"),
+           "--directory", work, *args]  # fmt: skip
+    return subprocess.run(cmd, cwd=work, capture_output=True, text=True, timeout=300)
 
 
 def _job_counts(output: str) -> dict[str, int]:
@@ -374,7 +384,7 @@ def test_figures_for_agrees_with_the_figure_builder(tmp_path: Path) -> None:
 
 
 def test_layered_configfiles_and_config_reach_every_stage_as_one_resolved_file(
-    tmp_path: Path,
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """`--configfile demo.yaml overrides.yaml`: every stage gets the merged config.
 
@@ -383,9 +393,10 @@ def test_layered_configfiles_and_config_reach_every_stage_as_one_resolved_file(
     overrides = tmp_path / "overrides.yaml"
     overrides.write_text("study: {name: layered-test}\ntrain: {epochs: 2}\n")
     layered = ("--configfile", str(REPO / "configs/demo.yaml"), str(overrides))
-    done = _snakemake("-n", "-p", *layered, "--config", "grid={executor: array}")
+    work = tmp_path / "work"
+    done = _snakemake("-n", "-p", *layered, "--config", "grid={executor: array}", workdir=work)
     assert done.returncode == 0, done.stderr + done.stdout
-    resolved = REPO / "results/config/layered-test.yaml"
+    resolved = work / "results/config/layered-test.yaml"
     config = read_yaml(resolved)
     demo_batch = read_yaml(REPO / "configs/demo.yaml")["train"]["batch_size"]
     assert config["train"]["epochs"] == 2 and config["train"]["batch_size"] == demo_batch  # both
@@ -407,12 +418,12 @@ def test_layered_configfiles_and_config_reach_every_stage_as_one_resolved_file(
     from slamperf.cli import main
     from slamperf.grid.manifest import read_manifest
 
+    monkeypatch.chdir(work)  # the rule's relative paths, as Snakemake runs it
     assert main(["grid", "expand", *flags]) == 0
     rows = read_manifest(out).rows
     plan = wf.plan_study(config)
     assert {r.id for r in rows} == {p.id for p in plan.points} and len(rows) == 2
     assert all(r.load_config()["train"]["epochs"] == 2 for r in rows)
-    resolved.unlink()
 
 
 def test_a_bad_value_from_the_command_line_is_blamed_on_it(tmp_path: Path) -> None:
