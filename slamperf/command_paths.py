@@ -230,28 +230,38 @@ COMMAND_PATHS: dict[str, Paths] = {
     "grid images": Paths(values=_v("rest")),
     "grid summary": Paths(values=_v("rest")),
     "slam images": Paths(outputs={"out": "image check JSON"}, values=_v("runtime image")),
-    "mlflow summary": Paths({"figures": _paths}, {"out": "study summary"}, values=_v("study uri")),
+    # the URI is only printed (how to open the UI), never opened
+    "mlflow summary": Paths(
+        {"figures": _paths, "grid_done": _paths},
+        {"out": "study summary"},
+        values=_v("study tracking_uri"),
+    ),
+    "grid launch": Paths(
+        {"manifest": _paths},
+        stores={"tracking_uri": Store(creates=False)},
+        values=_v("experiment_id"),
+    ),
     "mlflow init": Paths(
         outputs={"artifact_location": "artifact store"},
-        stores={"uri": Store(creates=True, default=True)},
+        stores={"tracking_uri": Store(creates=True, default=True)},
         values=_v("experiment"),
     ),
     "mlflow serve": Paths(
         outputs={"artifacts": "artifact store"},
-        stores={"backend_store_uri": Store(creates=True, default=True)},
+        stores={"tracking_uri": Store(creates=True, default=True)},
         values=_v("host port workers ui"),
         bounds={"port": Bound(0, 65535), "workers": COUNT},
     ),
     "mlflow merge": Paths(stores={"sources": Store(creates=False), "into": Store(creates=True)}),
     "mlflow launch": Paths(
         {"grid_file": _paths},
-        stores={"uri": Store(creates=False, default=True)},
+        stores={"tracking_uri": Store(creates=False, default=True)},
         values=_v("experiment_id name tag"),
     ),
     "figures": Paths(
         outputs={"out": "figures"},
-        stores={"uri": Store(creates=False, default=True)},
-        values=_v("experiment split only where"),
+        stores={"tracking_uri": Store(creates=False, default=True)},
+        values=_v("experiment split only where final_freeze"),
     ),
     "predict": Paths(
         {"model": _paths, "sequence": _paths, **_TABLE},

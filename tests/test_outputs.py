@@ -30,7 +30,7 @@ from tests.slam_scene import write_sequence
 #: a value for every required non-path flag (what a user would type)
 SAMPLES = {
     "backend": "replay", "size": "64x208", "format": "onnx", "experiment": "study",
-    "experiment_id": "1", "study": "demo", "uri": "sqlite:///x.db", "runtime": "native",
+    "experiment_id": "1", "study": "demo", "tracking_uri": "sqlite:///x.db", "runtime": "native",
     "arch": "alexnet",
 }  # fmt: skip
 _IGNORED = {"help", "version", "verbose", "func"}
@@ -56,8 +56,13 @@ def _leaves() -> list[tuple[str, argparse.ArgumentParser]]:
 LEAVES = dict(_leaves())
 
 
+def _retired(dest: str) -> bool:
+    """A retired spelling (slamperf.flags): refused with a hint, its value never used."""
+    return dest.startswith("retired_")
+
+
 def _dests(parser: argparse.ArgumentParser) -> set[str]:
-    return {a.dest for a in parser._actions if a.dest not in _IGNORED}
+    return {a.dest for a in parser._actions if a.dest not in _IGNORED and not _retired(a.dest)}
 
 
 def test_every_command_and_flag_is_classified() -> None:
@@ -84,7 +89,7 @@ def _argv(
     for action in LEAVES[name]._actions:
         dest = action.dest
         wanted = dest in given or dest in spec.stores or action.required
-        if dest in _IGNORED or not (wanted or not action.option_strings):
+        if dest in _IGNORED or _retired(dest) or not (wanted or not action.option_strings):
             continue
         if dest in given:
             value = given[dest]
@@ -206,7 +211,10 @@ def _torch_zip(path: Path, names: list[str]) -> None:
 
 
 def _mlflow_store(path: Path) -> None:
-    assert main(["mlflow", "init", "--uri", f"sqlite:///{path}", "--experiment", "study"]) == 0
+    assert (
+        main(["mlflow", "init", "--tracking-uri", f"sqlite:///{path}", "--experiment", "study"])
+        == 0
+    )
 
 
 #: one existing output of each kind, as the stage that makes it lays it out (docs/design.md)
@@ -364,7 +372,7 @@ def test_read_only_commands_never_create_a_store(command: str, tmp_path: Path, c
     db = tmp_path / "missing.db"
     uri = f"sqlite:///{db}"
     argv = {
-        "figures": ["figures", "--experiment", "s", "--out", str(tmp_path / "f"), "--uri", uri],
+        "figures": ["figures", "--experiment", "s", "--out", str(tmp_path / "f"), "--tracking-uri", uri],
         "evaluate": ["evaluate", str(tmp_path / "run"), "--out", str(tmp_path / "e"),
                      "--tracking-uri", uri, "--experiment", "s"],
         "mlflow merge": ["mlflow", "merge", str(db), "--into", str(tmp_path / "into.db")],
@@ -393,8 +401,16 @@ def test_a_file_that_is_not_an_mlflow_store_is_one_line(
     before = db.read_bytes()
     uri = f"sqlite:///{db}"
     argv = {
-        "figures": ["figures", "--experiment", "s", "--out", str(tmp_path / "f"), "--uri", uri],
-        "mlflow init": ["mlflow", "init", "--uri", uri, "--experiment", "s"],
+        "figures": [
+            "figures",
+            "--experiment",
+            "s",
+            "--out",
+            str(tmp_path / "f"),
+            "--tracking-uri",
+            uri,
+        ],
+        "mlflow init": ["mlflow", "init", "--tracking-uri", uri, "--experiment", "s"],
         "mlflow merge": ["mlflow", "merge", str(db), "--into", str(tmp_path / "into.db")],
     }[command]
     _refused(argv, capsys, db)
@@ -402,7 +418,9 @@ def test_a_file_that_is_not_an_mlflow_store_is_one_line(
 
 
 def test_unknown_uri_scheme_is_one_line(capsys) -> None:
-    _refused(["mlflow", "init", "--uri", "foo://bar", "--experiment", "s"], capsys, "foo://bar")
+    _refused(
+        ["mlflow", "init", "--tracking-uri", "foo://bar", "--experiment", "s"], capsys, "foo://bar"
+    )
 
 
 def _cli(*argv: str, **env: str) -> subprocess.CompletedProcess[str]:
@@ -427,12 +445,12 @@ def test_a_store_that_fails_inside_mlflow_is_one_line(tmp_path: Path) -> None:
     with sqlite3.connect(db) as con:
         con.execute("DROP TABLE experiment_tags")
     proc = _cli("figures", "--experiment", "study", "--out", str(tmp_path / "f"),
-                "--uri", f"sqlite:///{db}")  # fmt: skip
+                "--tracking-uri", f"sqlite:///{db}")  # fmt: skip
     _one_error_line(proc, f"tracking store sqlite:///{db}", "no such table: experiment_tags")
 
 
 def test_an_unreachable_server_is_one_line(tmp_path: Path) -> None:
-    proc = _cli("figures", "--experiment", "s", "--out", str(tmp_path / "f"), "--uri",
+    proc = _cli("figures", "--experiment", "s", "--out", str(tmp_path / "f"), "--tracking-uri",
                 "http://127.0.0.1:9", MLFLOW_HTTP_REQUEST_MAX_RETRIES="0",
                 MLFLOW_HTTP_REQUEST_TIMEOUT="5")  # fmt: skip
     _one_error_line(proc, "tracking store http://127.0.0.1:9", "Connection refused")
