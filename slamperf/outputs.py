@@ -160,6 +160,12 @@ def _is_cache(path: Path) -> bool:
     return any((child / "manifest.json").is_file() for child in path.iterdir())
 
 
+def _only_logs(path: Path) -> bool:
+    """Log files only: SLURM's ``<job>_<task>.out`` beside the workflow's own ``*.log``."""
+    files = [child for child in path.iterdir() if not child.is_dir()]
+    return bool(files) and all(child.suffix in (".out", ".err", ".log") for child in files)
+
+
 def _is_artifact_store(path: Path) -> bool:
     return all(child.is_dir() for child in path.iterdir())
 
@@ -193,7 +199,7 @@ _KINDS = (
     Kind("evaluation", True, _has("evaluation.json")),
     Kind("label plots", True, _children(r".+_(errors|hist)\.(png|pdf)")),
     Kind("figures", True, _has("results.csv", "results.md")),
-    Kind("grid logs", True, _children(r"\d+_\d+\.out")),
+    Kind("grid logs", True, _only_logs),
     Kind("artifact store", True, _is_artifact_store),
 )
 KINDS: dict[str, Kind] = {k.name: k for k in _KINDS}

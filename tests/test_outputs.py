@@ -24,6 +24,7 @@ import pytest
 from slamperf import kitti
 from slamperf.cli import COMMANDS, build_parser, main
 from slamperf.command_paths import COMMAND_PATHS, leaf
+from slamperf.errors import OutputError
 from slamperf.outputs import KINDS
 from tests.slam_scene import write_sequence
 
@@ -506,3 +507,19 @@ def test_numbers_out_of_range_are_one_line_usage_errors(
     lines = capsys.readouterr().err.strip().splitlines()
     flag = _action(name, dest).option_strings[0]
     assert len(lines) == 1 and f"argument {flag}: " in lines[0] and value in lines[0], lines
+
+
+def test_grid_submit_logs_beside_the_workflows_own_logs(tmp_path: Path) -> None:
+    """The workflow's rules log into the folder the array's SLURM logs go (grid.smk)."""
+    from slamperf.command_paths import check_command
+
+    logs = tmp_path / "logs" / "grid"
+    logs.mkdir(parents=True)
+    for name in ("expand.log", "launch.log", "submit.log"):
+        (logs / name).write_text("")
+    argv = ["grid", "submit", str(tmp_path / "manifest.csv"), "--log-dir", str(logs)]
+    parser = build_parser(argv)
+    check_command(parser, parser.parse_args(argv))  # raises when refused
+    (logs / "notes.md").write_text("mine\n")
+    with pytest.raises(OutputError, match="not a grid logs directory made by slamperf"):
+        check_command(parser, parser.parse_args(argv))
