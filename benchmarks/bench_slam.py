@@ -159,7 +159,10 @@ def bench_sequence(
         options = options_of[backend]
         native_runtime = Runtime.NATIVE if backend in NATIVE else Runtime.PODMAN
         out = tmp / f"{label}-{backend}-{native_runtime.value}"
-        native = run_slam(backend, seq_dir, out, runtime=native_runtime, options=options)
+        # min_coverage 0: a system that loses track for good is measured, not refused
+        native = run_slam(
+            backend, seq_dir, out, runtime=native_runtime, options=options, min_coverage=0.0
+        )
         figures[f"{label}.{backend}.frames_per_s"] = native["frames_per_s"]
         figures[f"{label}.{backend}.processing_frames_per_s"] = native["processing_frames_per_s"]
         for key, value in accuracy(out, seq, FAMILIES[backend]).items():
