@@ -17,6 +17,10 @@ slam:
   timeout_s: 1800  # A-LOAM in lock step: ~3 scans/s here (docker/README.md)
   cpus: 2
   memory: 4g
+  # ORB-SLAM2 loses track for good in a hard stretch of 00 and 02 (it starts no new map
+  # once its map has > 5 keyframes; docker/README.md): keep those runs, their lost frames
+  # get no label, as the paper's own lost frames did
+  min_coverage: 0.1
 labels:
   delta: 1
   classes: 5
