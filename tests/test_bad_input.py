@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from learn_tables import make_table, tiny_config
 
 from slamperf import kitti
 from slamperf.cli import main
-from tests.learn_tables import make_table, tiny_config
 
 
 def _one_line(capsys: pytest.CaptureFixture[str], *names: object) -> str:
@@ -142,9 +142,9 @@ def test_a_full_file_system_during_synth(tmp_path: Path, capsys) -> None:
 def stereo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     """A rendered 4-frame sequence and a DBoW2 vocabulary built from it."""
     import cv2
+    from slam_scene import write_sequence
 
     from slamperf.slam.vocabulary import build_vocabulary, orb_descriptors
-    from tests.slam_scene import write_sequence
 
     root = tmp_path_factory.mktemp("stereo")
     seq = write_sequence(root / "root", 4)
@@ -211,8 +211,7 @@ def test_a_lidar_only_sequence_runs_labels_and_is_refused_by_image_stages(
     import shutil
 
     from scipy.spatial.transform import Rotation
-
-    from tests.slam_scene import write_sequence
+    from slam_scene import write_sequence
 
     seq = write_sequence(tmp_path / "root", 12)
     shutil.rmtree(seq / "image_0")

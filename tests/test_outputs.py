@@ -20,13 +20,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from slam_scene import write_sequence
 
 from slamperf import kitti
 from slamperf.cli import COMMANDS, build_parser, main
 from slamperf.command_paths import COMMAND_PATHS, leaf
 from slamperf.errors import OutputError
 from slamperf.outputs import KINDS
-from tests.slam_scene import write_sequence
 
 #: a value for every required non-path flag (what a user would type)
 SAMPLES = {
