@@ -329,7 +329,8 @@ def test_layers_merge_as_snakemake_merges_them(tmp_path: Path) -> None:
     update_config(want, override)  # Snakemake's own merge, the reference
     assert config.merged(layers[0].data, layers[1].data) == want
     resolved = config.resolve_study(layers)
-    assert resolved["train"]["epochs"] == 3 and resolved["train"]["batch_size"] == 8
+    demo_batch = config.read_yaml(layers[0].source)["train"]["batch_size"]
+    assert resolved["train"]["epochs"] == 3 and resolved["train"]["batch_size"] == demo_batch
     assert resolved["train"]["model"]["input_size"] == [32, 96]
     assert resolved["train"]["model"]["arch"] == "alexnet"  # from demo.yaml, under the override
     assert resolved["slam"]["backends"] == ["orbslam3", "kiss-icp"]
