@@ -28,7 +28,7 @@ ENV VIRTUAL_ENV=/opt/venv PATH=/opt/venv/bin:$PATH PIP_DISABLE_PIP_VERSION_CHECK
 ARG PIP_CERT=/run/host-ca.crt
 RUN python3 -m venv /opt/venv \
     && if [ -r "$PIP_CERT" ]; then export PIP_CERT; else unset PIP_CERT; fi \
-    && pip install "numpy>=1.26" "scipy>=1.11" "pandas>=2.1" "pyyaml>=6" "tqdm>=4.66" \
+    && pip install "numpy>=1.26" "scipy>=1.11" "pandas>=2.1" "pyyaml>=6" "tqdm>=4.66" "jsonschema>=4.18" \
         "opencv-python-headless>=4.8" "pyorbslam3>=0.1.1" "kiss-icp>=1.0" "setuptools>=68"
 
 COPY pyproject.toml README.md /src/
