@@ -178,7 +178,9 @@ def test_checkpoint_of_another_model_is_refused_before_training(reference, tmp_p
         TrainingError, match=r"checkpoint has arch='alexnet' but the config asks for 'resnet18'"
     ):
         train({**config, "model": model}, run, resume=True)
-    with pytest.raises(TrainingError, match=r"checkpoint has K=5 but the config asks for 6"):
+    # K=6 on this 5-class table: since the table check runs first (fewer distinct classes
+    # than declared is an error), that check refuses it, still before anything is written
+    with pytest.raises(DatasetError, match=r"5 distinct class\(es\) .* expected all 6 \(K=6\)"):
         train({"labels": {"classes": 6}, "train": config}, run, resume=True)
     assert (run / "checkpoint.pt").stat().st_mtime_ns == before
     assert sorted(p.name for p in run.iterdir()) == ["checkpoint.pt"]
