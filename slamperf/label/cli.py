@@ -93,17 +93,24 @@ def cmd_rpe(args: argparse.Namespace) -> int:
     return 0
 
 
+def _report_written(
+    table: pd.DataFrame, sidecar: dict[str, Any], plots: Path | None, out: Path
+) -> None:
+    """What ``label build`` and ``split`` both print: the split, the plots they drew, the table."""
+    _print_split(sidecar)
+    if plots:
+        for path in plot_label_set(table, sidecar, plots, Path(out).stem):
+            print(f"wrote {path}")
+    print(f"wrote {out}")
+
+
 def cmd_build(args: argparse.Namespace) -> int:
     """slamperf label build: sequences root + SLAM runs → dataset table + sidecar."""
     cfg = load_label_config(args.config)
     runs = [_parse_run(text) for text in args.run]
     table, sidecar = build_table(args.root, runs, cfg, args.out)
     print(f"{len(table)} labelled frames from {len(runs)} run(s)")
-    _print_split(sidecar)
-    if args.plots:
-        for path in plot_label_set(table, sidecar, args.plots, Path(args.out).stem):
-            print(f"wrote {path}")
-    print(f"wrote {args.out}")
+    _report_written(table, sidecar, args.plots, args.out)
     return 0
 
 
@@ -119,11 +126,7 @@ def cmd_split(args: argparse.Namespace) -> int:
     """slamperf split: re-split an existing table under another label config."""
     cfg = load_label_config(args.config)
     table, sidecar = resplit_table(args.table, cfg, args.out)
-    _print_split(sidecar)
-    if args.plots:
-        for path in plot_label_set(table, sidecar, args.plots, Path(args.out).stem):
-            print(f"wrote {path}")
-    print(f"wrote {args.out}")
+    _report_written(table, sidecar, args.plots, args.out)
     return 0
 
 
