@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from slam_images import build_image
 from slam_scene import write_sequence
 
 from slamperf import kitti
@@ -130,15 +131,7 @@ def test_missing_image_and_container_only_backend(scene, tmp_path) -> None:
 @pytest.fixture(scope="module")
 def project_image() -> str:
     """The top-level Dockerfile's image, as `make images` builds it (skipped when up to date)."""
-    start = time.monotonic()
-    proc = subprocess.run(
-        ["bash", str(REPO / "docker" / "build.sh"), "project"],
-        capture_output=True,
-        text=True,
-        timeout=1500,
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    print(f"project image ready in {time.monotonic() - start:.0f} s")
+    build_image("project")
     return PROJECT_IMAGE
 
 

@@ -10,12 +10,11 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from slam_images import build_image
 
 from slamperf import kitti
 from slamperf.cli import main
@@ -35,15 +34,7 @@ N_SYNTH = 150
 def loam_image() -> str:
     """The A-LOAM image, as `make images` builds it (skipped when up to date; from scratch
     ~16 min on a loaded 2-core machine, docker/README.md)."""
-    start = time.monotonic()
-    proc = subprocess.run(
-        ["bash", str(REPO / "docker" / "build.sh"), "loam"],
-        capture_output=True,
-        text=True,
-        timeout=2400,
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    print(f"A-LOAM image ready in {time.monotonic() - start:.0f} s")
+    build_image("loam")
     return IMAGE
 
 

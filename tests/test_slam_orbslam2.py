@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 import pandas as pd
 import pytest
+from slam_images import build_image
 
 from slamperf import kitti
 from slamperf.errors import SlamError
@@ -46,11 +47,7 @@ CAMERA_CONDITIONS = [c.value for c in Condition if c not in LIDAR_CONDITIONS]
 @pytest.fixture(scope="module")
 def image() -> str:
     """The ORB-SLAM2 image, (re)built only when its build files changed (docker/build.sh)."""
-    proc = subprocess.run(
-        ["bash", str(REPO / "docker" / "build.sh"), "orbslam2"],
-        capture_output=True, text=True, timeout=3600,
-    )  # fmt: skip
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    build_image("orbslam2")
     return IMAGE
 
 
