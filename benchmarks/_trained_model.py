@@ -7,7 +7,7 @@ exists (every step writes atomically, so a present output is a complete one):
 
     slamperf synth (4 sequences x 240 frames) -> slamperf slam vocabulary
     -> slamperf slam run --backend orbslam3 (each sequence) -> slamperf label build
-    (sequence split, 03 held out for validation) -> slamperf.learn.train.train
+    (sequence split, 03 held out for validation) -> slamperf.train.train.train
     (AlexNet at the default input size, all layers, from scratch: no ImageNet weights offline)
 
 Everything lands in ``results/bench/latency_model/`` (``world/``, ``voc.txt``, ``runs/``,
@@ -31,7 +31,7 @@ import yaml
 
 from slamperf.atomic import write_text
 from slamperf.cli import main as slamperf
-from slamperf.learn.train import train
+from slamperf.train.train import train
 
 ROOT = Path(__file__).resolve().parents[1] / "results" / "bench" / "latency_model"
 SEQUENCES = ("00", "01", "02", "03")

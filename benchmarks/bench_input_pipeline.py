@@ -1,7 +1,7 @@
 """Training input: samples/s of the preprocessing cache vs a Dataset that decodes per item.
 
 Both sides run in this one process at the same input size and batch size through the same
-DataLoader settings: the naive side is :class:`slamperf.learn.data.StereoDataset` (decode
+DataLoader settings: the naive side is :class:`slamperf.train.data.StereoDataset` (decode
 both PNGs and resize per item), the cached side
 :class:`slamperf.cache.dataset.CachedStereoDataset` (memory-mapped uint8 rows). Images are
 the real KITTI frames of ../shared/data/kitti/sequences/07 (1226x370, read in place; frame
@@ -31,7 +31,7 @@ from _common import default_size, write_result  # noqa: E402
 from slamperf.cache.cache import PreprocessParams, build_cache, parse_size  # noqa: E402
 from slamperf.cache.dataset import CachedStereoDataset  # noqa: E402
 from slamperf.label.table import read_rows  # noqa: E402
-from slamperf.learn.data import StereoDataset  # noqa: E402
+from slamperf.train.data import StereoDataset  # noqa: E402
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti" / "sequences" / "07"
 

@@ -3,7 +3,7 @@ and what each quantised variant costs in validation metrics, on a really trained
 
 End to end as a robot's process sees it: two uint8 frames at camera resolution in (real
 KITTI 07 frames, frame i+1 standing in for the right image), (2, K) probabilities out
-(:meth:`slamperf.infer.predictor.Predictor.predict`, resize included), one thread
+(:meth:`slamperf.predict.predictor.Predictor.predict`, resize included), one thread
 everywhere (torch, ONNX Runtime intra-op, OpenCV). Variants are timed round-robin, one
 frame each per round, so load on this shared machine hits them alike; the load average is
 recorded before and after. Targets at the default input size: median < 15 ms, p99 < 25 ms.
@@ -12,8 +12,8 @@ The model: ``--model RUN --table TABLE`` (a user's run and the table whose val s
 judges quantisation), else the default model trained here once on ORB-SLAM3 labels of
 synthetic sequences (``_trained_model.py``, cached in ``results/bench/latency_model/``).
 Each quantised variant is compared with fp32 of its backend on the val split
-(:func:`slamperf.infer.quantize.compare`): per head accuracy, macro-F1 and kappa, argmax
-agreement, max |delta prob|, and the verdict of :data:`slamperf.infer.quantize.RULE`;
+(:func:`slamperf.predict.quantize.compare`): per head accuracy, macro-F1 and kappa, argmax
+agreement, max |delta prob|, and the verdict of :data:`slamperf.predict.quantize.RULE`;
 ``auto_choice`` is what ``slamperf export --precision auto`` picks by that rule.
 
     .venv/bin/python benchmarks/bench_latency.py [--rounds 300] [--also-sizes 96x320]
@@ -39,20 +39,20 @@ from _common import default_size, write_result  # noqa: E402
 from _trained_model import ROOT, trained_run  # noqa: E402
 
 from slamperf.cache.cache import PreprocessParams, build_cache, parse_size  # noqa: E402
-from slamperf.infer import quantize  # noqa: E402
-from slamperf.infer.export import ExportFormat  # noqa: E402
-from slamperf.infer.model_io import ModelInfo, load_trained  # noqa: E402
-from slamperf.infer.predictor import InferenceBackend, Precision, Predictor  # noqa: E402
-from slamperf.infer.release import (  # noqa: E402
+from slamperf.predict import quantize  # noqa: E402
+from slamperf.predict.export import ExportFormat  # noqa: E402
+from slamperf.predict.model_io import ModelInfo, load_trained  # noqa: E402
+from slamperf.predict.predictor import InferenceBackend, Precision, Predictor  # noqa: E402
+from slamperf.predict.release import (  # noqa: E402
     AUTO_ORDER,
     ExportPrecision,
     build_variant,
     choose,
     labelled_splits,
 )
-from slamperf.learn import checkpoint  # noqa: E402
-from slamperf.learn.config import Arch, Conv1Init, Formulation  # noqa: E402
-from slamperf.learn.model import build_model  # noqa: E402
+from slamperf.train import checkpoint  # noqa: E402
+from slamperf.train.config import Arch, Conv1Init, Formulation  # noqa: E402
+from slamperf.train.model import build_model  # noqa: E402
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti" / "sequences" / "07"
 VARIANTS = (

@@ -1,6 +1,6 @@
 """Training step time at the default input size, and the share of it spent waiting for data.
 
-Runs the real training loop (:func:`slamperf.learn.profile.profile_training`, what
+Runs the real training loop (:func:`slamperf.train.profile.profile_training`, what
 ``slamperf train --profile-steps N`` runs) on the train section's defaults (AlexNet, K=5,
 ``+conv5`` freezing stage of epoch 0, SGD, batch 32, ``model.input_size``) except
 ``pretrained: false`` (offline; weights do not change the timing). Twice in this one
@@ -28,7 +28,7 @@ from _common import default_size, write_result  # noqa: E402
 from bench_input_pipeline import kitti_like_table  # noqa: E402
 
 from slamperf.cache.cache import PreprocessParams, build_cache, parse_size  # noqa: E402
-from slamperf.learn.profile import profile_training  # noqa: E402
+from slamperf.train.profile import profile_training  # noqa: E402
 
 KEPT = ("step_s", "samples_per_s", "data_wait_s", "compute_s", "data_wait_share",
         "gpu_peak_memory_mb", "steps", "samples")  # fmt: skip

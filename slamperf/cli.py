@@ -47,14 +47,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "label": ("slamperf.label.cli", "per-frame RPE labels and the dataset table"),
     "split": ("slamperf.label.cli", "re-split an existing label table"),
     "cache": ("slamperf.cache.cli", "preprocessing cache of resized stereo pairs"),
-    "train": ("slamperf.learn.cli", "train the stereo CNN on a label table"),
+    "train": ("slamperf.train.cli", "train the stereo CNN on a label table"),
     "evaluate": ("slamperf.evaluate.cli", "evaluate a finished training run on held-out data"),
-    "weights": ("slamperf.learn.cli", "pretrained ImageNet weights (torch hub cache)"),
+    "weights": ("slamperf.train.cli", "pretrained ImageNet weights (torch hub cache)"),
     "grid": ("slamperf.grid.cli", "training grids as SLURM array jobs"),
     "mlflow": ("slamperf.tracking.cli", "MLflow store: init, serve, merge, launch, summary"),
     "figures": ("slamperf.tracking.cli", "rebuild the paper's figures from MLflow"),
-    "predict": ("slamperf.infer.cli", "online per-frame prediction on a sequence"),
-    "export": ("slamperf.infer.cli", "export a trained model to TorchScript or ONNX"),
+    "predict": ("slamperf.predict.cli", "online per-frame prediction on a sequence"),
+    "export": ("slamperf.predict.cli", "export a trained model to TorchScript or ONNX"),
 }
 
 

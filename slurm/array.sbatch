@@ -7,7 +7,7 @@
 # --requeue: a preempted or node-failed task goes back to the queue and resumes from its
 #   checkpoint into the same MLflow run (found by config hash).
 # --signal=B:USR1@120: 120 s before the time limit the task gets SIGUSR1, checkpoints,
-#   calls `scontrol requeue` on itself and exits 75 (slamperf.learn.train.REQUEUE_EXIT_CODE).
+#   calls `scontrol requeue` on itself and exits 75 (slamperf.train.train.REQUEUE_EXIT_CODE).
 # --open-mode=append: every attempt of a task appends to the same log file.
 #
 # Resources (--time, --mem, --cpus-per-task, --gpus-per-node, --partition, --account) come

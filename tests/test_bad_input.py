@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from learn_tables import make_table, tiny_config
+from train_tables import make_table, tiny_config
 
 from slamperf import kitti
 from slamperf.cli import main

@@ -1,4 +1,4 @@
-"""Preprocessing cache: same pixels as the learn Dataset, partial rebuilds, refusals."""
+"""Preprocessing cache: same pixels as the training Dataset, partial rebuilds, refusals."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
-from infer_tables import SMALL, make_table, write_pair
+from predict_tables import SMALL, make_table, write_pair
 from torch.utils.data import DataLoader
 
 from slamperf.cache import cache as cache_mod
@@ -17,7 +17,7 @@ from slamperf.cache.cache import Interpolation, PreprocessParams, build_cache, p
 from slamperf.cache.dataset import CachedStereoDataset
 from slamperf.errors import DatasetError
 from slamperf.label.table import read_rows
-from slamperf.learn.data import StereoDataset, load_pair
+from slamperf.train.data import StereoDataset, load_pair
 
 PARAMS = PreprocessParams(SMALL)
 

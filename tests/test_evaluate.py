@@ -13,18 +13,18 @@ import shutil
 import numpy as np
 import pandas as pd
 import pytest
-from learn_tables import make_table, tiny_config
 from mlflow import MlflowClient
+from train_tables import make_table, tiny_config
 
 from slamperf.cli import main
 from slamperf.errors import TrackingError, TrainingError
 from slamperf.evaluate.evaluate import evaluate_run
-from slamperf.learn import checkpoint
-from slamperf.learn.observer import EvaluationObserver
-from slamperf.learn.train import train
 from slamperf.tracking.observer import MlflowObserver
 from slamperf.tracking.runs import find_training_run
 from slamperf.tracking.store import init_store, sqlite_uri
+from slamperf.train import checkpoint
+from slamperf.train.observer import EvaluationObserver
+from slamperf.train.train import train
 
 METRICS = ("accuracy", "macro_f1", "kappa", "mae", "spearman")
 

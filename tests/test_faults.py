@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 import yaml
-from learn_tables import make_table, tiny_config
+from train_tables import make_table, tiny_config
 
 from slamperf.cli import main
 

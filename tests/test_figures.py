@@ -2,7 +2,7 @@
 
 The stores hold runs tagged exactly as the paper grid's tasks tag them: the points of
 configs/experiments/paper.yaml expanded against configs/kitti.yaml, tags from
-``slamperf.learn.task.run_tags``.
+``slamperf.train.task.run_tags``.
 """
 
 from __future__ import annotations
@@ -20,10 +20,10 @@ from slamperf.config import read_yaml, study_config
 from slamperf.errors import TrackingError
 from slamperf.grid.expand import expand_grid, grid_spec
 from slamperf.grid.manifest import ManifestRow
-from slamperf.learn.task import run_tags
 from slamperf.tracking.figures import build_figures
 from slamperf.tracking.observer import MlflowObserver
 from slamperf.tracking.store import init_store
+from slamperf.train.task import run_tags
 
 REPO = Path(__file__).resolve().parents[1]
 FREEZES = ("+conv5", "+fc-all", "+fc-last", "new-only")

@@ -230,8 +230,8 @@ def test_task_observer_logs_label_plots_and_slam_run_json(tmp_path: Path, tmp_pa
     from test_tracking_support import migrated_template, store_copy, write_sidecar
 
     from slamperf.grid.manifest import ManifestRow
-    from slamperf.learn.task import TrackingTarget, _observer, label_inputs
     from slamperf.tracking.store import init_store
+    from slamperf.train.task import TrackingTarget, _observer, label_inputs
 
     backend = tmp_path / "labels" / "orbslam2"
     (backend / "plots").mkdir(parents=True)

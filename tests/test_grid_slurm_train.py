@@ -1,7 +1,7 @@
 """A real training grid through SLURM: SIGTERM mid-training → requeue → same MLflow run.
 
 The task is the project's own ``slurm/array.sbatch`` running ``slamperf train --manifest``
-(training from slamperf.learn, logging through slamperf.tracking), on a tiny label table.
+(training from slamperf.train, logging through slamperf.tracking), on a tiny label table.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
-from learn_tables import make_table, tiny_config
+from train_tables import make_table, tiny_config
 
 from slamperf.grid.expand import GridSpec, expand_grid
 from slamperf.grid.manifest import read_manifest, write_manifest

@@ -5,7 +5,7 @@ but are dependencies all the same) with :mod:`ast`, maps each module to its pack
 (``slamperf.label.table`` -> ``label``; a top-level module is its own package) and checks the
 package graph against :data:`LAYERS`. A package may import its own layer and the ones below.
 
-Why tracking sits below learn: training (``slamperf train --manifest``), evaluation and grid
+Why tracking sits below train: training (``slamperf train --manifest``), evaluation and grid
 submission hand their runs to its MLflow observer and store, and it imports no stage above
 the label files it reads. The figures it builds from MLflow read only the store.
 """
@@ -34,9 +34,9 @@ LAYERS: tuple[frozenset[str], ...] = tuple(
         "cache",
         "tracking",  # MLflow store, run logging, figures from the store
         "grid",  # expand a grid into a manifest, submit it as an array job
-        "learn",  # training (one config, or one manifest row: `slamperf train`)
+        "train",  # training (one config, or one manifest row: `slamperf train`)
         "evaluate",
-        "infer",  # predict / export
+        "predict",  # predict / export
         "workflow",  # the Snakemake planner: knows every stage's configuration
     )
 )
@@ -161,24 +161,24 @@ def test_no_import_reaches_a_higher_layer() -> None:
 def test_the_walker_sees_lazy_relative_and_upward_imports(tmp_path: Path) -> None:
     """The checks above can fail: a made-up package tree with a cycle and an upward import."""
     root = tmp_path / "slamperf"
-    for name in ("label", "learn"):
+    for name in ("label", "train"):
         (root / name).mkdir(parents=True)
         (root / name / "__init__.py").write_text("")
     (root / "__init__.py").write_text("")
     (root / "label" / "table.py").write_text(
-        "def f():\n    from slamperf.learn import train\n"  # lazy, and upward
+        "def f():\n    from slamperf.train import train\n"  # lazy, and upward
     )
-    (root / "learn" / "train.py").write_text("from ..label import table\nimport slamperf.errors\n")
+    (root / "train" / "train.py").write_text("from ..label import table\nimport slamperf.errors\n")
     edges = import_edges(root)
-    assert set(edges) == {("label", "learn"), ("learn", "label"), ("learn", "errors")}
-    assert edges[("label", "learn")] == ["slamperf/label/table.py:2"]
-    assert _cycles(edges) == [["label", "learn"]]
+    assert set(edges) == {("label", "train"), ("train", "label"), ("train", "errors")}
+    assert edges[("label", "train")] == ["slamperf/label/table.py:2"]
+    assert _cycles(edges) == [["label", "train"]]
     assert upward_imports(edges) == [
-        "label (layer 3) imports learn (layer 7) at slamperf/label/table.py:2"
+        "label (layer 3) imports train (layer 7) at slamperf/label/table.py:2"
     ]
 
 
-@pytest.mark.parametrize(("src", "dst"), [("learn", "label"), ("learn", "cache")])
+@pytest.mark.parametrize(("src", "dst"), [("train", "label"), ("train", "cache")])
 def test_known_dependencies_are_seen(src: str, dst: str) -> None:
     """Training reads the label table and the cache: the walker must find those imports."""
     assert (src, dst) in import_edges()

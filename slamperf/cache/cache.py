@@ -50,7 +50,7 @@ _HEADER_READERS = {
 
 
 class Interpolation(enum.StrEnum):
-    """Resize filter. ``area`` is what :func:`slamperf.learn.data.load_pair` uses."""
+    """Resize filter. ``area`` is what :func:`slamperf.train.data.load_pair` uses."""
 
     AREA = "area"
     LINEAR = "linear"

@@ -1,11 +1,11 @@
 """A stereo Dataset that reads the preprocessing cache instead of decoding PNGs.
 
-Same item contract as :class:`slamperf.learn.data.StereoDataset`:
+Same item contract as :class:`slamperf.train.data.StereoDataset`:
 ``(pair (2, H, W) uint8, classes (2,) int64, errors (2,) float32)``, classes and errors
 ordered (t, r), so the training loop takes either. Items stay uint8 all the way to the
 training device; the float conversion, photometric augmentation
-(:func:`slamperf.learn.augment.augment`) and normalisation (inside
-:class:`slamperf.learn.model.StereoNet`) then run on whole batches there.
+(:func:`slamperf.train.augment.augment`) and normalisation (inside
+:class:`slamperf.train.model.StereoNet`) then run on whole batches there.
 
 Construction checks everything that could silently give wrong numbers: the cache's
 preprocessing parameters against the model's input size, a truncated array, source images

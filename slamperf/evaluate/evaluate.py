@@ -8,9 +8,9 @@ per epoch for the loss curves); the evaluation reads the run directory afterward
 (``checkpoint.pt`` after the last epoch, ``result.json``, ``config.resolved.yaml``, see
 docs/design.md "Training run") and never changes it.
 
-Metrics are the training's own (:func:`slamperf.learn.train.evaluate`, which calls
-:func:`slamperf.learn.metrics.class_metrics`); baselines are
-:func:`slamperf.learn.baselines.run_baselines`, fitted on the training split and scored on
+Metrics are the training's own (:func:`slamperf.train.train.evaluate`, which calls
+:func:`slamperf.train.metrics.class_metrics`); baselines are
+:func:`slamperf.train.baselines.run_baselines`, fitted on the training split and scored on
 the held-out split only. When the run's ``result.json`` already holds the baselines of that
 split (``train.baselines: true``) they are taken from there instead of being fitted again.
 
@@ -18,7 +18,7 @@ Output folder: ``evaluation.json`` (written last, so its presence means the fold
 complete) with flat keys as in result.json — ``{split}.{head}.{metric}``,
 ``{split}.loss``, ``baseline.{name}.{split}.{head}.{metric}`` and ``matrices`` — and
 ``confusion.png``/``confusion.pdf`` (rows: the model and each baseline, columns: heads).
-Observers (:class:`slamperf.learn.observer.EvaluationObserver`) are told the record and
+Observers (:class:`slamperf.train.observer.EvaluationObserver`) are told the record and
 files once both are written, as training tells its observers each epoch; in MLflow
 (:meth:`slamperf.tracking.observer.MlflowObserver.on_evaluation`) the same numbers land in
 the training's run with the prefix ``eval.`` (``eval.test.t.kappa``,
@@ -42,15 +42,15 @@ from torch.utils.data import Dataset
 from slamperf.atomic import write_text
 from slamperf.config import read_yaml
 from slamperf.errors import ConfigError, TrainingError
-from slamperf.learn import checkpoint
-from slamperf.learn.baselines import HEADS, run_baselines
-from slamperf.learn.config import Formulation, TrainConfig, parse_train_config
-from slamperf.learn.data import Splits, load_splits
-from slamperf.learn.model import build_model
-from slamperf.learn.observer import EvaluationObserver
-from slamperf.learn.targets import Targets
-from slamperf.learn.train import build_datasets, device_for, torch_settings
-from slamperf.learn.train import evaluate as evaluate_split
+from slamperf.train import checkpoint
+from slamperf.train.baselines import HEADS, run_baselines
+from slamperf.train.config import Formulation, TrainConfig, parse_train_config
+from slamperf.train.data import Splits, load_splits
+from slamperf.train.model import build_model
+from slamperf.train.observer import EvaluationObserver
+from slamperf.train.targets import Targets
+from slamperf.train.train import build_datasets, device_for, torch_settings
+from slamperf.train.train import evaluate as evaluate_split
 
 log = logging.getLogger(__name__)
 

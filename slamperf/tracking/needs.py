@@ -40,7 +40,7 @@ def figure_needs(final: str = FINAL) -> dict[str, FigureNeed]:
     """The table, with ``final`` as the final configuration's freezing (Figures 5 and 6).
 
     The paper's final configuration fine-tunes from ``+conv5`` down; a study without
-    pretrained weights trains every layer (``all``, see :mod:`slamperf.learn.freezing`), so
+    pretrained weights trains every layer (``all``, see :mod:`slamperf.train.freezing`), so
     its final configuration is that schedule instead.
     """
     return {

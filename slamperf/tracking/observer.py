@@ -1,6 +1,6 @@
 """``MlflowObserver``: logs one training run to MLflow (the training ↔ tracking contract).
 
-Implements ``slamperf.learn.observer.TrainingObserver`` and ``EvaluationObserver`` by duck
+Implements ``slamperf.train.observer.TrainingObserver`` and ``EvaluationObserver`` by duck
 typing (no import of the learning package). What lands in the run:
 
 - params: every resolved config value, flattened (:mod:`slamperf.tracking.params`);

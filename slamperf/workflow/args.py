@@ -49,9 +49,9 @@ def slam_args(config: Mapping[str, Any], backend: str) -> str:
 
 
 def point_tags(point: GridPoint) -> dict[str, str]:
-    """The MLflow tags the grid-point training gives this point's run (slamperf.learn.task.run_tags)."""
+    """The MLflow tags the grid-point training gives this point's run (slamperf.train.task.run_tags)."""
     from slamperf.grid.manifest import ManifestRow
-    from slamperf.learn.task import run_tags
+    from slamperf.train.task import run_tags
 
     row = ManifestRow(
         point.index,

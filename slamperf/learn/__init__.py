@@ -1,5 +1,0 @@
-"""Learning stage: the stereo network, its losses, freezing schedules, training, metrics.
-
-Entry point: :func:`slamperf.learn.train.train` (see docs/design.md for the contract with
-tracking); CLI ``slamperf train`` and ``slamperf weights``.
-"""

@@ -1,0 +1,151 @@
+"""Trained models for inference: load a run's checkpoint, wrap it to output probabilities.
+
+A training run directory holds ``checkpoint.pt`` (docs/design.md); its ``identity`` (arch,
+K, formulation, input size) says how to rebuild the network. Inference always works on
+``(B, 2, H, W)`` uint8 stereo pairs already resized to the model's input size and returns
+``(B, 2, K)`` float32 class probabilities (softmax over K; row 0 translational head, row 1
+rotational head), so every backend and exported file has that one signature.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from slamperf.errors import InferenceError
+from slamperf.train.config import Arch, Conv1Init, Formulation
+from slamperf.train.model import StereoNet, build_model
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """What a consumer of a model must know: its classes and input size."""
+
+    arch: str
+    K: int
+    input_size: tuple[int, int]  # (height, width)
+    precision: str = "fp32"  # "int8" after quantisation of the linear layers
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "arch": self.arch,
+            "K": self.K,
+            "input_size": list(self.input_size),
+            "precision": self.precision,
+        }
+
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any], where: str) -> ModelInfo:
+        try:
+            height, width = (int(v) for v in data["input_size"])
+            precision = str(data.get("precision", "fp32"))
+            return cls(str(data["arch"]), int(data["K"]), (height, width), precision)
+        except (KeyError, TypeError, ValueError) as err:
+            raise InferenceError(
+                f"{where}: model metadata {dict(data)!r} lacks arch, K or input_size [H, W]"
+            ) from err
+
+    def to_json(self) -> str:
+        return json.dumps(self.as_dict(), sort_keys=True)
+
+
+def checkpoint_path(model: str | Path) -> Path:
+    """A run directory (its checkpoint.pt) or a checkpoint file."""
+    path = Path(model)
+    if path.is_dir():
+        path = path / "checkpoint.pt"
+    if not path.is_file():
+        raise InferenceError(f"{path}: no checkpoint (give a training run directory or a .pt file)")
+    return path
+
+
+def load_trained(model: str | Path) -> tuple[StereoNet, ModelInfo]:
+    """Rebuild the network of a run directory / checkpoint in eval mode on the CPU."""
+    path = checkpoint_path(model)
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as err:  # torch raises several types for unreadable files
+        raise InferenceError(f"{path}: not a readable checkpoint: {err}") from err
+    if not isinstance(ckpt, dict) or "identity" not in ckpt or "model" not in ckpt:
+        raise InferenceError(f"{path}: not a slamperf training checkpoint (identity, model)")
+    identity = ckpt["identity"]
+    if identity.get("formulation") != Formulation.CLASSIFICATION.value:
+        raise InferenceError(
+            f"{path}: formulation {identity.get('formulation')!r}: the predictor needs a "
+            "classification model (class probabilities per head)"
+        )
+    info = ModelInfo.from_mapping(identity, str(path))
+    net = build_model(Arch(info.arch), info.K, Formulation.CLASSIFICATION, Conv1Init.RANDOM, None)
+    try:
+        net.load_state_dict(ckpt["model"])
+    except RuntimeError as err:
+        raise InferenceError(
+            f"{path}: weights do not fit {info.arch} with K={info.K}: {str(err).splitlines()[0]}"
+        ) from err
+    return net.eval(), info
+
+
+class ProbabilityNet(nn.Module):
+    """(B, 2, H, W) uint8 -> (B, 2, K) float32 probabilities; the exported signature."""
+
+    def __init__(self, net: StereoNet) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, pair: torch.Tensor) -> torch.Tensor:
+        return torch.softmax(self.net(pair).float(), dim=2)
+
+
+def _pool_matrix(n_in: int, n_out: int) -> torch.Tensor:
+    """(n_out, n_in) averaging matrix with AdaptiveAvgPool's bins: [floor(i n/m), ceil((i+1) n/m))."""
+    matrix = torch.zeros(n_out, n_in)
+    for i in range(n_out):
+        start, end = (i * n_in) // n_out, -(-((i + 1) * n_in) // n_out)
+        matrix[i, start:end] = 1.0 / (end - start)
+    return matrix
+
+
+class MatrixPool(nn.Module):
+    """AdaptiveAvgPool2d for one fixed input size, as two matrix products.
+
+    ONNX's exporter refuses adaptive pooling whose output size does not divide the input
+    (AlexNet at 128x416 pools 3x12 features to 6x6); the same averages written as
+    ``P_h @ x @ P_w^T`` export everywhere and agree with PyTorch to float rounding.
+    """
+
+    def __init__(self, in_hw: tuple[int, int], out_hw: tuple[int, int]) -> None:
+        super().__init__()
+        self.register_buffer("rows", _pool_matrix(in_hw[0], out_hw[0]))
+        self.register_buffer("cols", _pool_matrix(in_hw[1], out_hw[1]).T.contiguous())
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.rows @ x @ self.cols
+
+
+def fixed_size(net: StereoNet, size: tuple[int, int]) -> StereoNet:
+    """A copy of ``net`` with every AdaptiveAvgPool2d replaced by a :class:`MatrixPool`."""
+    out = copy.deepcopy(net).eval()
+    shapes: dict[str, tuple[int, int]] = {}
+    pools = {n: m for n, m in out.named_modules() if isinstance(m, nn.AdaptiveAvgPool2d)}
+    hooks = [
+        m.register_forward_hook(lambda _m, inp, _o, n=n: shapes.__setitem__(n, inp[0].shape[2:]))
+        for n, m in pools.items()
+    ]
+    with torch.no_grad():
+        out(torch.zeros(1, 2, *size, dtype=torch.uint8))
+    for h in hooks:
+        h.remove()
+    for name, module in pools.items():
+        target = module.output_size
+        target = (target, target) if isinstance(target, int) else tuple(target)
+        in_hw = (int(shapes[name][0]), int(shapes[name][1]))
+        parent = out.get_submodule(name.rsplit(".", 1)[0]) if "." in name else out
+        setattr(parent, name.rsplit(".", 1)[-1], MatrixPool(in_hw, target))
+    return out

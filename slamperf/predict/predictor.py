@@ -1,0 +1,221 @@
+"""The online predictor: two uint8 camera images in, per-head class probabilities out.
+
+``Predictor.load(model).predict(left, right)`` is what a robot's process embeds: ``left``
+and ``right`` are the raw grey frames of camera 0 and camera 1 ((H, W) uint8, equal
+sizes); they are resized to the model's input size with the same filter as training
+(cv2 INTER_AREA, :mod:`slamperf.cache.cache`) and the result is ``(2, K)`` float32, row 0
+the translational head, row 1 the rotational head, each row summing to 1.
+
+Backends (:class:`InferenceBackend`): PyTorch eager, TorchScript, ONNX Runtime (CPU, full graph
+optimisation). ``model`` is a training run directory / checkpoint (any backend, exported in
+memory) or a file written by ``slamperf export`` (its own backend and precision). Precision
+``auto`` (``slamperf predict``'s default) exports a run the way ``slamperf export
+--precision auto`` does: the fastest int8 variant whose change on the validation split
+passes :data:`slamperf.predict.quantize.RULE`, else fp32; ``Predictor.validation`` holds what
+was measured.
+"""
+
+from __future__ import annotations
+
+import enum
+import tempfile
+import warnings
+import zipfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+from slamperf.errors import InferenceError
+from slamperf.predict import export as export_mod
+from slamperf.predict import quantize, release
+from slamperf.predict.export import ExportFormat
+from slamperf.predict.model_io import ModelInfo, ProbabilityNet, load_trained
+from slamperf.predict.runners import Runner, ort_runner, ort_session, torch_runner
+
+
+class InferenceBackend(enum.StrEnum):
+    EAGER = "eager"
+    TORCHSCRIPT = "torchscript"
+    ONNXRUNTIME = "onnxruntime"
+
+
+class Precision(enum.StrEnum):
+    FP32 = "fp32"
+    INT8 = "int8"  # dynamic int8 linear layers (see slamperf.predict.quantize)
+    INT8_STATIC = "int8-static"  # calibrated int8 convolutions + linear layers, ONNX Runtime
+    # the fastest variant whose change on the validation split passes quantize.RULE
+    # (slamperf.predict.release.choose); an exported file: its own precision; eager: fp32
+    AUTO = "auto"
+
+
+def _is_torchscript(path: Path) -> bool:
+    if not zipfile.is_zipfile(path):
+        return False
+    with zipfile.ZipFile(path) as z:
+        return any(n.endswith(f"extra/{export_mod.META_KEY}.json") for n in z.namelist())
+
+
+class Predictor:
+    """Per-frame stereo-pair classifier; see the module docstring for shapes."""
+
+    def __init__(
+        self,
+        runner: Runner,
+        info: ModelInfo,
+        backend: InferenceBackend,
+        validation: Mapping[str, Any] | None = None,
+    ) -> None:
+        self.runner = runner
+        self.info = info
+        self.backend = backend
+        self.validation = validation  # what export measured (export.read_validation)
+        self._batch = np.empty((1, 2, *info.input_size), np.uint8)
+
+    @classmethod
+    def load(
+        cls,
+        model: str | Path,
+        backend: InferenceBackend = InferenceBackend.ONNXRUNTIME,
+        precision: Precision | None = None,
+        threads: int | None = None,
+        calibration: np.ndarray | None = None,
+        table: Path | None = None,
+    ) -> Predictor:
+        """Load ``model`` for ``backend``; ``threads`` (eager/TorchScript: process-wide torch
+        threads; ONNX Runtime: the session's intra-op threads; OpenCV's resize: process-wide);
+        None keeps the defaults.
+
+        ``precision``: None = an exported file's own, fp32 for a run; ``calibration``:
+        (N, 2, H, W) uint8 training pairs, needed for ``int8-static`` of a run; ``table``:
+        the label table whose val split ``auto`` measures on (default: the run's own,
+        :func:`slamperf.predict.release.run_table`).
+        """
+        path = Path(model)
+        if threads:  # resizing is part of predict: OpenCV gets the same budget
+            cv2.setNumThreads(threads)
+        if threads and backend != InferenceBackend.ONNXRUNTIME:
+            torch.set_num_threads(threads)
+        if path.is_file() and path.suffix == ".onnx":
+            _, info = export_mod.read_info(path)
+            cls._check_file_backend(path, backend, InferenceBackend.ONNXRUNTIME, precision, info)
+            validation = export_mod.read_validation(path)
+            return cls(ort_runner(ort_session(path, threads)), info, backend, validation)
+        if path.is_file() and _is_torchscript(path):
+            _, info = export_mod.read_info(path)
+            cls._check_file_backend(path, backend, InferenceBackend.TORCHSCRIPT, precision, info)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", FutureWarning)
+                module = torch.jit.load(str(path), map_location="cpu")
+            validation = export_mod.read_validation(path)
+            return cls(torch_runner(module.eval()), info, backend, validation)
+        if precision == Precision.AUTO:
+            return cls._auto(path, backend, threads, table)
+        net, info = load_trained(path)
+        precision = precision or Precision.FP32
+        info = ModelInfo(info.arch, info.K, info.input_size, precision.value)
+        if precision == Precision.INT8_STATIC and (
+            backend != InferenceBackend.ONNXRUNTIME or calibration is None
+        ):
+            raise InferenceError(
+                f"{path}: int8-static runs on onnxruntime and needs calibration pairs "
+                "(or export it once: slamperf export --format onnx --precision int8-static "
+                "--table TABLE)"
+            )
+        if backend == InferenceBackend.ONNXRUNTIME:
+            graph = export_mod.onnx_model(net, info)
+            if precision == Precision.INT8:
+                graph = quantize.quantize_onnx(graph)
+            elif precision == Precision.INT8_STATIC:
+                graph = quantize.quantize_onnx_static(graph, calibration)
+            return cls(ort_runner(ort_session(graph, threads)), info, backend)
+        if precision == Precision.INT8:
+            net = quantize.quantize_torch(net)
+        if backend == InferenceBackend.TORCHSCRIPT:
+            return cls(torch_runner(export_mod.torchscript_module(net, info)), info, backend)
+        return cls(torch_runner(ProbabilityNet(net).eval()), info, backend)
+
+    @classmethod
+    def _auto(
+        cls, run: Path, backend: InferenceBackend, threads: int | None, table: Path | None
+    ) -> Predictor:
+        """Export ``run`` with precision auto (in memory, via a temporary file) and load it."""
+        if backend == InferenceBackend.EAGER:  # the reference backend: int8 only when asked by name
+            return cls.load(run, backend, Precision.FP32, threads)
+        fmt = (
+            ExportFormat.ONNX
+            if backend == InferenceBackend.ONNXRUNTIME
+            else ExportFormat.TORCHSCRIPT
+        )
+        table = table or release.run_table(run)
+        with tempfile.TemporaryDirectory() as tmp:
+            out = Path(tmp) / ("model.onnx" if fmt == ExportFormat.ONNX else "model.ts")
+            release.export_release(run, fmt, out, release.ExportPrecision.AUTO, table)
+            return cls.load(out, backend, threads=threads)
+
+    @staticmethod
+    def _check_file_backend(
+        path: Path,
+        asked: InferenceBackend,
+        own: InferenceBackend,
+        precision: Precision | None,
+        info: ModelInfo,
+    ) -> None:
+        if asked != own:
+            raise InferenceError(
+                f"{path}: an exported {own} file runs on backend {own}, not {asked}"
+            )
+        if precision not in (None, Precision.AUTO) and precision.value != info.precision:
+            raise InferenceError(
+                f"{path}: exported as {info.precision}; precision {precision} was asked for "
+                "(quantisation happens at export: slamperf export --precision)"
+            )
+
+    @staticmethod
+    def _check_image(name: str, image: object) -> np.ndarray:
+        if not isinstance(image, np.ndarray):
+            raise InferenceError(f"{name}: expected a numpy array, got {type(image).__name__}")
+        if image.ndim == 3 and image.shape[2] == 1:
+            image = image[:, :, 0]
+        if image.dtype != np.uint8 or image.ndim != 2 or image.size == 0:
+            raise InferenceError(
+                f"{name}: expected a grey (H, W) uint8 image, got {image.dtype} {image.shape}"
+            )
+        return image
+
+    def predict(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        """left, right: (H, W) uint8 frames of camera 0 / 1 -> (2, K) float32 probabilities."""
+        left = self._check_image("left", left)
+        right = self._check_image("right", right)
+        if left.shape != right.shape:
+            raise InferenceError(
+                f"left image is {left.shape[1]}x{left.shape[0]} but right is "
+                f"{right.shape[1]}x{right.shape[0]} (WxH): a stereo pair needs equal sizes"
+            )
+        height, width = self.info.input_size
+        for i, image in enumerate((left, right)):
+            if image.shape == (height, width):
+                self._batch[0, i] = image
+            else:
+                cv2.resize(
+                    image, (width, height), dst=self._batch[0, i], interpolation=cv2.INTER_AREA
+                )
+        return self.runner(self._batch)[0].copy()
+
+    def predict_pairs(self, pairs: np.ndarray) -> np.ndarray:
+        """pairs: (B, 2, H, W) uint8 already at the input size -> (B, 2, K) float32."""
+        want = (2, *self.info.input_size)
+        if pairs.dtype != np.uint8 or pairs.ndim != 4 or pairs.shape[1:] != want:
+            raise InferenceError(
+                f"pairs: expected (B, {want[0]}, {want[1]}, {want[2]}) uint8 at the model's input "
+                f"size, got {pairs.dtype} {pairs.shape}"
+            )
+        return self.runner(np.ascontiguousarray(pairs))
+
+
+def expected_class(probs: np.ndarray) -> np.ndarray:
+    """(..., K) probabilities -> (...) expected class sum_k k p_k (an ordinal score in [0, K-1])."""
+    return probs @ np.arange(probs.shape[-1], dtype=probs.dtype)

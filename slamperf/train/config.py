@@ -1,0 +1,224 @@
+"""The ``train`` config section as small typed objects.
+
+The section is validated once against ``slamperf/schemas/train.schema.json`` through
+:mod:`slamperf.config` (unknown keys are errors, defaults filled in), then turned into frozen dataclasses; the training code
+never looks at the raw mapping again. A full study config (with a top-level ``train``
+key) is accepted too: only its ``train`` section is read here, the other sections belong
+to other stages.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from slamperf.config import load_study
+from slamperf.errors import ConfigError
+
+
+class Arch(enum.StrEnum):
+    ALEXNET = "alexnet"
+    RESNET18 = "resnet18"
+
+
+class Formulation(enum.StrEnum):
+    CLASSIFICATION = "classification"
+    REGRESSION = "regression"
+
+
+class Conv1Init(enum.StrEnum):
+    RANDOM = "random"
+    PRETRAINED = "pretrained"
+
+
+class LossKind(enum.StrEnum):
+    CE = "ce"
+    EMD2 = "emd2"
+    MSE = "mse"
+
+
+class OptimizerName(enum.StrEnum):
+    SGD = "sgd"
+    ADAM = "adam"
+    ADAMW = "adamw"
+
+
+class SchedulerName(enum.StrEnum):
+    NONE = "none"
+    STEP = "step"
+    COSINE = "cosine"
+
+
+class Device(enum.StrEnum):
+    CPU = "cpu"
+    CUDA = "cuda"
+    AUTO = "auto"
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    arch: Arch
+    formulation: Formulation
+    pretrained: bool
+    weights: Path | None
+    conv1_init: Conv1Init
+    input_size: tuple[int, int]  # (height, width) in pixels
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    kind: LossKind
+    weight_t: float
+    weight_r: float
+
+
+@dataclass(frozen=True)
+class FreezeConfig:
+    schedule: str  # a name in slamperf.train.freezing.SCHEDULES or "gradual"
+    every: int
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    name: OptimizerName
+    momentum: float
+    weight_decay: float
+    lrs: Mapping[str, float]  # parameter group name -> learning rate
+    scheduler: SchedulerName
+    step_size: int
+    gamma: float
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    brightness: float  # max additive change, fraction of full scale
+    contrast: float  # max relative change of contrast
+    gamma: float  # max |log gamma|
+    mirror: bool
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.brightness or self.contrast or self.gamma or self.mirror)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    table: Path
+    cache: Path | None  # preprocessing cache directory; None: decode PNGs per item
+    K: int
+    fold: int | None
+    model: ModelConfig
+    loss: LossConfig
+    freeze: FreezeConfig
+    optim: OptimConfig
+    augment: AugmentConfig
+    batch_size: int
+    epochs: int
+    seed: int
+    device: Device
+    amp: bool
+    workers: int
+    threads: int | None
+    baselines: bool
+    # what observers and config.resolved.yaml get: the study config as given, its train
+    # section validated and with defaults (``{"train": ...}`` when only a section was given)
+    resolved: Mapping[str, Any]
+
+
+def resolve_section(config: Mapping[str, Any]) -> dict[str, Any]:
+    """Validate the train section (or a study config's ``train`` key); return it with defaults.
+
+    Validation goes through :func:`slamperf.config.load_study`, so messages name the key
+    path (``train.freeze.schedule: ...``) as for every other section. Raises ConfigError.
+    """
+    section = config.get("train", config)
+    if isinstance(section, Mapping):  # a Path is fine too
+        paths = {k: str(section[k]) for k in ("table", "cache") if section.get(k) is not None}
+        section = {**section, **paths}
+    if section is None:
+        section = {}
+    if not isinstance(section, Mapping):
+        raise ConfigError(f"train: expected a mapping, got {type(section).__name__}")
+    section = dict(section)
+    resolved = load_study({"train": section})["train"]
+    if "table" not in resolved:
+        raise ConfigError("train.table: missing; give the label table (CLI: --table)")
+    resolved["table"] = str(resolved["table"])
+    kind, form = resolved["loss"]["kind"], resolved["model"]["formulation"]
+    if (kind == LossKind.MSE) != (form == Formulation.REGRESSION):
+        raise ConfigError(
+            f"train.loss.kind: {kind!r} does not fit model.formulation {form!r} "
+            "(mse goes with regression; ce and emd2 with classification)"
+        )
+    if (
+        resolved["model"]["conv1_init"] == Conv1Init.PRETRAINED
+        and not resolved["model"]["pretrained"]
+    ):
+        raise ConfigError(
+            "train.model.conv1_init: 'pretrained' needs model.pretrained: true "
+            "(conv1 is built from the pretrained RGB filters)"
+        )
+    return resolved
+
+
+def class_count(config: Mapping[str, Any]) -> int:
+    """``labels.classes`` of a study config (its schema default for a lone train section)."""
+    labels = config.get("labels") if "train" in config else None
+    return int(load_study({"labels": labels or {}})["labels"]["classes"])
+
+
+def parse_train_config(config: Mapping[str, Any]) -> TrainConfig:
+    """Validate and type the train section; see :func:`resolve_section`.
+
+    The class count ``K`` is the study's ``labels.classes``: the labels decide it.
+    """
+    r = resolve_section(config)
+    others = {k: v for k, v in config.items() if k != "train"} if "train" in config else {}
+    m, loss, opt, sch, aug = r["model"], r["loss"], r["optimizer"], r["scheduler"], r["augment"]
+    return TrainConfig(
+        table=Path(r["table"]),
+        cache=Path(r["cache"]) if r["cache"] else None,
+        K=class_count(config),
+        fold=r["fold"],
+        model=ModelConfig(
+            arch=Arch(m["arch"]),
+            formulation=Formulation(m["formulation"]),
+            pretrained=m["pretrained"],
+            weights=Path(m["weights"]) if m["weights"] else None,
+            conv1_init=Conv1Init(m["conv1_init"]),
+            input_size=(int(m["input_size"][0]), int(m["input_size"][1])),
+        ),
+        loss=LossConfig(
+            kind=LossKind(loss["kind"]),
+            weight_t=float(loss["head_weights"]["t"]),
+            weight_r=float(loss["head_weights"]["r"]),
+        ),
+        freeze=FreezeConfig(schedule=r["freeze"]["schedule"], every=r["freeze"]["every"]),
+        optim=OptimConfig(
+            name=OptimizerName(opt["name"]),
+            momentum=float(opt["momentum"]),
+            weight_decay=float(opt["weight_decay"]),
+            lrs={k: float(v) for k, v in r["lrs"].items()},
+            scheduler=SchedulerName(sch["name"]),
+            step_size=sch["step_size"],
+            gamma=float(sch["gamma"]),
+        ),
+        augment=AugmentConfig(
+            brightness=float(aug["brightness"]),
+            contrast=float(aug["contrast"]),
+            gamma=float(aug["gamma"]),
+            mirror=bool(aug["mirror"]),
+        ),
+        batch_size=r["batch_size"],
+        epochs=r["epochs"],
+        seed=r["seed"],
+        device=Device(r["device"]),
+        amp=r["amp"],
+        workers=r["workers"],
+        threads=r["threads"],
+        baselines=r["baselines"],
+        resolved={**others, "train": r},
+    )

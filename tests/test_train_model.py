@@ -1,0 +1,150 @@
+"""Model shapes, conv1 initialisation, pretrained-weight loading, freezing and per-group LRs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+import torchvision
+from train_tables import TEST_SIZE
+
+from slamperf.cli import main
+from slamperf.errors import TrainingError
+from slamperf.train import freezing, weights
+from slamperf.train.config import Arch, Conv1Init, Formulation, OptimConfig, parse_train_config
+from slamperf.train.model import Group, build_model
+from slamperf.train.optim import build_optimizer
+
+
+@pytest.fixture(scope="module")
+def alexnet_state(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    """An ImageNet-layout AlexNet state dict with known random values, saved to a file."""
+    torch.manual_seed(11)
+    state = torchvision.models.alexnet(weights=None).state_dict()
+    path = tmp_path_factory.mktemp("weights") / "alexnet-test.pth"
+    torch.save(state, path)
+    return path, state
+
+
+@pytest.mark.parametrize("arch", list(Arch))
+@pytest.mark.parametrize("formulation", list(Formulation))
+def test_output_shapes_for_each_backbone(arch: Arch, formulation: Formulation) -> None:
+    model = build_model(arch, 5, formulation, Conv1Init.RANDOM, None).eval()
+    pair = torch.randint(0, 256, (3, 2, *TEST_SIZE), dtype=torch.uint8)
+    out = model(pair)
+    assert out.shape == (3, 2, 5 if formulation == Formulation.CLASSIFICATION else 1)
+    # conv1 takes 6 channels, every parameter belongs to a group
+    first = next(m for m in model.modules() if isinstance(m, torch.nn.Conv2d))
+    assert first.in_channels == 6
+    groups = {model.group_of(name) for name, _ in model.named_parameters()}
+    assert Group.NEW in groups and Group.CONV5 in groups
+
+
+def test_wide_input_sizes_work_without_retraining_the_layout() -> None:
+    model = build_model(Arch.ALEXNET, 3, Formulation.CLASSIFICATION, Conv1Init.RANDOM, None).eval()
+    for size in ((128, 416), (96, 320), (224, 224)):
+        assert model(torch.zeros(1, 2, *size)).shape == (1, 2, 3)
+
+
+def test_pretrained_conv1_is_rgb_filters_on_both_images_halved(alexnet_state) -> None:
+    path, state = alexnet_state
+    loaded = weights.load_state(Arch.ALEXNET, path)
+    model = build_model(Arch.ALEXNET, 5, Formulation.CLASSIFICATION, Conv1Init.PRETRAINED, loaded)
+    conv1 = model.backbone.features[0]
+    w = state["features.0.weight"]
+    torch.testing.assert_close(conv1.weight[:, :3], w / 2)
+    torch.testing.assert_close(conv1.weight[:, 3:], w / 2)
+    torch.testing.assert_close(model.backbone.features[10].weight, state["features.10.weight"])
+    torch.testing.assert_close(model.backbone.classifier[4].weight, state["classifier.4.weight"])
+    # identical left/right images: the 6-channel conv1 answers as the RGB one does to one image
+    x = torch.rand(1, 3, 40, 40)
+    reference = torch.nn.functional.conv2d(x, w, state["features.0.bias"], stride=4, padding=2)
+    torch.testing.assert_close(conv1(torch.cat([x, x], dim=1)), reference, atol=1e-5, rtol=1e-5)
+    # random conv1 (the paper): the other pretrained layers load all the same
+    random = build_model(Arch.ALEXNET, 5, Formulation.CLASSIFICATION, Conv1Init.RANDOM, loaded)
+    assert not torch.allclose(random.backbone.features[0].weight[:, :3], w / 2)
+    torch.testing.assert_close(random.backbone.classifier[1].weight, state["classifier.1.weight"])
+
+
+def test_weights_from_the_hub_cache_honour_torch_home(tmp_path, monkeypatch) -> None:
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch"))
+    expected = tmp_path / "torch" / "hub" / "checkpoints"
+    path = weights.cache_path(Arch.RESNET18)
+    assert path.parent == expected and path.name.startswith("resnet18-")
+    with pytest.raises(TrainingError, match=r"slamperf weights fetch --arch resnet18"):
+        weights.load_state(Arch.RESNET18, None)
+    assert main(["weights", "path", "--arch", "resnet18"]) == 1
+    torch.manual_seed(5)
+    state = torchvision.models.resnet18(weights=None).state_dict()
+    path.parent.mkdir(parents=True)
+    torch.save(state, path)
+    assert main(["weights", "path", "--arch", "resnet18"]) == 0
+    loaded = weights.load_state(Arch.RESNET18, None)
+    model = build_model(Arch.RESNET18, 5, Formulation.CLASSIFICATION, Conv1Init.RANDOM, loaded)
+    torch.testing.assert_close(
+        model.backbone.layer4[0].conv1.weight, state["layer4.0.conv1.weight"]
+    )
+
+
+def test_wrong_or_missing_weights_are_clear_errors(tmp_path, alexnet_state) -> None:
+    with pytest.raises(TrainingError, match=r"not found at .*nothing\.pth.*pretrained: false"):
+        weights.load_state(Arch.ALEXNET, tmp_path / "nothing.pth")
+    path, _ = alexnet_state
+    with pytest.raises(TrainingError, match=r"do not fit torchvision's resnet18"):
+        build_model(Arch.RESNET18, 5, Formulation.CLASSIFICATION, Conv1Init.RANDOM,
+                    weights.load_state(Arch.RESNET18, path))  # fmt: skip
+    garbage = tmp_path / "garbage.pth"
+    garbage.write_text("not a tensor file")
+    with pytest.raises(TrainingError, match=r"not a readable torch state dict"):
+        weights.load_state(Arch.ALEXNET, garbage)
+
+
+def test_freezing_schedules_by_name_and_gradual_stages() -> None:
+    model = build_model(Arch.ALEXNET, 5, Formulation.CLASSIFICATION, Conv1Init.RANDOM, None)
+
+    def trainable() -> set[str]:
+        return {n.rsplit(".", 1)[0] for n, p in model.named_parameters() if p.requires_grad}
+
+    freezing.apply(model, freezing.trainable_groups("new-only", 0))
+    assert trainable() == {"backbone.features.0", "head_t", "head_r"}
+    freezing.apply(model, freezing.trainable_groups("+fc-last", 0))
+    assert trainable() == {"backbone.features.0", "head_t", "head_r", "backbone.classifier.4"}
+    freezing.apply(model, freezing.trainable_groups("+fc-all", 0))
+    assert "backbone.classifier.1" in trainable() and "backbone.features.10" not in trainable()
+    freezing.apply(model, freezing.trainable_groups("+conv5", 0))
+    assert "backbone.features.10" in trainable() and "backbone.features.8" not in trainable()
+    stages = [freezing.stage_name("gradual", e, every=2) for e in range(10)]
+    assert stages == ["new-only"] * 2 + ["+fc-last"] * 2 + ["+fc-all"] * 2 + ["+conv5"] * 4
+
+
+def test_schedules_that_freeze_random_layers_are_named() -> None:
+    """Without pretrained weights every group is random; a frozen one is reported."""
+    G = Group
+    assert freezing.random_frozen("+conv5", 1, 8, pretrained=False) == [G.CONV]
+    assert freezing.random_frozen("new-only", 1, 8, pretrained=False) == [
+        G.FC_LAST, G.FC_REST, G.CONV5, G.CONV]  # fmt: skip
+    # gradual over 3 epochs reaches +fc-all: conv5 and conv stay frozen throughout, the fc
+    # layers in the first epochs
+    assert freezing.random_frozen("gradual", 1, 3, pretrained=False) == [
+        G.FC_LAST, G.FC_REST, G.CONV5, G.CONV]  # fmt: skip
+    assert freezing.random_frozen("all", 1, 8, pretrained=False) == []
+    assert freezing.random_frozen("+conv5", 1, 8, pretrained=True) == []
+
+
+def test_frozen_layers_do_not_move_and_lrs_follow_groups(tmp_path) -> None:
+    cfg = parse_train_config({"table": "x.csv"}).optim  # defaults: the paper's final LRs
+    assert dict(cfg.lrs) == {"new": 1e-3, "classifier": 1e-4, "conv5": 1e-5, "conv": 1e-5}
+    torch.manual_seed(0)
+    model = build_model(Arch.ALEXNET, 5, Formulation.CLASSIFICATION, Conv1Init.RANDOM, None)
+    opt = build_optimizer(model, OptimConfig(**{**cfg.__dict__, "weight_decay": 0.0}))
+    lrs = {g["name"]: g["lr"] for g in opt.param_groups}
+    assert lrs == {"new": 1e-3, "fc_last": 1e-4, "fc_rest": 1e-4, "conv5": 1e-5, "conv": 1e-5}
+    freezing.apply(model, freezing.trainable_groups("new-only", 0))
+    before = {n: p.detach().clone() for n, p in model.named_parameters()}
+    out = model(torch.randint(0, 256, (2, 2, *TEST_SIZE)).float())
+    out.sum().backward()
+    opt.step()
+    for name, param in model.named_parameters():
+        moved = not torch.equal(param, before[name])
+        assert moved == (model.group_of(name) == Group.NEW), name
