@@ -145,6 +145,48 @@ def test_orbslam2_tracks_a_synthetic_sequence_through_labels(
     np.testing.assert_allclose(built["rpe_t"], errors.rpe_t, rtol=1e-9)
 
 
+@pytest.fixture(scope="module")
+def clean_world(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The same street with no condition at all (``synth --preset clean``): the control."""
+    root = tmp_path_factory.mktemp("o2clean")
+    cmd = [str(BIN / "slamperf"), "synth", "--out", str(root), "--sequences", "1",
+           "--frames", str(N), "--preset", "clean", "--seed", "1", "--no-progress"]  # fmt: skip
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return root
+
+
+def test_orbslam2_gives_a_pose_for_nearly_every_frame_of_a_clean_drive(
+    image: str, clean_world: Path, voc: Path, tmp_path: Path
+) -> None:
+    """No condition on the drive: ORB-SLAM2 tracks it end to end (default --min-coverage)."""
+    seq, out = clean_world / "sequences" / "00", tmp_path / "run"
+    conditions = pd.read_csv(seq / "conditions.csv").set_index("frame")
+    assert not conditions.to_numpy().any()
+    cmd = [str(BIN / "slamperf"), "slam", "run", "--backend", "orbslam2", "--runtime", "podman",
+           "--sequence", str(seq), "--vocabulary", str(voc), "--out", str(out)]  # fmt: skip
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=1200)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert BANNER in (out / "log.txt").read_text()
+    states = raw_states(out)
+    est = read_estimate(out)
+    assert len(states) == N == len(est.states)
+    assert est.has_pose.sum() >= 0.97 * N, states
+    np.testing.assert_array_equal(est.has_pose, [s == "OK" for s in states])
+    errors = label_files(clean_world / "poses" / "00.txt", out / "trajectory.txt",
+                         out / "status.csv")  # fmt: skip
+    assert len(errors.frames) >= 0.95 * N
+    assert np.median(errors.rpe_t) < 0.03, np.percentile(errors.rpe_t, [50, 95])
+    table = tmp_path / "labels.csv"
+    build = subprocess.run(
+        [str(BIN / "slamperf"), "label", "build", "--root", str(clean_world), "--run",
+         f"00={out}", "--out", str(table)],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert build.returncode == 0, build.stderr[-3000:]
+    assert len(pd.read_csv(table)) == len(errors.frames)
+
+
 def test_orbslam2_resets_early_and_stays_lost_late(
     image: str, world: Path, voc: Path, tmp_path: Path
 ) -> None:

@@ -396,3 +396,16 @@ def test_lidar_stretch_degrades_kiss_icp_there_and_not_after():
     assert hard.sum() > 50 and clean.sum() > 50 and after.sum() >= 10
     assert np.median(err[hard]) > 5 * np.median(err[clean])
     assert np.median(err[after]) < 2 * np.median(err[clean])
+
+
+def test_clean_preset_is_the_demo_drive_with_no_condition(tmp_path):
+    """The control: the same street and sensors, every condition column zero."""
+    demo, clean = tmp_path / "demo", tmp_path / "clean"
+    synthesize(demo, SynthSpec(sequences=1, frames=120, seed=3), progress=False, workers=1)
+    spec = SynthSpec(sequences=1, frames=120, seed=3, preset=writer.Preset.CLEAN)
+    synthesize(clean, spec, progress=False, workers=1)
+    assert read_poses(clean / "poses/00.txt").shape == (120, 4, 4)
+    rows = np.loadtxt(clean / "sequences/00/conditions.csv", delimiter=",", skiprows=1)
+    assert rows.shape[0] == 120 and not rows[:, 1:].any()
+    demo_rows = np.loadtxt(demo / "sequences/00/conditions.csv", delimiter=",", skiprows=1)
+    assert demo_rows[:, 1:].any()  # the demo preset does put conditions on this drive

@@ -28,7 +28,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--resolution", default="half", help="half (620×188, default) or full (1241×376)"
     )
     p.add_argument("--trajectory", type=Path, help="KITTI poses file every sequence follows")
-    p.add_argument("--preset", default="demo", help="demo (default) or kitti-like")
+    p.add_argument(
+        "--preset",
+        default="demo",
+        help="demo (default), kitti-like, or clean (the demo's street, no conditions)",
+    )
     p.add_argument(
         "--poses-dir",
         type=Path,

@@ -50,10 +50,13 @@ _PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1]
 
 class Preset(enum.Enum):
     """``demo``: 3 sequences × :data:`DEMO_FRAMES` frames by default; ``kitti-like``: 11 sequences with
-    KITTI 00–10's lengths (and their real trajectories when a poses folder is given)."""
+    KITTI 00–10's lengths (and their real trajectories when a poses folder is given);
+    ``clean``: drives through the same procedural street with no condition at all, the control a SLAM system should
+    track from end to end (a failure there is the system's or its set-up's, not the world's)."""
 
     DEMO = "demo"
     KITTI_LIKE = "kitti-like"
+    CLEAN = "clean"
 
 
 def parse_enum(kind: type[enum.Enum], value: str, what: str) -> enum.Enum:
@@ -291,7 +294,7 @@ def write_sequence(
         p.frames,
         spec.resolution,
         lidar,
-        condition_order(spec.seed, p.index, p.frames),
+        [] if spec.preset is Preset.CLEAN else condition_order(spec.seed, p.index, p.frames),
         p.trajectory,
     )
     with atomic_dir(seq_dir) as tmp:
