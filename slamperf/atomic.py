@@ -12,8 +12,11 @@ import contextlib
 import os
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import TypeVar
+
+_T = TypeVar("_T")
 
 
 def _umask() -> int:
@@ -21,6 +24,18 @@ def _umask() -> int:
     mask = os.umask(0o022)
     os.umask(mask)
     return mask
+
+
+def _in_folder_of(target: Path, make: Callable[..., _T]) -> _T:
+    """``make`` (``mkstemp``/``mkdtemp``) a temporary beside ``target``.
+
+    A failure names the folder, not the temporary: its random hidden name (``.x.k68v.tmp``)
+    means nothing to a user who cannot write there (EACCES as a cluster user, EROFS).
+    """
+    try:
+        return make(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    except OSError as err:
+        raise type(err)(err.errno, err.strerror, str(target.parent)) from err
 
 
 @contextlib.contextmanager
@@ -31,7 +46,7 @@ def atomic_path(target: str | os.PathLike[str]) -> Iterator[Path]:
     """
     target = Path(target)
     target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    fd, tmp_name = _in_folder_of(target, tempfile.mkstemp)
     os.close(fd)
     # mkstemp makes the file 0600; the finished file gets the mode a plain open() would
     # give it, so other users (a container's non-root user, a cluster's group) can read it.
@@ -54,7 +69,7 @@ def atomic_dir(target: str | os.PathLike[str], *, overwrite: bool = False) -> It
     """
     target = Path(target)
     target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
+    tmp = Path(_in_folder_of(target, tempfile.mkdtemp))
     os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp's 0700 would hide the result from others
     try:
         yield tmp

@@ -10,6 +10,8 @@ from __future__ import annotations
 import contextlib
 import os
 import subprocess
+import sys
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -119,6 +121,52 @@ def test_a_read_only_file_system(tmp_path: Path, capsys) -> None:
         out = ro / "rpe.csv"
         assert main(["label", "rpe", str(gt), str(gt), "--out", str(out)]) == 2
         _one_line(capsys, ro, "Read-only file system")
+
+
+def _as_nobody(argv: list[str]) -> subprocess.CompletedProcess[str]:
+    """``python -m slamperf ARGV`` as the unprivileged user nobody (uid 65534).
+
+    With one capability kept, CAP_DAC_READ_SEARCH (read and traverse any folder: the
+    interpreter lives under root's 0700 home, the inputs in pytest's 0700 folders) and none
+    to write: a write into a folder nobody does not own is a real EACCES, as for a user on a
+    cluster, which root never meets. Its HOME is a folder of its own in /tmp (``access()``,
+    which matplotlib asks about its config folder, ignores capabilities).
+    """
+    if os.geteuid() != 0:
+        pytest.skip("changing to another user needs root (make test runs as root)")
+    cmd = ["setpriv", "--reuid=nobody", "--regid=nogroup", "--clear-groups",
+           "--inh-caps=+dac_read_search", "--ambient-caps=+dac_read_search",
+           sys.executable, "-m", "slamperf", *argv]  # fmt: skip
+    with tempfile.TemporaryDirectory(prefix="slamperf-nobody-") as home:
+        os.chmod(home, 0o777)
+        env = {**os.environ, "HOME": home, "MPLCONFIGDIR": home}
+        return subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+
+
+@pytest.mark.parametrize("command", ["label rpe", "synth", "train"])
+def test_an_output_folder_the_user_cannot_write(command: str, tmp_path: Path) -> None:
+    """Was: a PermissionError traceback. Now one line naming the path, exit 2, nothing made."""
+    gt = tmp_path / "gt.txt"
+    kitti.write_poses(gt, _drive(5))
+    table = make_table(tmp_path / "data", {"train": 10, "val": 5})  # every class in both
+    config = tmp_path / "train.yaml"
+    train = tiny_config(table, freeze={"schedule": "all"})  # no warning of frozen random layers
+    config.write_text(__import__("yaml").safe_dump({"train": train}))
+    locked = tmp_path / "locked"
+    locked.mkdir(mode=0o755)  # root's: nobody may not write into it
+    argv = {
+        "label rpe": ["label", "rpe", str(gt), str(gt), "--out", str(locked / "rpe.csv")],
+        "synth": ["synth", "--out", str(locked / "world"), "--sequences", "1", "--frames", "4",
+                  "--no-progress", "--workers", "1"],
+        "train": ["train", "--config", str(config), "--out", str(locked / "run")],
+    }[command]  # fmt: skip
+    done = _as_nobody(argv)
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1, done.stderr
+    assert str(locked) in lines[0] and "Permission denied" in lines[0], lines[0]
+    assert ".tmp" not in lines[0], lines[0]  # the folder, not the temporary's hidden name
+    assert list(locked.iterdir()) == []
 
 
 def test_a_full_file_system_during_synth(tmp_path: Path, capsys) -> None:
