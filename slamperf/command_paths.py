@@ -106,6 +106,7 @@ class Bound:
 
 
 POSITIVE, COUNT, NATURAL = Bound(0, open_low=True), Bound(1), Bound(0)
+ELEVATION = Bound(-90, 90)  # degrees
 
 
 @dataclass(frozen=True)
@@ -192,8 +193,14 @@ COMMAND_PATHS: dict[str, Paths] = {
     "cache build": Paths(
         _TABLE,
         {"out": "preprocessing cache"},
-        values=_v("size interpolation workers"),
-        bounds={"workers": COUNT},
+        values=_v("size input interpolation fov_up fov_down min_range max_range workers"),
+        bounds={
+            "workers": COUNT,
+            "fov_up": ELEVATION,
+            "fov_down": ELEVATION,
+            "min_range": NATURAL,
+            "max_range": POSITIVE,
+        },
     ),
     "train": Paths(
         {"config": _paths, **_TABLE, "cache": _paths, "manifest": _paths},

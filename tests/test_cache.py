@@ -58,7 +58,7 @@ def test_rebuild_decodes_only_changed_frames(table: Path, tmp_path: Path) -> Non
     # frame 5 of sequence 00 gets new content (class 4's texture instead of class 0's)
     write_pair(table.parent, "00", 5, 4, (40, 120), seed=99)
     _touch_later(frame["image_0"][5])
-    with pytest.raises(DatasetError, match=r"00/manifest.json: frame 5: source images changed"):
+    with pytest.raises(DatasetError, match=r"00/manifest.json: frame 5: source files changed"):
         CachedStereoDataset(frame, out, SMALL, K=5)
     third = {b.sequence: b for b in build_cache(table, out, PARAMS)}
     assert (third["00"].decoded, third["00"].reused) == (1, 11)

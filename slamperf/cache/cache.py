@@ -1,14 +1,19 @@
-"""Preprocessing cache: each frame's stereo pair decoded and resized once, then memory-mapped.
+"""Preprocessing cache: each frame's input decoded once (stereo pair or lidar scan), memory-mapped.
 
-Decoding two PNGs and resizing them costs milliseconds per frame, repeated every epoch of
-every run of a grid; the cache pays it once. Layout, one folder per sequence of the table::
+Decoding two PNGs and resizing them, or reading and projecting a scan, costs milliseconds
+per frame, repeated every epoch of every run of a grid; the cache pays it once. Two inputs
+(:class:`CacheInput`), one folder per sequence of the table::
 
     DIR/<sequence>/manifest.json          what was built, from what, with which parameters
-    DIR/<sequence>/pairs-<digest>.npy     (N, 2, H, W) uint8; row i = manifest["frames"][i],
-                                          channel 0 = image_0 (left), 1 = image_1 (right)
+    DIR/<sequence>/pairs-<digest>.npy     stereo (:class:`PreprocessParams`): (N, 2, H, W) uint8;
+                                          row i = manifest["frames"][i], channel 0 = image_0
+                                          (left), 1 = image_1 (right)
+    DIR/<sequence>/scans-<digest>.npy     lidar (:class:`LidarParams`): (N, 3, rows, cols)
+                                          float32 range images (range, intensity, valid) of
+                                          the ``velodyne`` scans, see :mod:`.range_image`
 
-The manifest keys every row by its two source files' path, size and mtime (ns) and holds the
-preprocessing parameters (:class:`PreprocessParams`). Rebuilding copies rows whose sources are
+The manifest keys every row by its source files' path, size and mtime (ns) and holds the
+preprocessing parameters. Rebuilding copies rows whose sources are
 unchanged from the previous array and decodes only the others; a change of parameters
 decodes everything. Interruption safety: the new array is written under a temporary name,
 renamed to a name no manifest refers to yet, and only then is the manifest replaced
@@ -28,7 +33,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import cv2
 import numpy as np
@@ -36,8 +41,9 @@ import pandas as pd
 from tqdm import tqdm
 
 from slamperf.atomic import atomic_path, write_text
+from slamperf.cache.range_image import RangeImageParams, project_scan
 from slamperf.errors import DatasetError
-from slamperf.label.table import read_rows, require_stereo
+from slamperf.label.table import read_rows, require_sensor
 
 log = logging.getLogger(__name__)
 
@@ -60,9 +66,49 @@ class Interpolation(enum.StrEnum):
         return {"area": cv2.INTER_AREA, "linear": cv2.INTER_LINEAR}[self.value]
 
 
+class CacheInput(Protocol):
+    """One kind of cached input: its source columns, the parameters it is keyed by, a decoder.
+
+    A cache is valid only for equal :meth:`as_dict`; rows are :meth:`shape` arrays of
+    :attr:`dtype`, decoded from the table's :attr:`columns` of one row.
+    """
+
+    @property
+    def columns(self) -> tuple[str, ...]:
+        """Label-table columns naming one row's source files, in the order decoded."""
+        ...
+
+    @property
+    def name(self) -> str:
+        """The input's name (``stereo``, ``lidar``), for messages."""
+        ...
+
+    @property
+    def prefix(self) -> str:
+        """Array file name prefix (``pairs``, ``scans``)."""
+        ...
+
+    @property
+    def dtype(self) -> type[np.generic]: ...
+
+    def shape(self) -> tuple[int, ...]:
+        """One row's array shape."""
+        ...
+
+    def as_dict(self) -> dict[str, Any]: ...
+
+    def decode(self, paths: Sequence[str]) -> np.ndarray:
+        """The row's array from its source files (``columns`` order)."""
+        ...
+
+    def rebuild(self) -> str:
+        """The command that builds a cache of these parameters, for messages."""
+        ...
+
+
 @dataclass(frozen=True)
 class PreprocessParams:
-    """Everything that decides the cached pixels; a cache is valid only for equal params."""
+    """Everything that decides the cached pixels of a stereo pair."""
 
     size: tuple[int, int]  # (height, width) in pixels after resizing
     interpolation: Interpolation = Interpolation.AREA
@@ -74,6 +120,45 @@ class PreprocessParams:
             "interpolation": self.interpolation.value,
             "colour": "grey",
         }
+
+    name = "stereo"
+    columns = ("image_0", "image_1")
+    prefix = "pairs"
+    dtype = np.uint8
+
+    def shape(self) -> tuple[int, ...]:
+        return (2, *self.size)
+
+    def decode(self, paths: Sequence[str]) -> np.ndarray:
+        return decode_pair(paths[0], paths[1], self)
+
+    def rebuild(self) -> str:
+        return f"slamperf cache build --size {self.size[0]}x{self.size[1]}"
+
+
+@dataclass(frozen=True)
+class LidarParams:
+    """A lidar cache's parameters: the range-image projection of each ``velodyne`` scan."""
+
+    projection: RangeImageParams
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"format": CACHE_FORMAT, "input": "lidar", **self.projection.as_dict()}
+
+    name = "lidar"
+    columns = ("velodyne",)
+    prefix = "scans"
+    dtype = np.float32
+
+    def shape(self) -> tuple[int, ...]:
+        return (len(self.projection.as_dict()["channels"]), *self.projection.size)
+
+    def decode(self, paths: Sequence[str]) -> np.ndarray:
+        return project_scan(paths[0], self.projection)
+
+    def rebuild(self) -> str:
+        rows, cols = self.projection.size
+        return f"slamperf cache build --input lidar --size {rows}x{cols}"
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -113,48 +198,55 @@ def decode_pair(left: str, right: str, params: PreprocessParams) -> np.ndarray:
 
 @dataclass(frozen=True)
 class FrameSource:
-    """One table row's stereo images."""
+    """One table row's source files (stereo: image_0, image_1; lidar: velodyne)."""
 
     frame: int
-    left: str
-    right: str
+    paths: tuple[str, ...]
 
     def key(self) -> list[Any]:
-        """[left, size, mtime_ns, right, size, mtime_ns]: changes when either file changes."""
+        """[path, size, mtime_ns] per file, flat: changes when any of the files changes."""
         out: list[Any] = []
-        for path in (self.left, self.right):
+        for path in self.paths:
             try:
                 st = os.stat(path)
             except OSError as err:
                 raise DatasetError(
-                    f"{path}: image of frame {self.frame} not readable: {err}"
+                    f"{path}: source of frame {self.frame} not readable: {err}"
                 ) from err
             out += [path, st.st_size, st.st_mtime_ns]
         return out
 
+    @classmethod
+    def from_key(cls, frame: int, key: Sequence[Any]) -> FrameSource:
+        return cls(frame, tuple(key[0::3]))
 
-def table_sources(table: pd.DataFrame, where: str) -> dict[str, list[FrameSource]]:
+
+def table_sources(
+    table: pd.DataFrame, where: str, columns: Sequence[str] = PreprocessParams.columns
+) -> dict[str, list[FrameSource]]:
     """Sequence -> its frames' sources in frame order; one source per (sequence, frame)."""
     out: dict[str, dict[int, FrameSource]] = {}
-    for row, (seq, frame, left, right) in enumerate(
-        zip(table["sequence"], table["frame"], table["image_0"], table["image_1"], strict=True)
+    named = zip(*(table[c] for c in columns), strict=True)
+    for row, (seq, frame, paths) in enumerate(
+        zip(table["sequence"], table["frame"], named, strict=True)
     ):
-        src = FrameSource(int(frame), str(left), str(right))
+        src = FrameSource(int(frame), tuple(str(p) for p in paths))
         seen = out.setdefault(str(seq), {}).setdefault(src.frame, src)
         if seen != src:
             raise DatasetError(
-                f"{where}: row {row}: sequence {seq} frame {frame} has images ({left}, {right}) "
-                f"but an earlier row has ({seen.left}, {seen.right}); one frame, one image pair"
+                f"{where}: row {row}: sequence {seq} frame {frame} has {'/'.join(columns)} "
+                f"{src.paths} but an earlier row has {seen.paths}; one frame, one source"
             )
     return {seq: [frames[k] for k in sorted(frames)] for seq, frames in sorted(out.items())}
 
 
 @dataclass(frozen=True)
 class SequenceCache:
-    """One sequence's cached pairs; ``pairs`` is a read-only memory map (N, 2, H, W) uint8."""
+    """One sequence's cached rows; ``pairs`` is a read-only memory map (N, *params.shape()):
+    stereo pairs or range images."""
 
     sequence: str
-    params: PreprocessParams
+    params: CacheInput
     frames: np.ndarray  # (N,) int64
     sources: list[list[Any]]  # per row, FrameSource.key() at build time
     pairs: np.ndarray
@@ -175,9 +267,10 @@ def _read_manifest(seq_dir: Path) -> dict[str, Any]:
     return manifest
 
 
-def _open_array(path: Path, shape: Sequence[int]) -> np.ndarray:
+def _open_array(path: Path, shape: Sequence[int], want_dtype: type[np.generic]) -> np.ndarray:
     """Memory-map a cached .npy after checking its header and its full length on disk."""
     expected = tuple(int(s) for s in shape)
+    kind = np.dtype(want_dtype)
     try:
         with path.open("rb") as f:
             version = np.lib.format.read_magic(f)
@@ -188,23 +281,23 @@ def _open_array(path: Path, shape: Sequence[int]) -> np.ndarray:
     except (OSError, ValueError) as err:
         raise DatasetError(f"{path}: unreadable cache array ({err}); rebuild the cache") from err
     file_shape, _, dtype = header
-    if tuple(file_shape) != expected or dtype != np.uint8:
+    if tuple(file_shape) != expected or dtype != kind:
         raise DatasetError(
-            f"{path}: holds {dtype} {tuple(file_shape)}, the manifest says uint8 {expected}; "
+            f"{path}: holds {dtype} {tuple(file_shape)}, the manifest says {kind} {expected}; "
             "rebuild the cache"
         )
-    want = offset + int(np.prod(expected))
+    want = offset + int(np.prod(expected)) * kind.itemsize
     have = path.stat().st_size
     if have != want:
         raise DatasetError(
-            f"{path}: {have} bytes on disk, {want} expected for {expected} uint8 "
+            f"{path}: {have} bytes on disk, {want} expected for {expected} {kind} "
             "(truncated or damaged); rebuild the cache"
         )
     return np.load(path, mmap_mode="r")
 
 
 def open_sequence_cache(
-    cache_dir: Path, sequence: str, params: PreprocessParams, check_sources: bool = True
+    cache_dir: Path, sequence: str, params: CacheInput, check_sources: bool = True
 ) -> SequenceCache:
     """Open ``cache_dir/sequence`` for ``params``; DatasetError if it is absent, other, or stale."""
     seq_dir = Path(cache_dir) / sequence
@@ -215,26 +308,25 @@ def open_sequence_cache(
         if manifest["params"].get(field) != value:
             raise DatasetError(
                 f"{where}: cache built with {field}={manifest['params'].get(field)!r}, "
-                f"{value!r} wanted; rebuild with `slamperf cache build --size "
-                f"{params.size[0]}x{params.size[1]}`"
+                f"{value!r} wanted; rebuild with `{params.rebuild()}`"
             )
-    pairs = _open_array(seq_dir / manifest["array"], manifest["shape"])
+    pairs = _open_array(seq_dir / manifest["array"], manifest["shape"], params.dtype)
     sources = manifest["sources"]
     frames = np.asarray(manifest["frames"], dtype=np.int64)
     if not len(frames) == len(sources) == pairs.shape[0]:
         raise DatasetError(f"{where}: frames, sources and array rows disagree; rebuild the cache")
     if check_sources:
         for frame, key in zip(frames, sources, strict=True):
-            now = FrameSource(int(frame), key[0], key[3]).key()
+            now = FrameSource.from_key(int(frame), key).key()
             if now != key:
                 raise DatasetError(
-                    f"{where}: frame {frame}: source images changed since the cache was built "
+                    f"{where}: frame {frame}: source files changed since the cache was built "
                     f"(path, size, mtime_ns was {key}, now {now}); rebuild the cache"
                 )
     return SequenceCache(sequence, params, frames, sources, pairs, seq_dir / manifest["array"])
 
 
-def _previous(seq_dir: Path, params: PreprocessParams) -> SequenceCache | None:
+def _previous(seq_dir: Path, params: CacheInput) -> SequenceCache | None:
     """The existing cache if it is usable as a source of unchanged rows, else None."""
     if not (seq_dir / MANIFEST).exists():
         return None
@@ -255,7 +347,7 @@ class SequenceBuild:
     array: Path
 
 
-def _digest(params: PreprocessParams, frames: list[int], keys: list[list[Any]]) -> str:
+def _digest(params: CacheInput, frames: list[int], keys: list[list[Any]]) -> str:
     text = json.dumps({"params": params.as_dict(), "frames": frames, "keys": keys})
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -263,7 +355,7 @@ def _digest(params: PreprocessParams, frames: list[int], keys: list[list[Any]]) 
 def build_sequence(
     seq_dir: Path,
     sources: Sequence[FrameSource],
-    params: PreprocessParams,
+    params: CacheInput,
     workers: int = 2,
     bar: tqdm | None = None,
 ) -> SequenceBuild:
@@ -276,12 +368,11 @@ def build_sequence(
             bar.update(len(sources))
         return SequenceBuild(seq_dir.name, 0, len(sources), old.array_path)
     reusable = {} if old is None else {json.dumps(k): i for i, k in enumerate(old.sources)}
-    name = f"pairs-{_digest(params, frames, keys)}.npy"
-    height, width = params.size
+    name = f"{params.prefix}-{_digest(params, frames, keys)}.npy"
     todo: list[int] = []
     with atomic_path(seq_dir / name) as tmp:
         out = np.lib.format.open_memmap(
-            tmp, mode="w+", dtype=np.uint8, shape=(len(sources), 2, height, width)
+            tmp, mode="w+", dtype=params.dtype, shape=(len(sources), *params.shape())
         )
         # The new file is sparse: on a full disk, writing its pages kills the process with
         # SIGBUS (no message, a temporary left behind). Claim the blocks now: ENOSPC instead.
@@ -297,9 +388,9 @@ def build_sequence(
             bar.update(len(sources) - len(todo))
 
         def decode(i: int) -> np.ndarray:
-            return decode_pair(sources[i].left, sources[i].right, params)
+            return params.decode(sources[i].paths)
 
-        # cv2 releases the GIL while decoding and resizing, so threads use every core
+        # cv2 (and numpy's large array operations) release the GIL, so threads use every core
         with ThreadPoolExecutor(max(1, workers)) as pool:
             for i, pair in zip(todo, pool.map(decode, todo), strict=True):
                 out[i] = pair
@@ -310,28 +401,30 @@ def build_sequence(
     manifest = {
         "params": params.as_dict(),
         "array": name,
-        "shape": [len(sources), 2, height, width],
+        "shape": [len(sources), *params.shape()],
         "frames": frames,
         "sources": keys,
     }
     write_text(seq_dir / MANIFEST, json.dumps(manifest, indent=1) + "\n")
-    for stale in seq_dir.glob("pairs-*.npy"):
+    for stale in seq_dir.glob(f"{params.prefix}-*.npy"):
         if stale.name != name:
             stale.unlink(missing_ok=True)  # an open memory map of it stays valid on POSIX
     return SequenceBuild(seq_dir.name, len(todo), len(sources) - len(todo), seq_dir / name)
 
 
 def build_cache(
-    table_path: Path, out: Path, params: PreprocessParams, workers: int | None = None
+    table_path: Path, out: Path, params: CacheInput, workers: int | None = None
 ) -> list[SequenceBuild]:
     """Cache every (sequence, frame) of the label table under ``out``; returns what was done."""
     table = read_rows(Path(table_path))
-    require_stereo(table, Path(table_path), "the preprocessing cache")
-    per_sequence = table_sources(table, str(table_path))
+    require_sensor(
+        table, Path(table_path), params.columns, f"the {params.name} preprocessing cache"
+    )
+    per_sequence = table_sources(table, str(table_path), params.columns)
     total = sum(len(v) for v in per_sequence.values())
     workers = workers or min(4, os.cpu_count() or 1)
     results = []
-    with tqdm(total=total, desc="cache", unit="pair", disable=None) as bar:
+    with tqdm(total=total, desc="cache", unit=params.prefix[:-1], disable=None) as bar:
         for seq, sources in per_sequence.items():
             results.append(build_sequence(Path(out) / seq, sources, params, workers, bar))
     for r in results:
@@ -340,7 +433,7 @@ def build_cache(
 
 
 def open_caches(
-    cache_dir: Path, sequences: Iterable[str], params: PreprocessParams
+    cache_dir: Path, sequences: Iterable[str], params: CacheInput
 ) -> Mapping[str, SequenceCache]:
     """Open (and check) the caches of ``sequences``."""
     return {seq: open_sequence_cache(cache_dir, seq, params) for seq in sorted(set(sequences))}

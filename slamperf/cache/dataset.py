@@ -1,4 +1,7 @@
-"""A stereo Dataset that reads the preprocessing cache instead of decoding PNGs.
+"""Datasets that read the preprocessing cache instead of decoding PNGs or projecting scans.
+
+:class:`CachedLidarDataset` gives ``(range image (3, rows, cols) float32, classes, errors)``
+from a lidar cache; :class:`CachedStereoDataset` as follows.
 
 Same item contract as :class:`slamperf.train.data.StereoDataset`:
 ``(pair (2, H, W) uint8, classes (2,) int64, errors (2,) float32)``, classes and errors
@@ -23,23 +26,30 @@ import pandas as pd
 import torch
 from torch.utils.data import Dataset
 
-from slamperf.cache.cache import Interpolation, PreprocessParams, SequenceCache, open_caches
+from slamperf.cache.cache import (
+    CacheInput,
+    Interpolation,
+    LidarParams,
+    PreprocessParams,
+    SequenceCache,
+    open_caches,
+)
+from slamperf.cache.range_image import RangeImageParams
 from slamperf.errors import DatasetError
 
 
-class CachedStereoDataset(Dataset):
-    """Rows of a label-table split, their pairs read from the cache in ``cache_dir``."""
+class CachedDataset(Dataset):
+    """Rows of a label-table split, their inputs read from the cache in ``cache_dir``.
+
+    The input kind (``params``) decides which table columns must match the cached sources
+    and what one item's first element is (see the subclasses).
+    """
 
     def __init__(
-        self,
-        frame: pd.DataFrame,
-        cache_dir: str | Path,
-        size: tuple[int, int],
-        K: int,
-        interpolation: Interpolation = Interpolation.AREA,
+        self, frame: pd.DataFrame, cache_dir: str | Path, params: CacheInput, K: int
     ) -> None:
         self.cache_dir = Path(cache_dir)
-        self.params = PreprocessParams((int(size[0]), int(size[1])), interpolation)
+        self.params = params
         caches = open_caches(self.cache_dir, frame["sequence"].astype(str), self.params)
         self.sequences = sorted(caches)
         self._check_classes(frame, K)
@@ -47,14 +57,9 @@ class CachedStereoDataset(Dataset):
         self.which = np.empty(len(frame), np.int64)  # index into self.sequences
         self.row = np.empty(len(frame), np.int64)  # row within that sequence's array
         lookup = {s: _frame_rows(c) for s, c in caches.items()}
-        for i, (seq, fr, left, right) in enumerate(
-            zip(
-                frame["sequence"].astype(str),
-                frame["frame"],
-                frame["image_0"],
-                frame["image_1"],
-                strict=True,
-            )
+        named = zip(*(frame[c] for c in params.columns), strict=True)
+        for i, (seq, fr, paths) in enumerate(
+            zip(frame["sequence"].astype(str), frame["frame"], named, strict=True)
         ):
             cache = caches[seq]
             j = lookup[seq].get(int(fr))
@@ -63,11 +68,11 @@ class CachedStereoDataset(Dataset):
                     f"{self.cache_dir / seq}: frame {fr} of sequence {seq} (row {i}) is not "
                     "cached; rebuild the cache from this table"
                 )
-            key = cache.sources[j]
-            if (key[0], key[3]) != (str(left), str(right)):
+            cached = tuple(cache.sources[j][0::3])
+            if cached != tuple(str(p) for p in paths):
                 raise DatasetError(
                     f"{self.cache_dir / seq}: frame {fr} (row {i}) cached from "
-                    f"({key[0]}, {key[3]}) but the table names ({left}, {right}); rebuild"
+                    f"{cached} but the table names {tuple(paths)}; rebuild"
                 )
             self.which[i], self.row[i] = seq_index[seq], j
         self.classes = torch.as_tensor(frame[["class_t", "class_r"]].to_numpy(np.int64, copy=True))
@@ -99,10 +104,35 @@ class CachedStereoDataset(Dataset):
         return len(self.row)
 
     def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        pairs = self._arrays()[self.which[index]]
-        pair = torch.from_numpy(np.array(pairs[self.row[index]]))
-        return pair, self.classes[index], self.errors[index]
+        rows = self._arrays()[self.which[index]]
+        item = torch.from_numpy(np.array(rows[self.row[index]]))
+        return item, self.classes[index], self.errors[index]
 
 
 def _frame_rows(cache: SequenceCache) -> dict[int, int]:
     return {int(f): i for i, f in enumerate(cache.frames)}
+
+
+class CachedStereoDataset(CachedDataset):
+    """Items ``(pair (2, H, W) uint8, classes, errors)`` from a stereo cache."""
+
+    def __init__(
+        self,
+        frame: pd.DataFrame,
+        cache_dir: str | Path,
+        size: tuple[int, int],
+        K: int,
+        interpolation: Interpolation = Interpolation.AREA,
+    ) -> None:
+        params = PreprocessParams((int(size[0]), int(size[1])), interpolation)
+        super().__init__(frame, cache_dir, params, K)
+
+
+class CachedLidarDataset(CachedDataset):
+    """Items ``(range image (3, rows, cols) float32, classes, errors)`` from a lidar cache;
+    channels range (m), intensity, valid (:mod:`slamperf.cache.range_image`)."""
+
+    def __init__(
+        self, frame: pd.DataFrame, cache_dir: str | Path, projection: RangeImageParams, K: int
+    ) -> None:
+        super().__init__(frame, cache_dir, LidarParams(projection), K)

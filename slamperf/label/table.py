@@ -19,7 +19,7 @@ import enum
 import hashlib
 import json
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -186,19 +186,29 @@ def write_table(table: pd.DataFrame, sidecar: dict[str, Any], out: Path) -> Path
     return out
 
 
-def require_stereo(table: pd.DataFrame, path: Path, use: str) -> None:
-    """Refuse, naming the sequence, rows without both camera images (a lidar-only sequence's
-    labels: KITTI ships velodyne and the images as separate downloads). ``use``: what needs
-    the images, for the message."""
-    for column in ("image_0", "image_1"):
+#: what each source column holds, for messages
+SENSORS = {"image_0": "camera images", "image_1": "camera images", "velodyne": "velodyne scans"}
+
+
+def require_sensor(table: pd.DataFrame, path: Path, columns: Sequence[str], use: str) -> None:
+    """Refuse, naming the sequence, rows without a file in each of ``columns`` (a lidar-only
+    sequence has no images, a camera-only KITTI download no ``velodyne``: they are separate
+    downloads). ``use``: what needs them, for the message."""
+    for column in columns:
         missing = table[column].isna() | (table[column].astype(str) == "")
         if missing.any():
             seqs = sorted(set(table.loc[missing, "sequence"]))
             raise DatasetError(
                 f"{path}: sequence(s) {', '.join(seqs)} have no {column} ({int(missing.sum())} "
-                f"rows): their labels come from a sequence without camera images, and {use} "
-                "needs stereo pairs; label a sequence with image_0 and image_1 for it"
+                f"rows): their labels come from a sequence without {SENSORS[column]}, and "
+                f"{use} needs {' and '.join(columns)}; label a sequence with "
+                f"{' and '.join(columns)} for it"
             )
+
+
+def require_stereo(table: pd.DataFrame, path: Path, use: str) -> None:
+    """:func:`require_sensor` for both camera images."""
+    require_sensor(table, path, ("image_0", "image_1"), use)
 
 
 def read_rows(path: str | os.PathLike[str]) -> pd.DataFrame:
