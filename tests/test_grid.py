@@ -21,8 +21,9 @@ from slamperf.grid.expand import (
     load_spec,
     set_dotted,
 )
-from slamperf.grid.manifest import read_manifest, write_manifest
-from slamperf.grid.slurm import TaskState, array_spec, check_array_size, parse_sacct
+from slamperf.grid.manifest import read_manifest, read_manifest_row, write_manifest
+from slamperf.grid.slurm import TaskState, array_spec, parse_sacct, split_array
+from slamperf.grid.submit import array_task_row
 
 # Only the study and labels sections: their schemas are the stable ones this test relies on.
 BASE = {"study": {"name": "gridtest", "seed": 3}, "labels": {"delta": 1, "leakage_k": [1, 5]}}
@@ -135,6 +136,10 @@ def test_manifest_round_trip_csv_and_parquet(tmp_path: Path) -> None:
         assert manifest.row(5).index == 5 and manifest.by_id(points[7].id).index == 7
         with pytest.raises(WorkflowError, match="no row with index 18"):
             manifest.row(18)
+        # what one array task reads: the same row as the whole manifest gives
+        assert [read_manifest_row(out, i) for i in range(18)] == list(manifest.rows)
+        with pytest.raises(WorkflowError, match="no row with index 18"):
+            read_manifest_row(out, 18)
     assert sorted(p.name for p in (tmp_path / "configs").iterdir()) == sorted(
         f"{p.id}.yaml" for p in points
     )
@@ -164,6 +169,8 @@ def test_manifest_malformed(tmp_path: Path) -> None:
     bad.write_text("index,id,hypothesis,config,run_dir\n0,a,b,c,d\n2,a,b,c,d\n")
     with pytest.raises(WorkflowError, match=r"m.csv:3: index 2, expected 1"):
         read_manifest(bad)
+    with pytest.raises(WorkflowError, match=r"m.csv:3: index 2, expected 1"):
+        read_manifest_row(bad, 0)
     with pytest.raises(WorkflowError, match=r"must end in .csv or .parquet"):
         read_manifest(tmp_path / "m.txt")
 
@@ -176,10 +183,52 @@ def test_array_spec() -> None:
         array_spec([])
 
 
-def test_check_array_size() -> None:
-    check_array_size([0, 1000], limit=1001)
-    with pytest.raises(WorkflowError, match=r"needs index 1001, but the cluster's MaxArraySize"):
-        check_array_size([5, 1001], limit=1001)
+@pytest.mark.parametrize(
+    ("rows", "limit", "arrays"),
+    [(range(50), 11, 5), (range(5000), 1001, 5), (range(1001), 1001, 1), (range(1002), 1001, 2)],
+)
+def test_split_array_keeps_task_ids_below_max_array_size(rows, limit, arrays) -> None:
+    chunks = split_array(rows, limit)
+    assert len(chunks) == arrays == -(-len(rows) // limit)  # ceil: consecutive rows pack fully
+    assert all(0 <= t < limit for c in chunks for t in c.task_ids)
+    back = [c.offset + t for c in chunks for t in c.task_ids]
+    assert back == list(rows)  # every row once, in order
+
+
+def test_split_array_of_a_rerun_and_refusals() -> None:
+    # a rerun's scattered rows: by hand, limit 11 -> [3, 4, 13] from 3, [15] from 15, ...
+    chunks = split_array([4000, 15, 3, 4, 13, 3], 11)
+    assert [(c.offset, c.task_ids) for c in chunks] == [(3, [0, 1, 10]), (15, [0]), (4000, [0])]
+    # rows that fit keep their index as task id (as before arrays were split)
+    assert [(c.offset, c.task_ids) for c in split_array([7, 2], 11)] == [(0, [2, 7])]
+    with pytest.raises(WorkflowError, match="MaxArraySize is 0"):
+        split_array([0], 0)
+
+
+def test_array_task_row_adds_the_chunk_offset() -> None:
+    assert array_task_row({"SLURM_ARRAY_TASK_ID": "7", "SLAMPERF_INDEX_OFFSET": "22"}) == 29
+    assert array_task_row({"SLURM_ARRAY_TASK_ID": "7"}) == 7
+    with pytest.raises(WorkflowError, match="SLURM_ARRAY_TASK_ID is not set"):
+        array_task_row({})
+    with pytest.raises(WorkflowError, match="expected integers"):
+        array_task_row({"SLURM_ARRAY_TASK_ID": "7", "SLAMPERF_INDEX_OFFSET": "x"})
+
+
+def test_cli_submit_of_a_finished_grid_needs_no_template(tmp_path: Path) -> None:
+    """grid.executor: jobs closes its launch with ``grid submit`` from the study's folder,
+    where no ``slurm/array.sbatch`` lies: nothing to submit must not need a template."""
+    spec = GridSpec.from_dict({"product": {"study.seed": [0, 1]}})
+    manifest = write_manifest(
+        expand_grid(spec, BASE), tmp_path / "g" / "manifest.csv", tmp_path / "runs"
+    )
+    for row in read_manifest(manifest).rows:
+        row.run_dir.mkdir(parents=True)
+        row.result_path.write_text("{}")
+    summary = tmp_path / "done.json"
+    cmd = [sys.executable, "-m", "slamperf", "grid", "submit", str(manifest), "--summary"]
+    done = subprocess.run([*cmd, str(summary)], capture_output=True, text=True, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert json.loads(summary.read_text())["already_done"] == [0, 1]
 
 
 def test_parse_sacct() -> None:

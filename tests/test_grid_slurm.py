@@ -1,29 +1,30 @@
 """``slamperf grid submit`` against the real single-node SLURM cluster (marker ``slurm``).
 
 The tasks here run a small script instead of training (training has its own tests): it
-reads its manifest row by ``SLURM_ARRAY_TASK_ID`` and writes the row's result file, or
-fails for the indices listed in ``FAIL_INDICES``. What is under test is the launcher:
-one array job, accounting, failure reports, reruns, cancellation, MaxArraySize.
+reads its manifest row (``SLURM_ARRAY_TASK_ID`` + ``SLAMPERF_INDEX_OFFSET``) and writes the
+row's result file, or fails for the indices listed in ``FAIL_INDICES``. What is under test
+is the launcher: one array job, accounting, failure reports, reruns, cancellation, and a grid
+larger than MaxArraySize split into several arrays.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-import pandas as pd
 import pytest
 
 from slamperf.errors import WorkflowError
 from slamperf.grid.expand import GridSpec, expand_grid
 from slamperf.grid.manifest import read_manifest, write_manifest
 from slamperf.grid.slurm import array_states, max_array_size
-from slamperf.grid.submit import SubmitOptions, submit_grid
+from slamperf.grid.submit import SubmitOptions, Tracking, submit_grid
 
 pytestmark = pytest.mark.slurm
 
@@ -34,7 +35,8 @@ exec "$SLAMPERF_PYTHON" - <<'PY'
 import json, os, sys, time
 from slamperf.atomic import write_text
 from slamperf.grid.manifest import read_manifest
-index = int(os.environ["SLURM_ARRAY_TASK_ID"])
+from slamperf.grid.submit import array_task_row
+index = array_task_row(os.environ)
 row = read_manifest(os.environ["SLAMPERF_MANIFEST"]).row(index)
 print(f"task {index} row {row.id}", flush=True)
 time.sleep(float(os.environ.get("TASK_SLEEP", "0")))
@@ -53,11 +55,14 @@ def _manifest(tmp_path: Path, n: int) -> Path:
 
 
 def _options(tmp_path: Path, **kw) -> SubmitOptions:
-    template = tmp_path / "task.sbatch"
-    template.write_text(TASK)
+    """The test's TASK as template, unless ``kw`` names one (or the package's, by default)."""
+    if "template" not in kw:
+        kw["template"] = tmp_path / "task.sbatch"
+        kw["template"].write_text(TASK)
+    elif kw["template"] is None:
+        del kw["template"]
     partition = os.environ.get("SLURM_PARTITION", "debug")
     return SubmitOptions(
-        template=template,
         log_dir=tmp_path / "logs",
         max_parallel=2,
         job_name=f"gridtest-{tmp_path.name[-12:]}",
@@ -111,21 +116,112 @@ def test_one_array_failure_kept_named_and_rerun_submits_only_it(tmp_path, monkey
     assert again.job_id is None and again.submitted == []
 
 
-def test_array_larger_than_max_array_size_refused_before_submission(tmp_path) -> None:
-    limit = max_array_size()
-    n = limit + 1
-    folder = tmp_path / "big"
-    folder.mkdir()
-    frame = pd.DataFrame({"index": range(n), "id": [f"{i:016x}" for i in range(n)],
-                          "hypothesis": "h", "config": "c.yaml",
-                          "run_dir": [f"runs/{i}" for i in range(n)]})  # fmt: skip
-    frame.to_csv(folder / "manifest.csv", index=False)
-    options = _options(tmp_path)
-    with pytest.raises(WorkflowError, match=rf"needs index {n - 1}.*MaxArraySize is {limit}"):
-        submit_grid(folder / "manifest.csv", options)
-    queued = subprocess.run(["squeue", "-h", "-n", options.job_name], capture_output=True,
-                            text=True, check=True).stdout  # fmt: skip
-    assert queued.strip() == ""
+#: Stands in for python in the project's own array.sbatch (``$SLAMPERF_PYTHON -m slamperf
+#: train --manifest M``): no interpreter start per task, so 50 tasks take seconds. The row is
+#: the task id plus the chunk's offset, the contract the template's tasks rely on.
+FAKE_PYTHON = r"""#!/bin/bash
+set -euo pipefail
+row=$((SLURM_ARRAY_TASK_ID + SLAMPERF_INDEX_OFFSET))
+start=$(date +%s.%N)
+sleep 0.3
+run_dir=$(awk -F, -v r="$row" 'NR > 1 && $1 == r {print $5}' "$SLAMPERF_MANIFEST")
+cd "$(dirname "$SLAMPERF_MANIFEST")"
+mkdir -p "$run_dir"
+echo "{\"row\": $row, \"job\": \"${SLURM_ARRAY_JOB_ID}_${SLURM_ARRAY_TASK_ID}\"}" >"$run_dir/result.json"
+echo "$row ${SLURM_ARRAY_JOB_ID} ${SLURM_ARRAY_TASK_ID} $start $(date +%s.%N)" >>"$RAN_LOG"
+"""
+
+
+@pytest.fixture
+def max_array_size_11():
+    """The cluster's real MaxArraySize lowered to 11 for one test, then restored.
+
+    MaxArraySize is cluster-wide (no per-partition or per-job form), so the test edits the
+    services' slurm.conf and reconfigures; the other SLURM tests' arrays (a few tasks) fit
+    either way. On a shared machine, hold a lock around the run (``flock``) so no one else
+    edits slurm.conf meanwhile.
+    """
+    conf = Path(os.environ.get("SLURM_CONF", "/etc/slurm/slurm.conf")).resolve()
+    original = conf.read_text()
+    if not re.search(r"(?m)^MaxArraySize=\d+\s*$", original):
+        pytest.fail(f"{conf}: no MaxArraySize line to lower")
+
+    def apply(text: str, expected: int) -> None:
+        tmp = conf.with_name(conf.name + ".tmp")
+        tmp.write_text(text)
+        tmp.chmod(conf.stat().st_mode)
+        tmp.replace(conf)
+        subprocess.run(["scontrol", "reconfigure"], check=True, capture_output=True, timeout=60)
+        deadline = time.monotonic() + 30
+        while max_array_size() != expected:
+            assert time.monotonic() < deadline, f"MaxArraySize did not become {expected}"
+            time.sleep(0.5)
+
+    before = max_array_size()
+    apply(re.sub(r"(?m)^MaxArraySize=\d+\s*$", "MaxArraySize=11", original), 11)
+    try:
+        yield
+    finally:
+        apply(original, before)
+
+
+def test_grid_larger_than_max_array_size_runs_as_chained_arrays(
+    tmp_path, monkeypatch, max_array_size_11
+) -> None:
+    """50 points, MaxArraySize 11: 5 arrays (as 5,000 would be with 1,001), one parent run,
+    every point run once, never more than --max-parallel tasks at once, reruns only what is
+    missing; the template is the package's own, found from an unrelated working directory."""
+    # SLURM itself refuses task id 11 now: the limit the launcher must respect is real
+    refused = subprocess.run(["sbatch", "--test-only", "--array=11", "--wrap=true"],
+                             capture_output=True, text=True)  # fmt: skip
+    assert refused.returncode != 0, refused.stderr
+    manifest = _manifest(tmp_path, 50)
+    rows = read_manifest(manifest).rows
+    fake = tmp_path / "fake-python"
+    fake.write_text(FAKE_PYTHON)
+    fake.chmod(0o755)
+    ran = tmp_path / "ran.log"
+    monkeypatch.setenv("RAN_LOG", str(ran))
+    monkeypatch.chdir(tmp_path)  # no slurm/ folder here
+    options = _options(tmp_path, python=str(fake), template=None)  # the package's own
+    tracking = Tracking(f"sqlite:///{tmp_path / 'mlflow.db'}", "bigtest")
+    report = submit_grid(manifest, options, tracking)
+
+    assert len(report.job_ids) == 5 and not report.failed
+    lines = [line.split() for line in ran.read_text().splitlines()]
+    assert sorted(int(f[0]) for f in lines) == list(range(50))  # every row once
+    for row in rows:
+        assert json.loads(row.result_path.read_text())["row"] == row.index
+    # accounting: 5 arrays, task ids 0..10 only, 50 tasks in all
+    sacct = subprocess.run(["sacct", "-X", "-n", "-P", "-j", report.job_id, "-o", "JobID,State"],
+                           capture_output=True, text=True, check=True).stdout.split()  # fmt: skip
+    tasks = [line.split("|")[0].split("_") for line in sacct]
+    assert len(tasks) == 50 and {job for job, _ in tasks} == set(report.job_ids)
+    assert {int(task) for _, task in tasks} == set(range(11))
+    assert all(line.endswith("|COMPLETED") for line in sacct)
+    # --max-parallel 2 across chunks: at most 2 intervals overlap at any moment
+    events = sorted([(float(f[3]), 1) for f in lines] + [(float(f[4]), -1) for f in lines])
+    running = peak = 0
+    for _, step in events:
+        running += step
+        peak = max(peak, running)
+    assert peak <= 2
+    # one parent run for the launch
+    from mlflow import MlflowClient
+
+    client = MlflowClient(tracking_uri=tracking.uri)
+    experiment = client.get_experiment_by_name("bigtest").experiment_id
+    launches = client.search_runs([experiment], "tags.`slamperf.kind` = 'launch'")
+    assert [r.info.run_id for r in launches] == [report.parent_run_id]
+
+    # a rerun submits only the missing rows, under the same parent run
+    for i in (5, 27, 49):
+        rows[i].result_path.unlink()
+    again = submit_grid(manifest, options, tracking)
+    assert again.submitted == [5, 27, 49] and len(again.job_ids) == 3
+    assert again.parent_run_id == report.parent_run_id
+    assert sorted(int(line.split()[0]) for line in ran.read_text().splitlines()[50:]) == [5, 27, 49]
+    assert len(client.search_runs([experiment], "tags.`slamperf.kind` = 'launch'")) == 1
 
 
 def test_sigterm_cancels_the_array_and_exits_nonzero(tmp_path) -> None:

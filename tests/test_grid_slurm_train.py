@@ -1,6 +1,6 @@
 """A real training grid through SLURM: SIGTERM mid-training → requeue → same MLflow run.
 
-The task is the project's own ``slurm/array.sbatch`` running ``slamperf train --manifest``
+The task is the project's own ``slamperf/grid/array.sbatch`` running ``slamperf train --manifest``
 (training from slamperf.train, logging through slamperf.tracking), on a tiny label table.
 """
 
@@ -20,8 +20,6 @@ from slamperf.grid.expand import GridSpec, expand_grid
 from slamperf.grid.manifest import read_manifest, write_manifest
 
 pytestmark = [pytest.mark.slurm, pytest.mark.slow]
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def _sacct_attempts(job_id: str, index: int) -> list[str]:
@@ -44,7 +42,7 @@ def test_sigterm_requeues_and_resumes_into_the_same_mlflow_run(tmp_path: Path) -
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     partition = os.environ.get("SLURM_PARTITION", "debug")
     cmd = [sys.executable, "-m", "slamperf", "grid", "submit", str(manifest),
-           "--template", str(REPO / "slurm/array.sbatch"), "--log-dir", str(tmp_path / "logs"),
+           "--log-dir", str(tmp_path / "logs"),
            "--job-name", f"fault-{tmp_path.name[-10:]}", "--poll-seconds", "1",
            "--tracking-uri", uri, "--experiment", "faulttest", "--partition", partition,
            "--mem", "3G", "--cpus-per-task", "1", "--time", "20",

@@ -49,7 +49,7 @@ def _snakemake(
 
     Never in the checkout: after ``make demo`` its results/ holds finished outputs, which
     would drop their jobs from the plan (and a run would write there). The working directory
-    sees the configs and the SLURM template through links, read-only as the rules use them.
+    sees the configs and the SLURM profile through links, read-only as the rules use them.
     """
     if workdir is not None:  # the caller reads what the dry run wrote (resolved configs)
         workdir.mkdir(parents=True, exist_ok=True)

@@ -37,7 +37,7 @@ def _config(tmp_path: Path, executor: str) -> Path:
             "freeze": {"schedule": "+conv5"},
         },
         "grid": {
-            "executor": executor, "template": str(REPO / "slurm/array.sbatch"),
+            "executor": executor,
             "max_parallel": 2, "poll_seconds": 2,
             "hypotheses": [{"name": "final", "product": {"train.loss.kind": ["ce", "emd2"]},
                             "tags": {"experiment_group": "exp3"}}],

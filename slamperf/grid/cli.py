@@ -1,4 +1,4 @@
-"""``slamperf grid expand|submit``: training grids as one SLURM array job."""
+"""``slamperf grid expand|submit``: training grids as SLURM array jobs."""
 
 from __future__ import annotations
 
@@ -52,7 +52,7 @@ def _expand(args: argparse.Namespace) -> int:
 
 
 def _submit(args: argparse.Namespace) -> int:
-    from slamperf.grid.submit import SubmitOptions, Tracking, submit_grid
+    from slamperf.grid.submit import DEFAULT_TEMPLATE, SubmitOptions, Tracking, submit_grid
 
     extra = [
         f"{flag}={getattr(args, name)}"
@@ -62,7 +62,7 @@ def _submit(args: argparse.Namespace) -> int:
     for chunk in args.sbatch_arg:
         extra.extend(shlex.split(chunk))
     options = SubmitOptions(
-        template=args.template,
+        template=args.template or DEFAULT_TEMPLATE,
         log_dir=args.log_dir,
         max_parallel=args.max_parallel,
         job_name=args.job_name,
@@ -123,9 +123,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.set_defaults(func=_expand)
 
-    p = sub.add_parser("submit", help="submit unfinished rows as ONE sbatch --array and wait")
+    p = sub.add_parser("submit", help="submit unfinished rows as sbatch --array job(s) and wait")
     p.add_argument("manifest", type=Path)
-    p.add_argument("--template", type=Path, default=Path("slurm/array.sbatch"))
+    p.add_argument(
+        "--template",
+        type=Path,
+        help="sbatch script per task (default: the package's grid/array.sbatch)",
+    )
     p.add_argument("--log-dir", type=Path, default=Path(RESULTS) / "logs" / "grid")
     p.add_argument("--max-parallel", type=int, help="array throttle (%%N)")
     p.add_argument("--job-name", default="slamperf-grid")

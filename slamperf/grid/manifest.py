@@ -144,9 +144,8 @@ class Manifest:
         return [row for row in self.rows if not row.result_path.is_file()]
 
 
-def read_manifest(path: str | Path) -> Manifest:
-    """Load and check a manifest written by :func:`write_manifest`."""
-    path = Path(path)
+def _frame(path: Path) -> pd.DataFrame:
+    """The manifest's cells as text, its required columns checked."""
     fmt = ManifestFormat.of(path)
     if not path.is_file():
         raise WorkflowError(f"{path}: manifest not found")
@@ -157,8 +156,28 @@ def read_manifest(path: str | Path) -> Manifest:
     absent = [c for c in REQUIRED_COLUMNS if c not in frame.columns]
     if absent:
         raise WorkflowError(f"{path}: missing column(s) {absent}; expected {REQUIRED_COLUMNS}")
-    folder = path.parent
-    rows = []
+    return frame
+
+
+def _row(folder: Path, rec: dict[str, str], index: int) -> ManifestRow:
+    overrides = {k[4:]: json.loads(v) for k, v in rec.items() if k.startswith("set.") and v}
+    tags = {k[4:]: v for k, v in rec.items() if k.startswith("tag.") and v}
+    return ManifestRow(
+        index=index,
+        id=rec["id"],
+        hypothesis=rec["hypothesis"],
+        config_path=(folder / rec["config"]).resolve(),
+        run_dir=(folder / rec["run_dir"]).resolve(),
+        overrides=overrides,
+        tags=tags,
+    )
+
+
+def read_manifest(path: str | Path) -> Manifest:
+    """Load and check a manifest written by :func:`write_manifest`."""
+    path = Path(path)
+    frame = _frame(path)
+    rows: list[ManifestRow] = []
     for line, rec in enumerate(frame.to_dict("records"), start=2):
         try:
             index = int(rec["index"])
@@ -168,17 +187,22 @@ def read_manifest(path: str | Path) -> Manifest:
             ) from None
         if index != len(rows):
             raise WorkflowError(f"{path}:{line}: index {index}, expected {len(rows)}")
-        overrides = {k[4:]: json.loads(v) for k, v in rec.items() if k.startswith("set.") and v}
-        tags = {k[4:]: v for k, v in rec.items() if k.startswith("tag.") and v}
-        rows.append(
-            ManifestRow(
-                index=index,
-                id=rec["id"],
-                hypothesis=rec["hypothesis"],
-                config_path=(folder / rec["config"]).resolve(),
-                run_dir=(folder / rec["run_dir"]).resolve(),
-                overrides=overrides,
-                tags=tags,
-            )
-        )
+        rows.append(_row(path.parent, rec, index))
     return Manifest(path, tuple(rows))
+
+
+def read_manifest_row(path: str | Path, index: int) -> ManifestRow:
+    """Row ``index`` alone, as one array task needs it.
+
+    Every task of an N-point grid reads the manifest, so building all N rows (two path
+    resolutions and the JSON of every override per row) in each task made the grid's total
+    reading cost grow as N²; this parses the file and builds one row. A manifest whose index
+    column is not 0..N-1 gets :func:`read_manifest`'s message naming the line.
+    """
+    path = Path(path)
+    frame = _frame(path)
+    if frame["index"].tolist() != [str(i) for i in range(len(frame))]:
+        read_manifest(path)  # raises, naming the first bad line
+    if not 0 <= index < len(frame):
+        raise WorkflowError(f"{path}: no row with index {index} (manifest has {len(frame)} rows)")
+    return _row(path.parent, frame.iloc[index].to_dict(), index)

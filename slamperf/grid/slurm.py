@@ -8,6 +8,7 @@ configuration succeeded is decided by its result file, not by the state alone.
 
 from __future__ import annotations
 
+import bisect
 import logging
 import re
 import subprocess
@@ -122,16 +123,42 @@ def max_array_size() -> int:
     raise WorkflowError("scontrol show config: no MaxArraySize line")
 
 
-def check_array_size(indices: Sequence[int], limit: int | None = None) -> None:
-    """Refuse, before submitting, an array whose largest index the cluster cannot take."""
-    limit = max_array_size() if limit is None else limit
-    top = max(indices)
-    if top >= limit:
-        raise WorkflowError(
-            f"array of {len(indices)} task(s) needs index {top}, but the cluster's "
-            f"MaxArraySize is {limit} (indices 0..{limit - 1}); split the grid into "
-            f"smaller manifests or ask the admins to raise MaxArraySize"
-        )
+@dataclass(frozen=True)
+class ArrayChunk:
+    """Manifest rows submitted as one array job: task id = row index - ``offset``."""
+
+    offset: int
+    rows: tuple[int, ...]
+
+    @property
+    def task_ids(self) -> list[int]:
+        return [row - self.offset for row in self.rows]
+
+
+def split_array(indices: Iterable[int], limit: int) -> list[ArrayChunk]:
+    """Rows as the fewest array jobs whose task ids stay below ``limit`` (``MaxArraySize``).
+
+    Rows that all fit make one array whose task ids are the row indices (``JOB_i`` is row
+    i in accounting). Otherwise each chunk starts at its smallest row (its offset) and takes
+    every further row below offset + limit, so n consecutive rows make ceil(n / limit)
+    arrays and a rerun's few scattered rows as few as their spread needs.
+
+    >>> [(c.offset, c.task_ids) for c in split_array([0, 1, 2, 5, 9], 3)]
+    [(0, [0, 1, 2]), (5, [0]), (9, [0])]
+    """
+    if limit < 1:
+        raise WorkflowError(f"MaxArraySize is {limit}: this cluster takes no array jobs")
+    values = sorted(set(indices))
+    if values and values[-1] < limit:
+        return [ArrayChunk(0, tuple(values))]
+    chunks: list[ArrayChunk] = []
+    start = 0
+    while start < len(values):
+        offset = values[start]
+        end = bisect.bisect_left(values, offset + limit, lo=start)
+        chunks.append(ArrayChunk(offset, tuple(values[start:end])))
+        start = end
+    return chunks
 
 
 def sbatch(args: Sequence[str], script: str, env: Mapping[str, str] | None = None) -> str:

@@ -1,14 +1,22 @@
-"""Run the unfinished part of a grid as ONE SLURM array job, watch it, report what failed.
+"""Run the unfinished part of a grid as SLURM array jobs, watch them, report what failed.
 
-Why one array and not one job per point: the scheduler sees one entry (``%max_parallel``
-throttles it), accounting shows ``JOB_i`` per configuration, and a rerun submits exactly
-the indices whose ``result.json`` is missing. Why not snakemake's own array mode: in
-snakemake-executor-plugin-slurm 2.8 one failed task deletes its siblings' outputs.
+Why arrays and not one job per point: the scheduler sees one entry per array
+(``%max_parallel`` throttles it), accounting shows ``JOB_i`` per configuration, and a rerun
+submits exactly the indices whose ``result.json`` is missing. Why not snakemake's own array
+mode: in snakemake-executor-plugin-slurm 2.8 one failed task deletes its siblings' outputs.
 
-Order of events: refuse an array the cluster cannot take (``MaxArraySize``), create the
-MLflow store, experiment and the launch's parent run (so no task races their creation),
-``sbatch --array``, poll ``sacct -X`` until every task is final, cancel the array on
-SIGINT/SIGTERM, then judge each task by its state and its result file.
+One array while the rows fit the cluster's ``MaxArraySize`` (task ids 0..MaxArraySize-1);
+more rows are split into chunks (``slurm.split_array``), each an array whose task id is the
+row index minus the chunk's offset, passed to the tasks as ``SLAMPERF_INDEX_OFFSET``
+(:func:`array_task_row`). ``--max-parallel N`` holds for the whole launch: every chunk gets
+``%N`` and starts only after the previous chunk ended (``--dependency=afterany``), so at
+most N tasks of the grid run at once; the price is a chunk's tail running below N while the
+next one waits. Without ``--max-parallel`` the chunks are submitted side by side.
+
+Order of events: create the MLflow store, experiment and the launch's one parent run (so no
+task races their creation), ``sbatch --array`` per chunk, poll ``sacct -X`` until every task
+is final, cancel every array on SIGINT/SIGTERM, then judge each task by its state and its
+result file.
 """
 
 from __future__ import annotations
@@ -29,7 +37,7 @@ from tqdm import tqdm
 from slamperf.errors import WorkflowError
 from slamperf.grid import slurm
 from slamperf.grid.manifest import Manifest, ManifestRow, read_manifest
-from slamperf.grid.slurm import TaskState, TaskStatus
+from slamperf.grid.slurm import ArrayChunk, TaskState, TaskStatus
 
 log = logging.getLogger(__name__)
 
@@ -39,6 +47,11 @@ ENV_PYTHON = "SLAMPERF_PYTHON"
 ENV_TRACKING_URI = "SLAMPERF_MLFLOW_TRACKING_URI"
 ENV_EXPERIMENT_ID = "SLAMPERF_MLFLOW_EXPERIMENT_ID"
 ENV_PARENT_RUN_ID = "SLAMPERF_MLFLOW_PARENT_RUN_ID"
+ENV_INDEX_OFFSET = "SLAMPERF_INDEX_OFFSET"
+
+#: The project's sbatch script for one task, shipped inside the package so that
+#: ``grid submit`` finds it from any working directory and in any installation.
+DEFAULT_TEMPLATE = Path(__file__).with_name("array.sbatch")
 
 #: How long tasks may be missing from both squeue and a final sacct state (accounting lag).
 ACCOUNTING_GRACE_S = 120.0
@@ -57,13 +70,15 @@ class Tracking:
 class SubmitOptions:
     """How to submit: template, throttle, logs and extra sbatch options (resources)."""
 
-    template: Path
     log_dir: Path
+    template: Path = DEFAULT_TEMPLATE
     max_parallel: int | None = None
     job_name: str = "slamperf-grid"
     sbatch_args: tuple[str, ...] = ()
     poll_seconds: float = 10.0
     python: str = sys.executable
+    #: ``None``: the cluster's own (``scontrol show config``)
+    max_array_size: int | None = None
 
 
 @dataclass(frozen=True)
@@ -94,11 +109,16 @@ class SubmitReport:
     """What one call of :func:`submit_grid` did."""
 
     manifest: Path
-    job_id: str | None = None
+    job_ids: list[str] = field(default_factory=list)
     submitted: list[int] = field(default_factory=list)
     already_done: list[int] = field(default_factory=list)
     outcomes: list[TaskOutcome] = field(default_factory=list)
     parent_run_id: str | None = None
+
+    @property
+    def job_id(self) -> str | None:
+        """The array job ids, comma-separated as ``sacct -j`` and ``scancel`` take them."""
+        return ",".join(self.job_ids) or None
 
     @property
     def failed(self) -> list[TaskOutcome]:
@@ -108,6 +128,7 @@ class SubmitReport:
         return {
             "manifest": str(self.manifest),
             "job_id": self.job_id,
+            "job_ids": self.job_ids,
             "submitted": self.submitted,
             "already_done": self.already_done,
             "failed": [o.row.index for o in self.failed],
@@ -118,22 +139,22 @@ class SubmitReport:
 class GridInterrupted(WorkflowError):
     """The launcher got SIGINT/SIGTERM; the array was cancelled."""
 
-    def __init__(self, signum: int, job_id: str | None) -> None:
+    def __init__(self, signum: int, job_ids: Sequence[str]) -> None:
         super().__init__(
-            f"interrupted by {signal.Signals(signum).name}; cancelled array job {job_id}"
+            f"interrupted by {signal.Signals(signum).name}; "
+            f"cancelled array job {','.join(job_ids) or '(none submitted yet)'}"
         )
         self.signum = signum
 
 
 @contextlib.contextmanager
-def _cancel_on_signal(job: list[str]) -> Iterator[None]:
-    """Turn SIGINT/SIGTERM into :class:`GridInterrupted` after ``scancel`` of ``job[0]``."""
+def _cancel_on_signal(jobs: list[str]) -> Iterator[None]:
+    """Turn SIGINT/SIGTERM into :class:`GridInterrupted` after ``scancel`` of every job."""
 
     def handler(signum: int, _frame: FrameType | None) -> None:
-        job_id = job[0] if job else None
-        if job_id:
+        for job_id in jobs:
             slurm.scancel(job_id)
-        raise GridInterrupted(signum, job_id)
+        raise GridInterrupted(signum, jobs)
 
     previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -141,6 +162,21 @@ def _cancel_on_signal(job: list[str]) -> Iterator[None]:
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
+
+
+def array_task_row(environ: Mapping[str, str]) -> int:
+    """Manifest row of the running array task: ``SLURM_ARRAY_TASK_ID`` + the chunk's offset."""
+    try:
+        task = int(environ["SLURM_ARRAY_TASK_ID"])
+        offset = int(environ.get(ENV_INDEX_OFFSET, "0"))
+    except KeyError:
+        raise WorkflowError("not an array task: SLURM_ARRAY_TASK_ID is not set") from None
+    except ValueError:
+        raise WorkflowError(
+            f"SLURM_ARRAY_TASK_ID={environ['SLURM_ARRAY_TASK_ID']!r} / {ENV_INDEX_OFFSET}="
+            f"{environ.get(ENV_INDEX_OFFSET)!r}: expected integers"
+        ) from None
+    return task + offset
 
 
 def launch_run(uri: str, experiment_id: str, manifest: Manifest) -> str:
@@ -169,15 +205,26 @@ def _prepare_tracking(tracking: Tracking, manifest: Manifest) -> dict[str, str]:
     }
 
 
-def _watch(job_id: str, indices: Sequence[int], poll_seconds: float) -> dict[int, TaskStatus]:
-    """Poll accounting until every task in ``indices`` is final; return their last status."""
-    wanted = set(indices)
+def _watch(jobs: Mapping[str, ArrayChunk], poll_seconds: float) -> dict[int, TaskStatus]:
+    """Poll accounting until every row of every array is final; return their last status.
+
+    ``jobs`` maps each array job id to its chunk; the result is keyed by manifest row.
+    """
+    wanted = {row for chunk in jobs.values() for row in chunk.rows}
     done: dict[int, TaskStatus] = {}
     gone_since: float | None = None
-    with tqdm(total=len(wanted), desc=f"array {job_id}", unit="task") as bar:
+    desc = f"array {','.join(jobs)}" if len(jobs) < 4 else f"{len(jobs)} arrays"
+    with tqdm(total=len(wanted), desc=desc, unit="task") as bar:
         while True:
-            states = slurm.array_states(job_id)
-            queued = slurm.queued_tasks(job_id)
+            states: dict[int, TaskStatus] = {}
+            queued: set[int] = set()
+            for job_id, chunk in jobs.items():
+                rows = set(chunk.rows)
+                if rows <= done.keys():
+                    continue
+                for task, status in slurm.array_states(job_id).items():
+                    states[task + chunk.offset] = status
+                queued.update(task + chunk.offset for task in slurm.queued_tasks(job_id))
             for index in sorted(wanted - done.keys()):
                 status = states.get(index)
                 if status is None:
@@ -207,15 +254,12 @@ def submit_grid(
     tracking: Tracking | None = None,
     env: Mapping[str, str] | None = None,
 ) -> SubmitReport:
-    """Submit every unfinished row of the manifest as one array job and wait for it.
+    """Submit every unfinished row of the manifest as array job(s) and wait for them.
 
     Returns the report; raises :class:`WorkflowError` naming each failed task and its log
     (finished results of the others stay in place, so a rerun submits only those).
     """
     manifest = read_manifest(manifest_path)
-    template = Path(options.template)
-    if not template.is_file():
-        raise WorkflowError(f"{template}: sbatch template not found")
     todo = manifest.missing()
     report = SubmitReport(manifest.path)
     report.already_done = [r.index for r in manifest.rows if r.result_path.is_file()]
@@ -229,8 +273,12 @@ def submit_grid(
             report.parent_run_id = env_[ENV_PARENT_RUN_ID]
             finish_run(env_[ENV_TRACKING_URI], report.parent_run_id, "FINISHED")
         return report
+    template = Path(options.template)
+    if not template.is_file():
+        raise WorkflowError(f"{template}: sbatch template not found")
     indices = [r.index for r in todo]
-    slurm.check_array_size(indices)
+    limit = options.max_array_size or slurm.max_array_size()
+    chunks = slurm.split_array(indices, limit)
     task_env = {
         **os.environ,
         **(env or {}),
@@ -243,26 +291,37 @@ def submit_grid(
         report.parent_run_id = task_env[ENV_PARENT_RUN_ID]
     log_dir = options.log_dir.resolve()
     log_dir.mkdir(parents=True, exist_ok=True)
-    args = [
-        f"--array={slurm.array_spec(indices, options.max_parallel)}",
+    common = [
         f"--job-name={options.job_name}",
         f"--output={log_dir}/%A_%a.out",
         "--export=ALL",
         *options.sbatch_args,
     ]
-    job: list[str] = []
-    with _cancel_on_signal(job):
-        job_id = slurm.sbatch(args, str(template), env=task_env)
-        job.append(job_id)
-        report.job_id = job_id
+    jobs: dict[str, ArrayChunk] = {}
+    with _cancel_on_signal(report.job_ids):
+        for chunk in chunks:
+            spec = f"--array={slurm.array_spec(chunk.task_ids, options.max_parallel)}"
+            after = []
+            if options.max_parallel and report.job_ids:
+                # chained: the launch as a whole never runs more than max_parallel tasks
+                after = [f"--dependency=afterany:{report.job_ids[-1]}"]
+            chunk_env = {**task_env, ENV_INDEX_OFFSET: str(chunk.offset)}
+            try:
+                job_id = slurm.sbatch([spec, *after, *common], str(template), env=chunk_env)
+            except WorkflowError:
+                for submitted in report.job_ids:  # all of the launch or none of it
+                    slurm.scancel(submitted)
+                raise
+            report.job_ids.append(job_id)
+            jobs[job_id] = chunk
+            log.info("submitted array job %s: offset %d, %s", job_id, chunk.offset, spec)
         report.submitted = indices
-        log.info("submitted array job %s: %d task(s) %s", job_id, len(indices), args[0])
-        statuses = _watch(job_id, indices, options.poll_seconds)
-    for row in todo:
-        status = statuses[row.index]
-        report.outcomes.append(
-            TaskOutcome(row, status.state, status.exit_code, log_dir / f"{job_id}_{row.index}.out")
-        )
+        statuses = _watch(jobs, options.poll_seconds)
+    for job_id, chunk in jobs.items():
+        for row in (manifest.row(i) for i in chunk.rows):
+            status = statuses[row.index]
+            log_path = log_dir / f"{job_id}_{row.index - chunk.offset}.out"
+            report.outcomes.append(TaskOutcome(row, status.state, status.exit_code, log_path))
     if tracking is not None and report.parent_run_id:
         from slamperf.tracking.runs import finish_run
 
@@ -275,6 +334,6 @@ def submit_grid(
         lines = "\n  ".join(o.describe() for o in report.failed)
         raise WorkflowError(
             f"{manifest.path}: {len(report.failed)} of {len(indices)} task(s) of array job "
-            f"{job_id} failed (rerun submits only these):\n  {lines}"
+            f"{report.job_id} failed (rerun submits only these):\n  {lines}"
         )
     return report

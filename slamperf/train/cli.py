@@ -30,7 +30,12 @@ def _train_point(args: argparse.Namespace) -> int:
     """``--manifest``: one grid point, tracked when a store is given (flags or environment)."""
     import os
 
-    from slamperf.grid.submit import ENV_EXPERIMENT_ID, ENV_PARENT_RUN_ID, ENV_TRACKING_URI
+    from slamperf.grid.submit import (
+        ENV_EXPERIMENT_ID,
+        ENV_PARENT_RUN_ID,
+        ENV_TRACKING_URI,
+        array_task_row,
+    )
     from slamperf.train.task import TrackingTarget, TrainOutcome, run_task
     from slamperf.train.train import REQUEUE_EXIT_CODE
 
@@ -45,7 +50,7 @@ def _train_point(args: argparse.Namespace) -> int:
     if index is None:
         if "SLURM_ARRAY_TASK_ID" not in os.environ:
             raise ConfigError("train --manifest: no --index and SLURM_ARRAY_TASK_ID is not set")
-        index = int(os.environ["SLURM_ARRAY_TASK_ID"])
+        index = array_task_row(os.environ)
     uri = args.tracking_uri or os.environ.get(ENV_TRACKING_URI)
     experiment = args.experiment_id or os.environ.get(ENV_EXPERIMENT_ID)
     parent = args.parent_run_id or os.environ.get(ENV_PARENT_RUN_ID)
@@ -121,7 +126,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "seconds and shares, printed and written to RUN_DIR/profile.json; no checkpoint",
     )
     p.add_argument("--manifest", type=Path, help="grid manifest: train one of its rows")
-    p.add_argument("--index", type=int, help="row index (default: $SLURM_ARRAY_TASK_ID)")
+    p.add_argument(
+        "--index",
+        type=int,
+        help="row index (default: $SLURM_ARRAY_TASK_ID + $SLAMPERF_INDEX_OFFSET)",
+    )
     add_tracking_uri(p, "with --manifest; default: $SLAMPERF_MLFLOW_TRACKING_URI")
     p.add_argument(
         "--experiment-id", help="with --manifest; default: $SLAMPERF_MLFLOW_EXPERIMENT_ID"

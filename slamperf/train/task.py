@@ -1,8 +1,8 @@
 """One grid point: read its manifest row, train, log to MLflow, leave result.json.
 
 ``slamperf train --manifest M --index N``: run by each SLURM array task
-(``slurm/array.sbatch``: row = ``$SLURM_ARRAY_TASK_ID``) or by one snakemake job per point
-(the ``train`` rule). It wires training to tracking
+(``slamperf/grid/array.sbatch``: row = ``$SLURM_ARRAY_TASK_ID`` + the chunk's offset) or by
+one snakemake job per point (the ``train`` rule). It wires training to tracking
 (``slamperf.train.train.train`` with a ``slamperf.tracking.observer.MlflowObserver``); the
 MLflow run is found again by the row's id (tag ``slamperf.config_hash``), so a retried or
 requeued task continues the same run, and training continues from ``checkpoint.pt``.
@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from slamperf.errors import WorkflowError
-from slamperf.grid.manifest import ManifestRow, read_manifest
+from slamperf.grid.manifest import ManifestRow, read_manifest_row
 from slamperf.label.table import read_sidecar
 
 log = logging.getLogger(__name__)
@@ -127,7 +127,7 @@ def run_task(
     """Train row ``index`` of the manifest unless its result file already exists."""
     from slamperf.train.train import TrainingInterrupted, train
 
-    row = read_manifest(manifest_path).row(index)
+    row = read_manifest_row(manifest_path, index)
     if row.result_path.is_file():
         log.info("row %d (%s): %s exists; nothing to do", index, row.id, row.result_path)
         return TrainOutcome.ALREADY_DONE

@@ -24,6 +24,7 @@ import json
 import shlex
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -100,12 +101,20 @@ class Plan:
     def grid_dir(self) -> Path:
         return Path(StudyPaths(self.study).grid)
 
+    @cached_property
+    def _by_id(self) -> dict[str, GridPoint]:
+        return {p.id: p for p in self.points}
+
     def point(self, point_id: str) -> GridPoint:
-        """The grid point with id ``point_id``."""
-        for p in self.points:
-            if p.id == point_id:
-                return p
-        raise WorkflowError(f"no grid point has id {point_id}")
+        """The grid point with id ``point_id``.
+
+        By a dict built once: the rules ask once per job, so a scan of the list made the
+        planning of an N-point grid grow as N².
+        """
+        try:
+            return self._by_id[point_id]
+        except KeyError:
+            raise WorkflowError(f"no grid point has id {point_id}") from None
 
     def set_flags(self) -> str:
         """``--set KEY=VALUE`` flags of :attr:`overrides` for ``slamperf grid expand``."""

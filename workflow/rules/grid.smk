@@ -1,4 +1,4 @@
-# The training grid: expanded to a manifest, then run as ONE SLURM array job
+# The training grid: expanded to a manifest, then run as SLURM array job(s)
 # (grid.executor: array, via `slamperf grid submit` on the submit host, each array task
 # running `slamperf train --manifest`) or as one `train` job per point (grid.executor: jobs,
 # train.smk; local runs, or the slurm plugin), collected here.
@@ -68,7 +68,7 @@ if EXECUTOR == "array":
             uri=MLFLOW_URI,
             logs=LOGS,
             max_parallel=GRID.get("max_parallel", 4),
-            template=GRID.get("template", "slurm/array.sbatch"),
+            template=f"--template {GRID['template']}" if "template" in GRID else "",
             poll=GRID.get("poll_seconds", 10),
             sbatch=" ".join(
                 [
@@ -79,7 +79,7 @@ if EXECUTOR == "array":
                 ]
             ),
         shell:
-            "slamperf grid submit {input.manifest} --template {params.template}"
+            "slamperf grid submit {input.manifest} {params.template}"
             " --log-dir {params.logs}/grid --max-parallel {params.max_parallel}"
             " --job-name {params.study}-grid --poll-seconds {params.poll} {params.sbatch}"
             " --tracking-uri {params.uri} --experiment {params.study} --summary {output}"

@@ -1,8 +1,11 @@
 #!/bin/bash
-# One task of a training grid, submitted by `slamperf grid submit` as
-#   sbatch --array=<unfinished indices>%<max parallel> [resources] slurm/array.sbatch
-# with SLAMPERF_MANIFEST / SLAMPERF_PYTHON / SLAMPERF_MLFLOW_* in the exported environment.
-# Row = $SLURM_ARRAY_TASK_ID of the manifest.
+# One task of a training grid, submitted by `slamperf grid submit` (which finds this file
+# inside the package; pass --template for your own copy) as
+#   sbatch --array=<unfinished indices>%<max parallel> [resources] array.sbatch
+# with SLAMPERF_MANIFEST / SLAMPERF_PYTHON / SLAMPERF_MLFLOW_* / SLAMPERF_INDEX_OFFSET in the
+# exported environment. Row of the manifest = $SLURM_ARRAY_TASK_ID + $SLAMPERF_INDEX_OFFSET
+# (a grid larger than MaxArraySize is several arrays); `slamperf train --manifest` without
+# --index computes it (slamperf.grid.submit.array_task_row).
 #
 # --requeue: a preempted or node-failed task goes back to the queue and resumes from its
 #   checkpoint into the same MLflow run (found by config hash).
@@ -20,7 +23,6 @@
 set -euo pipefail
 : "${SLAMPERF_MANIFEST:?set by slamperf grid submit}"
 echo "slamperf train: job ${SLURM_JOB_ID} array ${SLURM_ARRAY_JOB_ID}_${SLURM_ARRAY_TASK_ID}" \
-  "restart ${SLURM_RESTART_COUNT:-0} on $(hostname) at $(date -u +%FT%TZ)"
+  "offset ${SLAMPERF_INDEX_OFFSET:-0} restart ${SLURM_RESTART_COUNT:-0} on $(hostname) at $(date -u +%FT%TZ)"
 # exec: the batch shell becomes the task, so SIGUSR1/SIGTERM reach the training loop.
-exec "${SLAMPERF_PYTHON:-python3}" -m slamperf train --manifest "$SLAMPERF_MANIFEST" \
-  --index "$SLURM_ARRAY_TASK_ID"
+exec "${SLAMPERF_PYTHON:-python3}" -m slamperf train --manifest "$SLAMPERF_MANIFEST"
