@@ -91,6 +91,22 @@ def test_val_evaluation_reproduces_training_and_scores_baselines(logged_run, tmp
     assert on_disk == json.loads(json.dumps(record))
     for suffix in (".png", ".pdf"):
         assert (tmp_path / "eval" / f"confusion{suffix}").stat().st_size > 10_000
+        assert (tmp_path / "eval" / f"reliability{suffix}").stat().st_size > 10_000
+    # calibration: the temperature training fitted on val and saved with the model, the
+    # raw NLL equal to training's cross-entropy loss, and T never worse on the split it fitted
+    saved = checkpoint.load(logged_run["run"] / "checkpoint.pt", result["model"])["calibration"]
+    assert saved["temperature"] == result["calibration"]["temperature"]
+    for head in ("t", "r"):
+        assert record[f"val.{head}.temperature"] == saved["temperature"][head] > 0
+        assert record[f"val.{head}.nll_uncalibrated"] == pytest.approx(
+            result[f"val.{head}.loss"], abs=1e-5
+        )
+        assert record[f"val.{head}.nll"] <= record[f"val.{head}.nll_uncalibrated"] + 1e-9
+        assert record[f"val.{head}.nll"] == pytest.approx(
+            result["calibration"][f"val.{head}.nll"], abs=1e-9
+        )
+        for key in ("ece", "ece_uncalibrated"):
+            assert 0.0 <= record[f"val.{head}.{key}"] <= 1.0
     # the run directory is read, never changed
     assert sorted(p.name for p in logged_run["run"].iterdir()) == [
         "checkpoint.pt", "config.resolved.yaml", "history.jsonl", "result.json"]  # fmt: skip
@@ -109,13 +125,15 @@ def test_cli_logs_into_the_training_run(logged_run, tmp_path, capsys) -> None:
     run = client.get_run(run_id)
     assert run.info.status == "FINISHED"
     assert run.data.tags["slamperf.evaluated_split"] == "val"
-    for key in ("val.t.kappa", "val.r.macro_f1", "baseline.features.val.t.kappa"):
+    for key in ("val.t.kappa", "val.r.macro_f1", "baseline.features.val.t.kappa",
+                "val.t.ece", "val.t.ece_uncalibrated", "val.r.temperature"):  # fmt: skip
         assert run.data.metrics[f"eval.{key}"] == pytest.approx(record[key])
     # training's own history is untouched: one val.t.kappa per epoch
     assert len(client.get_metric_history(run_id, "val.t.kappa")) == 1
     files = {a.path for a in client.list_artifacts(run_id, "evaluation")}
     assert files == {f"evaluation/{n}" for n in ("evaluation.json", "confusion.png",
-                                                  "confusion.pdf")}  # fmt: skip
+                                                  "confusion.pdf", "reliability.png",
+                                                  "reliability.pdf")}  # fmt: skip
     # without a hash the run is found by the run directory the observer recorded
     assert find_training_run(uri, "eval-test", logged_run["run"]) == run_id
     with pytest.raises(TrackingError, match="no run with slamperf.config_hash=nope"):

@@ -18,6 +18,14 @@ Output folder: ``evaluation.json`` (written last, so its presence means the fold
 complete) with flat keys as in result.json — ``{split}.{head}.{metric}``,
 ``{split}.loss``, ``baseline.{name}.{split}.{head}.{metric}`` and ``matrices`` — and
 ``confusion.png``/``confusion.pdf`` (rows: the model and each baseline, columns: heads).
+A classification run also gets its calibration on the same split
+(:mod:`slamperf.train.calibration`): per head ``{split}.{head}.ece`` and
+``{split}.{head}.nll`` with the temperature training fitted on val
+(``{split}.{head}.temperature``; 1.0 for a run without one), ``*.ece_uncalibrated`` and
+``*.nll_uncalibrated`` of the raw softmax, ECE with :data:`~slamperf.train.calibration.ECE_BINS`
+equal-width bins; and ``reliability.png``/``.pdf`` (rows: heads, columns: before and after
+temperature scaling; bars: accuracy per confidence bin, the diagonal: perfect calibration).
+The other metrics are those of the raw softmax (a temperature moves no argmax).
 Observers (:class:`slamperf.train.observer.EvaluationObserver`) are told the record and
 files once both are written, as training tells its observers each epoch; in MLflow
 (:meth:`slamperf.tracking.observer.MlflowObserver.on_evaluation`) the same numbers land in
@@ -44,12 +52,13 @@ from slamperf.config import read_yaml
 from slamperf.errors import ConfigError, TrainingError
 from slamperf.train import checkpoint
 from slamperf.train.baselines import HEADS, run_baselines
+from slamperf.train.calibration import ECE_BINS, Reliability, nll, reliability, softmax
 from slamperf.train.config import Formulation, TrainConfig, parse_train_config
 from slamperf.train.data import Splits, load_splits
 from slamperf.train.model import build_model
 from slamperf.train.observer import EvaluationObserver
 from slamperf.train.targets import Targets
-from slamperf.train.train import build_datasets, device_for, torch_settings
+from slamperf.train.train import build_datasets, device_for, split_outputs, torch_settings
 from slamperf.train.train import evaluate as evaluate_split
 
 log = logging.getLogger(__name__)
@@ -57,6 +66,7 @@ log = logging.getLogger(__name__)
 RUN_FILES = ("checkpoint.pt", "result.json", "config.resolved.yaml")
 EVALUATION_FILE = "evaluation.json"
 PLOT_STEM = "confusion"
+RELIABILITY_STEM = "reliability"
 
 
 @dataclass(frozen=True)
@@ -107,8 +117,9 @@ def _targets(ckpt: Mapping[str, Any], K: int, path: Path) -> Targets:
         raise TrainingError(f"{path}: checkpoint has no usable 'targets' entry ({err!r})") from err
 
 
-def _final_model(cfg: TrainConfig, path: Path) -> tuple[torch.nn.Module, Targets]:
-    """The model as training left it after its last epoch (not a mid-epoch checkpoint)."""
+def _final_model(cfg: TrainConfig, path: Path) -> tuple[torch.nn.Module, Targets, dict[str, float]]:
+    """The model as training left it after its last epoch (not a mid-epoch checkpoint), its
+    targets and its temperature per head (1.0 where training fitted none)."""
     ckpt = checkpoint.load(path, checkpoint.model_identity(cfg))
     if (ckpt.get("epoch"), ckpt.get("step")) != (cfg.epochs, 0):
         raise TrainingError(
@@ -117,7 +128,9 @@ def _final_model(cfg: TrainConfig, path: Path) -> tuple[torch.nn.Module, Targets
         )
     model = build_model(cfg.model.arch, cfg.K, cfg.model.formulation, cfg.model.conv1_init, None)
     model.load_state_dict(ckpt["model"])
-    return model, _targets(ckpt, cfg.K, path)
+    saved = (ckpt.get("calibration") or {}).get("temperature", {})
+    temperature = {head: float(saved.get(head, 1.0)) for head in HEADS}
+    return model, _targets(ckpt, cfg.K, path), temperature
 
 
 def held_out(splits: Splits) -> str:
@@ -176,6 +189,59 @@ def _confusion_figure(record: Mapping[str, Any], stem: Path) -> list[Path]:
     return save_figure(fig, stem)
 
 
+def _calibration(
+    logits: np.ndarray, classes: np.ndarray, temperature: Mapping[str, float], split: str
+) -> tuple[dict[str, float], dict[str, tuple[Reliability, Reliability]]]:
+    """ECE and NLL before/after temperature scaling per head; the reliability bins of both."""
+    metrics: dict[str, float] = {}
+    bins: dict[str, tuple[Reliability, Reliability]] = {}
+    for h, head in enumerate(HEADS):
+        z, y, t = logits[:, h], classes[:, h], temperature[head]
+        before, after = reliability(softmax(z), y), reliability(softmax(z, t), y)
+        bins[head] = (before, after)
+        metrics.update(
+            {
+                f"{split}.{head}.temperature": t,
+                f"{split}.{head}.ece_uncalibrated": before.ece,
+                f"{split}.{head}.ece": after.ece,
+                f"{split}.{head}.nll_uncalibrated": nll(z, y),
+                f"{split}.{head}.nll": nll(z, y, t),
+            }
+        )
+    return metrics, bins
+
+
+def _reliability_figure(
+    bins: Mapping[str, tuple[Reliability, Reliability]], split: str, stem: Path
+) -> list[Path]:
+    """Reliability diagrams: accuracy per confidence bin against the diagonal, per head,
+    before and after temperature scaling."""
+    from slamperf.tracking.plots import new_figure, save_figure
+
+    fig = new_figure(6.4, 2.9 * len(bins))
+    axes = fig.subplots(len(bins), 2, squeeze=False)
+    for r, (head, pair) in enumerate(bins.items()):
+        for c, (name, rel) in enumerate(
+            zip(("raw softmax", "temperature-scaled"), pair, strict=True)
+        ):
+            ax = axes[r, c]
+            centres, width = (rel.edges[:-1] + rel.edges[1:]) / 2, np.diff(rel.edges)
+            full = rel.counts > 0
+            ax.bar(centres[full], rel.accuracy[full], width[full], edgecolor="black",
+                   linewidth=0.5, label="accuracy")  # fmt: skip
+            ax.plot(rel.confidence[full], rel.accuracy[full], "o", color="tab:red", ms=3,
+                    label="(confidence, accuracy)")  # fmt: skip
+            ax.plot([0, 1], [0, 1], "--", color="grey", linewidth=0.8)
+            ax.set_xlim(0, 1)
+            ax.set_ylim(0, 1)
+            ax.set_xlabel("confidence (top probability)")
+            ax.set_ylabel("accuracy")
+            ax.set_title(f"{head}, {name} (ECE {rel.ece:.3f})")
+    axes[0, 0].legend(loc="upper left", fontsize=7)
+    fig.suptitle(f"reliability ({split}, {ECE_BINS} equal-width bins)")
+    return save_figure(fig, stem)
+
+
 def evaluate_run(
     run_dir: str | Path,
     out_dir: str | Path,
@@ -196,11 +262,16 @@ def evaluate_run(
     split = held_out(splits)
     device = device_for(cfg)
     with torch_settings(cfg, device):
-        model, targets = _final_model(cfg, run_dir / "checkpoint.pt")
+        model, targets, temperature = _final_model(cfg, run_dir / "checkpoint.pt")
         model = model.to(device)
         frame = getattr(splits, split)
         datasets = build_datasets(cfg, splits)  # the run's train.cache when it had one
         metrics, matrices = evaluate_split(model, datasets[split], cfg, targets, device, split)
+        bins: dict[str, tuple[Reliability, Reliability]] = {}
+        if cfg.model.formulation == Formulation.CLASSIFICATION:
+            logits, classes = split_outputs(model, datasets[split], cfg, device)
+            calibrated, bins = _calibration(logits, classes, temperature, split)
+            metrics.update(calibrated)
     base_metrics, base_matrices, source = _baselines(splits, split, cfg, result, datasets)
     names = sorted({k.split(".")[1] for k in base_metrics})
     record: dict[str, Any] = {
@@ -217,6 +288,8 @@ def evaluate_run(
     }
     out_dir.mkdir(parents=True, exist_ok=True)
     files = _confusion_figure(record, out_dir / PLOT_STEM)
+    if bins:
+        files += _reliability_figure(bins, split, out_dir / RELIABILITY_STEM)
     path = out_dir / EVALUATION_FILE
     write_text(path, json.dumps(record, indent=1, sort_keys=True) + "\n")
     log.info(

@@ -1,7 +1,8 @@
 """Export a trained model to TorchScript or ONNX, with its identity embedded in the file.
 
 Both formats take ``pair`` (B, 2, H, W) uint8 at the model's input size and return
-``probabilities`` (B, 2, K) float32 (see :mod:`slamperf.predict.model_io`). The file carries
+``probabilities`` (B, 2, K) float32, calibrated with the run's temperatures (see
+:mod:`slamperf.predict.model_io`). The file carries
 :class:`~slamperf.predict.model_io.ModelInfo` (TorchScript: extra file ``slamperf.json``;
 ONNX: metadata property ``slamperf``), so a predictor loading it knows K and the input size
 without the training run. Agreement with PyTorch is tested to :data:`FP32_TOLERANCE`.
@@ -46,7 +47,7 @@ def torchscript_module(net: StereoNet, info: ModelInfo) -> torch.jit.ScriptModul
     """Trace the probability network (its control flow does not depend on the data)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FutureWarning)  # torch.jit is deprecated, still supported
-        return torch.jit.trace(ProbabilityNet(net).eval(), (_example(info),))
+        return torch.jit.trace(ProbabilityNet(net, info.temperature).eval(), (_example(info),))
 
 
 def onnx_model(net: StereoNet, info: ModelInfo) -> onnx.ModelProto:
@@ -58,7 +59,7 @@ def onnx_model(net: StereoNet, info: ModelInfo) -> onnx.ModelProto:
     """
     size = info.input_size
     fixed = fold_pool_into_classifier(fixed_size(net, size))
-    wrapped = ProbabilityNet(RawInputNet(fixed, size)).eval()
+    wrapped = ProbabilityNet(RawInputNet(fixed, size), info.temperature).eval()
     buf = io.BytesIO()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the TorchScript-based exporter's deprecation notices

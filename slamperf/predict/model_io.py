@@ -3,8 +3,12 @@
 A training run directory holds ``checkpoint.pt`` (docs/design.md); its ``identity`` (arch,
 K, formulation, input size) says how to rebuild the network. Inference always works on
 ``(B, 2, H, W)`` uint8 stereo pairs already resized to the model's input size and returns
-``(B, 2, K)`` float32 class probabilities (softmax over K; row 0 translational head, row 1
-rotational head), so every backend and exported file has that one signature.
+``(B, 2, K)`` float32 class probabilities (softmax over K of the logits divided by the
+head's temperature; row 0 translational head, row 1 rotational head), so every backend and
+exported file has that one signature. The temperatures (:mod:`slamperf.train.calibration`,
+fitted on val after training; 1.0 for a checkpoint without them) travel in
+:class:`ModelInfo`, so an export made from the run applies the same ones and says so in its
+metadata.
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ class ModelInfo:
     K: int
     input_size: tuple[int, int]  # (height, width)
     precision: str = "fp32"  # "int8" after quantisation of the linear layers
+    temperature: tuple[float, float] = (1.0, 1.0)  # (T_t, T_r) the logits are divided by
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -39,6 +44,7 @@ class ModelInfo:
             "K": self.K,
             "input_size": list(self.input_size),
             "precision": self.precision,
+            "temperature": list(self.temperature),
         }
 
     @classmethod
@@ -46,10 +52,14 @@ class ModelInfo:
         try:
             height, width = (int(v) for v in data["input_size"])
             precision = str(data.get("precision", "fp32"))
-            return cls(str(data["arch"]), int(data["K"]), (height, width), precision)
+            t, r = (float(v) for v in data.get("temperature", (1.0, 1.0)))
+            if not (t > 0 and r > 0):
+                raise ValueError("temperatures must be positive")
+            return cls(str(data["arch"]), int(data["K"]), (height, width), precision, (t, r))
         except (KeyError, TypeError, ValueError) as err:
             raise InferenceError(
-                f"{where}: model metadata {dict(data)!r} lacks arch, K or input_size [H, W]"
+                f"{where}: model metadata {dict(data)!r} lacks arch, K or input_size [H, W] "
+                "(or has a temperature that is not two positive numbers)"
             ) from err
 
     def to_json(self) -> str:
@@ -81,7 +91,11 @@ def load_trained(model: str | Path) -> tuple[StereoNet, ModelInfo]:
             f"{path}: formulation {identity.get('formulation')!r}: the predictor needs a "
             "classification model (class probabilities per head)"
         )
-    info = ModelInfo.from_mapping(identity, str(path))
+    calibration = ckpt.get("calibration") or {}
+    temperature = calibration.get("temperature", {"t": 1.0, "r": 1.0})
+    info = ModelInfo.from_mapping(
+        {**identity, "temperature": [temperature.get("t"), temperature.get("r")]}, str(path)
+    )
     net = build_model(Arch(info.arch), info.K, Formulation.CLASSIFICATION, Conv1Init.RANDOM, None)
     try:
         net.load_state_dict(ckpt["model"])
@@ -93,14 +107,16 @@ def load_trained(model: str | Path) -> tuple[StereoNet, ModelInfo]:
 
 
 class ProbabilityNet(nn.Module):
-    """(B, 2, H, W) uint8 -> (B, 2, K) float32 probabilities; the exported signature."""
+    """(B, 2, H, W) uint8 -> (B, 2, K) float32 calibrated probabilities; the exported
+    signature. ``temperature``: (T_t, T_r), each head's logits are divided by its own."""
 
-    def __init__(self, net: StereoNet) -> None:
+    def __init__(self, net: nn.Module, temperature: tuple[float, float] = (1.0, 1.0)) -> None:
         super().__init__()
         self.net = net
+        self.register_buffer("temperature", torch.tensor(temperature).view(1, 2, 1))
 
     def forward(self, pair: torch.Tensor) -> torch.Tensor:
-        return torch.softmax(self.net(pair).float(), dim=2)
+        return torch.softmax(self.net(pair).float() / self.temperature, dim=2)
 
 
 def _pool_matrix(n_in: int, n_out: int) -> torch.Tensor:

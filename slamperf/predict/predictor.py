@@ -17,6 +17,7 @@ was measured.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import tempfile
 import warnings
@@ -116,7 +117,7 @@ class Predictor:
             return cls._auto(path, backend, threads, table)
         net, info = load_trained(path)
         precision = precision or Precision.FP32
-        info = ModelInfo(info.arch, info.K, info.input_size, precision.value)
+        info = dataclasses.replace(info, precision=precision.value)
         if precision == Precision.INT8_STATIC and (
             backend != InferenceBackend.ONNXRUNTIME or calibration is None
         ):
@@ -136,7 +137,7 @@ class Predictor:
             net = quantize.quantize_torch(net)
         if backend == InferenceBackend.TORCHSCRIPT:
             return cls(torch_runner(export_mod.torchscript_module(net, info)), info, backend)
-        return cls(torch_runner(ProbabilityNet(net).eval()), info, backend)
+        return cls(torch_runner(ProbabilityNet(net, info.temperature).eval()), info, backend)
 
     @classmethod
     def _auto(

@@ -12,6 +12,7 @@ into the exported file (:func:`slamperf.predict.export.read_validation`) and nex
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import json
 import logging
@@ -76,7 +77,7 @@ def build_variant(
     precision: ExportPrecision,
     calibration: np.ndarray | None,
 ) -> Variant:
-    info = ModelInfo(info.arch, info.K, info.input_size, precision.value)
+    info = dataclasses.replace(info, precision=precision.value)
     if fmt == ex.ExportFormat.ONNX:
         graph = ex.onnx_model(net, info)
         if precision == ExportPrecision.INT8:

@@ -3,7 +3,10 @@
 A checkpoint holds the model, optimiser, scheduler and AMP scaler states, the RNG states
 (torch CPU/CUDA, numpy, random), the position (``epoch`` in progress and ``step`` = batches
 of it already done; ``step == 0`` means the epoch has not started), the resolved config
-and the model identity (arch, K, formulation, input size) checked on load.
+and the model identity (arch, K, formulation, input size) checked on load; the final
+checkpoint of a classification run also holds ``calibration`` (``{"temperature": {"t": T_t,
+"r": T_r}, ...}``, :mod:`slamperf.train.calibration`, fitted on val after the last epoch), which the
+predictor and every export apply.
 :func:`save_state` and :func:`restore_state` map a training's
 :class:`~slamperf.train.state.TrainState` to and from it; :func:`save` and :func:`load` are
 the file format itself (the online predictor and export read it too).
@@ -81,9 +84,10 @@ def load(path: Path, identity: Mapping[str, Any]) -> dict[str, Any]:
     return ckpt
 
 
-def save_state(state: TrainState, run: Run) -> None:
-    """Write ``state`` (plus the RNG states, config, identity, targets) to the run's checkpoint."""
-    payload = {
+def save_state(state: TrainState, run: Run, calibration: Mapping[str, Any] | None = None) -> None:
+    """Write ``state`` (plus the RNG states, config, identity, targets and, after training,
+    ``calibration``) to the run's checkpoint."""
+    payload: dict[str, Any] = {
         "model": state.model.state_dict(),
         "optimizer": state.optimizer.state_dict(),
         "scheduler": state.scheduler.state_dict(),
@@ -96,6 +100,8 @@ def save_state(state: TrainState, run: Run) -> None:
         "identity": model_identity(run.cfg),
         "targets": run.targets.as_dict(),
     }
+    if calibration is not None:
+        payload["calibration"] = dict(calibration)
     save(run.checkpoint_path, payload)
 
 

@@ -53,7 +53,8 @@ from slamperf.errors import DatasetError, TrainingError
 from slamperf.train import checkpoint, freezing, weights
 from slamperf.train.augment import augment
 from slamperf.train.baselines import HEADS, run_baselines
-from slamperf.train.config import Device, TrainConfig, parse_train_config
+from slamperf.train.calibration import fit_temperatures, nll
+from slamperf.train.config import Device, Formulation, TrainConfig, parse_train_config
 from slamperf.train.data import Splits, StereoDataset, load_splits
 from slamperf.train.feed import STOP_SIGNALS, EpochBatches, Feed, StepMeter, seed_for
 from slamperf.train.losses import total_loss
@@ -217,6 +218,39 @@ def evaluate(
         metrics.update({f"{split}.{head}.{k}": v for k, v in values.items()})
         matrices.update({f"{split}.{head}.{k}": v for k, v in mats.items()})
     return metrics, matrices
+
+
+@torch.no_grad()
+def split_outputs(
+    model: torch.nn.Module, dataset: Dataset, cfg: TrainConfig, device: torch.device
+) -> tuple[np.ndarray, np.ndarray]:
+    """Raw outputs (N, 2, n) float64 (logits for classification) and classes (N, 2) of
+    ``dataset`` in order, eval mode: what calibration is fitted and measured on."""
+    model.eval()
+    feed = Feed.for_device(device, cfg.workers, cfg.amp)
+    batches = EpochBatches(len(dataset), cfg.batch_size, cfg.seed, shuffle=False)
+    outs, truth = [], []
+    for pair, classes, _ in feed.loader(dataset, batches, cfg.seed, persistent=False):
+        with torch.autocast(device_type=device.type, enabled=feed.amp):
+            outs.append(model(feed.batch(pair)).float().cpu().numpy())
+        truth.append(classes.numpy())
+    return np.concatenate(outs).astype(np.float64), np.concatenate(truth)
+
+
+def calibrate(state: TrainState, run: Run) -> dict[str, Any] | None:
+    """Per-head temperatures fitted on the val split (NLL, :mod:`slamperf.train.calibration`)
+    and the val NLL before/after; None for regression (no logits to scale)."""
+    cfg = run.cfg
+    if cfg.model.formulation != Formulation.CLASSIFICATION:
+        return None
+    logits, classes = split_outputs(state.model, run.datasets["val"], cfg, run.feed.device)
+    temperature = fit_temperatures(logits, classes)
+    record: dict[str, Any] = {"temperature": dict(zip(HEADS, temperature, strict=True))}
+    for h, head in enumerate(HEADS):
+        record[f"val.{head}.nll_uncalibrated"] = nll(logits[:, h], classes[:, h])
+        record[f"val.{head}.nll"] = nll(logits[:, h], classes[:, h], temperature[h])
+    log.info("temperature scaling on val: T_t %.3f T_r %.3f", *temperature)
+    return record
 
 
 def _evaluate_train_val(state: TrainState, run: Run) -> tuple[Metrics, Matrices]:
@@ -396,7 +430,8 @@ def _finish(
     metrics: Metrics,
     matrices: Matrices,
 ) -> dict[str, Any]:
-    """Baselines, the observers' on_end, then result.json (last).
+    """Calibration (saved into the checkpoint), baselines, the observers' on_end, then
+    result.json (last).
 
     The test split is not scored here: ``slamperf evaluate`` (slamperf.evaluate.evaluate) owns
     the held-out evaluation, so the final model meets the test frames exactly once.
@@ -404,6 +439,9 @@ def _finish(
     cfg = run.cfg
     metrics, matrices = dict(metrics), dict(matrices)
     cpu_s, wall_s = state.elapsed()
+    calibration = calibrate(state, run)
+    if calibration is not None:
+        checkpoint.save_state(state, run, calibration)
     if cfg.baselines:
         m, mats = run_baselines(run.splits, cfg.K, cfg.seed, run.datasets)
         metrics.update(m)
@@ -419,6 +457,8 @@ def _finish(
         "table": str(cfg.table),
         "run_dir": str(run.run_dir),
     }
+    if calibration is not None:
+        result["calibration"] = calibration
     example = run.datasets["val"][0][0].unsqueeze(0).numpy()
     for obs in observers:
         obs.on_end(result, state.model, example)
