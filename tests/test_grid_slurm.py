@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import signal
 import subprocess
 import sys
@@ -23,7 +22,7 @@ import pytest
 from slamperf.errors import WorkflowError
 from slamperf.grid.expand import GridSpec, expand_grid
 from slamperf.grid.manifest import read_manifest, write_manifest
-from slamperf.grid.slurm import array_states, max_array_size
+from slamperf.grid.slurm import array_states
 from slamperf.grid.submit import SubmitOptions, Tracking, submit_grid
 
 pytestmark = pytest.mark.slurm
@@ -132,49 +131,17 @@ echo "$row ${SLURM_ARRAY_JOB_ID} ${SLURM_ARRAY_TASK_ID} $start $(date +%s.%N)" >
 """
 
 
-@pytest.fixture
-def max_array_size_11():
-    """The cluster's real MaxArraySize lowered to 11 for one test, then restored.
-
-    MaxArraySize is cluster-wide (no per-partition or per-job form), so the test edits the
-    services' slurm.conf and reconfigures; the other SLURM tests' arrays (a few tasks) fit
-    either way. On a shared machine, hold a lock around the run (``flock``) so no one else
-    edits slurm.conf meanwhile.
-    """
-    conf = Path(os.environ.get("SLURM_CONF", "/etc/slurm/slurm.conf")).resolve()
-    original = conf.read_text()
-    if not re.search(r"(?m)^MaxArraySize=\d+\s*$", original):
-        pytest.fail(f"{conf}: no MaxArraySize line to lower")
-
-    def apply(text: str, expected: int) -> None:
-        tmp = conf.with_name(conf.name + ".tmp")
-        tmp.write_text(text)
-        tmp.chmod(conf.stat().st_mode)
-        tmp.replace(conf)
-        subprocess.run(["scontrol", "reconfigure"], check=True, capture_output=True, timeout=60)
-        deadline = time.monotonic() + 30
-        while max_array_size() != expected:
-            assert time.monotonic() < deadline, f"MaxArraySize did not become {expected}"
-            time.sleep(0.5)
-
-    before = max_array_size()
-    apply(re.sub(r"(?m)^MaxArraySize=\d+\s*$", "MaxArraySize=11", original), 11)
-    try:
-        yield
-    finally:
-        apply(original, before)
-
-
-def test_grid_larger_than_max_array_size_runs_as_chained_arrays(
-    tmp_path, monkeypatch, max_array_size_11
-) -> None:
+def test_grid_larger_than_max_array_size_runs_as_chained_arrays(tmp_path, monkeypatch) -> None:
     """50 points, MaxArraySize 11: 5 arrays (as 5,000 would be with 1,001), one parent run,
     every point run once, never more than --max-parallel tasks at once, reruns only what is
-    missing; the template is the package's own, found from an unrelated working directory."""
-    # SLURM itself refuses task id 11 now: the limit the launcher must respect is real
-    refused = subprocess.run(["sbatch", "--test-only", "--array=11", "--wrap=true"],
-                             capture_output=True, text=True)  # fmt: skip
-    assert refused.returncode != 0, refused.stderr
+    missing; the template is the package's own, found from an unrelated working directory.
+
+    The limit is given to the launcher (``SubmitOptions.max_array_size``), not set in the
+    cluster: slurmctld 22.05 takes a lowered MaxArraySize on ``scontrol reconfigure`` but
+    keeps the value of its first array submission afterwards (raising it back needs a
+    restart), which would leave the shared cluster at 11. Accounting shows the task ids
+    the arrays really had, all below 11.
+    """
     manifest = _manifest(tmp_path, 50)
     rows = read_manifest(manifest).rows
     fake = tmp_path / "fake-python"
@@ -183,7 +150,8 @@ def test_grid_larger_than_max_array_size_runs_as_chained_arrays(
     ran = tmp_path / "ran.log"
     monkeypatch.setenv("RAN_LOG", str(ran))
     monkeypatch.chdir(tmp_path)  # no slurm/ folder here
-    options = _options(tmp_path, python=str(fake), template=None)  # the package's own
+    # the package's own template; the cluster's limit as if it were 11
+    options = _options(tmp_path, python=str(fake), template=None, max_array_size=11)
     tracking = Tracking(f"sqlite:///{tmp_path / 'mlflow.db'}", "bigtest")
     report = submit_grid(manifest, options, tracking)
 
