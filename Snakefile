@@ -29,6 +29,8 @@ rule all:
         SUMMARY,
         # labels (and so SLAM runs) of every backend, not only those the grid trains on
         expand(f"{OUT.labels}/{{backend}}/table.parquet", backend=PLAN.backends),
+        # with slam.repeats > 1, the label noise of every backend
+        [OUT.label_noise(b) for b in PLAN.backends] if REPEATED else [],
 
 
 include: "workflow/rules/synth.smk"

@@ -45,6 +45,11 @@ def _sidecar(path: Path) -> Path:
     return path.with_suffix(".json")
 
 
+def _noise_table(path: Path) -> Path:
+    """``label noise``'s per-frame table beside its report (``noise.noise_table_path``)."""
+    return path.with_suffix(".parquet")
+
+
 def _table_and_sidecar(value: Any) -> list[Path]:
     return [p for path in _paths(value) for p in (path, _sidecar(path))]
 
@@ -154,12 +159,13 @@ COMMAND_PATHS: dict[str, Paths] = {
     "slam run": Paths(
         {"sequence": _paths, "vocabulary": _paths, "trajectory": _paths},
         {"out": "SLAM run"},
-        values=_v("backend runtime image timeout cpus memory user option min_coverage seed"),
+        values=_v("backend runtime image timeout cpus memory user option min_coverage seed repeat"),
         bounds={
             "timeout": POSITIVE,
             "cpus": POSITIVE,
             "min_coverage": Bound(0, 1),
             "seed": NATURAL,
+            "repeat": COUNT,
         },
     ),
     "slam vocabulary": Paths(
@@ -185,6 +191,11 @@ COMMAND_PATHS: dict[str, Paths] = {
         {"root": _paths, "run": _run_dirs, "config": _paths},
         {"out": "label table", "plots": "label plots"},
         beside=_SIDE,
+    ),
+    "label noise": Paths(
+        {"root": _paths, "run": _run_dirs, "config": _paths},
+        {"out": "label noise report", "plots": "label plots"},
+        beside={"out": (_noise_table, "label noise table")},
     ),
     "label plot": Paths(_TABLE, {"out": "label plots"}),
     "split": Paths(

@@ -36,6 +36,15 @@ class StudyPaths:
         """SLAM runs: ``<backend>/<seq>/``, plus ``images.json`` and ``vocabulary.txt``."""
         return self._under("slam")
 
+    def slam_run(self, backend: str, seq: str, repeat: int | str | None = None) -> str:
+        """One SLAM run directory: ``<backend>/<seq>`` or, with ``slam.repeats`` > 1, ``.../r<k>``.
+
+        ``repeat`` None is the single-run layout every study had before repeats existed (kept,
+        so finished runs are found again); the rules pass ``"{rep}"`` as a wildcard.
+        """
+        run = f"{self.slam}/{backend}/{seq}"
+        return run if repeat is None else f"{run}/r{repeat}"
+
     @property
     def labels(self) -> str:
         """Label tables: ``<backend>/table.parquet`` (+ ``plots/``), ``<backend>/<split>/``."""
@@ -44,6 +53,17 @@ class StudyPaths:
     def label_table(self, backend: str) -> str:
         """The full label table of one backend (re-split tables live below its folder)."""
         return f"{self.labels}/{backend}/table.parquet"
+
+    def label_noise(self, backend: str) -> str:
+        """Label noise across repeats (``slamperf label noise``), beside the label table: this
+        JSON, ``noise.parquet`` (per frame) and ``noise_plots/``."""
+        return f"{self.labels}/{backend}/noise.json"
+
+    def label_noise_table(self, backend: str) -> str:
+        return f"{self.labels}/{backend}/noise.parquet"
+
+    def label_noise_plots(self, backend: str) -> str:
+        return f"{self.labels}/{backend}/noise_plots"
 
     @property
     def cache(self) -> str:

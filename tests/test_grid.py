@@ -77,7 +77,10 @@ def test_expand_counts_order_and_overrides() -> None:
 def test_ids_are_config_hashes_stable_and_ignore_run_sections() -> None:
     points = _points()
     for p in points:
-        assert p.id == config_hash(p.config)
+        # labels.aggregate at its default ("first") is hashed as before the key existed
+        assert p.config["labels"]["aggregate"] == "first"
+        labels = {k: v for k, v in p.config["labels"].items() if k != "aggregate"}
+        assert p.id == config_hash({**p.config, "labels": labels})
         assert len(p.id) == 16
     assert len({p.id for p in points}) == len(points)
     again = _points()

@@ -5,11 +5,10 @@ from __future__ import annotations
 import hashlib
 import json
 
-import cv2
 import numpy as np
 import pandas as pd
 import pytest
-from scipy.spatial.transform import Rotation
+from label_runs import drive, noisy, write_replay, write_sequence
 
 from slamperf import kitti
 from slamperf.cli import main
@@ -20,59 +19,6 @@ from slamperf.label.rpe import label_files
 from slamperf.label.splits import SplitConfig, SplitKind
 from slamperf.label.table import RunInput, build_table, read_table, resplit_table
 
-P0 = np.array([[700.0, 0, 600, 0], [0, 700, 180, 0], [0, 0, 1, 0]])
-P1 = P0.copy()
-P1[0, 3] = -0.54 * 700
-
-
-def _drive(n: int, seed: int) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    yaw = np.cumsum(rng.normal(0, 0.01, n))
-    poses = np.tile(np.eye(4), (n, 1, 1))
-    poses[:, :3, :3] = Rotation.from_euler("y", yaw[:, None]).as_matrix()
-    poses[:, :3, 3] = np.cumsum(np.stack([np.sin(yaw), 0 * yaw, np.cos(yaw)], 1), axis=0)
-    return poses
-
-
-def _noisy(poses: np.ndarray, seed: int) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    out = poses.copy()
-    out[:, :3, :3] = (
-        Rotation.from_rotvec(rng.normal(0, 1e-3, (len(poses), 3))).as_matrix() @ out[:, :3, :3]
-    )
-    out[:, :3, 3] += rng.normal(0, 0.01, (len(poses), 3))
-    return out
-
-
-def _sequence(root, seq: str, gt: np.ndarray, *, velodyne: bool = True) -> None:
-    seq_dir = root / "sequences" / seq
-    kitti.write_calib(seq_dir / "calib.txt", kitti.Calib(P0, P1, P0, P1))
-    kitti.write_times(seq_dir / "times.txt", 0.1 * np.arange(len(gt)))
-    image = np.zeros((4, 6), dtype=np.uint8)
-    for sensor in ("image_0", "image_1"):
-        (seq_dir / sensor).mkdir(parents=True)
-        for i in range(len(gt)):
-            cv2.imwrite(str(seq_dir / sensor / f"{i:06d}.png"), image)
-    if velodyne:
-        (seq_dir / "velodyne").mkdir()
-        for i in range(len(gt)):
-            np.zeros((1, 4), dtype="<f4").tofile(seq_dir / "velodyne" / f"{i:06d}.bin")
-    kitti.write_poses(root / "poses" / f"{seq}.txt", gt)
-
-
-def _run(run_dir, est: np.ndarray, has: np.ndarray, states=None) -> RunInput:
-    run_dir.mkdir(parents=True)
-    frames = np.flatnonzero(has)
-    kitti.write_poses(run_dir / "trajectory.txt", est[frames], frames=frames)
-    states = states or ["tracked"] * len(has)
-    lines = ["frame,timestamp,state,has_pose"]
-    lines += [
-        f"{i},{0.1 * i!r},{s},{int(h)}" for i, (s, h) in enumerate(zip(states, has, strict=True))
-    ]
-    (run_dir / "status.csv").write_text("\n".join(lines) + "\n")
-    (run_dir / "run.json").write_text(json.dumps({"backend": "replay", "sequence": run_dir.name}))
-    return RunInput(run_dir.name, run_dir)
-
 
 @pytest.fixture
 def world(tmp_path):
@@ -80,14 +26,14 @@ def world(tmp_path):
     root = tmp_path / "root"
     runs = []
     for k, (seq, n) in enumerate((("00", 120), ("01", 80), ("02", 60))):
-        gt = _drive(n, k)
-        _sequence(root, seq, gt, velodyne=seq != "02")
+        gt = drive(n, k)
+        write_sequence(root, seq, gt, velodyne=seq != "02")
         has = np.ones(n, dtype=bool)
         states = ["tracked"] * n
         if seq == "01":
             has[[30, 31]] = False
             states[30] = states[31] = "lost"
-        runs.append(_run(tmp_path / "runs" / seq, _noisy(gt, 10 + k), has, states))
+        runs.append(write_replay(tmp_path / "runs" / seq, noisy(gt, 10 + k), has, states))
     return root, runs
 
 
@@ -361,8 +307,8 @@ def test_real_orbslam2_run_kitti00(kitti_root, tmp_path):
     root = tmp_path / "root"
     gt = kitti.read_poses(kitti_root / "poses" / "00.txt")[:300]
     est = kitti.read_poses(kitti_root / "estimates" / "00_orbslam2_stereo.txt")[:300]
-    _sequence(root, "00", gt, velodyne=False)
-    run = _run(tmp_path / "runs" / "00", est, np.ones(300, dtype=bool))
+    write_sequence(root, "00", gt, velodyne=False)
+    run = write_replay(tmp_path / "runs" / "00", est, np.ones(300, dtype=bool))
     cfg = LabelConfig(split=SplitConfig(kind=SplitKind.BLOCK, block_size=50, guard=10))
     table, meta = build_table(root, [run], cfg, tmp_path / "kitti00.parquet")
     assert len(table) == 299

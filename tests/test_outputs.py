@@ -223,6 +223,8 @@ MAKERS = {
     "rpe CSV": lambda p: p.write_text("frame,rpe_t,rpe_r\n0,0.1,0.2\n"),
     "label table": lambda p: p.write_text("sequence,frame,timestamp,rpe_t\n00,0,0.0,0.1\n"),
     "label sidecar": lambda p: p.write_text('{"split": {}}\n'),
+    "label noise report": lambda p: p.write_text('{"repeats": 2, "sequences": {}, "all": {}}\n'),
+    "label noise table": lambda p: p.write_text("sequence,frame,labelled,rpe_t_r1\n00,0,2,0.1\n"),
     "prediction table": lambda p: p.write_text("frame,timestamp,latency_ms\n0,0.0,1.5\n"),
     "grid manifest": lambda p: p.write_text("index,id,hypothesis,config,run_dir\n"),
     "DBoW2 vocabulary": lambda p: p.write_text("10 3 0 0\n"),

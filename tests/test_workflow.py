@@ -438,16 +438,63 @@ def test_a_bad_value_from_the_command_line_is_blamed_on_it(tmp_path: Path) -> No
     assert f"{overrides}: train.epochs: 0 is less than the minimum of 1" in out
 
 
-def test_grid_ids_of_existing_studies_are_unchanged() -> None:
-    """A point's id still hashes train.K (= labels.classes), as when the train section named
-    the class count too, so finished runs are found again; train.K itself is refused."""
+def _id_before_repeats(point) -> str:
+    """The id as computed before slam.repeats and labels.aggregate existed (demo: K = 5)."""
     import hashlib
     import json
 
+    hashed = {**point.config, "train": {**point.config["train"], "K": 5}}
+    hashed["slam"] = {k: v for k, v in hashed["slam"].items() if k != "repeats"}
+    hashed["labels"] = {k: v for k, v in hashed["labels"].items() if k != "aggregate"}
+    text = json.dumps(hashed, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def test_grid_ids_of_existing_studies_are_unchanged() -> None:
+    """A point's id still hashes train.K (= labels.classes), as when the train section named
+    the class count too, and not slam.repeats / labels.aggregate at their defaults, as before
+    those keys existed, so finished runs are found again; train.K itself is refused."""
     for point in _demo_plan().points:
-        hashed = {**point.config, "train": {**point.config["train"], "K": 5}}  # demo: 5 classes
-        text = json.dumps(hashed, sort_keys=True, separators=(",", ":"))
-        assert point.id == hashlib.sha256(text.encode()).hexdigest()[:16]
+        assert point.id == _id_before_repeats(point)
         assert "K" not in point.config["train"]
     with pytest.raises(ConfigError, match=r"train.K: not a key; the class count is labels.classes"):
         _demo_plan(lambda c: c["train"].update(K=5))
+
+
+def test_repeats_one_job_each_and_label_noise(tmp_path: Path) -> None:
+    """slam.repeats: 3 gives 3 slam jobs per sequence x backend into r1..r3, a label_noise job
+    per backend, and (labels.aggregate: median) a label build over every repeat."""
+    three, median = tmp_path / "three.yaml", tmp_path / "median.yaml"
+    three.write_text("slam: {repeats: 3}\n")
+    median.write_text("labels: {aggregate: median}\n")
+    done = _snakemake("-n", "-p", "--configfile", "configs/demo.yaml", str(three), str(median))
+    assert done.returncode == 0, done.stderr + done.stdout
+    counts = _job_counts(done.stdout)
+    assert counts["slam"] == 18 and counts["label_noise"] == 2 and counts["label"] == 2
+    out = done.stdout
+    assert "--out results/slam/demo/orbslam3/02/r3 " in out and "--seed 2 --repeat 3" in out
+    assert "--run 02=results/slam/demo/kiss-icp/02/r3" in out
+    noise = [line for line in out.splitlines() if "slamperf label noise" in line]
+    assert len(noise) == 2 and all(line.count("--run ") == 9 for line in noise)
+    first = _snakemake("-n", "-p", "--configfile", "configs/demo.yaml", str(three))  # from r1
+    build = [line for line in first.stdout.splitlines() if "slamperf label build" in line]
+    assert build and all(line.count("--run ") == 3 and "/r1 " in line for line in build)
+    assert "/r2" not in " ".join(build)
+
+
+def test_repeats_and_aggregate_defaults_keep_point_ids() -> None:
+    """slam.repeats: 1 and labels.aggregate: first, spelled out or left to the schema, hash as
+    configs did before the keys existed; other values give other ids."""
+    plain = _demo_plan()
+    assert plain.repeats == 1 and plain.aggregate == "first"
+    assert all(p.config["slam"]["repeats"] == 1 for p in plain.points)
+    spelled = _demo_plan(
+        lambda c: (c["slam"].update(repeats=1), c["labels"].update(aggregate="first"))
+    )
+    assert [p.id for p in spelled.points] == [p.id for p in plain.points]
+    three = _demo_plan(lambda c: c["slam"].update(repeats=3))
+    assert not {p.id for p in three.points} & {p.id for p in plain.points}
+    assert three.slam_runs("kiss-icp", "01") == [
+        f"results/slam/demo/kiss-icp/01/r{k}" for k in (1, 2, 3)
+    ]
+    assert plain.slam_runs("kiss-icp", "01") == ["results/slam/demo/kiss-icp/01"]

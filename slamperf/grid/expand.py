@@ -138,15 +138,24 @@ def _validated(
     return {name: copy.deepcopy(cache[key]) for name, key in keys.items()}
 
 
+#: Keys added after studies had run, with the value that means "as before": a config that
+#: leaves them there is hashed without them, so existing studies' point ids do not change.
+LATER_KEYS: dict[tuple[str, str], Any] = {("slam", "repeats"): 1, ("labels", "aggregate"): "first"}
+
+
 def point_id(config: Mapping[str, Any]) -> str:
     """A grid point's id: the hash of its resolved config (without the run sections).
 
     Hashed with ``train.K`` = ``labels.classes``, as the train section spelled the class
-    count before it had one name, so the runs of existing studies keep their ids.
+    count before it had one name, and without the :data:`LATER_KEYS` left at their old
+    meaning, so the runs of existing studies keep their ids.
     """
     hashed = dict(config)
     if "train" in hashed and "labels" in hashed:
         hashed["train"] = {**hashed["train"], "K": hashed["labels"]["classes"]}
+    for (section, key), before in LATER_KEYS.items():
+        if isinstance(hashed.get(section), Mapping) and hashed[section].get(key, before) == before:
+            hashed[section] = {k: v for k, v in hashed[section].items() if k != key}
     return config_hash(hashed)
 
 

@@ -1,4 +1,4 @@
-"""CLI: ``slamperf label rpe|build|plot`` and ``slamperf split`` (thin wrappers, see table.py)."""
+"""CLI: ``slamperf label rpe|build|noise|plot`` and ``slamperf split`` (thin wrappers, see table.py)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import pandas as pd
 from slamperf.atomic import atomic_path
 from slamperf.config import load_config, read_yaml
 from slamperf.errors import ConfigError, LabelError
-from slamperf.label.labelset import LabelConfig
+from slamperf.label.labelset import COMPONENTS, LabelConfig
 from slamperf.label.plots import plot_label_set
 from slamperf.label.rpe import Anchor, label_run, load_run
 from slamperf.label.segments import segment_errors
@@ -114,6 +114,31 @@ def cmd_build(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_noise(args: argparse.Namespace) -> int:
+    """slamperf label noise: repeated SLAM runs → per-frame dispersion and agreement."""
+    from slamperf.label.noise import label_noise, noise_table_path, plot_noise
+
+    cfg = load_label_config(args.config)
+    runs = [_parse_run(text) for text in args.run]
+    table, report = label_noise(args.root, runs, cfg, args.out)
+    for value_col, _ in COMPONENTS:
+        pairs = report["all"]["pairwise"][value_col]
+        figures = ", ".join(
+            f"{name} {pairs[name]['mean']:.4g} [{pairs[name]['min']:.4g}, {pairs[name]['max']:.4g}]"
+            for name in ("agreement", "qwk", "spearman")
+            if pairs[name]["mean"] is not None
+        )
+        print(f"{value_col}: repeat vs repeat {figures}")
+    if report["deterministic"]:
+        print(f"deterministic: {report['repeats']} repeats gave identical labels (noise 0)")
+    if args.plots:
+        for path in plot_noise(table, args.root, args.plots, Path(args.out).stem):
+            print(f"wrote {path}")
+    print(f"wrote {noise_table_path(args.out)}")
+    print(f"wrote {args.out}")
+    return 0
+
+
 def cmd_plot(args: argparse.Namespace) -> int:
     """slamperf label plot: figures of an existing table."""
     table, sidecar = read_table(args.table)
@@ -130,8 +155,25 @@ def cmd_split(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_runs(parser: argparse.ArgumentParser, run_help: str) -> None:
+    """``--root``, ``--run [SEQ=]DIR`` (repeatable) and ``--config``: build's and noise's inputs."""
+    parser.add_argument(
+        "--root", type=Path, required=True, help="ROOT with sequences/XX and poses/XX.txt"
+    )
+    parser.add_argument(
+        "--run",
+        action="append",
+        required=True,
+        metavar="[SEQ=]DIR",
+        help=f"{run_help}; repeatable; SEQ= may be left out when run.json names it",
+    )
+    parser.add_argument(
+        "--config", type=Path, help="YAML with a labels section (default: defaults)"
+    )
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add ``label`` (rpe, build, plot) and ``split``."""
+    """Add ``label`` (rpe, build, noise, plot) and ``split``."""
     label = subparsers.add_parser("label", help="per-frame RPE labels and the dataset table")
     sub = label.add_subparsers(dest="label_command", metavar="ACTION", required=True)
 
@@ -150,20 +192,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     rpe.set_defaults(func=cmd_rpe)
 
     build = sub.add_parser("build", help="sequences + SLAM runs → dataset table (+ sidecar JSON)")
-    build.add_argument(
-        "--root", type=Path, required=True, help="ROOT with sequences/XX and poses/XX.txt"
-    )
-    build.add_argument(
-        "--run",
-        action="append",
-        required=True,
-        metavar="[SEQ=]DIR",
-        help="SLAM run dir of one sequence (repeat); SEQ= may be left out when run.json names it",
-    )
-    build.add_argument("--config", type=Path, help="YAML with a labels section (default: defaults)")
+    _add_runs(build, "SLAM run dir of one sequence (several with labels.aggregate: median)")
     build.add_argument("--out", type=Path, required=True, help="TABLE.parquet or TABLE.csv")
     build.add_argument("--plots", type=Path, help="also write figures into this directory")
     build.set_defaults(func=cmd_build)
+
+    noise = sub.add_parser("noise", help="label noise across repeated SLAM runs (JSON + parquet)")
+    _add_runs(noise, "one repeat's run dir (every sequence the same number of repeats)")
+    noise.add_argument("--out", type=Path, required=True, help="NOISE.json (NOISE.parquet beside)")
+    noise.add_argument("--plots", type=Path, help="also write NOISE_noise.png/.pdf here")
+    noise.set_defaults(func=cmd_noise)
 
     plot = sub.add_parser("plot", help="figures (PNG+PDF) of an existing table")
     plot.add_argument("table", type=Path)

@@ -13,6 +13,7 @@ frame is validated (``split`` = fold number), i.e. what fold i's validation scor
 
 from __future__ import annotations
 
+import enum
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -29,6 +30,13 @@ from slamperf.label.splits import Part, SplitConfig, SplitKind, make_split
 COMPONENTS = (("rpe_t", "class_t"), ("rpe_r", "class_r"))
 
 
+class Aggregate(enum.Enum):
+    """How a table is labelled from a sequence's repeated SLAM runs (``labels.aggregate``)."""
+
+    FIRST = "first"
+    MEDIAN = "median"
+
+
 @dataclass(frozen=True)
 class LabelConfig:
     """The ``labels`` config section as typed values (see labels.schema.json)."""
@@ -38,6 +46,7 @@ class LabelConfig:
     classes: int = 5
     leakage_k: tuple[int, ...] = (1, 10)
     split: SplitConfig = field(default_factory=SplitConfig)
+    aggregate: Aggregate = Aggregate.FIRST
 
     @classmethod
     def from_dict(cls, section: Mapping[str, Any]) -> LabelConfig:
@@ -45,20 +54,29 @@ class LabelConfig:
         values = dict(section)
         if "anchor" in values:
             values["anchor"] = Anchor(values["anchor"])
+        if "aggregate" in values:
+            values["aggregate"] = Aggregate(values["aggregate"])
         if "leakage_k" in values:
             values["leakage_k"] = tuple(int(k) for k in values["leakage_k"])
         values["split"] = SplitConfig.from_dict(values.get("split", {}))
         return cls(**values)
 
     def as_dict(self) -> dict[str, Any]:
-        """Plain JSON-ready form, every default spelled out (hashed for provenance)."""
-        return {
+        """Plain JSON-ready form, every default spelled out (hashed for provenance).
+
+        Except ``aggregate: first``, which is left out: tables made before repeats existed
+        were made that way, and their sidecars' config hashes stay what they were.
+        """
+        out: dict[str, Any] = {
             "delta": self.delta,
             "anchor": self.anchor.value,
             "classes": self.classes,
             "leakage_k": list(self.leakage_k),
             "split": self.split.as_dict(),
         }
+        if self.aggregate is not Aggregate.FIRST:
+            out["aggregate"] = self.aggregate.value
+        return out
 
 
 def apply_labels(table: pd.DataFrame, cfg: LabelConfig) -> tuple[pd.DataFrame, dict[str, Any]]:

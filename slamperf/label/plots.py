@@ -43,7 +43,8 @@ def _edges_for(sidecar: dict[str, Any], sequence: str, component: str) -> list[f
     return fold["edges"][component]["edges"]
 
 
-def _save(fig: plt.Figure, stem: Path) -> list[Path]:
+def save_figure(fig: plt.Figure, stem: Path) -> list[Path]:
+    """``fig`` as ``stem.png`` and ``stem.pdf`` (atomic), then closed."""
     written = []
     for fmt in FORMATS:
         target = stem.with_name(f"{stem.name}.{fmt}")
@@ -54,7 +55,7 @@ def _save(fig: plt.Figure, stem: Path) -> list[Path]:
     return written
 
 
-def _positive(values: np.ndarray) -> np.ndarray:
+def positive(values: np.ndarray) -> np.ndarray:
     """Zeros (a perfect estimate) cannot sit on a log axis; lift them to the smallest positive."""
     pos = values[values > 0]
     floor = pos.min() if len(pos) else 1e-9
@@ -104,6 +105,27 @@ def _sequence_context(
     return count, conditions
 
 
+def shade_conditions(
+    ax: plt.Axes, conditions: pd.DataFrame | None, colours: dict[str, Any], legend: dict[str, Any]
+) -> None:
+    """Shade the frames where each condition is on, one colour per condition across panels.
+
+    ``colours`` and ``legend`` are shared by every panel of a figure (filled in here), so a
+    condition keeps its colour and gets one legend entry.
+    """
+    if conditions is None:
+        return
+    at = conditions["frame"].to_numpy(np.int64)
+    for name in conditions.columns.drop("frame"):
+        strength = conditions[name].to_numpy(dtype=float)
+        if not (strength >= CONDITION_ON).any():
+            continue
+        colour = colours.setdefault(name, plt.cm.tab10(len(colours) % 10))
+        for first, last in spans(strength >= CONDITION_ON):
+            legend[name] = ax.axvspan(at[first] - 0.5, at[last] + 0.5, color=colour, alpha=0.2,
+                                      lw=0, zorder=0)  # fmt: skip
+
+
 def errors_figure(table: pd.DataFrame, sidecar: dict[str, Any]) -> plt.Figure:
     """One row per sequence, translational and rotational error per frame; see the module."""
     sequences = sorted(table["sequence"].astype(str).unique())
@@ -124,21 +146,12 @@ def errors_figure(table: pd.DataFrame, sidecar: dict[str, Any]) -> plt.Figure:
         unlabelled[frames] = False
         for col, (component, label) in enumerate(PANELS):
             ax = axes[row, col]
-            if conditions is not None:
-                for name in conditions.columns.drop("frame"):
-                    strength = conditions[name].to_numpy(dtype=float)
-                    if not (strength >= CONDITION_ON).any():
-                        continue
-                    colour = colours.setdefault(name, plt.cm.tab10(len(colours) % 10))
-                    at = conditions["frame"].to_numpy(np.int64)
-                    for first, last in spans(strength >= CONDITION_ON):
-                        legend[name] = ax.axvspan(at[first] - 0.5, at[last] + 0.5, color=colour,
-                                                  alpha=0.2, lw=0, zorder=0)  # fmt: skip
+            shade_conditions(ax, conditions, colours, legend)
             for first, last in spans(unlabelled):
                 legend[UNLABELLED] = ax.axvspan(first - 0.5, last + 0.5, facecolor="none",
                                                 edgecolor="grey", hatch="////", lw=0,
                                                 zorder=1)  # fmt: skip
-            x, y = with_gaps(frames, _positive(part[component].to_numpy(dtype=float)))
+            x, y = with_gaps(frames, positive(part[component].to_numpy(dtype=float)))
             ax.plot(x, y, lw=0.7, color="black", zorder=2)
             for edge in _edges_for(sidecar, seq, component):
                 if edge > 0:
@@ -159,7 +172,7 @@ def errors_figure(table: pd.DataFrame, sidecar: dict[str, Any]) -> plt.Figure:
 
 def plot_errors_over_time(table: pd.DataFrame, sidecar: dict[str, Any], stem: Path) -> list[Path]:
     """:func:`errors_figure` as ``stem.png`` and ``stem.pdf``."""
-    return _save(errors_figure(table, sidecar), stem)
+    return save_figure(errors_figure(table, sidecar), stem)
 
 
 def plot_histograms(table: pd.DataFrame, sidecar: dict[str, Any], stem: Path) -> list[Path]:
@@ -168,7 +181,7 @@ def plot_histograms(table: pd.DataFrame, sidecar: dict[str, Any], stem: Path) ->
     splits = table["split"].astype(str)
     loso = sidecar["split"]["config"]["split"]["kind"] == "loso"
     for ax, (component, label) in zip(axes, PANELS, strict=True):
-        values = _positive(table[component].to_numpy(dtype=np.float64))
+        values = positive(table[component].to_numpy(dtype=np.float64))
         bins = np.geomspace(values.min(), values.max() * 1.0001, 60)
         for name in sorted(splits.unique()):
             label_of = f"fold {name} (held out)" if loso else f"split {name}"
@@ -183,7 +196,7 @@ def plot_histograms(table: pd.DataFrame, sidecar: dict[str, Any], stem: Path) ->
         ax.set_ylabel("frames")
         ax.set_title("class edges dashed" + (" (fold 0)" if loso else ""), fontsize=9)
         ax.legend(fontsize=7)
-    return _save(fig, stem)
+    return save_figure(fig, stem)
 
 
 def plot_label_set(

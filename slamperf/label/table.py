@@ -6,7 +6,10 @@ velodyne, rpe_t, rpe_r, class_t, class_r, split`` (loso adds per-fold class colu
 :mod:`.labelset`) and a sidecar ``TABLE.json`` with class edges, class counts per part,
 leakage report, per-run devkit segment errors and provenance (SHA-256 of every trajectory,
 status and ground-truth file, each run's ``run.json``, the config and its hash).
-``resplit_table`` re-splits an existing table under another config.
+``resplit_table`` re-splits an existing table under another config. With
+``labels.aggregate: median`` a sequence may have several runs (its ``slam.repeats``); its
+rows are then the per-frame medians of :func:`median_rows`, and its sidecar entry lists every
+repeat's provenance under ``repeats``.
 
 Paths are absolute; a sensor folder that a sequence does not have gives null paths. Both
 files are written under temporary names and renamed only after everything succeeded.
@@ -32,7 +35,7 @@ from slamperf import __version__, kitti
 from slamperf.atomic import atomic_path
 from slamperf.config import config_hash
 from slamperf.errors import DatasetError, KittiFormatError, LabelError, SlamError
-from slamperf.label.labelset import COMPONENTS, LabelConfig, apply_labels
+from slamperf.label.labelset import COMPONENTS, Aggregate, LabelConfig, apply_labels
 from slamperf.label.rpe import label_run, load_run
 from slamperf.label.segments import segment_errors
 from slamperf.slam.contract import read_run_info
@@ -99,7 +102,7 @@ def _read_run_info(path: Path) -> dict[str, Any]:
         raise LabelError(str(err)) from err
 
 
-def _label_sequence(root: Path, run: RunInput, cfg: LabelConfig) -> tuple[pd.DataFrame, dict]:
+def label_sequence(root: Path, run: RunInput, cfg: LabelConfig) -> tuple[pd.DataFrame, dict]:
     """Rows and sidecar run entry of one sequence (errors name the sequence and file)."""
     seq_dir = root / "sequences" / run.sequence
     gt_path = root / "poses" / f"{run.sequence}.txt"
@@ -162,14 +165,45 @@ def _label_sequence(root: Path, run: RunInput, cfg: LabelConfig) -> tuple[pd.Dat
     return rows, entry
 
 
-def _json_ready(value: Any) -> Any:
-    """NaN/inf (a summary of nothing) → null, so the sidecar is strict JSON."""
+def group_repeats(runs: Sequence[RunInput]) -> dict[str, list[RunInput]]:
+    """Runs by sequence, in the order given (a sequence's first run is its first repeat)."""
+    repeats: dict[str, list[RunInput]] = {}
+    for run in runs:
+        repeats.setdefault(run.sequence, []).append(run)
+    return repeats
+
+
+def median_rows(repeats: list[pd.DataFrame]) -> pd.DataFrame:
+    """One sequence's rows from its repeats (``labels.aggregate: median``), in frame order.
+
+    A frame is labelled when more than half of the repeats labelled it (a repeat that lost
+    the frame, or re-initialised inside its pair, gives it no value, never a zero); its
+    ``rpe_t`` and ``rpe_r`` are the medians over those repeats (numpy's median: the mean of
+    the middle two for an even count). Sensor paths and timestamps are the sequence's, the
+    same in every repeat.
+    """
+    stacked = pd.concat(repeats, ignore_index=True).drop_duplicates("frame")
+    rows = stacked.sort_values("frame", kind="stable").reset_index(drop=True)
+    frames = rows["frame"].to_numpy(np.int64)
+    values = np.full((2, len(repeats), len(frames)), np.nan)  # component x repeat x frame
+    for k, repeat in enumerate(repeats):
+        at = np.searchsorted(frames, repeat["frame"].to_numpy(np.int64))
+        values[:, k, at] = repeat[["rpe_t", "rpe_r"]].to_numpy(np.float64).T
+    keep = np.isfinite(values[0]).sum(axis=0) * 2 > len(repeats)
+    rows = rows[keep].reset_index(drop=True)
+    medians = np.nanmedian(values[:, :, keep], axis=1)
+    rows["rpe_t"], rows["rpe_r"] = medians[0], medians[1]
+    return rows[list(BASE_COLUMNS)]
+
+
+def json_ready(value: Any) -> Any:
+    """NaN/inf (a summary of nothing) → null, so the sidecar (and noise report) is strict JSON."""
     if isinstance(value, float) and not np.isfinite(value):
         return None
     if isinstance(value, Mapping):
-        return {k: _json_ready(v) for k, v in value.items()}
+        return {k: json_ready(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
-        return [_json_ready(v) for v in value]
+        return [json_ready(v) for v in value]
     return value
 
 
@@ -278,7 +312,7 @@ def _sidecar(
         "split": split_meta,
         **extra,
     }
-    return _json_ready(sidecar)
+    return json_ready(sidecar)
 
 
 def build_table(
@@ -292,13 +326,25 @@ def build_table(
     TableFormat.for_path(out)
     if not runs:
         raise LabelError("label build: no SLAM runs given")
-    names = [r.sequence for r in runs]
-    dupes = sorted({s for s in names if names.count(s) > 1})
-    if dupes:
-        raise LabelError(f"label build: more than one run for sequence(s) {', '.join(dupes)}")
+    repeats = group_repeats(runs)
+    dupes = sorted(s for s, given in repeats.items() if len(given) > 1)
+    if dupes and cfg.aggregate is Aggregate.FIRST:
+        raise LabelError(
+            f"label build: more than one run for sequence(s) {', '.join(dupes)}; labels.aggregate "
+            "is 'first' (one run per sequence): give the first repeat only, or set "
+            "labels.aggregate: median"
+        )
     parts, entries = [], {}
-    for run in tqdm(runs, desc="label", unit="seq", disable=None):
-        rows, entries[run.sequence] = _label_sequence(root, run, cfg)
+    for seq, given in tqdm(repeats.items(), desc="label", unit="seq", disable=None):
+        labelled = [label_sequence(root, run, cfg) for run in given]
+        rows, entries[seq] = labelled[0]
+        if len(given) > 1:
+            rows = median_rows([r for r, _ in labelled])
+            entries[seq] = {
+                **entries[seq],
+                "labelled": len(rows),
+                "repeats": [entry for _, entry in labelled],
+            }
         parts.append(rows)
     table, split_meta = apply_labels(pd.concat(parts, ignore_index=True), cfg)
     sidecar = _sidecar(out, cfg, split_meta, {"root": str(root.resolve()), "runs": entries})

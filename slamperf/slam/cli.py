@@ -45,6 +45,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     run.add_argument("--min-coverage", type=float, default=0.5)
     run.add_argument("--seed", type=int, default=0)
+    run.add_argument(
+        "--repeat", type=int, default=1, help="which repeat of this sequence x backend (1-based)"
+    )
     run.set_defaults(func=_run)
 
     voc = sub.add_parser("vocabulary", help="build a DBoW2 ORB vocabulary from images")
@@ -93,6 +96,7 @@ def _run(args: argparse.Namespace) -> int:
         limits=limits,
         min_coverage=args.min_coverage,
         seed=args.seed,
+        repeat=args.repeat,
     )
     print(
         f"{args.out}: {record['frames_with_pose']}/{record['frames']} frames with a pose, "

@@ -62,10 +62,13 @@ def run_slam(
     limits: Limits | None = None,
     min_coverage: float = 0.5,
     seed: int = 0,
+    repeat: int = 1,
 ) -> dict[str, Any]:
     """Run ``backend`` on the sequence folder ``sequence`` and write the run into ``out``.
 
     ``min_coverage``: the fraction of frames that must have a pose for the run to count.
+    ``repeat`` (1-based) and ``seed`` are recorded in ``run.json``: which of the ``slam.repeats``
+    runs of this sequence x backend this is (repeats measure label noise).
     Returns the ``run.json`` record. Raises :class:`SlamError` (or ``KittiFormatError`` for a
     malformed sequence) with a message that names the problem.
     """
@@ -131,6 +134,7 @@ def run_slam(
             "limits": asdict(limits),
             "min_coverage": min_coverage,
             "seed": seed,
+            "repeat": repeat,
             "sequence": str(seq.path.resolve()),
             "sequence_id": seq.sequence_id,
             "frames": len(seq),

@@ -26,9 +26,15 @@ def synth_args(config: Mapping[str, Any]) -> str:
     return " ".join(args)
 
 
-def slam_args(config: Mapping[str, Any], backend: str) -> str:
-    """``slamperf slam run`` flags from the slam section (runtime, image, limits, options)."""
+def slam_args(config: Mapping[str, Any], backend: str, repeat: int | None = None) -> str:
+    """``slamperf slam run`` flags from the slam section (runtime, image, limits, options).
+
+    ``repeat`` k (1-based, ``slam.repeats`` > 1) runs with seed ``study.seed + k - 1`` and says
+    which repeat it is; None (one run per sequence) gives the flags of before repeats existed,
+    so Snakemake sees unchanged params and does not rerun finished runs.
+    """
     slam = config["slam"]
+    seed = config["study"]["seed"] + (repeat or 1) - 1
     args = [
         f"--runtime {slam['runtime']}",
         f"--timeout {slam['timeout_s']}",
@@ -36,8 +42,10 @@ def slam_args(config: Mapping[str, Any], backend: str) -> str:
         f"--memory {slam['memory']}" if slam["memory"] else "--memory ''",
         f"--user {slam['user']}",
         f"--min-coverage {slam['min_coverage']}",
-        f"--seed {config['study']['seed']}",
+        f"--seed {seed}",
     ]
+    if repeat is not None:
+        args.append(f"--repeat {repeat}")
     if backend in (slam.get("image") or {}):
         args.append(f"--image {slam['image'][backend]}")
     for key, value in (slam.get(backend) or {}).items():

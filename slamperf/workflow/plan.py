@@ -96,6 +96,26 @@ class Plan:
     overrides: dict[str, Any] = field(default_factory=dict)
     #: cache directory -> (label table it caches, ``HxW``)
     caches: dict[str, tuple[str, str]] = field(default_factory=dict)
+    #: ``slam.repeats``: runs per sequence x backend
+    repeats: int = 1
+    #: ``labels.aggregate``: the label table from the first repeat or the per-frame median
+    aggregate: str = "first"
+
+    def slam_runs(self, backend: str, seq: str) -> list[str]:
+        """The run directories of one sequence x backend: one, or one per repeat (``r1``…)."""
+        out = StudyPaths(self.study)
+        if self.repeats == 1:
+            return [out.slam_run(backend, seq)]
+        return [out.slam_run(backend, seq, k) for k in range(1, self.repeats + 1)]
+
+    def label_runs(self, backend: str) -> list[tuple[str, str]]:
+        """(sequence, run directory) pairs the label table is built from, in order.
+
+        ``aggregate: first`` labels from each sequence's first repeat (the paper's way);
+        ``median`` gives ``label build`` every repeat, first repeat first.
+        """
+        take = None if self.aggregate == "median" else 1
+        return [(s, run) for s in self.sequences for run in self.slam_runs(backend, s)[:take]]
 
     @property
     def grid_dir(self) -> Path:
@@ -167,7 +187,18 @@ def plan_study(config: Mapping[str, Any], source: str = "config") -> Plan:
             if backend not in backends:
                 backends.append(backend)
         tables.setdefault(table_path(tables_dir, point.config), point)
-    return Plan(study, root, sequences, backends, points, tables, overrides, caches)
+    return Plan(
+        study,
+        root,
+        sequences,
+        backends,
+        points,
+        tables,
+        overrides,
+        caches,
+        repeats=int(config["slam"]["repeats"]),
+        aggregate=str(config["labels"]["aggregate"]),
+    )
 
 
 def _overridden(point: GridPoint, overrides: Mapping[str, Any], source: str) -> GridPoint:

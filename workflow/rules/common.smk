@@ -36,6 +36,7 @@ wildcard_constraints:
     split=r"split-[0-9a-f]+",
     size=r"\d+x\d+",
     id=r"[0-9a-f]+",
+    rep=r"\d+",
 
 
 def res(group, key):
@@ -85,8 +86,16 @@ def slam_inputs(wildcards):
     return inputs
 
 
+# slam.repeats > 1: one job per repeat, results/slam/<study>/<backend>/<seq>/r<k>/ (wildcard
+# rep); 1: today's <backend>/<seq>/, so finished runs are found again.
+REPEATED = PLAN.repeats > 1
+SLAM_RUN = OUT.slam_run("{backend}", "{seq}", "{rep}" if REPEATED else None)
+SLAM_REPEAT = ".r{rep}" if REPEATED else ""  # in the log and benchmark names
+
+
 def slam_flags(wildcards, input):
-    flags = wargs.slam_args(CFG, wildcards.backend)
+    repeat = int(wildcards.rep) if REPEATED else None
+    flags = wargs.slam_args(CFG, wildcards.backend, repeat)
     if "vocabulary" in input.keys():
         flags += f" --vocabulary {input.vocabulary}"
     return flags

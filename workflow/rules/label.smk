@@ -1,7 +1,7 @@
 # Per-frame RPE labels per backend, then one re-split table per split the grid trains on.
 rule label:
     input:
-        runs=expand(f"{OUT.slam}/{{{{backend}}}}/{{seq}}", seq=SEQS),
+        runs=lambda wildcards: [run for _, run in PLAN.label_runs(wildcards.backend)],
         data=data_files(*(f"poses/{s}.txt" for s in SEQS)),
     output:
         table=f"{OUT.labels}/{{backend}}/table.parquet",
@@ -19,8 +19,8 @@ rule label:
     params:
         root=lambda wildcards, input: data_root(input.data),
         config=STUDY_CONFIG,
-        runs=lambda wildcards, input: " ".join(
-            f"--run {seq}={run}" for seq, run in zip(SEQS, input.runs)
+        runs=lambda wildcards: " ".join(
+            f"--run {seq}={run}" for seq, run in PLAN.label_runs(wildcards.backend)
         ),
     threads: res("label", "cpus_per_task")
     resources:
@@ -51,3 +51,36 @@ rule split:
         cpus_per_task=res("split", "cpus_per_task"),
     shell:
         "slamperf split {input.table} --config {input.config} --out {output} > {log} 2>&1"
+
+
+# slam.repeats > 1: how much the labels of one backend change between its repeats.
+if REPEATED:
+
+    rule label_noise:
+        input:
+            runs=lambda wildcards: [
+                run for seq in SEQS for run in PLAN.slam_runs(wildcards.backend, seq)
+            ],
+            data=data_files(*(f"poses/{s}.txt" for s in SEQS)),
+        output:
+            noise=OUT.label_noise("{backend}"),
+            table=OUT.label_noise_table("{backend}"),
+            plots=directory(OUT.label_noise_plots("{backend}")),
+        log:
+            f"{LOGS}/label/{{backend}}.noise.log",
+        benchmark:
+            f"{BENCH}/label/{{backend}}.noise.tsv"
+        params:
+            root=lambda wildcards, input: data_root(input.data),
+            config=STUDY_CONFIG,
+            runs=lambda wildcards: " ".join(
+                f"--run {seq}={run}" for seq in SEQS for run in PLAN.slam_runs(wildcards.backend, seq)
+            ),
+        threads: res("label", "cpus_per_task")
+        resources:
+            mem_mb=res("label", "mem_mb"),
+            runtime=res("label", "runtime"),
+            cpus_per_task=res("label", "cpus_per_task"),
+        shell:
+            "slamperf label noise --root {params.root} {params.runs} --config {params.config}"
+            " --out {output.noise} --plots {output.plots} > {log} 2>&1"

@@ -1,4 +1,5 @@
-# One SLAM run per backend x sequence (in the backend's container when slam.runtime says so).
+# One SLAM run per backend x sequence x repeat (in the backend's container when slam.runtime
+# says so); SLAM_RUN (common.smk) is the run directory's pattern.
 if BUILD_VOCAB:
 
     rule vocabulary:
@@ -44,11 +45,11 @@ rule slam:
     input:
         unpack(slam_inputs),
     output:
-        directory(f"{OUT.slam}/{{backend}}/{{seq}}"),
+        directory(SLAM_RUN),
     log:
-        f"{LOGS}/slam/{{backend}}/{{seq}}.log",
+        f"{LOGS}/slam/{{backend}}/{{seq}}{SLAM_REPEAT}.log",
     benchmark:
-        f"{BENCH}/slam/{{backend}}/{{seq}}.tsv"
+        f"{BENCH}/slam/{{backend}}/{{seq}}{SLAM_REPEAT}.tsv"
     params:
         sequence=lambda wildcards: seq_dir(wildcards.seq),
         flags=slam_flags,
