@@ -227,7 +227,7 @@ COMMAND_PATHS: dict[str, Paths] = {
         stores={"tracking_uri": Store(creates=False)},
         values=_v("experiment config_hash run_id"),
     ),
-    "weights fetch": Paths(values=_v("arch")),
+    "weights fetch": Paths(values=_v("arch url sha256 timeout"), bounds={"timeout": POSITIVE}),
     "weights path": Paths(values=_v("arch")),
     "grid expand": Paths(
         {"grid": _paths, "base": _paths, "tables": _paths},

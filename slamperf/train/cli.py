@@ -94,7 +94,7 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _weights_fetch(args: argparse.Namespace) -> int:
-    print(weights.fetch(Arch(args.arch)))
+    print(weights.fetch(Arch(args.arch), args.url, args.sha256, args.timeout))
     return 0
 
 
@@ -148,4 +148,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ):
         sp = wsub.add_parser(name, help=text)
         sp.add_argument("--arch", choices=[a.value for a in Arch], default=Arch.ALEXNET.value)
+        if name == "fetch":
+            sp.add_argument("--url", help="a mirror of torchvision's file (default: its URL)")
+            sp.add_argument("--sha256", help="full SHA-256 to check (default: the name's prefix)")
+            sp.add_argument("--timeout", type=float, default=60.0, help="seconds without data")
         sp.set_defaults(func=func)
