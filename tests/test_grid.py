@@ -304,6 +304,12 @@ def test_task_observer_logs_label_plots_and_slam_run_json(tmp_path: Path, tmp_pa
         [backend / "plots" / "table_classes.png"],
         tmp_path / "slam" / "00" / "run.json",
     )
+    # with repeats, the label noise beside the table goes with the label set
+    (backend / "noise_plots").mkdir()
+    (backend / "noise_plots" / "noise_noise.png").write_bytes(b"\x89PNG\r\n\x1a\n")
+    (backend / "noise.json").write_text('{"repeats": 3, "all": {}, "sequences": {}}\n')
+    noise = [backend / "noise_plots" / "noise_noise.png", backend / "noise.json"]
+    assert label_inputs(sidecar)[0] == [backend / "plots" / "table_classes.png", *noise]
 
     info = init_store(store_copy(migrated_template(tmp_path_factory), tmp_path / "m.db"), "t")
     row = ManifestRow(0, "abcdef0123456789", "final", tmp_path / "c.yaml", tmp_path, {}, {})
@@ -315,7 +321,9 @@ def test_task_observer_logs_label_plots_and_slam_run_json(tmp_path: Path, tmp_pa
     assert run.data.tags["slamperf.slam_backend"] == "orbslam2"
     assert run.data.tags["slamperf.loss"] == "ce"
     logged = [a.path for a in client.list_artifacts(observer.run_id, "labels")]
-    assert "labels/table_classes.png" in logged
+    assert {"labels/table_classes.png", "labels/noise_noise.png", "labels/noise.json"} <= set(
+        logged
+    )
     # a sidecar without runs or plots gives nothing to log, not an error
     bare = write_sidecar(tmp_path / "bare.json")
     assert label_inputs(bare) == ([], None)

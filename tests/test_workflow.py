@@ -476,6 +476,10 @@ def test_repeats_one_job_each_and_label_noise(tmp_path: Path) -> None:
     assert "--run 02=results/slam/demo/kiss-icp/02/r3" in out
     noise = [line for line in out.splitlines() if "slamperf label noise" in line]
     assert len(noise) == 2 and all(line.count("--run ") == 9 for line in noise)
+    # each training waits for its labels' noise, which it logs with the label set
+    jobs = re.split(r"\n(?=(?:local)?rule \w+:)", out)
+    train = [job for job in jobs if job.startswith("rule train:")]
+    assert len(train) == 2 and all("results/labels/demo/orbslam3/noise.json" in j for j in train)
     first = _snakemake("-n", "-p", "--configfile", "configs/demo.yaml", str(three))  # from r1
     build = [line for line in first.stdout.splitlines() if "slamperf label build" in line]
     assert build and all(line.count("--run ") == 3 and "/r1 " in line for line in build)

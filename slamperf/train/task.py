@@ -82,13 +82,19 @@ def label_inputs(sidecar: Path) -> tuple[list[Path], Path | None]:
 
     The sidecar names the SLAM run directories (``runs.<seq>.run_dir``) and, for a re-split
     table, the table it was re-split from (``resplit_from.table``); the label rule writes its
-    plots into ``plots/`` beside that table (workflow/rules/label.smk). Every sequence's
-    ``run.json`` names the same backend and image, so the first sequence's stands for all.
+    plots into ``plots/`` beside that table, and with ``slam.repeats`` > 1 the label_noise
+    rule its ``noise.json`` and ``noise_plots/`` (workflow/rules/label.smk, paths
+    ``StudyPaths.label_noise*``): logged with the label set, they are the repeat-vs-repeat
+    ceiling beside the run's scores. Every sequence's ``run.json`` names the same backend and
+    image, so the first sequence's stands for all.
     """
     data = read_sidecar(sidecar) or {}
     source = Path((data.get("resplit_from") or {}).get("table") or sidecar)
-    plots_dir = source.parent / "plots"
-    plots = sorted(p for p in plots_dir.iterdir() if p.is_file()) if plots_dir.is_dir() else []
+    plots = []
+    for folder in (source.parent / "plots", source.parent / "noise_plots"):
+        plots += sorted(p for p in folder.iterdir() if p.is_file()) if folder.is_dir() else []
+    if (source.parent / "noise.json").is_file():
+        plots.append(source.parent / "noise.json")
     runs = data.get("runs") or {}
     run_dir = (runs[min(runs)] or {}).get("run_dir") if runs else None
     run_json = Path(run_dir) / "run.json" if run_dir else None

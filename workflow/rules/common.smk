@@ -107,9 +107,14 @@ EXECUTOR = GRID.get("executor", "array")
 
 
 def point_inputs(wildcards):
-    """A point's label table and, when the workflow set one, its preprocessing cache."""
-    train = PLAN.point(wildcards.id).config["train"]
-    return {"table": train["table"], **({"cache": train["cache"]} if train.get("cache") else {})}
+    """A point's label table and, when the workflow set one, its preprocessing cache; with
+    slam.repeats > 1 also its backend's label noise (logged to MLflow with the label set)."""
+    config = PLAN.point(wildcards.id).config
+    train = config["train"]
+    inputs = {"table": train["table"], **({"cache": train["cache"]} if train.get("cache") else {})}
+    if REPEATED:
+        inputs["noise"] = OUT.label_noise(config["slam"]["backends"][0])
+    return inputs
 
 
 def evaluate_inputs(wildcards):

@@ -57,6 +57,12 @@ if EXECUTOR == "array":
             manifest=MANIFEST,
             tables=TABLES,
             caches=list(PLAN.caches),
+            # with slam.repeats > 1: each primary backend's label noise, logged with its labels
+            noise=sorted(
+                {OUT.label_noise(p.config["slam"]["backends"][0]) for p in PLAN.points}
+                if REPEATED
+                else []
+            ),
         output:
             GRID_DONE,
         log:
