@@ -105,13 +105,19 @@ def headline_column(split: str, head: str, metric: str) -> str:
     return f"{split} {head} {HEADLINE[metric][0]}"
 
 
-def _headline(row: pd.Series, prefix: str) -> dict[str, float]:
-    """``{metric: value}`` of ``{prefix}{head}.{metric}`` in a full-table row (NaN if absent)."""
-    return {
-        f"{head}.{metric}": float(row.get(f"{prefix}{head}.{metric}", math.nan))
-        for head in HEADS
-        for metric in HEADLINE
-    }
+def _headline_frame(
+    by_split: dict[str, pd.DataFrame], splits: list[str], prefix: str
+) -> pd.DataFrame:
+    """One column per :func:`headline_column` of ``{prefix}{head}.{metric}`` (NaN if absent)."""
+    columns: dict[str, pd.Series] = {}
+    for split in splits:
+        part = by_split[split]
+        for head in HEADS:
+            for metric in HEADLINE:
+                key = f"{prefix}{head}.{metric}"
+                values = part[key] if key in part else pd.Series(math.nan, index=part.index)
+                columns[headline_column(split, head, metric)] = values.astype(float)
+    return pd.DataFrame(columns)
 
 
 def compact_table(full: pd.DataFrame) -> pd.DataFrame:
@@ -120,6 +126,9 @@ def compact_table(full: pd.DataFrame) -> pd.DataFrame:
     Columns: ``model`` (run name, or ``baseline: NAME``), ``loss_fn``, ``freeze``, then
     :func:`headline_column` per split, head and metric. Rows: runs in the full table's
     order, then the baselines in :data:`BASELINES` order.
+
+    Column-wise over all runs at once: selecting each run's rows from the whole frame made
+    the table cost ~13 ms a run (13 s for 1,000 runs) and grow as runs x rows.
     """
     splits = [s for s in COMPACT_SPLITS if s in set(full.get("split", []))]
     columns = NAME_COLUMNS + [
@@ -128,35 +137,30 @@ def compact_table(full: pd.DataFrame) -> pd.DataFrame:
         for head in HEADS
         for metric in HEADLINE
     ]
-    rows: list[dict[str, object]] = []
-    baselines: dict[str, list[tuple[str, dict[str, float]]]] = {n: [] for n in BASELINES}
-    for run_id in dict.fromkeys(full["run_id"]) if len(full) else []:
-        of_run = full[full["run_id"] == run_id].set_index("split")
-        first = of_run.iloc[0]
-        row: dict[str, object] = {
-            "model": first["run_name"],
-            "loss_fn": first["loss_fn"],
-            "freeze": first["freeze"],
-        }
-        found: dict[str, dict[str, float]] = {n: {} for n in BASELINES}
-        for split in splits:
-            values = of_run.loc[split] if split in of_run.index else pd.Series(dtype=float)
-            for key, value in _headline(values, "").items():
-                head, metric = key.split(".")
-                row[headline_column(split, head, metric)] = value
-            for name in BASELINES:
-                for key, value in _headline(values, f"baseline.{name}.").items():
-                    head, metric = key.split(".")
-                    found[name][headline_column(split, head, metric)] = value
-        rows.append(row)
-        for name, values in found.items():
-            if any(not math.isnan(v) for v in values.values()):
-                baselines[name].append((str(first["run_name"]), values))
+    if not len(full):
+        return pd.DataFrame(columns=columns)
+    first = full.drop_duplicates("run_id").set_index("run_id")  # runs in the full table's order
+    order = first.index
+    by_split = {
+        split: full[full["split"] == split]
+        .drop_duplicates("run_id")
+        .set_index("run_id")
+        .reindex(order)
+        for split in splits
+    }
+    runs = pd.DataFrame(
+        {"model": first["run_name"], "loss_fn": first["loss_fn"], "freeze": first["freeze"]}
+    )
+    runs = pd.concat([runs, _headline_frame(by_split, splits, "")], axis=1)
+    rows: list[dict[str, object]] = runs.reset_index(drop=True).to_dict("records")
     for name in BASELINES:
+        found = _headline_frame(by_split, splits, f"baseline.{name}.")
         distinct: list[tuple[str, dict[str, float]]] = []
-        for run_name, values in baselines[name]:
+        for run_name, values in zip(first["run_name"], found.to_dict("records"), strict=True):
+            if all(math.isnan(v) for v in values.values()):
+                continue
             if not any(_same(values, seen) for _, seen in distinct):
-                distinct.append((run_name, values))
+                distinct.append((str(run_name), values))
         for run_name, values in distinct:
             label = f"baseline: {name}" + (f" ({run_name})" if len(distinct) > 1 else "")
             rows.append({"model": label, "loss_fn": "", "freeze": "", **values})
