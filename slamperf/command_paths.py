@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from slamperf.flags import ENV_TRACKING_URI
 from slamperf.outputs import KINDS, Input, Output, check, check_store, store_path
 from slamperf.paths import MLFLOW_DB
 
@@ -78,10 +79,13 @@ def _train_config_inputs(args: argparse.Namespace) -> list[Input]:
 @dataclass(frozen=True)
 class Store:
     """A tracking-store flag. ``creates``: the command may create the store (else it must
-    exist); ``default``: an unset flag means $MLFLOW_TRACKING_URI or the default store."""
+    exist); ``default``: an unset flag means $MLFLOW_TRACKING_URI or the default store;
+    ``env``: an unset flag means this environment variable's URI, when it is set (so a
+    failure of the store a task got from its environment is named like a flag's)."""
 
     creates: bool
     default: bool = False
+    env: str | None = None
 
 
 @dataclass(frozen=True)
@@ -216,7 +220,7 @@ COMMAND_PATHS: dict[str, Paths] = {
     "train": Paths(
         {"config": _paths, **_TABLE, "cache": _paths, "manifest": _paths},
         {"out": "training run"},
-        stores={"tracking_uri": Store(creates=False)},
+        stores={"tracking_uri": Store(creates=False, env=ENV_TRACKING_URI)},
         values=_v("resume profile_steps index experiment_id parent_run_id"),
         extra_inputs=_train_config_inputs,
         bounds={"profile_steps": COUNT, "index": NATURAL},
@@ -342,6 +346,8 @@ def store_uris(name: str, args: argparse.Namespace) -> list[tuple[str, str]]:
     found = []
     for dest, store in COMMAND_PATHS.get(name, Paths()).stores.items():
         value = getattr(args, dest, None)
+        if value is None and store.env:
+            value = os.environ.get(store.env) or None
         if value is None and store.default:
             value = _default_store()
         found += [(dest, str(uri)) for uri in _items(value)]

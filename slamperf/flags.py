@@ -13,6 +13,9 @@ from collections.abc import Sequence
 from typing import Any
 
 TRACKING_URI = "--tracking-uri"
+#: The store of a grid's tasks, exported to each by ``grid submit``: ``train --manifest``
+#: logs there when ``--tracking-uri`` is not given.
+ENV_TRACKING_URI = "SLAMPERF_MLFLOW_TRACKING_URI"
 EXPERIMENT = "--experiment"
 #: old spelling -> the one to use; refused until 0.2
 RETIRED = {"--uri": TRACKING_URI, "--backend-store-uri": TRACKING_URI}

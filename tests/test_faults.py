@@ -1,23 +1,35 @@
-"""Faults a long run meets: the process SIGKILLed mid-epoch (no handler runs).
+"""Faults a long run meets, each one real (docs/design.md, "Faults survived").
 
-What must survive: the last checkpoint; what is lost: the epoch in progress only, redone on
-``--resume`` with no epoch recorded twice.
+- the process SIGKILLed mid-epoch (no handler runs): the last checkpoint survives; the epoch
+  in progress is redone on ``--resume`` with no epoch recorded twice;
+- the MLflow tracking server (PostgreSQL backend) SIGKILLed and restarted while a grid
+  point's training logs to it: briefly (the client's retries outlast it) and for longer than
+  the client retries (the task fails in one line; its rerun resumes): every metric at every
+  epoch, and every epoch's matrices, in the one run, once.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
+import pytest
 import yaml
+from test_tracking_concurrency import postgres_schema_uri  # noqa: F401  (a fixture)
 from train_tables import make_table, tiny_config
 
 from slamperf.cli import main
+from slamperf.grid.expand import GridSpec, expand_grid
+from slamperf.grid.manifest import ManifestRow, read_manifest, write_manifest
+from slamperf.tracking.serve import ServerSpec, command, free_port, wait_healthy
+from slamperf.tracking.store import init_store, migrate
 
 
 def test_sigkill_mid_epoch_resumes_from_the_last_checkpoint(tmp_path: Path) -> None:
@@ -46,3 +58,144 @@ def test_sigkill_mid_epoch_resumes_from_the_last_checkpoint(tmp_path: Path) -> N
     epochs = [json.loads(line)["epoch"] for line in history.read_text().splitlines()]
     assert epochs == [0, 1, 2, 3]  # each once: the killed epoch redone, none duplicated
     assert json.loads((run / "result.json").read_text())
+
+
+class _Server:
+    """``mlflow server`` on a fixed port that the test can SIGKILL and start again."""
+
+    def __init__(self, spec: ServerSpec, log: Path) -> None:
+        self.spec, self.log, self.proc = spec, log, None
+        migrate(spec.backend_uri)
+
+    def start(self) -> str:
+        with self.log.open("ab") as sink:
+            self.proc = subprocess.Popen(
+                command(self.spec), stdout=sink, stderr=subprocess.STDOUT, start_new_session=True
+            )
+        wait_healthy(self.spec.url, 180, self.proc)
+        return self.spec.url
+
+    def kill(self) -> None:
+        """SIGKILL the server and its workers: no handler, no clean shutdown."""
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        self.proc.wait(timeout=60)
+
+
+@contextlib.contextmanager
+def _killable_server(backend: str, tmp_path: Path) -> Iterator[_Server]:
+    spec = ServerSpec(backend, tmp_path / "artifacts", port=free_port(), workers=1)
+    server = _Server(spec, tmp_path / "server.log")
+    server.start()
+    try:
+        yield server
+    finally:
+        server.kill()
+
+
+def _grid_rows(tmp_path: Path, epochs: int) -> tuple[Path, list[ManifestRow]]:
+    """Two grid points (two losses) of a tiny training, as ``grid expand`` writes them."""
+    table = make_table(tmp_path / "data", {"train": 16, "val": 8})
+    spec = GridSpec.from_dict(
+        {"hypotheses": [{"name": "final", "product": {"train.loss.kind": ["ce", "emd2"]}}]}
+    )
+    study = {"study": {"name": "faults"}, "train": tiny_config(table, epochs=epochs)}
+    points = expand_grid(spec, study)
+    manifest = write_manifest(points, tmp_path / "grid" / "manifest.csv", tmp_path / "runs")
+    return manifest, read_manifest(manifest).rows
+
+
+def _train_task(manifest: Path, row: ManifestRow, env: dict[str, str]) -> subprocess.Popen:
+    """``slamperf train --manifest`` for one row, as an array task or the train rule runs it."""
+    argv = [sys.executable, "-m", "slamperf", "train", "--manifest", str(manifest),
+            "--index", str(row.index)]  # fmt: skip
+    return subprocess.Popen(
+        argv, env={**os.environ, **env}, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+        text=True, start_new_session=True,
+    )  # fmt: skip
+
+
+def _wait_for_epochs(row: ManifestRow, proc: subprocess.Popen, count: int) -> None:
+    history = row.run_dir / "history.jsonl"
+    deadline = time.monotonic() + 600
+    while not (history.exists() and history.read_text().count("\n") >= count):
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline, f"epoch {count - 1} did not finish in time"
+        time.sleep(0.05)
+
+
+def _assert_logged_once(url: str, experiment_id: str, parent: str, row: ManifestRow) -> None:
+    """One FINISHED run for the point; every epoch of history.jsonl in it once, nothing else."""
+    from mlflow import MlflowClient
+
+    client = MlflowClient(url)
+    history = [json.loads(line) for line in (row.run_dir / "history.jsonl").read_text().split("\n")
+               if line]  # fmt: skip
+    epochs = [h["epoch"] for h in history]
+    assert epochs == list(range(len(epochs))), epochs
+    (run,) = client.search_runs([experiment_id], f"tags.`slamperf.config_hash` = '{row.id}'")
+    assert run.info.status == "FINISHED"
+    assert run.data.tags["mlflow.parentRunId"] == parent
+    run_id = run.info.run_id
+    for key in ("train.loss", "val.loss", "val.t.kappa", "val.r.mae"):
+        logged = {m.step: m.value for m in client.get_metric_history(run_id, key)}
+        assert len(client.get_metric_history(run_id, key)) == len(epochs), key  # none twice
+        # the values training computed (history.jsonl), not just as many
+        assert logged == pytest.approx({h["epoch"]: h[key] for h in history}), key
+    files = {f.path for f in client.list_artifacts(run_id, "matrices")}
+    assert files == {f"matrices/epoch_{e:04d}.json" for e in epochs} | {"matrices/final.json"}
+
+
+@pytest.mark.slow
+@pytest.mark.postgres
+def test_tracking_server_killed_and_restarted_while_training_logs(
+    tmp_path: Path,
+    postgres_schema_uri: tuple[str, str, str],  # noqa: F811
+) -> None:
+    from slamperf.tracking.runs import start_launch_run
+
+    backend, _, _ = postgres_schema_uri
+    epochs = 3
+    manifest, (brief, long) = _grid_rows(tmp_path, epochs)
+    with _killable_server(backend, tmp_path) as server:
+        url = server.spec.url
+        info = init_store(url, "faults")
+        parent = start_launch_run(url, info.experiment_id, {"grid": "faults"}).run_id
+        env = {"SLAMPERF_MLFLOW_TRACKING_URI": url,
+               "SLAMPERF_MLFLOW_EXPERIMENT_ID": info.experiment_id,
+               "SLAMPERF_MLFLOW_PARENT_RUN_ID": parent}  # fmt: skip
+
+        # 1. down for less than the client retries (MLflow's default, minutes): the task
+        # waits in its retries, then carries on in the same process
+        proc = _train_task(manifest, brief, env)
+        _wait_for_epochs(brief, proc, 1)
+        server.kill()
+        time.sleep(2)
+        server.start()
+        _, err = proc.communicate(timeout=900)
+        assert proc.returncode == 0, err
+        _assert_logged_once(url, info.experiment_id, parent, brief)
+
+        # 2. down for longer than the client retries (none here): the task fails with one
+        # line naming the server, and its rerun resumes from the checkpoint into the same run
+        no_retries = {**env, "MLFLOW_HTTP_REQUEST_MAX_RETRIES": "0"}
+        proc = _train_task(manifest, long, no_retries)
+        _wait_for_epochs(long, proc, 1)
+        server.kill()
+        _, err = proc.communicate(timeout=900)
+        assert proc.returncode == 2, err
+        # the task's log lines (INFO), then the one line: no traceback
+        assert "Traceback" not in err, err
+        assert (
+            err.strip()
+            .splitlines()[-1]
+            .startswith(f"slamperf train: error: tracking store {url}: ")
+        ), err
+        done = [json.loads(line)["epoch"] for line in
+                (long.run_dir / "history.jsonl").read_text().splitlines()]  # fmt: skip
+        assert done and len(done) < epochs and not long.result_path.exists()
+        server.start()
+        proc = _train_task(manifest, long, no_retries)
+        _, err = proc.communicate(timeout=900)
+        assert proc.returncode == 0, err
+        _assert_logged_once(url, info.experiment_id, parent, long)

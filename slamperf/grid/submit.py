@@ -35,6 +35,7 @@ from types import FrameType
 from tqdm import tqdm
 
 from slamperf.errors import WorkflowError
+from slamperf.flags import ENV_TRACKING_URI
 from slamperf.grid import slurm
 from slamperf.grid.manifest import Manifest, ManifestRow, read_manifest
 from slamperf.grid.slurm import ArrayChunk, TaskState, TaskStatus
@@ -44,7 +45,7 @@ log = logging.getLogger(__name__)
 #: Environment a task reads (set for sbatch, which exports the submit environment).
 ENV_MANIFEST = "SLAMPERF_MANIFEST"
 ENV_PYTHON = "SLAMPERF_PYTHON"
-ENV_TRACKING_URI = "SLAMPERF_MLFLOW_TRACKING_URI"
+# ENV_TRACKING_URI (the store) is spelled in slamperf.flags, which the CLI's store table reads
 ENV_EXPERIMENT_ID = "SLAMPERF_MLFLOW_EXPERIMENT_ID"
 ENV_PARENT_RUN_ID = "SLAMPERF_MLFLOW_PARENT_RUN_ID"
 ENV_INDEX_OFFSET = "SLAMPERF_INDEX_OFFSET"

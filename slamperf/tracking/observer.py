@@ -21,8 +21,12 @@ typing (no import of the learning package). What lands in the run:
 Retries: on start the run is looked up by config hash (:func:`runs.find_or_create_run`). A
 FINISHED run makes the observer inert (``skipped`` is True) — the grid-point training should check
 :meth:`MlflowObserver.existing_outcome` first and not train at all. A crashed run is
-resumed. Re-logging a metric at a step it already has is skipped, so after a resume each
-metric has exactly one value per epoch (the first one logged wins).
+resumed. Re-logging a metric at a step it already has is skipped, and so is an epoch's
+matrices file the run has, so after a resume each metric has exactly one value per epoch (the
+first one logged wins); the training hands a resumed run's finished epochs to
+:meth:`MlflowObserver.on_epoch_end` again, which is how an epoch whose logging failed (the
+server was down past the client's retries) still arrives. A key and step count as logged only
+once the store accepted them.
 """
 
 from __future__ import annotations
@@ -63,6 +67,11 @@ def _chunks(items: Sequence, size: int) -> Iterable[Sequence]:
 
 def _now_ms() -> int:
     return int(time.time() * 1000)
+
+
+def _matrices_file(epoch: int) -> str:
+    """Artifact path of one epoch's matrices (one file per epoch, see the module doc)."""
+    return f"matrices/epoch_{epoch:04d}.json"
 
 
 def numeric_items(result: Mapping[str, Any], prefix: str = "") -> dict[str, float]:
@@ -116,6 +125,7 @@ class MlflowObserver:
         self.run_id: str | None = None
         self.outcome: runs.RunOutcome | None = None
         self._logged: set[tuple[str, int]] = set()
+        self._matrix_epochs: set[int] = set()
         self._last_step = 0
         self._last_matrices: dict[str, list[list[float]]] = {}
 
@@ -192,11 +202,13 @@ class MlflowObserver:
         self._log_metrics(metrics, int(epoch))
         if matrices:
             self._last_matrices = {name: [list(r) for r in m] for name, m in matrices.items()}
-            self.client.log_dict(
-                self.run_id,
-                {"epoch": int(epoch), "matrices": self._last_matrices},
-                f"matrices/epoch_{int(epoch):04d}.json",
-            )
+            if int(epoch) not in self._matrix_epochs:
+                self.client.log_dict(
+                    self.run_id,
+                    {"epoch": int(epoch), "matrices": self._last_matrices},
+                    _matrices_file(int(epoch)),
+                )
+                self._matrix_epochs.add(int(epoch))
         self._last_step = max(self._last_step, int(epoch))
 
     def on_end(self, result: Mapping[str, Any], model: Any, input_example: Any) -> None:
@@ -259,12 +271,16 @@ class MlflowObserver:
         return self.skipped
 
     def _load_logged(self) -> None:
-        """Remember (key, step) pairs already in the run so a resume does not repeat them."""
+        """Remember (key, step) pairs and matrices files already in the run (no repeats)."""
         run = self.client.get_run(self.run_id)
         for key in run.data.metrics:
             for metric in self.client.get_metric_history(self.run_id, key):
                 self._logged.add((key, metric.step))
                 self._last_step = max(self._last_step, metric.step)
+        files = {f.path for f in self.client.list_artifacts(self.run_id, "matrices")}
+        self._matrix_epochs = {
+            epoch for epoch in range(self._last_step + 1) if _matrices_file(epoch) in files
+        }
 
     def _log_params(self, config: Mapping[str, Any]) -> None:
         from mlflow.entities import Param
@@ -291,11 +307,11 @@ class MlflowObserver:
                 continue
             number = float(value)
             todo.append(Metric(key, number, stamp, step))
-            self._logged.add((key, step))
             if math.isnan(number):
                 log.warning("run %s: metric %s is NaN at step %d", self.run_id, key, step)
         for chunk in _chunks(todo, 1000):
             self.client.log_batch(self.run_id, metrics=list(chunk))
+            self._logged.update((m.key, step) for m in chunk)
 
     def _log_labels(self) -> None:
         if self.label_sidecar:

@@ -30,12 +30,8 @@ def _train_point(args: argparse.Namespace) -> int:
     """``--manifest``: one grid point, tracked when a store is given (flags or environment)."""
     import os
 
-    from slamperf.grid.submit import (
-        ENV_EXPERIMENT_ID,
-        ENV_PARENT_RUN_ID,
-        ENV_TRACKING_URI,
-        array_task_row,
-    )
+    from slamperf.flags import ENV_TRACKING_URI
+    from slamperf.grid.submit import ENV_EXPERIMENT_ID, ENV_PARENT_RUN_ID, array_task_row
     from slamperf.train.task import TrackingTarget, TrainOutcome, run_task
     from slamperf.train.train import REQUEUE_EXIT_CODE
 

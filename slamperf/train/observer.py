@@ -34,7 +34,14 @@ class TrainingObserver(Protocol):
         metrics: Mapping[str, float],
         matrices: Mapping[str, list[list[float]]],
     ) -> None:
-        """After epoch ``epoch`` (0-based) has been evaluated and checkpointed."""
+        """After epoch ``epoch`` (0-based) has been evaluated and checkpointed.
+
+        On resume also once for every epoch a previous attempt finished (from
+        ``history.jsonl``, before the next epoch trains), since that attempt may have ended
+        before its observers heard of its last epoch: an observer must ignore an epoch it
+        already has. A replayed epoch's ``matrices`` are empty for a history written before
+        they were kept there.
+        """
 
     def on_end(
         self, result: Mapping[str, Any], model: torch.nn.Module, input_example: np.ndarray

@@ -8,8 +8,15 @@ and :class:`~slamperf.train.state.TrainState` (what changes: model, optimiser, s
 AMP scaler, position, running loss, time spent; what a checkpoint holds).
 
 A run directory holds ``config.resolved.yaml`` (written first), ``checkpoint.pt`` (after
-every epoch, and on SIGTERM/SIGUSR1 mid-epoch), ``history.jsonl`` (one JSON object of metrics
-per finished epoch) and ``result.json`` (written last).
+every epoch, and on SIGTERM/SIGUSR1 mid-epoch), ``history.jsonl`` (one JSON object per
+finished epoch: ``epoch``, ``stage``, the metrics and, under ``matrices``, the epoch's
+matrices) and ``result.json`` (written last).
+
+Observers on resume: an attempt can end after an epoch's checkpoint but before its
+observers heard of it (the tracking server was down for longer than the client retries, a
+SIGKILL or requeue in between); the resumed run starts after that epoch, so a resume first
+hands every epoch of ``history.jsonl`` to the observers again (:func:`_replay`). Observers
+ignore an epoch they already have (the contract, :mod:`slamperf.train.observer`).
 
 Input: the label table's PNGs, or with ``train.cache`` the preprocessing cache (checked,
 see :func:`build_datasets`); batches reach the device as uint8 through
@@ -69,6 +76,8 @@ log = logging.getLogger(__name__)
 
 REQUEUE_EXIT_CODE = 75
 HISTORY, RESULT, RESOLVED = "history.jsonl", "result.json", "config.resolved.yaml"
+#: Keys of a history row that are not metrics.
+_HISTORY_META = frozenset({"epoch", "stage", "matrices"})
 
 Metrics = dict[str, float]
 Matrices = dict[str, list[list[float]]]
@@ -325,6 +334,18 @@ def _write_history(path: Path, rows: list[dict[str, Any]]) -> None:
     write_text(path, "".join(json.dumps(r, sort_keys=True) + "\n" for r in rows))
 
 
+def _replay(observers: Sequence[TrainingObserver], history: list[dict[str, Any]]) -> None:
+    """The epochs a previous attempt finished, handed to the observers again (module doc).
+
+    Without it the metrics of an epoch whose observer call failed or never happened would
+    be missing from the tracker for good: the checkpoint already counts the epoch as done.
+    """
+    for row in history:
+        metrics = {k: v for k, v in row.items() if k not in _HISTORY_META}
+        for obs in observers:
+            obs.on_epoch_end(int(row["epoch"]), metrics, row.get("matrices") or {})
+
+
 def train(
     config: Mapping[str, Any],
     run_dir: str | Path,
@@ -380,6 +401,7 @@ def _train_epochs(
     history = _read_history(history_path, state.epoch)
     for obs in observers:
         obs.on_start(cfg.resolved, run.run_dir)
+    _replay(observers, history)
     state.started = clock()
     loader = train_loader(cfg, run.feed, run.datasets["train"])
     stop = StopFlag()
@@ -404,7 +426,7 @@ def _train_epochs(
             state.epoch, state.step, state.running = epoch + 1, 0, [0.0, 0.0]
             checkpoint.save_state(state, run)
             stage = freezing.stage_name(cfg.freeze.schedule, epoch, cfg.freeze.every)
-            history.append({"epoch": epoch, "stage": stage, **metrics})
+            history.append({"epoch": epoch, "stage": stage, **metrics, "matrices": matrices})
             _write_history(history_path, history)
             log.info(
                 "epoch %d: train.loss %.4f val.loss %.4f val.t.kappa %.3f val.r.kappa %.3f",
