@@ -5,7 +5,9 @@
 - the MLflow tracking server (PostgreSQL backend) SIGKILLed and restarted while a grid
   point's training logs to it: briefly (the client's retries outlast it) and for longer than
   the client retries (the task fails in one line; its rerun resumes): every metric at every
-  epoch, and every epoch's matrices, in the one run, once.
+  epoch, and every epoch's matrices, in the one run, once;
+- the node's ``slurmd`` SIGKILLed under a running array and started again: every task
+  completes, every point tracked once.
 """
 
 from __future__ import annotations
@@ -199,3 +201,84 @@ def test_tracking_server_killed_and_restarted_while_training_logs(
         _, err = proc.communicate(timeout=900)
         assert proc.returncode == 0, err
         _assert_logged_once(url, info.experiment_id, parent, long)
+
+
+def _slurm_config() -> dict[str, str]:
+    """``scontrol show config`` as key → value (where slurmd's pid file and config are)."""
+    out = subprocess.run(["scontrol", "show", "config"], capture_output=True, text=True,
+                         check=True, timeout=60).stdout  # fmt: skip
+    pairs = (line.split("=", 1) for line in out.splitlines() if " = " in line)
+    return {k.strip(): v.strip() for k, v in pairs}
+
+
+def _node_takes_jobs() -> bool:
+    state = subprocess.run(["sinfo", "-h", "-N", "-n", "localhost", "-o", "%t"],
+                           capture_output=True, text=True, timeout=60).stdout.strip()  # fmt: skip
+    return state in {"idle", "mix", "alloc"}
+
+
+def _sacct_tasks(job_id: str) -> dict[str, list[str]]:
+    """Array task → the states of its attempts (``-D``: requeued attempts too), oldest first."""
+    out = subprocess.run(
+        ["sacct", "-X", "-D", "-n", "-P", "-j", job_id, "-o", "JobID,State"],
+        capture_output=True, text=True, check=True, timeout=60,
+    ).stdout  # fmt: skip
+    tasks: dict[str, list[str]] = {}
+    for line in out.splitlines():
+        task, state = line.split("|")
+        tasks.setdefault(task, []).append(state.split()[0])
+    return tasks
+
+
+@pytest.mark.slow
+@pytest.mark.slurm
+def test_slurmd_killed_during_an_array_task(tmp_path: Path) -> None:
+    """SIGKILL of the node's slurmd while both array tasks train, then slurmd started again.
+
+    The tasks run on under their slurmstepd and the new slurmd takes them up again; what
+    must hold is the outcome: every task COMPLETED, every point's run FINISHED once, each
+    epoch logged once. It takes the node's daemon away from every other job for a few
+    seconds: nothing else should run on the cluster meanwhile.
+    """
+    from mlflow import MlflowClient
+
+    from slamperf.tracking.store import sqlite_uri
+
+    manifest, rows = _grid_rows(tmp_path, epochs=3)
+    uri = sqlite_uri(tmp_path / "mlflow.db")
+    name = f"slurmd-{tmp_path.name[-10:]}"
+    cmd = [sys.executable, "-m", "slamperf", "grid", "submit", str(manifest),
+           "--log-dir", str(tmp_path / "logs"),
+           "--job-name", name, "--poll-seconds", "1", "--tracking-uri", uri,
+           "--experiment", "faults", "--partition", os.environ.get("SLURM_PARTITION", "debug"),
+           "--mem", "2G", "--cpus-per-task", "1", "--time", "20",
+           f"--sbatch-arg=--chdir={tmp_path}", "--summary", str(tmp_path / "done.json")]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # both tasks running, one of them past its first epoch: kill slurmd under them
+    deadline = time.monotonic() + 600
+    while not any((r.run_dir / "history.jsonl").exists() for r in rows):
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline, "no task finished its first epoch"
+        time.sleep(0.5)
+    config = _slurm_config()
+    pid_file = Path(config["SlurmdPidFile"])
+    slurmd = int(pid_file.read_text().split()[0])
+    os.kill(slurmd, signal.SIGKILL)
+    time.sleep(5)
+    subprocess.run(["slurmd", "-f", config["SLURM_CONF"], "-N", "localhost"], check=True,
+                   stdin=subprocess.DEVNULL, capture_output=True, timeout=120)  # fmt: skip
+    while not _node_takes_jobs():
+        assert time.monotonic() < deadline + 120, "the node did not come back"
+        time.sleep(1)
+    out, err = proc.communicate(timeout=1200)
+    assert proc.returncode == 0, out + err
+    job_id = json.loads((tmp_path / "done.json").read_text())["job_id"]
+    tasks = _sacct_tasks(str(job_id))
+    assert sorted(tasks) == [f"{job_id}_0", f"{job_id}_1"], tasks
+    assert {states[-1] for states in tasks.values()} == {"COMPLETED"}, tasks
+    client = MlflowClient(uri)
+    experiment = client.get_experiment_by_name("faults").experiment_id
+    (parent,) = client.search_runs([experiment], "tags.`slamperf.kind` = 'launch'")
+    for row in rows:
+        assert json.loads(row.result_path.read_text())["epochs"] == 3
+        _assert_logged_once(uri, experiment, parent.info.run_id, row)
