@@ -117,8 +117,8 @@ def quant_reports(model: Path, val, calibration: np.ndarray) -> dict[str, dict]:
             continue
         fp32 = Predictor.load(model, backend, Precision.FP32, threads=1)
         int8 = Predictor.load(model, backend, precision, threads=1, calibration=calibration)
-        truth, p32 = quantize.split_probabilities(fp32.predict_pairs, val)
-        _, p8 = quantize.split_probabilities(int8.predict_pairs, val)
+        truth, p32 = quantize.split_probabilities(fp32.score_pairs, val)
+        _, p8 = quantize.split_probabilities(int8.score_pairs, val)
         report = quantize.compare(truth, p32, p8, fp32.info.K).as_dict()
         out[f"{backend}_{precision}"] = {k: report[k] for k in REPORTED}
     return out
@@ -130,11 +130,11 @@ def noise_floor(model: Path, val, seed: int = 0) -> dict:
     fp32 = Predictor.load(model, InferenceBackend.ONNXRUNTIME, Precision.FP32, threads=1)
     rng = np.random.default_rng(seed)
 
-    def noisy(pairs: np.ndarray) -> np.ndarray:
+    def noisy(pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         shaken = pairs.astype(np.int16) + rng.integers(-1, 2, pairs.shape)
-        return fp32.predict_pairs(np.clip(shaken, 0, 255).astype(np.uint8))
+        return fp32.score_pairs(np.clip(shaken, 0, 255).astype(np.uint8))
 
-    truth, p32 = quantize.split_probabilities(fp32.predict_pairs, val)
+    truth, p32 = quantize.split_probabilities(fp32.score_pairs, val)
     _, pn = quantize.split_probabilities(noisy, val)
     top2 = np.sort(p32, axis=2)[:, :, -2:]
     report = quantize.compare(truth, p32, pn, fp32.info.K).as_dict()

@@ -249,7 +249,7 @@ def test_dynamic_int8_keeps_heads_and_pooling_fp32_and_skips_resnets(
     graph = build_variant(net, info, ExportFormat.ONNX, ExportPrecision.INT8, None).artefact
     quantised = [n.name for n in graph.graph.node if n.op_type == "MatMulInteger"]
     assert len(quantised) == 2 and all("/classifier/" in name for name in quantised)
-    heads = [n for n in graph.graph.node if n.name.startswith(("/net/head_t/", "/net/head_r/"))]
+    heads = [n for n in graph.graph.node if n.name.startswith(("/head_t/", "/head_r/"))]
     assert heads and {n.op_type for n in heads} <= {"Gemm", "MatMul", "Add"}  # fp32 ops
     run = _save_run(world["root"] / "resnet-skip", Arch.RESNET18, gain=3)
     net, info = load_trained(run)

@@ -44,7 +44,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 from torch.utils.data import Dataset
 
 from slamperf.atomic import write_text
@@ -55,7 +54,7 @@ from slamperf.train.baselines import HEADS, run_baselines
 from slamperf.train.calibration import ECE_BINS, Reliability, nll, reliability, softmax
 from slamperf.train.config import Formulation, TrainConfig, parse_train_config
 from slamperf.train.data import Splits, load_splits
-from slamperf.train.model import build_model
+from slamperf.train.model import StereoNet, build_model
 from slamperf.train.observer import EvaluationObserver
 from slamperf.train.targets import Targets
 from slamperf.train.train import build_datasets, device_for, split_outputs, torch_settings
@@ -117,7 +116,7 @@ def _targets(ckpt: Mapping[str, Any], K: int, path: Path) -> Targets:
         raise TrainingError(f"{path}: checkpoint has no usable 'targets' entry ({err!r})") from err
 
 
-def _final_model(cfg: TrainConfig, path: Path) -> tuple[torch.nn.Module, Targets, dict[str, float]]:
+def _final_model(cfg: TrainConfig, path: Path) -> tuple[StereoNet, Targets, dict[str, float]]:
     """The model as training left it after its last epoch (not a mid-epoch checkpoint), its
     targets and its temperature per head (1.0 where training fitted none)."""
     ckpt = checkpoint.load(path, checkpoint.model_identity(cfg))
@@ -269,7 +268,7 @@ def evaluate_run(
         metrics, matrices = evaluate_split(model, datasets[split], cfg, targets, device, split)
         bins: dict[str, tuple[Reliability, Reliability]] = {}
         if cfg.model.formulation == Formulation.CLASSIFICATION:
-            logits, classes = split_outputs(model, datasets[split], cfg, device)
+            logits, _, classes = split_outputs(model, datasets[split], cfg, device)
             calibrated, bins = _calibration(logits, classes, temperature, split)
             metrics.update(calibrated)
     base_metrics, base_matrices, source = _baselines(splits, split, cfg, result, datasets)

@@ -1,8 +1,8 @@
 """Export a trained model to TorchScript or ONNX, with its identity embedded in the file.
 
 Both formats take ``pair`` (B, 2, H, W) uint8 at the model's input size and return
-``probabilities`` (B, 2, K) float32, calibrated with the run's temperatures (see
-:mod:`slamperf.predict.model_io`). The file carries
+``probabilities`` (B, 2, K) float32, calibrated with the run's temperatures, and ``ood``
+(B,) float32 out-of-distribution scores (see :mod:`slamperf.predict.model_io`). The file carries
 :class:`~slamperf.predict.model_io.ModelInfo` (TorchScript: extra file ``slamperf.json``;
 ONNX: metadata property ``slamperf``), so a predictor loading it knows K and the input size
 without the training run. Agreement with PyTorch is tested to :data:`FP32_TOLERANCE`.
@@ -69,8 +69,8 @@ def onnx_model(net: StereoNet, info: ModelInfo) -> onnx.ModelProto:
             buf,
             dynamo=False,
             input_names=["pair"],
-            output_names=["probabilities"],
-            dynamic_axes={"pair": {0: "batch"}, "probabilities": {0: "batch"}},
+            output_names=["probabilities", "ood"],
+            dynamic_axes={"pair": {0: "batch"}, "probabilities": {0: "batch"}, "ood": {0: "batch"}},
             opset_version=ONNX_OPSET,
         )
     model = onnx.load_from_string(buf.getvalue())

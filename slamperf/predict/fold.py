@@ -72,10 +72,18 @@ class RawInputNet(nn.Module):
                 offset = offset + conv.bias.view(1, -1, 1, 1)
         parent = self.backbone.get_submodule(name.rpartition(".")[0])
         setattr(parent, name.rpartition(".")[2], RawConv(conv, weight, offset.contiguous()))
+        self.register_buffer("feature_mean", net.feature_mean.clone())
+        self.register_buffer("feature_scale", net.feature_scale.clone())
+
+    def features(self, pair: torch.Tensor) -> torch.Tensor:
+        """(B, 2, H, W) uint8 -> (B, width), as :meth:`StereoNet.features`."""
+        return self.backbone(pair.float())
+
+    def heads(self, features: torch.Tensor) -> torch.Tensor:
+        return torch.stack([self.head_t(features), self.head_r(features)], dim=1)
 
     def forward(self, pair: torch.Tensor) -> torch.Tensor:
-        features = self.backbone(pair.float())
-        return torch.stack([self.head_t(features), self.head_r(features)], dim=1)
+        return self.heads(self.features(pair))
 
 
 def fold_pool_into_classifier(net: StereoNet) -> StereoNet:

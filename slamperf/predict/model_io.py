@@ -4,8 +4,11 @@ A training run directory holds ``checkpoint.pt`` (docs/design.md); its ``identit
 K, formulation, input size) says how to rebuild the network. Inference always works on
 ``(B, 2, H, W)`` uint8 stereo pairs already resized to the model's input size and returns
 ``(B, 2, K)`` float32 class probabilities (softmax over K of the logits divided by the
-head's temperature; row 0 translational head, row 1 rotational head), so every backend and
-exported file has that one signature. The temperatures (:mod:`slamperf.train.calibration`,
+head's temperature; row 0 translational head, row 1 rotational head) and ``(B,)`` float32
+out-of-distribution scores (the distance of the penultimate features to the training
+split's, :class:`slamperf.train.calibration.FeatureStats`; above
+:attr:`ModelInfo.ood_threshold` a frame is flagged), so every backend and exported file has
+that one signature: input ``pair``, outputs ``probabilities`` and ``ood``. The temperatures (:mod:`slamperf.train.calibration`,
 fitted on val after training; 1.0 for a checkpoint without them) travel in
 :class:`ModelInfo`, so an export made from the run applies the same ones and says so in its
 metadata.
@@ -37,6 +40,7 @@ class ModelInfo:
     input_size: tuple[int, int]  # (height, width)
     precision: str = "fp32"  # "int8" after quantisation of the linear layers
     temperature: tuple[float, float] = (1.0, 1.0)  # (T_t, T_r) the logits are divided by
+    ood_threshold: float | None = None  # flag above it; None: no feature statistics fitted
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -45,6 +49,7 @@ class ModelInfo:
             "input_size": list(self.input_size),
             "precision": self.precision,
             "temperature": list(self.temperature),
+            "ood_threshold": self.ood_threshold,
         }
 
     @classmethod
@@ -55,7 +60,11 @@ class ModelInfo:
             t, r = (float(v) for v in data.get("temperature", (1.0, 1.0)))
             if not (t > 0 and r > 0):
                 raise ValueError("temperatures must be positive")
-            return cls(str(data["arch"]), int(data["K"]), (height, width), precision, (t, r))
+            threshold = data.get("ood_threshold")
+            threshold = None if threshold is None else float(threshold)
+            return cls(
+                str(data["arch"]), int(data["K"]), (height, width), precision, (t, r), threshold
+            )
         except (KeyError, TypeError, ValueError) as err:
             raise InferenceError(
                 f"{where}: model metadata {dict(data)!r} lacks arch, K or input_size [H, W] "
@@ -93,8 +102,14 @@ def load_trained(model: str | Path) -> tuple[StereoNet, ModelInfo]:
         )
     calibration = ckpt.get("calibration") or {}
     temperature = calibration.get("temperature", {"t": 1.0, "r": 1.0})
+    ood = calibration.get("ood") or {}
     info = ModelInfo.from_mapping(
-        {**identity, "temperature": [temperature.get("t"), temperature.get("r")]}, str(path)
+        {
+            **identity,
+            "temperature": [temperature.get("t"), temperature.get("r")],
+            "ood_threshold": ood.get("threshold"),
+        },
+        str(path),
     )
     net = build_model(Arch(info.arch), info.K, Formulation.CLASSIFICATION, Conv1Init.RANDOM, None)
     try:
@@ -103,20 +118,35 @@ def load_trained(model: str | Path) -> tuple[StereoNet, ModelInfo]:
         raise InferenceError(
             f"{path}: weights do not fit {info.arch} with K={info.K}: {str(err).splitlines()[0]}"
         ) from err
+    if ood:
+        try:
+            net.feature_mean.copy_(torch.as_tensor(ood["mean"]))
+            net.feature_scale.copy_(torch.as_tensor(ood["scale"]))
+        except (KeyError, RuntimeError) as err:
+            raise InferenceError(
+                f"{path}: calibration.ood has no feature mean/scale of the backbone's width "
+                f"({net.feature_mean.numel()}): {err}"
+            ) from err
     return net.eval(), info
 
 
 class ProbabilityNet(nn.Module):
-    """(B, 2, H, W) uint8 -> (B, 2, K) float32 calibrated probabilities; the exported
-    signature. ``temperature``: (T_t, T_r), each head's logits are divided by its own."""
+    """(B, 2, H, W) uint8 -> ((B, 2, K) float32 calibrated probabilities, (B,) float32
+    out-of-distribution scores); the exported signature. ``net``: a StereoNet or a
+    :class:`~slamperf.predict.fold.RawInputNet` (``features``, ``heads``, the buffers
+    ``feature_mean``/``feature_scale``); ``temperature``: (T_t, T_r), each head's logits
+    are divided by its own."""
 
     def __init__(self, net: nn.Module, temperature: tuple[float, float] = (1.0, 1.0)) -> None:
         super().__init__()
         self.net = net
         self.register_buffer("temperature", torch.tensor(temperature).view(1, 2, 1))
 
-    def forward(self, pair: torch.Tensor) -> torch.Tensor:
-        return torch.softmax(self.net(pair).float() / self.temperature, dim=2)
+    def forward(self, pair: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        features = self.net.features(pair)
+        probs = torch.softmax(self.net.heads(features).float() / self.temperature, dim=2)
+        z = (features.float() - self.net.feature_mean) / self.net.feature_scale
+        return probs, (z * z).mean(dim=1)
 
 
 def _pool_matrix(n_in: int, n_out: int) -> torch.Tensor:

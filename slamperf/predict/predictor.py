@@ -4,7 +4,12 @@
 and ``right`` are the raw grey frames of camera 0 and camera 1 ((H, W) uint8, equal
 sizes); they are resized to the model's input size with the same filter as training
 (cv2 INTER_AREA, :mod:`slamperf.cache.cache`) and the result is ``(2, K)`` float32, row 0
-the translational head, row 1 the rotational head, each row summing to 1.
+the translational head, row 1 the rotational head, each row summing to 1, calibrated by the
+temperature per head training fitted on val (:mod:`slamperf.train.calibration`).
+``Predictor.load(model).score(left, right)`` adds the frame's out-of-distribution score and
+flag (:class:`Prediction`): probabilities of a frame unlike the training data mean little,
+however calibrated, and a consumer (``slamperf monitor``) should say so instead of acting on
+them. ``Predictor.temperature`` and ``Predictor.ood_threshold`` say what was fitted.
 
 Backends (:class:`InferenceBackend`): PyTorch eager, TorchScript, ONNX Runtime (CPU, full graph
 optimisation). ``model`` is a training run directory / checkpoint (any backend, exported in
@@ -23,6 +28,7 @@ import tempfile
 import warnings
 import zipfile
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -60,6 +66,21 @@ def _is_torchscript(path: Path) -> bool:
         return any(n.endswith(f"extra/{export_mod.META_KEY}.json") for n in z.namelist())
 
 
+@dataclass(frozen=True)
+class Prediction:
+    """One frame: calibrated probabilities (2, K) float32 and its out-of-distribution score.
+
+    ``ood``: the mean squared standardised distance of the frame's penultimate features to
+    the training split's (about 1 for training-like frames; higher is stranger);
+    ``out_of_distribution``: ``ood`` above the model's threshold (the 95th percentile of the
+    validation frames' scores), False when the model has none (trained before it existed).
+    """
+
+    probabilities: np.ndarray
+    ood: float
+    out_of_distribution: bool
+
+
 class Predictor:
     """Per-frame stereo-pair classifier; see the module docstring for shapes."""
 
@@ -75,6 +96,22 @@ class Predictor:
         self.backend = backend
         self.validation = validation  # what export measured (export.read_validation)
         self._batch = np.empty((1, 2, *info.input_size), np.uint8)
+
+    @property
+    def temperature(self) -> tuple[float, float]:
+        """(T_t, T_r) the heads' logits are divided by (1.0: uncalibrated)."""
+        return self.info.temperature
+
+    @property
+    def ood_threshold(self) -> float | None:
+        """Scores above it are flagged; None: the model has no feature statistics."""
+        return self.info.ood_threshold
+
+    def flags(self, ood: np.ndarray) -> np.ndarray:
+        """(B,) scores -> (B,) bool out-of-distribution flags (all False without a threshold)."""
+        if self.ood_threshold is None:
+            return np.zeros(np.shape(ood), bool)
+        return np.asarray(ood) > self.ood_threshold
 
     @classmethod
     def load(
@@ -189,6 +226,10 @@ class Predictor:
 
     def predict(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         """left, right: (H, W) uint8 frames of camera 0 / 1 -> (2, K) float32 probabilities."""
+        return self.score(left, right).probabilities
+
+    def score(self, left: np.ndarray, right: np.ndarray) -> Prediction:
+        """left, right: (H, W) uint8 frames of camera 0 / 1 -> :class:`Prediction`."""
         left = self._check_image("left", left)
         right = self._check_image("right", right)
         if left.shape != right.shape:
@@ -204,10 +245,16 @@ class Predictor:
                 cv2.resize(
                     image, (width, height), dst=self._batch[0, i], interpolation=cv2.INTER_AREA
                 )
-        return self.runner(self._batch)[0].copy()
+        probs, ood = self.runner(self._batch)
+        return Prediction(probs[0].copy(), float(ood[0]), bool(self.flags(ood)[0]))
 
     def predict_pairs(self, pairs: np.ndarray) -> np.ndarray:
         """pairs: (B, 2, H, W) uint8 already at the input size -> (B, 2, K) float32."""
+        return self.score_pairs(pairs)[0]
+
+    def score_pairs(self, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """pairs: (B, 2, H, W) uint8 at the input size -> probabilities (B, 2, K) float32,
+        out-of-distribution scores (B,) float32 (flag them with :meth:`flags`)."""
         want = (2, *self.info.input_size)
         if pairs.dtype != np.uint8 or pairs.ndim != 4 or pairs.shape[1:] != want:
             raise InferenceError(

@@ -21,7 +21,7 @@ and the change of accuracy, macro-F1 and quadratic kappa).
 from __future__ import annotations
 
 import tempfile
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -41,6 +41,7 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
 from slamperf.errors import InferenceError
+from slamperf.predict.runners import Runner
 from slamperf.train.metrics import class_metrics
 
 COMPARED = ("accuracy", "macro_f1", "kappa")
@@ -49,11 +50,10 @@ HEADS = ("t", "r")
 
 
 def _head_nodes(model: onnx.ModelProto) -> list[str]:
-    heads = [
-        n.name for n in model.graph.node if n.name.startswith(("/net/head_t/", "/net/head_r/"))
-    ]
+    # "/head_t/Gemm" (ProbabilityNet calls the heads through a method, so no "/net" scope)
+    heads = [n.name for n in model.graph.node if n.name.startswith(("/head_t/", "/head_r/"))]
     if len(heads) != 2:
-        raise ValueError(f"expected the two head nodes /net/head_[tr]/..., found {heads}")
+        raise ValueError(f"expected the two head nodes /head_[tr]/..., found {heads}")
     return heads
 
 
@@ -241,14 +241,14 @@ def compare(truth: np.ndarray, fp32: np.ndarray, int8: np.ndarray, K: int) -> Qu
 
 
 def split_probabilities(
-    runner: Callable[[np.ndarray], np.ndarray], dataset: Dataset, batch_size: int = 16
+    runner: Runner, dataset: Dataset, batch_size: int = 16
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Run ``runner`` ((B, 2, H, W) uint8 -> (B, 2, K)) over ``dataset`` in order.
+    """Run ``runner`` (:mod:`slamperf.predict.runners`) over ``dataset`` in order.
 
     Returns (truth (N, 2) int64 classes, probabilities (N, 2, K) float32).
     """
     truth, probs = [], []
     for pairs, classes, _ in DataLoader(dataset, batch_size=batch_size):
-        probs.append(runner(pairs.numpy()))
+        probs.append(runner(pairs.numpy())[0])
         truth.append(classes.numpy())
     return np.concatenate(truth), np.concatenate(probs)

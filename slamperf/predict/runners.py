@@ -1,4 +1,5 @@
-"""Runners: one callable per backend, ``(B, 2, H, W) uint8 -> (B, 2, K) float32``.
+"""Runners: one callable per backend, ``(B, 2, H, W) uint8 -> (probabilities (B, 2, K),
+out-of-distribution scores (B,))``, both float32 (:mod:`slamperf.predict.model_io`).
 
 Shared by the predictor (which adds resizing and checks) and by export's validation of
 quantised variants, so both measure exactly the code that serves a robot.
@@ -14,13 +15,15 @@ import onnx
 import onnxruntime as ort
 import torch
 
-Runner = Callable[[np.ndarray], np.ndarray]  # (B, 2, H, W) uint8 -> (B, 2, K) float32
+Outputs = tuple[np.ndarray, np.ndarray]  # probabilities (B, 2, K), ood scores (B,)
+Runner = Callable[[np.ndarray], Outputs]  # (B, 2, H, W) uint8 -> Outputs
 
 
 def torch_runner(module: torch.nn.Module) -> Runner:
-    def run(pairs: np.ndarray) -> np.ndarray:
+    def run(pairs: np.ndarray) -> Outputs:
         with torch.inference_mode():
-            return module(torch.from_numpy(pairs)).numpy()
+            probs, ood = module(torch.from_numpy(pairs))
+            return probs.numpy(), ood.numpy()
 
     return run
 
@@ -37,7 +40,8 @@ def ort_session(model: onnx.ModelProto | Path, threads: int | None) -> ort.Infer
 
 
 def ort_runner(session: ort.InferenceSession) -> Runner:
-    def run(pairs: np.ndarray) -> np.ndarray:
-        return session.run(None, {"pair": pairs})[0]
+    def run(pairs: np.ndarray) -> Outputs:
+        probs, ood = session.run(["probabilities", "ood"], {"pair": pairs})
+        return probs, ood
 
     return run

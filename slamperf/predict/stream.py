@@ -3,7 +3,9 @@
 Frames are read in order from ``image_0``/``image_1`` of a KITTI-layout sequence folder and
 each pair goes through :meth:`Predictor.predict` alone (batch 1, no look-ahead). The output
 table has one row per frame: ``frame, timestamp, p_t_0..p_t_{K-1}, p_r_0..p_r_{K-1},
-expected_t, expected_r, class_t, class_r, latency_ms`` where ``latency_ms`` is the wall
+expected_t, expected_r, class_t, class_r, ood, ood_flag, latency_ms`` (``ood``: the
+out-of-distribution score, ``ood_flag``: above the model's threshold,
+:class:`~slamperf.predict.predictor.Prediction`) where ``latency_ms`` is the wall
 time of ``predict`` (two uint8 arrays to probabilities) and ``decode_ms`` the PNG reading
 before it, which a robot with frames in memory does not pay.
 """
@@ -36,6 +38,8 @@ def predict_sequence(predictor: Predictor, sequence_dir: Path, out: Path) -> pd.
         )
     K = predictor.info.K
     probs = np.empty((len(lefts), 2, K), np.float32)
+    ood = np.empty(len(lefts), np.float32)
+    flag = np.zeros(len(lefts), bool)
     latency = np.empty(len(lefts))
     decode = np.empty(len(lefts))
     for i, (lp, rp) in enumerate(
@@ -44,9 +48,10 @@ def predict_sequence(predictor: Predictor, sequence_dir: Path, out: Path) -> pd.
         t0 = time.perf_counter()
         left, right = kitti.load_image(lp), kitti.load_image(rp)
         t1 = time.perf_counter()
-        probs[i] = predictor.predict(left, right)
+        scored = predictor.score(left, right)
         latency[i] = (time.perf_counter() - t1) * 1e3
         decode[i] = (t1 - t0) * 1e3
+        probs[i], ood[i], flag[i] = scored.probabilities, scored.ood, scored.out_of_distribution
     table = pd.DataFrame({"frame": np.arange(len(lefts)), "timestamp": seq.times})
     for h, head in enumerate(("t", "r")):
         for k in range(K):
@@ -54,6 +59,7 @@ def predict_sequence(predictor: Predictor, sequence_dir: Path, out: Path) -> pd.
     expected = expected_class(probs)
     table["expected_t"], table["expected_r"] = expected[:, 0], expected[:, 1]
     table["class_t"], table["class_r"] = probs[:, 0].argmax(1), probs[:, 1].argmax(1)
+    table["ood"], table["ood_flag"] = ood, flag
     table["latency_ms"], table["decode_ms"] = latency, decode
     with atomic_path(out) as tmp:
         if out.suffix == ".csv":

@@ -22,6 +22,22 @@ ECE (Naeini et al., 2015; Guo et al., 2017), with ``M`` equal-width confidence b
 with ``conf`` the mean top probability of the bin's frames and ``acc`` the share of them
 whose argmax is the true class. Default ``M`` = :data:`ECE_BINS` = 15 (Guo et al.).
 
+Out of distribution: a frame unlike the training data (fog the model never saw, a blank or
+broken camera) gets probabilities that mean nothing, however calibrated. The score of a frame
+is the squared distance of its penultimate features ``f`` (the backbone's output, (D,)) to
+the training split's, per feature standardised and averaged::
+
+    ood(f) = mean_d ((f_d - mu_d) / s_d)^2,   s_d = sqrt(var_d + FLOOR * mean_d var_d)
+
+(a Mahalanobis distance with a diagonal covariance, Lee et al., 2018, divided by D): near 1
+on training-like frames, large on frames whose features the training split never produced.
+``mu``, ``var``: mean and variance over the training frames; the floor keeps a feature that
+never varied in training (a ReLU that was always 0) from dividing by zero while still
+making its firing count heavily. Diagonal, not full covariance: AlexNet's D = 4096 would need
+a 4096x4096 precision matrix from a few thousand frames, singular and 64 MB. The flag
+threshold is the :data:`OOD_QUANTILE` quantile of the validation split's scores, so about
+5 % of in-distribution frames are flagged (its false-alarm rate).
+
 Shapes: logits ``(N, K)`` per head or ``(N, 2, K)`` for both heads (``[:, 0]``
 translational, ``[:, 1]`` rotational, as the model outputs); classes ``(N,)`` / ``(N, 2)``.
 """
@@ -36,6 +52,8 @@ from scipy.special import log_softmax
 
 ECE_BINS = 15
 T_MIN, T_MAX = 0.05, 20.0  # bounds of the fit; a T at a bound means the data pushed it there
+OOD_QUANTILE = 0.95  # of the val scores: the flag threshold (~5 % false alarms on val)
+FLOOR = 1e-2  # variance floor, relative to the mean feature variance
 
 
 def nll(logits: np.ndarray, classes: np.ndarray, temperature: float = 1.0) -> float:
@@ -108,3 +126,29 @@ def reliability(probs: np.ndarray, classes: np.ndarray, bins: int = ECE_BINS) ->
 def ece(probs: np.ndarray, classes: np.ndarray, bins: int = ECE_BINS) -> float:
     """Expected calibration error of probs (N, K) against classes (N,); module docstring."""
     return reliability(probs, classes, bins).ece
+
+
+@dataclass(frozen=True)
+class FeatureStats:
+    """The training split's penultimate features: per-feature mean and spread (each (D,))."""
+
+    mean: np.ndarray
+    scale: np.ndarray  # sqrt(var + FLOOR * mean var), > 0
+
+    @classmethod
+    def fit(cls, features: np.ndarray) -> FeatureStats:
+        """features (N, D) of the training frames, N >= 1."""
+        f = np.asarray(features, np.float64)
+        var = f.var(axis=0)
+        floor = FLOOR * float(var.mean()) or 1e-12  # all-constant features: still positive
+        return cls(f.mean(axis=0), np.sqrt(var + floor))
+
+    def score(self, features: np.ndarray) -> np.ndarray:
+        """features (N, D) -> (N,) out-of-distribution scores (module docstring)."""
+        z = (np.asarray(features, np.float64) - self.mean) / self.scale
+        return (z**2).mean(axis=1)
+
+
+def ood_threshold(val_scores: np.ndarray, quantile: float = OOD_QUANTILE) -> float:
+    """The flag threshold: the ``quantile`` of the validation frames' scores."""
+    return float(np.quantile(np.asarray(val_scores, np.float64), quantile))

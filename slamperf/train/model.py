@@ -187,13 +187,25 @@ class StereoNet(nn.Module):
         std = torch.tensor(IMAGENET_STD * 2).view(1, 6, 1, 1) * 255.0
         self.register_buffer("mean", mean, persistent=False)
         self.register_buffer("std", std, persistent=False)
+        # the training split's penultimate features, per feature (mean, spread), for the
+        # out-of-distribution score; set after training (slamperf.train.calibration), not
+        # part of the state dict (the checkpoint's ``calibration`` holds them)
+        self.register_buffer("feature_mean", torch.zeros(width), persistent=False)
+        self.register_buffer("feature_scale", torch.ones(width), persistent=False)
+
+    def features(self, pair: torch.Tensor) -> torch.Tensor:
+        """pair: (B, 2, H, W) grey in [0, 255] -> (B, width) penultimate features."""
+        x = pair.to(self.mean.dtype).repeat_interleave(3, dim=1)  # (B, 6, H, W): L L L R R R
+        x = (x - self.mean) / self.std
+        return self.backbone(x)
+
+    def heads(self, features: torch.Tensor) -> torch.Tensor:
+        """(B, width) features -> (B, 2, outputs)."""
+        return torch.stack([self.head_t(features), self.head_r(features)], dim=1)
 
     def forward(self, pair: torch.Tensor) -> torch.Tensor:
         """pair: (B, 2, H, W) grey in [0, 255] -> (B, 2, outputs)."""
-        x = pair.to(self.mean.dtype).repeat_interleave(3, dim=1)  # (B, 6, H, W): L L L R R R
-        x = (x - self.mean) / self.std
-        features = self.backbone(x)
-        return torch.stack([self.head_t(features), self.head_r(features)], dim=1)
+        return self.heads(self.features(pair))
 
     def group_of(self, name: str) -> Group:
         """Group of the parameter called ``name`` in ``self.named_parameters()``."""

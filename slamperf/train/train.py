@@ -60,7 +60,13 @@ from slamperf.errors import DatasetError, TrainingError
 from slamperf.train import checkpoint, freezing, weights
 from slamperf.train.augment import augment
 from slamperf.train.baselines import HEADS, run_baselines
-from slamperf.train.calibration import fit_temperatures, nll
+from slamperf.train.calibration import (
+    OOD_QUANTILE,
+    FeatureStats,
+    fit_temperatures,
+    nll,
+    ood_threshold,
+)
 from slamperf.train.config import Device, Formulation, TrainConfig, parse_train_config
 from slamperf.train.data import Splits, StereoDataset, load_splits
 from slamperf.train.feed import STOP_SIGNALS, EpochBatches, Feed, StepMeter, seed_for
@@ -231,34 +237,56 @@ def evaluate(
 
 @torch.no_grad()
 def split_outputs(
-    model: torch.nn.Module, dataset: Dataset, cfg: TrainConfig, device: torch.device
-) -> tuple[np.ndarray, np.ndarray]:
-    """Raw outputs (N, 2, n) float64 (logits for classification) and classes (N, 2) of
-    ``dataset`` in order, eval mode: what calibration is fitted and measured on."""
+    model: StereoNet, dataset: Dataset, cfg: TrainConfig, device: torch.device
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Raw outputs (N, 2, n) float64 (logits for classification), penultimate features
+    (N, D) float64 and classes (N, 2) of ``dataset`` in order, eval mode: what calibration
+    and the out-of-distribution score are fitted and measured on."""
     model.eval()
     feed = Feed.for_device(device, cfg.workers, cfg.amp)
     batches = EpochBatches(len(dataset), cfg.batch_size, cfg.seed, shuffle=False)
-    outs, truth = [], []
+    outs, feats, truth = [], [], []
     for pair, classes, _ in feed.loader(dataset, batches, cfg.seed, persistent=False):
         with torch.autocast(device_type=device.type, enabled=feed.amp):
-            outs.append(model(feed.batch(pair)).float().cpu().numpy())
+            features = model.features(feed.batch(pair))
+            outs.append(model.heads(features).float().cpu().numpy())
+        feats.append(features.float().cpu().numpy())
         truth.append(classes.numpy())
-    return np.concatenate(outs).astype(np.float64), np.concatenate(truth)
+    as64 = (np.concatenate(x).astype(np.float64) for x in (outs, feats))
+    return *as64, np.concatenate(truth)
 
 
 def calibrate(state: TrainState, run: Run) -> dict[str, Any] | None:
-    """Per-head temperatures fitted on the val split (NLL, :mod:`slamperf.train.calibration`)
-    and the val NLL before/after; None for regression (no logits to scale)."""
-    cfg = run.cfg
+    """What the predictor needs to mean its probabilities, fitted after the last epoch
+    (:mod:`slamperf.train.calibration`): per-head temperatures on val (NLL), the training
+    split's feature statistics and the out-of-distribution threshold on val; with the val
+    NLL before/after. None for regression (no logits to scale)."""
+    cfg, device = run.cfg, run.feed.device
     if cfg.model.formulation != Formulation.CLASSIFICATION:
         return None
-    logits, classes = split_outputs(state.model, run.datasets["val"], cfg, run.feed.device)
+    logits, val_features, classes = split_outputs(state.model, run.datasets["val"], cfg, device)
+    _, train_features, _ = split_outputs(state.model, run.datasets["train"], cfg, device)
     temperature = fit_temperatures(logits, classes)
-    record: dict[str, Any] = {"temperature": dict(zip(HEADS, temperature, strict=True))}
+    stats = FeatureStats.fit(train_features)
+    val_scores = stats.score(val_features)
+    record: dict[str, Any] = {
+        "temperature": dict(zip(HEADS, temperature, strict=True)),
+        "ood": {
+            "mean": stats.mean.tolist(),
+            "scale": stats.scale.tolist(),
+            "quantile": OOD_QUANTILE,
+            "threshold": ood_threshold(val_scores),
+            "val_median": float(np.median(val_scores)),
+        },
+    }
     for h, head in enumerate(HEADS):
         record[f"val.{head}.nll_uncalibrated"] = nll(logits[:, h], classes[:, h])
         record[f"val.{head}.nll"] = nll(logits[:, h], classes[:, h], temperature[h])
-    log.info("temperature scaling on val: T_t %.3f T_r %.3f", *temperature)
+    log.info(
+        "calibration on val: T_t %.3f T_r %.3f, ood threshold %.3f",
+        *temperature,
+        record["ood"]["threshold"],
+    )
     return record
 
 
@@ -479,8 +507,9 @@ def _finish(
         "table": str(cfg.table),
         "run_dir": str(run.run_dir),
     }
-    if calibration is not None:
-        result["calibration"] = calibration
+    if calibration is not None:  # the feature statistics stay in the checkpoint only
+        ood = {k: v for k, v in calibration["ood"].items() if k not in ("mean", "scale")}
+        result["calibration"] = {**calibration, "ood": ood}
     example = run.datasets["val"][0][0].unsqueeze(0).numpy()
     for obs in observers:
         obs.on_end(result, state.model, example)
