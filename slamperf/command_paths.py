@@ -283,7 +283,7 @@ COMMAND_PATHS: dict[str, Paths] = {
     "figures": Paths(
         outputs={"out": "figures"},
         stores={"tracking_uri": Store(creates=False, default=True)},
-        values=_v("experiment split only where final_freeze"),
+        values=_v("experiment split only where final_freeze kind"),
     ),
     "predict": Paths(
         {"model": _paths, "sequence": _paths, **_TABLE},

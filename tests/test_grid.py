@@ -307,7 +307,13 @@ def test_task_observer_logs_label_plots_and_slam_run_json(tmp_path: Path, tmp_pa
     # with repeats, the label noise beside the table goes with the label set
     (backend / "noise_plots").mkdir()
     (backend / "noise_plots" / "noise_noise.png").write_bytes(b"\x89PNG\r\n\x1a\n")
-    (backend / "noise.json").write_text('{"repeats": 3, "all": {}, "sequences": {}}\n')
+    pairwise = {
+        f"rpe_{h}": {f: {"mean": m + (0.05 if h == "r" else 0.0)} for f, m in zip(
+            ("qwk", "spearman", "agreement"), (0.8, 0.9, 0.6), strict=True)}
+        for h in ("t", "r")
+    }  # fmt: skip
+    report = {"version": 1, "repeats": 3, "all": {"pairwise": pairwise}, "sequences": {}}
+    (backend / "noise.json").write_text(json.dumps(report))
     noise = [backend / "noise_plots" / "noise_noise.png", backend / "noise.json"]
     assert label_inputs(sidecar)[0] == [backend / "plots" / "table_classes.png", *noise]
 
@@ -320,6 +326,11 @@ def test_task_observer_logs_label_plots_and_slam_run_json(tmp_path: Path, tmp_pa
     run = client.get_run(observer.run_id)
     assert run.data.tags["slamperf.slam_backend"] == "orbslam2"
     assert run.data.tags["slamperf.loss"] == "ce"
+    # ... and its ceiling as metrics, for the evidence figures to read from MLflow
+    noise_metrics = {k: v for k, v in run.data.metrics.items() if k.startswith("noise.")}
+    assert noise_metrics == pytest.approx({
+        "noise.t.qwk": 0.8, "noise.t.spearman": 0.9, "noise.t.agreement": 0.6,
+        "noise.r.qwk": 0.85, "noise.r.spearman": 0.95, "noise.r.agreement": 0.65})  # fmt: skip
     logged = [a.path for a in client.list_artifacts(observer.run_id, "labels")]
     assert {"labels/table_classes.png", "labels/noise_noise.png", "labels/noise.json"} <= set(
         logged

@@ -18,6 +18,8 @@ writes:
   per-frame figures, and for every pair of repeats, on the frames both labelled, the exact
   class agreement, the quadratic-weighted kappa (sklearn's ``cohen_kappa_score``) and
   Spearman's rho of the values (scipy), each with mean, min and max over the pairs.
+  Read back by :func:`read_noise`; :func:`noise_ceiling` gives the figures that bound a
+  predictor (logged to MLflow with the label set as ``noise.{head}.{figure}``).
 
 Classes use K-quantile edges (:func:`slamperf.label.quantiles.fit_edges`, K =
 ``labels.classes``) of all repeats' values pooled: no repeat is the reference, and no split
@@ -223,6 +225,40 @@ def label_noise(
         table.to_parquet(tmp_table, index=False)
         tmp_json.write_text(text)
     return table, report
+
+
+#: the repeat-vs-repeat figures that bound a predictor's score on the same frames: QWK and
+#: Spearman bound the model's ``kappa`` and ``spearman``, exact agreement its ``accuracy``
+CEILING_FIGURES = ("qwk", "spearman", "agreement")
+
+
+def read_noise(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The report :func:`label_noise` wrote; a :class:`LabelError` naming the file if not one."""
+    path = Path(path)
+    try:
+        report = json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise LabelError(f"{path}: not a readable label noise report: {err}") from err
+    if not isinstance(report, dict) or report.get("version") != NOISE_VERSION:
+        raise LabelError(f"{path}: not a label noise report of version {NOISE_VERSION}")
+    return report
+
+
+def noise_ceiling(report: dict[str, Any]) -> dict[str, float]:
+    """``{head}.{figure}`` → mean over the pairs of repeats, over all sequences' frames.
+
+    Heads ``t``/``r`` as the model names them (``rpe_t``/``rpe_r`` here); figures
+    :data:`CEILING_FIGURES`. A figure undefined for every pair (null) is left out.
+    """
+    out: dict[str, float] = {}
+    pairs = report["all"]["pairwise"]
+    for value_col, _ in COMPONENTS:
+        head = value_col.removeprefix("rpe_")
+        for figure in CEILING_FIGURES:
+            mean = pairs[value_col][figure]["mean"]
+            if mean is not None:
+                out[f"{head}.{figure}"] = float(mean)
+    return out
 
 
 def noise_figure(table: pd.DataFrame, root: Path) -> plt.Figure:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from slamperf.errors import TrackingError
 from slamperf.flags import add_tracking_uri
-from slamperf.tracking.needs import FINAL
+from slamperf.tracking.needs import FINAL, FigureKind
 
 
 def _default_uri() -> str:
@@ -95,6 +95,7 @@ def _figures(args: argparse.Namespace) -> int:
         only=args.only,
         where=dict(tag.split("=", 1) for tag in args.where),
         final=args.final_freeze,
+        kind=FigureKind(args.kind),
     )
     for path in result.files:
         print(path)
@@ -170,5 +171,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=FINAL,
         metavar="SCHEDULE",
         help="freezing schedule of the final configuration (Figures 5-6); default %(default)s",
+    )
+    p.add_argument(
+        "--kind",
+        default=FigureKind.PAPER.value,
+        choices=[k.value for k in FigureKind],
+        help="paper: Figures 2-6; evidence: every model with bootstrap intervals over the runs "
+        "and the label-noise ceiling (default %(default)s)",
     )
     p.set_defaults(func=_figures)

@@ -21,6 +21,10 @@ Aggregated probability matrix: row i = true class i, column j = mean predicted p
 of class j over the frames of class i (the ``{split}.{head}.aggregated_probs`` the training
 logs, K×K). Each figure is written as ``figN.png`` and ``figN.pdf``; the numbers behind all
 figures go to ``figures.json`` so they can be checked against the store.
+
+``kind=evidence`` (:class:`~slamperf.tracking.needs.FigureKind`) builds instead the evidence
+figure and table of :mod:`slamperf.tracking.evidence` (every model with bootstrap intervals
+over folds × seeds, and the label-noise ceiling), which need no run per freezing schedule.
 """
 
 from __future__ import annotations
@@ -36,8 +40,16 @@ from matplotlib.ticker import MaxNLocator
 import slamperf.tracking  # noqa: F401  (offline environment before mlflow is imported)
 from slamperf.atomic import write_text
 from slamperf.errors import TrackingError
+from slamperf.tracking import evidence as evidence_
 from slamperf.tracking import select
-from slamperf.tracking.needs import FINAL, FREEZE_TAG, LOSS_TAG, FigureNeed, figure_needs
+from slamperf.tracking.needs import (
+    FINAL,
+    FREEZE_TAG,
+    LOSS_TAG,
+    FigureKind,
+    FigureNeed,
+    figure_needs,
+)
 from slamperf.tracking.plots import draw_matrix, new_figure, save_figure
 from slamperf.tracking.select import HEAD_TITLES, Head, Loss
 from slamperf.tracking.store import experiment_id
@@ -182,6 +194,7 @@ def build_figures(
     only: list[str] | None = None,
     where: Mapping[str, str] | None = None,
     final: str = FINAL,
+    kind: FigureKind = FigureKind.PAPER,
 ) -> FigureSet:
     """Write the figures (``only`` a subset of :data:`FIGURES`) and the results table to ``out``.
 
@@ -189,10 +202,16 @@ def build_figures(
     every figure's runs must also have (the results table lists all runs). ``final``: the
     freezing schedule of the final configuration that Figures 5 and 6 show. Every figure
     needs its runs: a missing or ambiguous run raises :class:`TrackingError` before anything
-    of that figure is written.
+    of that figure is written. ``kind=evidence``: the evidence figure and table of the runs
+    with the ``where`` tags instead (``only``, ``split`` and ``final`` are the paper's).
     """
     from mlflow import MlflowClient
 
+    kind = FigureKind(kind)
+    if kind is FigureKind.EVIDENCE and only:
+        raise TrackingError(
+            "figures: --only chooses among the paper's figures, not --kind evidence"
+        )
     names = only or list(FIGURES)
     unknown = sorted(set(names) - set(FIGURES))
     if unknown:
@@ -202,11 +221,19 @@ def build_figures(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     result = FigureSet()
-    sel = Selection(split, dict(where or {}), final)
-    for name in names:
-        fig, data = FIGURES[name](client, exp_id, sel)
-        result.files += save_figure(fig, out / name)
-        result.data[name] = data
+    if kind is FigureKind.EVIDENCE:
+        found = evidence_.collect(client, exp_id, dict(where or {}))
+        result.files += evidence_.write_evidence(found, out)
+        result.data["evidence"] = {
+            "summary": found.summary.to_dict(orient="records"),
+            "ceiling": found.ceiling,
+        }
+    else:
+        sel = Selection(split, dict(where or {}), final)
+        for name in names:
+            fig, data = FIGURES[name](client, exp_id, sel)
+            result.files += save_figure(fig, out / name)
+            result.data[name] = data
     table = results_table(client, exp_id)
     result.files += write_results_table(table, out / "results")
     write_text(out / "figures.json", json.dumps(result.data, indent=1, sort_keys=True) + "\n")

@@ -10,8 +10,20 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from enum import StrEnum
 
 from slamperf.tracking.tags import PREFIX
+
+
+class FigureKind(StrEnum):
+    """Which figures a study gets (``figures.kind``; ``slamperf figures --kind``)."""
+
+    #: the paper's Figures 2-6: one run per freezing schedule and loss, as this table says
+    PAPER = "paper"
+    #: every model per head with bootstrap intervals and the label-noise ceiling, over any
+    #: number of runs (folds x seeds; :mod:`slamperf.tracking.evidence`)
+    EVIDENCE = "evidence"
+
 
 FREEZE_TAG = f"{PREFIX}freeze"
 LOSS_TAG = f"{PREFIX}loss"

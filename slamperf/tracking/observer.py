@@ -16,7 +16,7 @@ typing (no import of the learning package). What lands in the run:
   (``figures/{split}.matrices.png``: rows = heads, columns = confusion, aggregated
   probabilities). One file per epoch, not per matrix: 16 tasks logging through one server
   spend their time on uploads otherwise. Label sidecar (quantile edges) and label plots under
-  ``labels/``; the model as an MLflow PyTorch model named ``model`` with an input example.
+  ``labels/``, the label-noise ceiling as metrics ``noise.{head}.{qwk,spearman,agreement}``; the model as an MLflow PyTorch model named ``model`` with an input example.
 
 Retries: on start the run is looked up by config hash (:func:`runs.find_or_create_run`). A
 FINISHED run makes the observer inert (``skipped`` is True) — the grid-point training should check
@@ -43,6 +43,7 @@ from typing import Any
 import slamperf.tracking  # noqa: F401  (offline environment before mlflow is imported)
 from slamperf.config import config_hash, flatten
 from slamperf.errors import TrackingError
+from slamperf.label.noise import noise_ceiling, read_noise
 from slamperf.label.table import read_sidecar
 from slamperf.tracking import runs
 from slamperf.tracking.params import config_params
@@ -57,6 +58,8 @@ FINAL_MATRICES = "matrices/final.json"
 EVAL_PREFIX = "eval."
 EVAL_ARTIFACTS = "evaluation"
 EVALUATED_SPLIT_TAG = f"{PREFIX}evaluated_split"
+#: Metric prefix of the label set's repeat-vs-repeat ceiling (``noise.t.qwk``, …).
+NOISE_PREFIX = "noise."
 _BATCH = 100  # MLflow accepts at most 100 params/tags and 1000 metrics per log_batch
 
 
@@ -93,8 +96,10 @@ class MlflowObserver:
     ``parent_run_id``: the grid launch's run. ``tags``: from the grid-point training (hypothesis,
     experiment_group, freeze, loss, split, …). Keyword-only extras: ``label_sidecar`` (the
     label table's JSON sidecar: provenance tags and quantile edges), ``label_plots`` (files
-    logged under ``labels/``), ``slam_run_json`` (backend/image tags), ``run_name``,
-    ``log_model`` (False skips the model artifact, e.g. for quick tests).
+    logged under ``labels/``), ``label_noise`` (the label set's ``noise.json``: its
+    repeat-vs-repeat ceiling also becomes metrics ``noise.{head}.{figure}`` at step 0, so
+    figures read it from MLflow like every other number), ``slam_run_json`` (backend/image
+    tags), ``run_name``, ``log_model`` (False skips the model artifact, e.g. for quick tests).
     """
 
     def __init__(
@@ -106,6 +111,7 @@ class MlflowObserver:
         *,
         label_sidecar: Path | None = None,
         label_plots: Sequence[Path] = (),
+        label_noise: Path | None = None,
         slam_run_json: Path | None = None,
         run_name: str | None = None,
         log_model: bool = True,
@@ -118,6 +124,7 @@ class MlflowObserver:
         self.tags = dict(tags or {})
         self.label_sidecar = Path(label_sidecar) if label_sidecar else None
         self.label_plots = [Path(p) for p in label_plots]
+        self.label_noise = Path(label_noise) if label_noise else None
         self.slam_run_json = Path(slam_run_json) if slam_run_json else None
         self.run_name = run_name
         self.log_model = log_model
@@ -325,6 +332,9 @@ class MlflowObserver:
             if not plot.is_file():
                 raise TrackingError(f"{plot}: label plot not found")
             self.client.log_artifact(self.run_id, str(plot), "labels")
+        if self.label_noise:
+            ceiling = noise_ceiling(read_noise(self.label_noise))
+            self._log_metrics({f"{NOISE_PREFIX}{k}": v for k, v in ceiling.items()}, 0)
 
     def _logged_matrices(self) -> dict[str, list[list[float]]]:
         """The last epoch's matrices from the run's artifacts (a resume after the last epoch)."""

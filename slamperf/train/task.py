@@ -30,6 +30,9 @@ from slamperf.label.table import read_sidecar
 
 log = logging.getLogger(__name__)
 
+#: the label_noise rule's report beside the label table (``StudyPaths.label_noise``)
+NOISE_FILE = "noise.json"
+
 
 class TrainOutcome(StrEnum):
     """How training one grid point ended."""
@@ -93,8 +96,8 @@ def label_inputs(sidecar: Path) -> tuple[list[Path], Path | None]:
     plots = []
     for folder in (source.parent / "plots", source.parent / "noise_plots"):
         plots += sorted(p for p in folder.iterdir() if p.is_file()) if folder.is_dir() else []
-    if (source.parent / "noise.json").is_file():
-        plots.append(source.parent / "noise.json")
+    if (source.parent / NOISE_FILE).is_file():
+        plots.append(source.parent / NOISE_FILE)
     runs = data.get("runs") or {}
     run_dir = (runs[min(runs)] or {}).get("run_dir") if runs else None
     run_json = Path(run_dir) / "run.json" if run_dir else None
@@ -116,6 +119,7 @@ def _observer(row: ManifestRow, config: Mapping[str, Any], tracking: TrackingTar
         run_tags(row, config),
         label_sidecar=sidecar,
         label_plots=plots,
+        label_noise=next((p for p in plots if p.name == NOISE_FILE), None),
         slam_run_json=run_json,
     )
 

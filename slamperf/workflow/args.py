@@ -14,7 +14,7 @@ from typing import Any
 
 from slamperf.errors import WorkflowError
 from slamperf.grid.expand import GridPoint
-from slamperf.tracking.needs import FIGURE_NEEDS, FINAL, FREEZE_TAG, figure_needs
+from slamperf.tracking.needs import FIGURE_NEEDS, FINAL, FREEZE_TAG, FigureKind, figure_needs
 
 
 def synth_args(config: Mapping[str, Any]) -> str:
@@ -121,19 +121,32 @@ def figures_for(
     return names
 
 
+def figure_kind(config: Mapping[str, Any]) -> FigureKind:
+    """``figures.kind`` of the study (the schema's default, the paper's, when absent)."""
+    return FigureKind((config.get("figures") or {}).get("kind", FigureKind.PAPER.value))
+
+
 def figures_args(config: Mapping[str, Any], points: list[GridPoint]) -> str:
     """``slamperf figures`` flags: the figures the grid feeds, on one split.
 
     When the grid trains on several splits (random 80/20 and sequence-held-out), the figures
     show the runs of the study's own ``labels.split.kind``; the results table has them all.
+    ``figures.kind: evidence``: the evidence figure and table over every point's run, which
+    any grid feeds (no run per freezing schedule needed).
     """
     where = figure_where(config, points)
+    if figure_kind(config) is FigureKind.EVIDENCE:
+        return " ".join(["--kind evidence", *(f"--where {k}={v}" for k, v in where.items())])
     final = final_freeze(points)
-    figures = figures_for(points, where, final)
+    hint = "; a grid of folds x seeds wants figures.kind: evidence"
+    try:
+        figures = figures_for(points, where, final)
+    except WorkflowError as err:
+        raise WorkflowError(f"{err}{hint}") from err
     if not figures:
         raise WorkflowError(
             "the grid feeds none of the paper's figures (slamperf.tracking.figures); "
-            f"it needs runs tagged as in {FIGURE_NEEDS}"
+            f"it needs runs tagged as in {FIGURE_NEEDS}{hint}"
         )
     args = ["--only " + " ".join(figures)]
     args += [f"--where {key}={value}" for key, value in where.items()]
