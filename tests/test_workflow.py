@@ -502,3 +502,50 @@ def test_repeats_and_aggregate_defaults_keep_point_ids() -> None:
         f"results/slam/demo/kiss-icp/01/r{k}" for k in (1, 2, 3)
     ]
     assert plain.slam_runs("kiss-icp", "01") == ["results/slam/demo/kiss-icp/01"]
+
+
+def test_evidence_study_plans(tmp_path: Path) -> None:
+    """configs/evidence.yaml: 6 sequences x {orbslam3, kiss-icp} x 3 repeats, each backend's
+    label noise, 6 loso folds x 3 seeds with baselines, evaluated, and the evidence figures
+    (not the paper's, which its one freezing schedule could not feed); the CI override
+    plans the same DAG at 3 sequences x 2 seeds with a smaller input."""
+    done = _snakemake("-n", "-p", "--configfile", "configs/evidence.yaml")
+    assert done.returncode == 0, done.stderr + done.stdout
+    counts = _job_counts(done.stdout)
+    assert {k: counts[k] for k in ("slam", "label_noise", "train", "evaluate", "figures")} == {
+        "slam": 36, "label_noise": 2, "train": 18, "evaluate": 18, "figures": 1}  # fmt: skip
+    figures = [line for line in done.stdout.splitlines() if "slamperf figures" in line]
+    assert len(figures) == 1 and figures[0].rstrip().endswith(
+        "--kind evidence > results/logs/evidence/figures.log 2>&1"
+    )
+    config = study_config(read_yaml(REPO / "configs/evidence.yaml"))
+    points = wf.plan_study(config).points
+    assert sorted((p.config["train"]["fold"], p.config["train"]["seed"]) for p in points) == [
+        (f, s) for f in range(6) for s in range(3)
+    ]
+    assert {p.config["labels"]["split"]["kind"] for p in points} == {"loso"}
+    assert all(p.config["train"]["baselines"] for p in points)
+    assert config["slam"]["repeats"] == 3 and config["slam"]["backends"][0] == "orbslam3"
+    ci = _snakemake("-n", "-p", "--configfile", "configs/evidence.yaml", "configs/evidence-ci.yaml")
+    assert ci.returncode == 0, ci.stderr + ci.stdout
+    counts = _job_counts(ci.stdout)
+    assert {k: counts[k] for k in ("slam", "label_noise", "train", "evaluate", "figures")} == {
+        "slam": 18, "label_noise": 2, "train": 6, "evaluate": 6, "figures": 1}  # fmt: skip
+    assert "--frames 30" in ci.stdout and "--size 64x128" in ci.stdout
+    assert "--kind evidence" in ci.stdout
+
+
+def test_figures_kind_chooses_the_figures_and_keeps_point_ids() -> None:
+    """figures.kind: evidence asks for the evidence figures of any grid (the demo's too) and
+    hashes no differently: the section says what to draw, not what to train."""
+    raw = read_yaml(REPO / "configs/demo.yaml")
+    paper = wf.plan_study(study_config(raw))
+    evidence = study_config({**raw, "figures": {"kind": "evidence"}})
+    assert [p.id for p in wf.plan_study(evidence).points] == [p.id for p in paper.points]
+    assert wargs.figures_args(evidence, paper.points) == "--kind evidence"
+    spelled = study_config({**raw, "figures": {"kind": "paper"}})
+    assert wargs.figures_args(spelled, paper.points) == wargs.figures_args(
+        study_config(raw), paper.points
+    )
+    with pytest.raises(ConfigError, match="figures.kind"):
+        study_config({**raw, "figures": {"kind": "posters"}})

@@ -1,0 +1,55 @@
+# The evidence study (issue 14): the stereo CNN against the majority, class-prior and
+# hand-engineered-feature baselines on every fold of a leave-one-sequence-out split, three
+# training seeds per fold, beside the label-noise ceiling of three ORB-SLAM3 repeats.
+#   snakemake --configfile configs/evidence.yaml --cores 2      (or --profile slurm)
+#   CI size: snakemake --configfile configs/evidence.yaml configs/evidence-ci.yaml
+# Fixed before any training and never changed after looking at results: the world seed
+# (study.seed 1219: synth draws the six worlds of sequences 00..05 from it; the SLAM repeats
+# use seeds 1219..1221), the sequences, the folds, the training seeds 0..2.
+# Not yet run end to end here: no wall time measured (the issue asks for <= 90 min on 2 cores).
+# Plans (tests/test_workflow.py::test_evidence_study_plans): 36 SLAM runs, 18 trainings.
+study:
+  name: evidence
+  seed: 1219
+data:
+  sequences: ["00", "01", "02", "03", "04", "05"]
+  synth: {frames: 200}
+slam:
+  # the first backend's labels train the grid; kiss-icp's are built (and their noise) beside
+  backends: [orbslam3, kiss-icp]
+  runtime: native
+  timeout_s: 900
+  repeats: 3
+labels:
+  delta: 1
+  classes: 5
+  # labels from the first repeat (the paper's way); noise.json holds the ceiling
+  aggregate: first
+  split: {kind: loso}
+train:
+  epochs: 6
+  batch_size: 32
+  device: cpu
+  workers: 0
+  threads: 1
+  baselines: true
+  model: {arch: alexnet, pretrained: false, input_size: [64, 208]}
+  freeze: {schedule: all}
+  optimizer: {name: adam, weight_decay: 0.0}
+  lrs: {new: 1.0e-4, classifier: 1.0e-4, conv5: 1.0e-4, conv: 1.0e-4}
+  scheduler: {name: cosine}
+  augment: {brightness: 0.1, contrast: 0.1}
+grid:
+  executor: jobs
+  hypotheses:
+    - name: final
+      product:
+        train.fold: [0, 1, 2, 3, 4, 5]
+        train.seed: [0, 1, 2]
+      tags: {experiment_group: evidence}
+# the evidence figure and table (slamperf.tracking.evidence), not the paper's Figures 2-6:
+# the 18 runs share one freezing schedule and loss
+figures: {kind: evidence}
+resources:
+  default: {mem_mb: 1500, runtime: 30, cpus_per_task: 1}
+  train: {mem_mb: 3000, runtime: 60, cpus_per_task: 1}
