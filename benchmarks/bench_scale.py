@@ -1,0 +1,534 @@
+"""How the tool's own overhead grows with the study (issue 19): three sizes per stage, a fit.
+
+For each stage, the cost at three sizes and the fitted exponent b of cost = a * size^b
+(``numpy.polyfit`` on log-log; b <= 1.1 is the target). Sections (``--only``):
+
+- ``plan``: ``snakemake -n`` of configs/kitti.yaml on a KITTI-layout root the benchmark makes
+  (real sequence lengths: times.txt lines and one empty file per frame and sensor), as
+  sequences x SLAM systems x grid points grow; against ``snakemake --version`` run alongside.
+- ``grid``: ``grid expand`` (expand + write the manifest) and ``grid submit`` of 18 / 1,000 /
+  5,000 points on the real SLURM: the arrays are really submitted, held (``--hold``) so that
+  nothing runs, then cancelled; watching is measured as one poll (sacct + squeue of every
+  array). ``--max-array-size`` splits as if the cluster's were that (``--submit-sizes``
+  limits which sizes are submitted). Also what one array task spends reading its row of the
+  manifest, before (the whole manifest built, as ``train --manifest`` did) and after
+  (``read_manifest_row``).
+- ``mlflow``: stores of 18 x replicates runs (the paper's points; default 36 / 108 / 306),
+  each with the project's 66 metrics (K=5), params from the resolved configs and the final
+  matrices artifact, the first replicate (the runs the figures draw) with all 30 epochs,
+  the others with the last epoch only; on SQLite and on PostgreSQL
+  (``SLAMPERF_TEST_POSTGRES_URI``, a fresh schema, dropped after): writing them, then the
+  results table and the figures (``slamperf.tracking.figures.build_figures``). Metrics go
+  in batches of 1,000 (the observer logs one batch per epoch; the store's content is the
+  same).
+- ``table``: the results table's own work (compact table, markdown, HTML) on synthetic full
+  tables of 300 / 1,000 / 3,000 runs, no store.
+- ``labels``: RPE + classes + split per frame on a quarter, half and all of KITTI 00-10.
+
+Run when the machine is quiet; each section prints its figures as it ends. All of it took
+~20 min on the shared 2-core VM at load ~15 (the MLflow stores most of it); ``--merge``
+adds one section's figures to an earlier ``scale.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import re
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from collections.abc import Iterator
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import write_result  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+SNAKEMAKE = Path(sys.executable).with_name("snakemake")
+#: KITTI odometry 00-10 frame counts (23,201 in all)
+KITTI_LENGTHS = (4541, 1101, 4661, 801, 271, 2761, 1101, 1101, 4071, 1591, 1201)
+TARGET_EXPONENT = 1.1
+
+
+def exponent(sizes: list[float], costs: list[float]) -> float:
+    """b of cost = a * size^b, least squares on log-log."""
+    slope, _ = np.polyfit(np.log(sizes), np.log(np.maximum(costs, 1e-6)), 1)
+    return round(float(slope), 2)
+
+
+def _cpu_children() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def _cpu_self() -> float:
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
+@contextlib.contextmanager
+def timed(into: dict[str, float]) -> Iterator[None]:
+    """Wall and CPU seconds (this process and its children) of the block."""
+    wall, cpu = time.perf_counter(), _cpu_self() + _cpu_children()
+    yield
+    into["wall_s"] = round(time.perf_counter() - wall, 3)
+    into["cpu_s"] = round(_cpu_self() + _cpu_children() - cpu, 3)
+
+
+# ---------------------------------------------------------------- plan
+
+
+def kitti_layout(root: Path, sequences: int) -> Path:
+    """Sequences 00.. at their real lengths: times.txt, calib.txt, an empty file per frame."""
+    (root / "poses").mkdir(parents=True, exist_ok=True)
+    for i, frames in enumerate(KITTI_LENGTHS[:sequences]):
+        seq = root / "sequences" / f"{i:02d}"
+        for sensor, suffix in (("image_0", "png"), ("image_1", "png"), ("velodyne", "bin")):
+            (seq / sensor).mkdir(parents=True, exist_ok=True)
+            for frame in range(frames):
+                (seq / sensor / f"{frame:06d}.{suffix}").touch()
+        (seq / "calib.txt").write_text("P0: 1 0 0 0 0 1 0 0 0 0 1 0\n")
+        (seq / "times.txt").write_text("".join(f"{0.1 * f:.6e}\n" for f in range(frames)))
+        (root / "poses" / f"{i:02d}.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n" * frames)
+    return root
+
+
+def _dry_run(tmp: Path, root: Path, sequences: int, backends: list[str], points: int) -> dict:
+    """One ``snakemake -n`` of the KITTI study: the paper grid + seed replicates to ``points``.
+
+    The replicates are the MSE regression with other seeds, which no figure draws: a seed
+    axis over the whole paper grid is refused by the planner, as every figure would then
+    match several runs (``slamperf.workflow.args.figures_for``).
+    """
+    grid = yaml.safe_load((REPO / "configs/experiments/paper.yaml").read_text())
+    if points > 18:
+        regression = next(h for h in grid["hypotheses"] if h["name"] == "regression")
+        grid["hypotheses"].append({
+            "name": "replicates", "set": regression["set"],
+            "product": {"study.seed": list(range(1, (points - 18) // 2 + 1))},
+        })  # fmt: skip
+    grid_file = tmp / f"grid-{points}.yaml"
+    grid_file.write_text(yaml.safe_dump(grid))
+    extra = tmp / f"extra-{sequences}-{len(backends)}-{points}.yaml"
+    data = {"sequences": [f"{i:02d}" for i in range(sequences)]}
+    extra.write_text(yaml.safe_dump({"data": data, "slam": {"backends": backends},
+                                     "grid": {"file": str(grid_file)}}))  # fmt: skip
+    work = tmp / f"work-{sequences}-{len(backends)}-{points}"
+    work.mkdir(exist_ok=True)
+    cmd = [str(SNAKEMAKE), "-s", str(REPO / "Snakefile"), "-d", str(work), "--nolock", "-n",
+           "--configfile", str(REPO / "configs/kitti.yaml"), str(extra),
+           "--config", f"kitti_root={root}"]  # fmt: skip
+    out: dict[str, Any] = {"sequences": sequences, "systems": len(backends)}
+    with timed(out):
+        done = subprocess.run(cmd, cwd=work, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise SystemExit(f"snakemake -n failed:\n{(done.stdout + done.stderr)[-3000:]}")
+    total = re.search(r"^total\s+(\d+)", done.stdout + done.stderr, re.MULTILINE)
+    out["jobs"] = int(total.group(1)) if total else None
+    out["points"] = points
+    return out
+
+
+def bench_plan(tmp: Path) -> dict[str, Any]:
+    root = kitti_layout(tmp / "kitti", 11)
+    start: dict[str, float] = {}
+    with timed(start):
+        subprocess.run([str(SNAKEMAKE), "--version"], check=True, capture_output=True)
+    sizes = [
+        (11, ["orbslam2", "loam"], 18),
+        (11, ["orbslam2", "loam", "kiss-icp"], 200),
+        (11, ["orbslam2", "loam", "kiss-icp", "orbslam3"], 1000),
+    ]
+    runs = [_dry_run(tmp, root, s, b, k) for s, b, k in sizes]
+    jobs = [r["jobs"] for r in runs]
+    points = [r["points"] for r in runs]
+    own_cpu = [max(r["cpu_s"] - start["cpu_s"], 1e-3) for r in runs]
+    own_wall = [max(r["wall_s"] - start["wall_s"], 1e-3) for r in runs]
+    return {
+        "snakemake_start": start,
+        "runs": runs,
+        "exponent_own_cpu_vs_jobs": exponent(jobs, own_cpu),
+        "exponent_own_cpu_vs_points": exponent(points, own_cpu),
+        "exponent_own_wall_vs_jobs": exponent(jobs, own_wall),
+    }
+
+
+# ---------------------------------------------------------------- grid
+
+
+def _points(n: int) -> list:
+    from slamperf.grid.expand import GridSpec, expand_grid
+
+    spec = GridSpec.from_dict({"product": {"study.seed": list(range(n))}})
+    return expand_grid(spec, {"study": {"name": "scale"}})
+
+
+def _row_costs(manifest: Path, n: int) -> dict[str, float]:
+    """Seconds one array task spends getting its row: whole manifest built vs one row."""
+    from slamperf.grid.manifest import read_manifest, read_manifest_row
+
+    picks = [0, n // 2, n - 1]
+    start = time.perf_counter()
+    for i in picks:
+        read_manifest(manifest).row(i)
+    before = (time.perf_counter() - start) / len(picks)
+    start = time.perf_counter()
+    for i in picks:
+        read_manifest_row(manifest, i)
+    after = (time.perf_counter() - start) / len(picks)
+    return {"task_row_before_s": round(before, 4), "task_row_after_s": round(after, 4),
+            "grid_total_row_reads_before_s": round(before * n, 1),
+            "grid_total_row_reads_after_s": round(after * n, 1)}  # fmt: skip
+
+
+def _submit_held(manifest: Path, tmp: Path, name: str, limit: int | None = None) -> dict[str, Any]:
+    """``submit_grid`` up to the arrays being queued (held), one watch poll, then scancel."""
+    from slamperf.errors import WorkflowError
+    from slamperf.grid import slurm, submit
+
+    polled: dict[str, Any] = {}
+
+    def one_poll(jobs, _poll):
+        submit_end = time.perf_counter()
+        start = time.perf_counter()
+        for job_id in jobs:
+            slurm.array_states(job_id)
+            slurm.queued_tasks(job_id)
+        polled["poll_s"] = round(time.perf_counter() - start, 3)
+        polled["arrays"] = len(jobs)
+        polled["submit_end"] = submit_end
+        for job_id in jobs:
+            slurm.scancel(job_id)
+        return {
+            row: slurm.TaskStatus(row, slurm.TaskState.CANCELLED, "0:0", "?")
+            for chunk in jobs.values()
+            for row in chunk.rows
+        }
+
+    partition = os.environ.get("SLURM_PARTITION", "debug")
+    options = submit.SubmitOptions(
+        log_dir=tmp / "logs", max_parallel=8, job_name=f"bench-{name}",
+        sbatch_args=("--hold", f"--partition={partition}", "--mem=100M", "--time=1"),
+        max_array_size=limit,
+    )  # fmt: skip
+    real_watch = submit._watch
+    submit._watch = one_poll
+    start = time.perf_counter()
+    try:
+        submit.submit_grid(manifest, options)
+    except WorkflowError as err:
+        if "submit_end" not in polled:  # refused before the arrays were queued
+            return {"submit_error": str(err).splitlines()[0][-160:]}
+        # else every task "cancelled": expected
+    finally:
+        submit._watch = real_watch
+    polled["submit_s"] = round(polled.pop("submit_end") - start, 3)
+    return polled
+
+
+def bench_grid(
+    tmp: Path,
+    sizes: tuple[int, ...],
+    submit_sizes: tuple[int, ...] | None = None,
+    limit: int | None = None,
+) -> dict[str, Any]:
+    from slamperf.grid.manifest import write_manifest
+
+    runs = []
+    for n in sizes:
+        out: dict[str, Any] = {"points": n}
+        folder = tmp / f"grid-{n}"
+        start = time.perf_counter()
+        points = _points(n)
+        out["expand_s"] = round(time.perf_counter() - start, 3)
+        start = time.perf_counter()
+        manifest = write_manifest(points, folder / "manifest.csv", folder / "runs")
+        out["write_manifest_s"] = round(time.perf_counter() - start, 3)
+        out.update(_row_costs(manifest, n))
+        if submit_sizes is None or n in submit_sizes:
+            out.update(_submit_held(manifest, folder, str(n), limit))
+        if "submit_s" in out:
+            out["tool_s"] = round(out["expand_s"] + out["write_manifest_s"] + out["submit_s"], 3)
+        runs.append(out)
+        print(f"grid {n}: {out}", flush=True)
+    fits = {}
+    for key in ("expand_s", "write_manifest_s", "submit_s", "tool_s",
+                "grid_total_row_reads_before_s", "grid_total_row_reads_after_s"):  # fmt: skip
+        have = [r for r in runs if key in r]
+        if len(have) > 1:
+            fits[f"exponent_{key}"] = exponent([r["points"] for r in have], [r[key] for r in have])
+    return {"runs": runs, **fits}
+
+
+# ---------------------------------------------------------------- mlflow
+
+K = 5
+SPLITS = ("train", "val")
+HEADS = ("t", "r")
+METRICS = (
+    "loss", "accuracy", "macro_f1", "kappa", "mae", "spearman",
+    *(f"recall_c{k}" for k in range(K)), *(f"precision_c{k}" for k in range(K)),
+)  # fmt: skip
+EPOCHS = 30
+
+
+@cache
+def _paper_points() -> tuple:
+    from slamperf.config import read_yaml, study_config
+    from slamperf.grid.expand import expand_grid, grid_spec
+
+    config = study_config({**read_yaml(REPO / "configs/kitti.yaml"), "kitti_root": "/x"})
+    return tuple(expand_grid(grid_spec(config), config))
+
+
+def _fill_store(uri: str, experiment: str, replicates: int, tmp: Path) -> dict[str, float]:
+    """Log 18 x ``replicates`` FINISHED runs as the grid-point training leaves them."""
+    from mlflow import MlflowClient
+    from mlflow.entities import Metric, Param, RunTag
+
+    from slamperf.grid.manifest import ManifestRow
+    from slamperf.tracking.observer import FINAL_MATRICES
+    from slamperf.tracking.params import config_params
+    from slamperf.tracking.runs import KIND_TAG, RunKind
+    from slamperf.tracking.store import init_store
+    from slamperf.train.task import run_tags
+
+    info = init_store(uri, experiment, tmp / "artifacts")
+    client = MlflowClient(tracking_uri=info.tracking_uri)
+    rng = np.random.default_rng(0)
+    eye = (np.full((K, K), 0.1) + np.eye(K) * 0.5).tolist()
+    final = {"epoch": EPOCHS - 1, "matrices": {f"{s}.{h}.{m}": eye for s in SPLITS
+                                               for h in HEADS
+                                               for m in ("confusion", "aggregated_probs")}}  # fmt: skip
+    spent = [0.0, 0.0]  # replicate 0 (30 epochs), the others (last epoch)
+    for rep in range(replicates):
+        start = time.perf_counter()
+        for point in _paper_points():
+            row = ManifestRow(point.index, point.id, point.hypothesis, tmp / "c.yaml", tmp,
+                              {}, dict(point.tags))  # fmt: skip
+            tags = {**run_tags(row, point.config), KIND_TAG: RunKind.CONFIG.value,
+                    "slamperf.replicate": str(rep)}  # fmt: skip
+            run = client.create_run(info.experiment_id, tags=tags,
+                                    run_name=f"{point.hypothesis}-{point.index}-{rep}")  # fmt: skip
+            run_id = run.info.run_id
+            params = [Param(k, v) for k, v in config_params(point.config).items()]
+            for i in range(0, len(params), 100):
+                client.log_batch(run_id, params=params[i : i + 100])
+            now = int(time.time() * 1000)
+            values = rng.uniform(0, 1, (EPOCHS, len(SPLITS) * len(HEADS) * len(METRICS) + 2))
+            metrics = []
+            # every epoch for the runs the figures draw, the last one for the rest: the
+            # results table reads latest values only (and a full history costs ~1.7 s/run
+            # to write here, which would make a 1,000-run store a half-hour job)
+            for epoch in range(EPOCHS) if rep == 0 else [EPOCHS - 1]:
+                names = [f"{s}.{h}.{m}" for s in SPLITS for h in HEADS for m in METRICS]
+                names += [f"{s}.loss" for s in SPLITS]
+                metrics += [Metric(n, float(v), now, epoch)
+                            for n, v in zip(names, values[epoch], strict=True)]  # fmt: skip
+            for i in range(0, len(metrics), 1000):
+                client.log_batch(run_id, metrics=metrics[i : i + 1000])
+            client.log_text(run_id, json.dumps(final), FINAL_MATRICES)
+            client.log_batch(run_id, tags=[RunTag("slamperf.done", "1")])
+            client.set_terminated(run_id, "FINISHED")
+        spent[rep > 0] += time.perf_counter() - start
+    light = 18 * (replicates - 1)
+    return {
+        "write_s": round(sum(spent), 2),
+        "write_30_epochs_per_run_ms": round(1000 * spent[0] / 18, 1),
+        "write_last_epoch_per_run_ms": round(1000 * spent[1] / light, 1) if light else None,
+    }
+
+
+def _read_side(uri: str, experiment: str, tmp: Path) -> dict[str, float]:
+    from mlflow import MlflowClient
+
+    from slamperf.tracking.figures import build_figures
+    from slamperf.tracking.store import experiment_id
+    from slamperf.tracking.tables import results_table, write_results_table
+
+    out: dict[str, float] = {}
+    client = MlflowClient(tracking_uri=uri)
+    start = time.perf_counter()
+    table = results_table(client, experiment_id(uri, experiment))
+    write_results_table(table, tmp / "results")
+    out["results_table_s"] = round(time.perf_counter() - start, 3)
+    start = time.perf_counter()
+    build_figures(
+        uri,
+        experiment,
+        tmp / "figures",
+        where={"slamperf.replicate": "0", "slamperf.split": "random"},
+    )
+    out["figures_s"] = round(time.perf_counter() - start, 3)
+    return out
+
+
+def bench_table(sizes: tuple[int, ...] = (300, 1000, 3000)) -> dict[str, Any]:
+    """The results table's own work (no store): compact table + markdown + HTML of a full
+    table as ``results_table`` returns it, val and test rows per run, baselines included."""
+    import pandas as pd
+
+    from slamperf.tracking.tables import ID_COLUMNS, compact_html, compact_markdown, compact_table
+
+    rng = np.random.default_rng(1)
+    metrics = [f"{h}.{m}" for h in HEADS for m in ("kappa", "spearman", "accuracy", "mae")]
+    metrics += [f"baseline.{b}.{m}" for b in ("majority", "prior") for m in metrics[:4]]
+    runs = []
+    for n in sizes:
+        rows = []
+        for i in range(n):
+            ident = {"run_id": f"{i:032x}", "run_name": f"run-{i}", "experiment_group": "exp",
+                     "hypothesis": "h", "freeze": "+conv5", "loss_fn": "ce",
+                     "config_hash": f"{i:016x}"}  # fmt: skip
+            for split in ("val", "test"):
+                values = dict(zip(metrics, rng.uniform(0, 1, len(metrics)), strict=True))
+                values.update({k: 0.5 for k in metrics if k.startswith("baseline.")})
+                rows.append({**ident, "split": split, **values})
+        full = pd.DataFrame(rows)[ID_COLUMNS + sorted(metrics)]
+        start = time.perf_counter()
+        compact = compact_table(full)
+        compact_markdown(compact)
+        compact_html(compact)
+        runs.append({"runs": n, "compact_s": round(time.perf_counter() - start, 3)})
+        print(f"table {runs[-1]}", flush=True)
+    return {"runs": runs,
+            "exponent": exponent([r["runs"] for r in runs], [r["compact_s"] for r in runs])}  # fmt: skip
+
+
+@contextlib.contextmanager
+def postgres_schema() -> Iterator[str | None]:
+    """A fresh schema in the services' PostgreSQL (as tests/test_tracking_concurrency.py)."""
+    services = REPO / ".services" / "env"  # written by tests/services/start.sh
+    if services.is_file():
+        for line in services.read_text().splitlines():
+            key, sep, value = line.partition("=")
+            if sep and not line.startswith("#"):
+                os.environ.setdefault(key.strip(), value.strip())
+    uri = os.environ.get("SLAMPERF_TEST_POSTGRES_URI")
+    if not uri:
+        yield None
+        return
+    import psycopg
+
+    conninfo = uri.replace("postgresql+psycopg://", "postgresql://", 1)
+    schema = f"bench_{uuid.uuid4().hex[:10]}"
+    with psycopg.connect(conninfo, autocommit=True) as conn:
+        conn.execute(f"CREATE SCHEMA {schema}")
+    sep = "&" if "?" in uri else "?"
+    try:
+        yield f"{uri}{sep}options=-csearch_path%3D{schema}"
+    finally:
+        with psycopg.connect(conninfo, autocommit=True) as conn:
+            conn.execute(f"DROP SCHEMA {schema} CASCADE")
+
+
+def bench_mlflow(tmp: Path, replicates: tuple[int, ...], backends: tuple[str, ...]) -> dict:
+    from slamperf.tracking.store import sqlite_uri
+
+    result: dict[str, Any] = {}
+    for backend in backends:
+        runs = []
+        for reps in replicates:
+            folder = tmp / f"{backend}-{reps}"
+            folder.mkdir()
+            with contextlib.ExitStack() as stack:
+                if backend == "sqlite":
+                    uri = sqlite_uri(folder / "mlflow.db")
+                else:
+                    uri = stack.enter_context(postgres_schema())
+                    if uri is None:
+                        print("no SLAMPERF_TEST_POSTGRES_URI: PostgreSQL skipped", flush=True)
+                        break
+                out = {"runs": 18 * reps, **_fill_store(uri, "scale", reps, folder)}
+                out.update(_read_side(uri, "scale", folder))
+            runs.append(out)
+            print(f"mlflow {backend} {out}", flush=True)
+        if len(runs) < 2:
+            continue
+        n = [r["runs"] for r in runs]
+        result[backend] = {
+            "runs": runs,
+            **{
+                f"exponent_{k}": exponent(n, [r[k] for r in runs])
+                for k in ("write_s", "results_table_s", "figures_s")
+            },  # fmt: skip
+        }
+    return result
+
+
+# ---------------------------------------------------------------- labels
+
+
+def bench_labels() -> dict[str, Any]:
+    from bench_labels import ground_truth, label_all, noisy
+
+    source, gts = ground_truth()
+    runs = []
+    for share in (0.25, 0.5, 1.0):
+        cut = [g[: max(3, int(len(g) * share))] for g in gts]
+        ests = [noisy(g, 100 + i) for i, g in enumerate(cut)]
+        best = float("inf")
+        for _ in range(3):
+            start = time.perf_counter()
+            label_all(cut, ests)
+            best = min(best, time.perf_counter() - start)
+        frames = sum(len(g) for g in cut)
+        runs.append({"frames": frames, "label_s": round(best, 4),
+                     "per_frame_us": round(1e6 * best / frames, 2)})  # fmt: skip
+    return {"data": source, "runs": runs,
+            "exponent": exponent([r["frames"] for r in runs], [r["label_s"] for r in runs])}  # fmt: skip
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--only", default="plan,grid,mlflow,table,labels")
+    parser.add_argument("--grid-sizes", default="18,1000,5000")
+    parser.add_argument("--submit-sizes", help="grid sizes to submit (default: all)")
+    parser.add_argument("--max-array-size", type=int, help="instead of the cluster's")
+    parser.add_argument("--replicates", default="2,6,17", help="x 18 runs per store")
+    parser.add_argument("--stores", default="sqlite,postgres")
+    parser.add_argument("--merge", type=Path, help="add to this earlier scale.json's figures")
+    args = parser.parse_args()
+    only = args.only.split(",")
+    figures: dict[str, Any] = {}
+    if args.merge and args.merge.is_file():
+        figures = json.loads(args.merge.read_text())["figures"]
+    figures["load_at_start"] = os.getloadavg()[0]
+    with tempfile.TemporaryDirectory(prefix="bench-scale-") as tmp_name:
+        tmp = Path(tmp_name)
+        if "table" in only:
+            figures["table"] = bench_table()
+        if "labels" in only:
+            figures["labels"] = bench_labels()
+            print(f"labels: {figures['labels']}", flush=True)
+        if "grid" in only:
+            sizes = tuple(int(s) for s in args.grid_sizes.split(","))
+            submit_sizes = (
+                tuple(int(s) for s in args.submit_sizes.split(",")) if args.submit_sizes else None
+            )
+            figures["grid"] = bench_grid(tmp, sizes, submit_sizes, args.max_array_size)
+            figures["grid"]["max_array_size"] = args.max_array_size or "the cluster's"
+        if "plan" in only:
+            figures["plan"] = bench_plan(tmp)
+            print(f"plan: {figures['plan']}", flush=True)
+        if "mlflow" in only:
+            reps = tuple(int(s) for s in args.replicates.split(","))
+            figures["mlflow"] = bench_mlflow(tmp, reps, tuple(args.stores.split(",")))
+    figures["load_at_end"] = os.getloadavg()[0]
+    figures["target_exponent"] = TARGET_EXPONENT
+    write_result("scale", figures)
+
+
+if __name__ == "__main__":
+    main()
