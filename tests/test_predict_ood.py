@@ -116,3 +116,41 @@ def test_exports_give_the_same_score_and_threshold(
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
     assert np.abs(got_p - want_p).max() <= 1e-5
     assert (loaded.flags(got) == eager.flags(want)).all()
+
+
+def test_evaluate_scores_the_flag_on_frames_of_an_unseen_condition(run: dict) -> None:
+    """The held-out-condition experiment at CI size: the model never saw fog; half of the
+    held-out frames get it (washed out towards white, as synth's fog does at depth), and
+    conditions.csv says which. evaluate's AUROC must be sklearn's on the predictor's scores."""
+    from slamperf.evaluate.evaluate import evaluate_run
+
+    foggy_root = run["dir"] / "foggy"
+    frame = pd.read_csv(run["table"])
+    (foggy_root / "images").mkdir(parents=True)
+    val = frame.split == "val"
+    fog = np.zeros(len(frame))
+    fog[frame.index[val][:4]] = 1.0
+    for side in ("image_0", "image_1"):
+        for i, path in enumerate(frame[side]):
+            image = cv2.imread(path, cv2.IMREAD_GRAYSCALE).astype(float)
+            if fog[i]:
+                image = 0.3 * image + 0.7 * 230
+            new = foggy_root / "images" / Path(path).name
+            cv2.imwrite(str(new), image.round().astype(np.uint8))
+            frame.loc[i, side] = str(new)
+    table = foggy_root / "labels.csv"
+    frame.to_csv(table, index=False)
+    # the images' folder's parent is the "sequence" folder the evaluation looks in
+    conditions = pd.DataFrame({"frame": frame.frame, "fog": fog, "blur": 0.0})
+    conditions.to_csv(foggy_root / "conditions.csv", index=False)
+    record = evaluate_run(run["run"], run["dir"] / "eval-fog", table=table).record
+    eager = Predictor.load(run["run"], InferenceBackend.EAGER)
+    _, scores = eager.score_pairs(_pairs(table, "val"))
+    want = roc_auc_score(fog[val.to_numpy()] > 0, scores)
+    print(f"fog AUROC {want:.3f}; scores {np.round(scores, 2)}")
+    assert record["val.ood.auroc.fog"] == pytest.approx(want, abs=1e-9)
+    assert want >= 0.9  # unseen fog stands out
+    flags = eager.flags(scores)
+    assert record["val.ood.flagged"] == pytest.approx(flags.mean())
+    assert record["val.ood.flagged.fog"] == pytest.approx(flags[:4].mean())
+    assert "val.ood.auroc.blur" not in record  # no blurred frame: nothing to rank

@@ -26,6 +26,13 @@ A classification run also gets its calibration on the same split
 equal-width bins; and ``reliability.png``/``.pdf`` (rows: heads, columns: before and after
 temperature scaling; bars: accuracy per confidence bin, the diagonal: perfect calibration).
 The other metrics are those of the raw softmax (a temperature moves no argmax).
+With the run's out-of-distribution reference (the checkpoint's ``calibration.ood``):
+``{split}.ood.flagged`` (share of frames above the threshold) and, where the held-out
+sequences have ``conditions.csv`` (synthetic ones), per condition ``{split}.ood.auroc.{c}``:
+how well the score ranks frames under condition ``c`` (strength > 0) above frames under no
+condition (sklearn's ``roc_auc_score``; absent when either group is empty) and
+``{split}.ood.flagged.{c}``, the flag's recall on them. The question it answers: does the
+flag find frames of a condition the training never saw (train without fog, test on fog).
 Observers (:class:`slamperf.train.observer.EvaluationObserver`) are told the record and
 files once both are written, as training tells its observers each epoch; in MLflow
 (:meth:`slamperf.tracking.observer.MlflowObserver.on_evaluation`) the same numbers land in
@@ -44,14 +51,24 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
+from sklearn.metrics import roc_auc_score
 from torch.utils.data import Dataset
 
 from slamperf.atomic import write_text
 from slamperf.config import read_yaml
 from slamperf.errors import ConfigError, TrainingError
+from slamperf.label.plots import read_conditions
 from slamperf.train import checkpoint
 from slamperf.train.baselines import HEADS, run_baselines
-from slamperf.train.calibration import ECE_BINS, Reliability, nll, reliability, softmax
+from slamperf.train.calibration import (
+    ECE_BINS,
+    FeatureStats,
+    Reliability,
+    nll,
+    reliability,
+    softmax,
+)
 from slamperf.train.config import Formulation, TrainConfig, parse_train_config
 from slamperf.train.data import Splits, load_splits
 from slamperf.train.model import StereoNet, build_model
@@ -116,9 +133,12 @@ def _targets(ckpt: Mapping[str, Any], K: int, path: Path) -> Targets:
         raise TrainingError(f"{path}: checkpoint has no usable 'targets' entry ({err!r})") from err
 
 
-def _final_model(cfg: TrainConfig, path: Path) -> tuple[StereoNet, Targets, dict[str, float]]:
+def _final_model(
+    cfg: TrainConfig, path: Path
+) -> tuple[StereoNet, Targets, dict[str, float], dict[str, Any]]:
     """The model as training left it after its last epoch (not a mid-epoch checkpoint), its
-    targets and its temperature per head (1.0 where training fitted none)."""
+    targets, its temperature per head (1.0 where training fitted none) and its
+    out-of-distribution reference (empty where training fitted none)."""
     ckpt = checkpoint.load(path, checkpoint.model_identity(cfg))
     if (ckpt.get("epoch"), ckpt.get("step")) != (cfg.epochs, 0):
         raise TrainingError(
@@ -127,9 +147,10 @@ def _final_model(cfg: TrainConfig, path: Path) -> tuple[StereoNet, Targets, dict
         )
     model = build_model(cfg.model.arch, cfg.K, cfg.model.formulation, cfg.model.conv1_init, None)
     model.load_state_dict(ckpt["model"])
-    saved = (ckpt.get("calibration") or {}).get("temperature", {})
+    calibration = ckpt.get("calibration") or {}
+    saved = calibration.get("temperature", {})
     temperature = {head: float(saved.get(head, 1.0)) for head in HEADS}
-    return model, _targets(ckpt, cfg.K, path), temperature
+    return model, _targets(ckpt, cfg.K, path), temperature, dict(calibration.get("ood") or {})
 
 
 def held_out(splits: Splits) -> str:
@@ -210,6 +231,33 @@ def _calibration(
     return metrics, bins
 
 
+def _ood_metrics(
+    frame: pd.DataFrame, scores: np.ndarray, threshold: float, split: str
+) -> dict[str, float]:
+    """Flag rate, and per condition of the sequences' ``conditions.csv`` the AUROC of the
+    score and the flag's recall (module docstring); ``scores[i]`` belongs to row ``i``."""
+    flagged = scores > threshold
+    metrics = {f"{split}.ood.flagged": float(flagged.mean())}
+    parts = []
+    for seq_dir, rows in frame.groupby(frame["image_0"].map(lambda p: str(Path(p).parent.parent))):
+        conditions = read_conditions(Path(seq_dir))
+        if conditions is None:
+            return metrics  # a sequence without conditions: no clean/condition split to score
+        idx = rows.index.to_numpy()
+        parts.append(rows[["frame"]].assign(row=idx).merge(conditions, on="frame", how="left"))
+    strengths = pd.concat(parts).sort_values("row").drop(columns=["frame", "row"]).fillna(0.0)
+    clean = (strengths.to_numpy() <= 0).all(axis=1)
+    for name in strengths.columns:
+        under = strengths[name].to_numpy() > 0
+        if under.any() and clean.any():
+            chosen = under | clean
+            metrics[f"{split}.ood.auroc.{name}"] = float(
+                roc_auc_score(under[chosen], scores[chosen])
+            )
+            metrics[f"{split}.ood.flagged.{name}"] = float(flagged[under].mean())
+    return metrics
+
+
 def _reliability_figure(
     bins: Mapping[str, tuple[Reliability, Reliability]], split: str, stem: Path
 ) -> list[Path]:
@@ -261,16 +309,21 @@ def evaluate_run(
     split = held_out(splits)
     device = device_for(cfg)
     with torch_settings(cfg, device):
-        model, targets, temperature = _final_model(cfg, run_dir / "checkpoint.pt")
+        model, targets, temperature, ood = _final_model(cfg, run_dir / "checkpoint.pt")
         model = model.to(device)
         frame = getattr(splits, split)
         datasets = build_datasets(cfg, splits)  # the run's train.cache when it had one
         metrics, matrices = evaluate_split(model, datasets[split], cfg, targets, device, split)
         bins: dict[str, tuple[Reliability, Reliability]] = {}
         if cfg.model.formulation == Formulation.CLASSIFICATION:
-            logits, _, classes = split_outputs(model, datasets[split], cfg, device)
+            logits, features, classes = split_outputs(model, datasets[split], cfg, device)
             calibrated, bins = _calibration(logits, classes, temperature, split)
             metrics.update(calibrated)
+            if ood:
+                stats = FeatureStats(np.asarray(ood["mean"]), np.asarray(ood["scale"]))
+                scores = stats.score(features)
+                frame_rows = frame.reset_index(drop=True)
+                metrics.update(_ood_metrics(frame_rows, scores, float(ood["threshold"]), split))
     base_metrics, base_matrices, source = _baselines(splits, split, cfg, result, datasets)
     names = sorted({k.split(".")[1] for k in base_metrics})
     record: dict[str, Any] = {
