@@ -484,9 +484,33 @@ def canonical_json(mapping: Mapping[str, Any]) -> str:
         raise ConfigError(f"config cannot be hashed: {err}") from err
 
 
+#: ``train`` keys a stereo model never reads, added after stereo runs were first hashed:
+#: hashed only when ``train.model.input`` is not ``stereo``, so every stereo run (and grid
+#: point) keeps its id (tests/test_workflow.py pins the demo study's)
+LIDAR_ONLY_KEYS = (("model", "input"), ("model", "range_image"), ("lidar_cache",))
+
+
+def _hashed(mapping: Mapping[str, Any]) -> Mapping[str, Any]:
+    """``mapping`` without the :data:`LIDAR_ONLY_KEYS` of a stereo ``train`` section."""
+    train = mapping.get("train")
+    model = train.get("model") if isinstance(train, Mapping) else None
+    if not isinstance(model, Mapping) or model.get("input", "stereo") != "stereo":
+        return mapping
+    section: dict[str, Any] = {**train, "model": dict(model)}  # type: ignore[dict-item]
+    for *parents, key in LIDAR_ONLY_KEYS:
+        node = section
+        for parent in parents:
+            node = node[parent]
+        node.pop(key, None)
+    return {**mapping, "train": section}
+
+
 def config_hash(mapping: Mapping[str, Any]) -> str:
-    """First 16 hex digits of SHA-256 over :func:`canonical_json`: a stable run id."""
-    return hashlib.sha256(canonical_json(mapping).encode()).hexdigest()[:16]
+    """First 16 hex digits of SHA-256 over :func:`canonical_json`: a stable run id.
+
+    A stereo ``train`` section is hashed without the lidar keys (:data:`LIDAR_ONLY_KEYS`).
+    """
+    return hashlib.sha256(canonical_json(_hashed(mapping)).encode()).hexdigest()[:16]
 
 
 def flatten(mapping: Mapping[str, Any], prefix: str = "", *, strict: bool = True) -> dict[str, Any]:

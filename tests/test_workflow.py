@@ -439,11 +439,16 @@ def test_a_bad_value_from_the_command_line_is_blamed_on_it(tmp_path: Path) -> No
 
 
 def _id_before_repeats(point) -> str:
-    """The id as computed before slam.repeats and labels.aggregate existed (demo: K = 5)."""
+    """The id as computed before slam.repeats, labels.aggregate and train.model.input
+    existed (demo: K = 5)."""
     import hashlib
     import json
 
-    hashed = {**point.config, "train": {**point.config["train"], "K": 5}}
+    train = {**point.config["train"], "K": 5}
+    assert train.pop("lidar_cache") is None  # train.model.input and its keys: stereo, unhashed
+    model = train["model"] = dict(train["model"])
+    assert (model.pop("input"), model.pop("range_image")["rows"]) == ("stereo", 64)
+    hashed = {**point.config, "train": train}
     hashed["slam"] = {k: v for k, v in hashed["slam"].items() if k != "repeats"}
     hashed["labels"] = {k: v for k, v in hashed["labels"].items() if k != "aggregate"}
     text = json.dumps(hashed, sort_keys=True, separators=(",", ":"))
@@ -454,9 +459,13 @@ def test_grid_ids_of_existing_studies_are_unchanged() -> None:
     """A point's id still hashes train.K (= labels.classes), as when the train section named
     the class count too, and not slam.repeats / labels.aggregate at their defaults, as before
     those keys existed, so finished runs are found again; train.K itself is refused."""
-    for point in _demo_plan().points:
+    points = _demo_plan().points
+    assert [p.id for p in points] == ["76e5cd367375c0ce", "fb1938da43025021"]
+    for point in points:
         assert point.id == _id_before_repeats(point)
         assert "K" not in point.config["train"]
+    lidar = _demo_plan(lambda c: c["train"].setdefault("model", {}).update(input="lidar"))
+    assert not {p.id for p in lidar.points} & {p.id for p in points}
     with pytest.raises(ConfigError, match=r"train.K: not a key; the class count is labels.classes"):
         _demo_plan(lambda c: c["train"].update(K=5))
 

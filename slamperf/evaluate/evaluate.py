@@ -71,7 +71,7 @@ from slamperf.train.calibration import (
 )
 from slamperf.train.config import Formulation, TrainConfig, parse_train_config
 from slamperf.train.data import Splits, load_splits
-from slamperf.train.model import StereoNet, build_model
+from slamperf.train.model import StereoNet, build_network
 from slamperf.train.observer import EvaluationObserver
 from slamperf.train.targets import Targets
 from slamperf.train.train import build_datasets, device_for, split_outputs, torch_settings
@@ -145,7 +145,7 @@ def _final_model(
             f"{path}: checkpoint is at epoch {ckpt.get('epoch')} step {ckpt.get('step')}; "
             f"expected the end of training (epoch {cfg.epochs} step 0)"
         )
-    model = build_model(cfg.model.arch, cfg.K, cfg.model.formulation, cfg.model.conv1_init, None)
+    model = build_network(cfg.model, cfg.K, None)
     model.load_state_dict(ckpt["model"])
     calibration = ckpt.get("calibration") or {}
     saved = calibration.get("temperature", {})
@@ -185,7 +185,9 @@ def _baselines(
         val=splits.val if split == "val" else empty,
         test=splits.test if split == "test" else empty,
     )
-    metrics, matrices = run_baselines(subset, cfg.K, cfg.seed, datasets)
+    metrics, matrices = run_baselines(
+        subset, cfg.K, cfg.seed, datasets, cfg.model.input, cfg.model.range_image
+    )
     keep = {k: v for k, v in metrics.items() if of_split(k)}
     return keep, {k: v for k, v in matrices.items() if of_split(k)}, "computed"
 
@@ -305,7 +307,7 @@ def evaluate_run(
     if table is not None:
         config = {**config, "train": {**config["train"], "table": str(table)}}
     cfg = parse_train_config(config)
-    splits = load_splits(cfg.table, cfg.K, cfg.fold)
+    splits = load_splits(cfg.table, cfg.K, cfg.fold, cfg.model.input.columns)
     split = held_out(splits)
     device = device_for(cfg)
     with torch_settings(cfg, device):

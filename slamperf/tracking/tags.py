@@ -9,6 +9,7 @@ All slamperf tags are ``slamperf.*``; figures and the results table select runs 
 - ``slamperf.experiment_group``: ``exp1`` | ``exp2`` | ``exp3`` (the paper's experiments).
 - ``slamperf.freeze``: name of the freezing configuration (``frozen`` is Experiment 1's
   baseline); ``slamperf.loss``: ``ce`` | ``emd2``; ``slamperf.split``; ``slamperf.hypothesis``.
+- ``slamperf.input``: ``stereo`` | ``lidar`` | ``stereo+lidar`` (``train.model.input``).
 - ``slamperf.git_commit``, ``slamperf.git_dirty`` (``true``/``false``).
 - ``slamperf.slurm_job_id``, ``slamperf.slurm_array_job_id``, ``slamperf.slurm_array_task_id``,
   ``slamperf.node``.

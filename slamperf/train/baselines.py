@@ -6,7 +6,10 @@
 - ``features``: multinomial logistic regression on hand-engineered image statistics of
   both images: ORB keypoint count, gradient energy (mean squared Sobel magnitude) and
   grey-level histogram entropy (bits), i.e. the texture and contrast that feature-based
-  SLAM depends on.
+  SLAM depends on. A lidar model's ``features`` are those of its range image instead
+  (:func:`scan_features`: valid-pixel share, range mean, spread and 90th percentile, and
+  two degeneracy ratios of the surface normals, the geometry ICP-style lidar odometry needs);
+  a ``stereo+lidar`` model's are both sets side by side.
 
 All are fitted on the training split only and evaluated on every split with the same
 metric functions as the network; names follow ``baseline.{name}.{split}.{head}.{metric}``.
@@ -27,6 +30,9 @@ from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 from tqdm import tqdm
 
+from slamperf.cache.range_image import RangeImageParams
+from slamperf.errors import TrainingError
+from slamperf.train.config import InputKind
 from slamperf.train.data import Splits
 from slamperf.train.metrics import class_metrics
 
@@ -46,6 +52,85 @@ def image_features(image: np.ndarray, orb: cv2.ORB) -> tuple[float, float, float
     nonzero = hist[hist > 0]
     entropy = float(-(nonzero * np.log2(nonzero)).sum())
     return float(count), energy, entropy
+
+
+LIDAR_FEATURE_NAMES = (
+    "valid_share",
+    "range_mean",
+    "range_std",
+    "range_p90",
+    "normal_min_ratio",
+    "normal_mid_ratio",
+)
+
+
+def scan_features(image: np.ndarray, fov_up: float, fov_down: float) -> np.ndarray:
+    """Range image (3, rows, cols) -> the :data:`LIDAR_FEATURE_NAMES` values, (6,) float64.
+
+    The pixels become points at their centres' elevation and azimuth (the projection of
+    :mod:`slamperf.cache.range_image`); each 2x2 block of valid pixels gives a surface
+    normal (cross product of its two edges). The eigenvalues l1 <= l2 <= l3 of the normals'
+    scatter matrix say which directions the surfaces constrain: in a corridor or on an
+    open field, where scan matching slides, l1 / l3 (and on an open field l2 / l3) drop
+    towards 0; in a cluttered street they approach 1/3 each.
+    """
+    rng, valid = image[0].astype(np.float64), image[2] > 0
+    rows, cols = rng.shape
+    ranges = rng[valid]
+    if ranges.size == 0:
+        return np.zeros(len(LIDAR_FEATURE_NAMES))
+    elev = np.radians(fov_up - (np.arange(rows) + 0.5) * (fov_up - fov_down) / rows)[:, None]
+    az = np.pi * (1.0 - 2.0 * (np.arange(cols) + 0.5) / cols)[None, :]
+    xyz = np.stack([np.cos(elev) * np.cos(az), np.cos(elev) * np.sin(az),
+                    np.sin(elev) * np.ones_like(az)]) * rng  # fmt: skip
+    du = xyz[:, :-1, 1:] - xyz[:, :-1, :-1]
+    dv = xyz[:, 1:, :-1] - xyz[:, :-1, :-1]
+    block = valid[:-1, :-1] & valid[:-1, 1:] & valid[1:, :-1]
+    normals = np.cross(du, dv, axis=0)[:, block].T
+    length = np.linalg.norm(normals, axis=1)
+    normals = normals[length > 0] / length[length > 0, None]
+    if len(normals) < 3:
+        ratios = [0.0, 0.0]
+    else:
+        eig = np.linalg.eigvalsh(normals.T @ normals / len(normals))
+        ratios = [eig[0] / eig[2], eig[1] / eig[2]] if eig[2] > 0 else [0.0, 0.0]
+    return np.array([valid.mean(), ranges.mean(), ranges.std(), np.percentile(ranges, 90), *ratios])
+
+
+def lidar_features(scans: PairSource, fov_up: float, fov_down: float) -> np.ndarray:
+    """:func:`scan_features` of each item's range image -> (N, 6) float64."""
+    out = np.empty((len(scans), len(LIDAR_FEATURE_NAMES)))
+    for i in tqdm(range(len(scans)), desc="features"):
+        out[i] = scan_features(np.asarray(scans[i][0]), fov_up, fov_down)
+    return out
+
+
+class _Part:
+    """Item ``i`` of a fused Dataset as one of its two inputs (0: pair, 1: range image)."""
+
+    def __init__(self, dataset: PairSource, part: int) -> None:
+        self.dataset, self.part = dataset, part
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, index: int) -> tuple:
+        return (self.dataset[index][0][self.part],)
+
+
+def input_features(
+    dataset: PairSource, kind: InputKind, projection: RangeImageParams | None
+) -> np.ndarray:
+    """The ``features`` baseline's inputs for a model reading ``kind``; ``projection``: the
+    range image's parameters (a lidar input needs them to place its pixels in 3-D)."""
+    if kind == InputKind.STEREO:
+        return pair_features(dataset)
+    if projection is None:
+        raise TrainingError(f"lidar features of a {kind.value} model need model.range_image")
+    fov = (projection.fov_up, projection.fov_down)
+    if kind == InputKind.LIDAR:
+        return lidar_features(dataset, *fov)
+    return np.hstack([pair_features(_Part(dataset, 0)), lidar_features(_Part(dataset, 1), *fov)])
 
 
 class PairSource(Protocol):
@@ -98,13 +183,19 @@ def _features_model(
 
 
 def run_baselines(
-    splits: Splits, K: int, seed: int, pairs: Mapping[str, PairSource]
+    splits: Splits,
+    K: int,
+    seed: int,
+    pairs: Mapping[str, PairSource],
+    kind: InputKind = InputKind.STEREO,
+    projection: RangeImageParams | None = None,
 ) -> tuple[dict[str, float], dict[str, list[list[float]]]]:
     """Fit every baseline on ``splits.train``; metrics and matrices on every non-empty split.
 
-    ``pairs``: split name -> the Dataset of that split's rows (same order as ``splits``).
+    ``pairs``: split name -> the Dataset of that split's rows (same order as ``splits``),
+    whose items hold the ``kind`` input; ``projection``: its range image's parameters.
     """
-    features = {name: pair_features(pairs[name]) for name, _ in splits.items()}
+    features = {name: input_features(pairs[name], kind, projection) for name, _ in splits.items()}
     metrics: dict[str, float] = {}
     matrices: dict[str, list[list[float]]] = {}
     for h, head in enumerate(HEADS):

@@ -27,7 +27,9 @@ from slamperf.errors import TrainingError
 from slamperf.train.config import TrainConfig
 from slamperf.train.state import Run, TrainState
 
-IDENTITY_KEYS = ("arch", "K", "formulation", "input_size")
+IDENTITY_KEYS = ("arch", "K", "formulation", "input_size", "input", "range_image")
+#: what a checkpoint written before a key existed had (every model was stereo then)
+IDENTITY_BEFORE = {"input": "stereo", "range_image": None}
 
 
 def model_identity(cfg: TrainConfig) -> dict[str, Any]:
@@ -38,6 +40,9 @@ def model_identity(cfg: TrainConfig) -> dict[str, Any]:
         "K": cfg.K,
         "formulation": m.formulation.value,
         "input_size": list(m.input_size),
+        "input": m.input.value,
+        # rows x cols of the range image, for a model that reads one
+        "range_image": list(m.range_image.size) if m.input.lidar and m.range_image else None,
     }
 
 
@@ -75,7 +80,8 @@ def load(path: Path, identity: Mapping[str, Any]) -> dict[str, Any]:
     if not isinstance(ckpt, dict) or "identity" not in ckpt:
         raise TrainingError(f"{path}: not a slamperf training checkpoint")
     for key in IDENTITY_KEYS:
-        theirs, ours = ckpt["identity"].get(key), identity[key]
+        theirs = ckpt["identity"].get(key, IDENTITY_BEFORE.get(key))
+        ours = identity.get(key, IDENTITY_BEFORE.get(key))
         if theirs != ours:
             raise TrainingError(
                 f"{path}: checkpoint has {key}={theirs!r} but the config asks for {ours!r}; "

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from slamperf.cache.range_image import RangeImageParams
 from slamperf.config import load_study
 from slamperf.errors import ConfigError
 
@@ -22,6 +23,27 @@ from slamperf.errors import ConfigError
 class Arch(enum.StrEnum):
     ALEXNET = "alexnet"
     RESNET18 = "resnet18"
+
+
+class InputKind(enum.StrEnum):
+    """What the network sees (``train.model.input``; MLflow tag ``slamperf.input``)."""
+
+    STEREO = "stereo"
+    LIDAR = "lidar"
+    FUSED = "stereo+lidar"
+
+    @property
+    def stereo(self) -> bool:
+        return self in (InputKind.STEREO, InputKind.FUSED)
+
+    @property
+    def lidar(self) -> bool:
+        return self in (InputKind.LIDAR, InputKind.FUSED)
+
+    @property
+    def columns(self) -> tuple[str, ...]:
+        """The label-table columns of the source files this input reads."""
+        return ("image_0", "image_1") * self.stereo + ("velodyne",) * self.lidar
 
 
 class Formulation(enum.StrEnum):
@@ -65,7 +87,9 @@ class ModelConfig:
     pretrained: bool
     weights: Path | None
     conv1_init: Conv1Init
-    input_size: tuple[int, int]  # (height, width) in pixels
+    input_size: tuple[int, int]  # (height, width) in pixels of the stereo images
+    input: InputKind = InputKind.STEREO
+    range_image: RangeImageParams | None = None  # the lidar input's projection
 
 
 @dataclass(frozen=True)
@@ -108,6 +132,7 @@ class AugmentConfig:
 class TrainConfig:
     table: Path
     cache: Path | None  # preprocessing cache directory; None: decode PNGs per item
+    lidar_cache: Path | None  # lidar cache directory; None: project the scans per item
     K: int
     fold: int | None
     model: ModelConfig
@@ -136,7 +161,11 @@ def resolve_section(config: Mapping[str, Any]) -> dict[str, Any]:
     """
     section = config.get("train", config)
     if isinstance(section, Mapping):  # a Path is fine too
-        paths = {k: str(section[k]) for k in ("table", "cache") if section.get(k) is not None}
+        paths = {
+            k: str(section[k])
+            for k in ("table", "cache", "lidar_cache")
+            if section.get(k) is not None
+        }
         section = {**section, **paths}
     if section is None:
         section = {}
@@ -161,6 +190,12 @@ def resolve_section(config: Mapping[str, Any]) -> dict[str, Any]:
             "train.model.conv1_init: 'pretrained' needs model.pretrained: true "
             "(conv1 is built from the pretrained RGB filters)"
         )
+    aug = resolved["augment"]
+    if resolved["model"]["input"] == InputKind.LIDAR and any(aug.values()):
+        raise ConfigError(
+            "train.augment: photometric changes of the stereo images; model.input 'lidar' "
+            "has none (set every augment key to 0 / false)"
+        )
     return resolved
 
 
@@ -181,6 +216,7 @@ def parse_train_config(config: Mapping[str, Any]) -> TrainConfig:
     return TrainConfig(
         table=Path(r["table"]),
         cache=Path(r["cache"]) if r["cache"] else None,
+        lidar_cache=Path(r["lidar_cache"]) if r["lidar_cache"] else None,
         K=class_count(config),
         fold=r["fold"],
         model=ModelConfig(
@@ -190,6 +226,8 @@ def parse_train_config(config: Mapping[str, Any]) -> TrainConfig:
             weights=Path(m["weights"]) if m["weights"] else None,
             conv1_init=Conv1Init(m["conv1_init"]),
             input_size=(int(m["input_size"][0]), int(m["input_size"][1])),
+            input=InputKind(m["input"]),
+            range_image=RangeImageParams.from_config(m["range_image"]),
         ),
         loss=LossConfig(
             kind=LossKind(loss["kind"]),

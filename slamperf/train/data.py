@@ -19,8 +19,9 @@ import pandas as pd
 import torch
 from torch.utils.data import Dataset
 
+from slamperf.cache.range_image import RangeImageParams, project_scan
 from slamperf.errors import DatasetError
-from slamperf.label.table import read_rows, read_sidecar, require_stereo
+from slamperf.label.table import read_rows, read_sidecar, require_sensor
 
 NAMED_SPLITS = ("train", "val", "test")
 UNUSED_SPLITS = ("guard",)  # block splits: frames too close to validation to train on
@@ -59,15 +60,21 @@ def _check_errors(path: Path, table: pd.DataFrame) -> None:
             )
 
 
-def _check_images(path: Path, table: pd.DataFrame) -> None:
-    require_stereo(table, path, "the stereo model")
-    for column in ("image_0", "image_1"):
+def _check_sources(path: Path, table: pd.DataFrame, columns: Sequence[str]) -> None:
+    """Every row has an existing file in each of ``columns`` (the model input's sensors)."""
+    if "velodyne" in columns:
+        require_sensor(table, path, ["velodyne"], "a lidar model")
+    if "image_0" in columns:
+        require_sensor(table, path, ["image_0", "image_1"], "the stereo model")
+    for column in columns:
         exists = np.fromiter((os.path.isfile(p) for p in table[column]), bool, len(table))
         if not exists.all():
             rows = np.flatnonzero(~exists)
+            what = "scan" if column == "velodyne" else "image"
             raise DatasetError(
-                f"{path}: row {int(rows[0])}, column {column}: image {table[column].iloc[rows[0]]!r} "
-                f"does not exist; {len(rows)} missing in {column} (absolute paths expected)"
+                f"{path}: row {int(rows[0])}, column {column}: {what} "
+                f"{table[column].iloc[rows[0]]!r} does not exist; {len(rows)} missing in "
+                f"{column} (absolute paths expected)"
             )
 
 
@@ -107,10 +114,13 @@ def _fold_classes(path: Path, table: pd.DataFrame, fold: int) -> pd.DataFrame:
     return table.assign(**{ours: table[theirs] for ours, theirs in columns.items()})
 
 
-def load_splits(path: Path, K: int, fold: int | None = None) -> Splits:
+def load_splits(
+    path: Path, K: int, fold: int | None = None, columns: Sequence[str] = ("image_0", "image_1")
+) -> Splits:
     """Read and check the table; split by name, or by fold number when ``fold`` is given.
 
     For a fold, every row takes that fold's classes (edges fitted on its training part).
+    ``columns``: the source files the model reads (``InputKind.columns``), checked to exist.
     """
     _check_sidecar(path, K)
     table = read_rows(path)
@@ -119,7 +129,7 @@ def load_splits(path: Path, K: int, fold: int | None = None) -> Splits:
         table = _fold_classes(path, table, fold)
     _check_classes(path, table, K)
     _check_errors(path, table)
-    _check_images(path, table)
+    _check_sources(path, table, columns)
     table = table[~table["split"].isin(UNUSED_SPLITS)]
     split = table["split"]
     if fold is None:
@@ -175,3 +185,38 @@ class StereoDataset(Dataset):
     def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         pair = torch.from_numpy(load_pair(self.left[index], self.right[index], self.size))
         return pair, self.classes[index], self.errors[index]
+
+
+class LidarDataset(Dataset):
+    """Item i: ``(range image (3, rows, cols) float32, classes, errors)``, projected from the
+    row's ``velodyne`` scan on every read (``train.lidar_cache`` does it once instead)."""
+
+    def __init__(self, frame: pd.DataFrame, projection: RangeImageParams) -> None:
+        self.scans: Sequence[str] = frame["velodyne"].tolist()
+        self.classes = torch.tensor(frame[["class_t", "class_r"]].to_numpy(np.int64))
+        self.errors = torch.tensor(frame[["rpe_t", "rpe_r"]].to_numpy(np.float32))
+        self.projection = projection
+
+    def __len__(self) -> int:
+        return len(self.scans)
+
+    def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        image = torch.from_numpy(project_scan(self.scans[index], self.projection))
+        return image, self.classes[index], self.errors[index]
+
+
+class FusedDataset(Dataset):
+    """Item i: ``((pair, range image), classes, errors)`` from a stereo and a lidar Dataset
+    of the same rows (a ``stereo+lidar`` model's two inputs)."""
+
+    def __init__(self, stereo: Dataset, lidar: Dataset) -> None:
+        self.stereo, self.lidar = stereo, lidar
+
+    def __len__(self) -> int:
+        return len(self.stereo)  # type: ignore[arg-type]
+
+    def __getitem__(
+        self, index: int
+    ) -> tuple[tuple[torch.Tensor, torch.Tensor], torch.Tensor, torch.Tensor]:
+        pair, classes, errors = self.stereo[index]
+        return (pair, self.lidar[index][0]), classes, errors

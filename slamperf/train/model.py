@@ -18,6 +18,17 @@ as many pixels as the classic 224x224 and leaves AlexNet a 3x12 conv5 map (64x20
 which suits fine-tuning ImageNet filters on a GPU when latency does not matter; adaptive
 pooling turns either into the 6x6 the classifier expects.
 
+Lidar (``train.model.input: lidar``, :class:`LidarNet`): the scan's range image
+``(B, 3, rows, cols)`` float32 (range in metres, reflectance, valid mask; see
+:mod:`slamperf.cache.range_image`) through the same backbone, its first conv taking those 3
+channels (always randomly initialised: no ImageNet filter fits a range image). The model
+scales the range as ``log1p(r) / log1p(max_range)`` (near structure keeps its resolution),
+so every channel is in [0, 1] and an empty pixel is 0. A range image wraps around in azimuth: every
+convolution pads its width circularly (:class:`AzimuthConv`; its height with zeros), so the
+first and last columns are neighbours and a wide image (64x1024) is read without squashing.
+``stereo+lidar`` (:class:`FusedNet`): both backbones side by side, their features
+concatenated into the two heads (late fusion); ``forward(pair, image)``.
+
 Backbones are registered in :data:`BACKBONES` (name -> :class:`Backbone`). Each names the
 parameter groups that freezing schedules and per-group learning rates refer to:
 ``new`` (the modified conv1 and the heads), ``fc_last``/``fc_rest`` (pretrained classifier
@@ -35,7 +46,7 @@ import torchvision
 from torch import nn
 
 from slamperf.errors import TrainingError
-from slamperf.train.config import Arch, Conv1Init, Formulation
+from slamperf.train.config import Arch, Conv1Init, Formulation, InputKind, ModelConfig
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -63,8 +74,9 @@ class Backbone(Protocol):
     def build(self) -> nn.Module:
         """The torchvision model with ImageNet's layout (so pretrained state dicts load)."""
 
-    def adapt(self, net: nn.Module, conv1_from_rgb: bool) -> int:
-        """Swap conv1 for a 6-channel one and drop the 1000-way layer; return feature width."""
+    def adapt(self, net: nn.Module, conv1_from_rgb: bool, channels: int = 6) -> int:
+        """Swap conv1 for a ``channels``-channel one (6: a stereo pair's two RGB copies) and
+        drop the 1000-way layer; return the feature width."""
 
     def groups(self) -> Mapping[str, Group]:
         """Parameter-name prefix (within the backbone) -> group; conv1 is always ``new``."""
@@ -93,14 +105,17 @@ def _init_head(head: nn.Linear) -> None:
     nn.init.zeros_(head.bias)
 
 
-def _six_channel(conv: nn.Conv2d, from_rgb: bool) -> nn.Conv2d:
-    """A copy of ``conv`` taking 6 channels; optionally its RGB filters on both images, halved.
+def _first_conv(conv: nn.Conv2d, from_rgb: bool, channels: int = 6) -> nn.Conv2d:
+    """A copy of ``conv`` taking ``channels`` channels; optionally (6 channels only) its RGB
+    filters on both images, halved.
 
     Halving keeps the response to a stereo pair of identical images equal to the original
     filter's response to one image, so the pretrained activations' scale is kept.
     """
+    if from_rgb and channels != 6:
+        raise TrainingError(f"conv1 from RGB filters needs 6 input channels, not {channels}")
     new = nn.Conv2d(
-        6,
+        channels,
         conv.out_channels,
         kernel_size=conv.kernel_size,
         stride=conv.stride,
@@ -122,8 +137,8 @@ class AlexNetBackbone:
     def build(self) -> nn.Module:
         return torchvision.models.alexnet(weights=None)
 
-    def adapt(self, net: nn.Module, conv1_from_rgb: bool) -> int:
-        net.features[0] = _six_channel(net.features[0], conv1_from_rgb)
+    def adapt(self, net: nn.Module, conv1_from_rgb: bool, channels: int = 6) -> int:
+        net.features[0] = _first_conv(net.features[0], conv1_from_rgb, channels)
         width = net.classifier[6].in_features
         net.classifier[6] = nn.Identity()
         return width
@@ -148,8 +163,8 @@ class ResNet18Backbone:
     def build(self) -> nn.Module:
         return torchvision.models.resnet18(weights=None)
 
-    def adapt(self, net: nn.Module, conv1_from_rgb: bool) -> int:
-        net.conv1 = _six_channel(net.conv1, conv1_from_rgb)
+    def adapt(self, net: nn.Module, conv1_from_rgb: bool, channels: int = 6) -> int:
+        net.conv1 = _first_conv(net.conv1, conv1_from_rgb, channels)
         width = net.fc.in_features
         net.fc = nn.Identity()
         return width
@@ -169,6 +184,52 @@ BACKBONES: dict[Arch, Backbone] = {
     Arch.ALEXNET: AlexNetBackbone(),
     Arch.RESNET18: ResNet18Backbone(),
 }
+
+
+class AzimuthConv(nn.Module):
+    """``conv`` with its width padded circularly (azimuth wraps) and its height with zeros.
+
+    Slices and a concatenation rather than ``F.pad(mode="circular")``: the same arithmetic,
+    and every exporter (TorchScript, ONNX) takes it.
+    """
+
+    def __init__(self, conv: nn.Conv2d) -> None:
+        super().__init__()
+        pad_h, self.pad_w = conv.padding  # type: ignore[misc]
+        conv.padding = (pad_h, 0)
+        self.conv = conv
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        p = self.pad_w
+        if p:
+            x = torch.cat([x[..., -p:], x, x[..., :p]], dim=-1)
+        return self.conv(x)
+
+
+def _circular_in_azimuth(net: nn.Module) -> None:
+    """Wrap every convolution of ``net`` that pads its width in :class:`AzimuthConv`.
+
+    Parameter names gain ``.conv`` (``features.3.conv.weight``), so the backbones' group
+    prefixes still match.
+    """
+    for name, child in list(net.named_children()):
+        if isinstance(child, nn.Conv2d) and child.padding[1]:  # type: ignore[index]
+            setattr(net, name, AzimuthConv(child))
+        else:
+            _circular_in_azimuth(child)
+
+
+def _stereo_input(pair: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
+    """(B, 2, H, W) grey in [0, 255] -> (B, 6, H, W) ImageNet-normalised, L L L R R R."""
+    x = pair.to(mean.dtype).repeat_interleave(3, dim=1)
+    return (x - mean) / std
+
+
+def _lidar_input(image: torch.Tensor, log_max: float) -> torch.Tensor:
+    """(B, 3, rows, cols) range (m), reflectance, valid -> each channel in [0, 1], and 0 in
+    every channel where no point landed (an empty pixel adds nothing to a convolution)."""
+    image = image.float()
+    return torch.cat([torch.log1p(image[:, :1]) / log_max, image[:, 1:]], dim=1)
 
 
 class StereoNet(nn.Module):
@@ -195,13 +256,16 @@ class StereoNet(nn.Module):
 
     def features(self, pair: torch.Tensor) -> torch.Tensor:
         """pair: (B, 2, H, W) grey in [0, 255] -> (B, width) penultimate features."""
-        x = pair.to(self.mean.dtype).repeat_interleave(3, dim=1)  # (B, 6, H, W): L L L R R R
-        x = (x - self.mean) / self.std
-        return self.backbone(x)
+        return self.backbone(_stereo_input(pair, self.mean, self.std))
 
     def heads(self, features: torch.Tensor) -> torch.Tensor:
         """(B, width) features -> (B, 2, outputs)."""
         return torch.stack([self.head_t(features), self.head_r(features)], dim=1)
+
+    #: the input the network reads (export and the predictor dispatch on it)
+    input_kind = InputKind.STEREO
+    #: module attributes holding a backbone (parameter-name prefixes)
+    branches: tuple[str, ...] = ("backbone",)
 
     def forward(self, pair: torch.Tensor) -> torch.Tensor:
         """pair: (B, 2, H, W) grey in [0, 255] -> (B, 2, outputs)."""
@@ -211,11 +275,78 @@ class StereoNet(nn.Module):
         """Group of the parameter called ``name`` in ``self.named_parameters()``."""
         if name.startswith(("head_t.", "head_r.")):
             return Group.NEW
-        inner = name.removeprefix("backbone.")
-        for prefix, group in BACKBONES[self.arch].groups().items():
-            if inner.startswith(prefix):
-                return group
+        branch, _, inner = name.partition(".")
+        if branch in self.branches:
+            for prefix, group in BACKBONES[self.arch].groups().items():
+                if inner.startswith(prefix):
+                    return group
         raise TrainingError(f"parameter {name!r} of {self.arch} belongs to no group (a bug)")
+
+
+class LidarNet(StereoNet):
+    """Backbone on the range image + two heads; see the module docstring."""
+
+    input_kind = InputKind.LIDAR
+
+    def __init__(
+        self, arch: Arch, backbone: nn.Module, width: int, outputs: int, max_range: float
+    ) -> None:
+        super().__init__(arch, backbone, width, outputs)
+        self.log_max = float(torch.log1p(torch.tensor(max_range)))
+
+    def features(self, image: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        """image: (B, 3, rows, cols) range image -> (B, width) penultimate features."""
+        return self.backbone(_lidar_input(image, self.log_max))
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        """image: (B, 3, rows, cols) range image -> (B, 2, outputs)."""
+        return self.heads(self.features(image))
+
+
+class FusedNet(StereoNet):
+    """A stereo and a lidar backbone, features concatenated into the two heads."""
+
+    input_kind = InputKind.FUSED
+    branches = ("backbone", "lidar_backbone")
+
+    def __init__(
+        self,
+        arch: Arch,
+        backbone: nn.Module,
+        lidar_backbone: nn.Module,
+        width: int,
+        outputs: int,
+        max_range: float,
+    ) -> None:
+        super().__init__(arch, backbone, 2 * width, outputs)
+        self.lidar_backbone = lidar_backbone
+        self.log_max = float(torch.log1p(torch.tensor(max_range)))
+
+    def features(self, pair: torch.Tensor, image: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        """pair (B, 2, H, W) grey, image (B, 3, rows, cols) -> (B, 2 * width): both branches'
+        penultimate features, stereo first."""
+        stereo = self.backbone(_stereo_input(pair, self.mean, self.std))
+        lidar = self.lidar_backbone(_lidar_input(image, self.log_max))
+        return torch.cat([stereo, lidar], dim=1)
+
+    def forward(self, pair: torch.Tensor, image: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        """pair (B, 2, H, W) grey, image (B, 3, rows, cols) range image -> (B, 2, outputs)."""
+        return self.heads(self.features(pair, image))
+
+
+def _backbone(arch: Arch, pretrained_state: Mapping[str, torch.Tensor] | None) -> nn.Module:
+    """The torchvision model, ImageNet weights loaded (else He-initialised)."""
+    net = BACKBONES[arch].build()
+    if pretrained_state is None:
+        net.apply(init_layer)
+    else:
+        try:
+            net.load_state_dict(pretrained_state)
+        except RuntimeError as err:
+            raise TrainingError(
+                f"pretrained weights do not fit torchvision's {arch}: {str(err).splitlines()[0]}"
+            ) from err
+    return net
 
 
 def build_model(
@@ -229,20 +360,41 @@ def build_model(
 
     Uses the global torch RNG for the random initialisation, so seed it first.
     """
-    spec = BACKBONES[arch]
-    net = spec.build()
-    if pretrained_state is None:
-        net.apply(init_layer)
-    else:
-        try:
-            net.load_state_dict(pretrained_state)
-        except RuntimeError as err:
-            raise TrainingError(
-                f"pretrained weights do not fit torchvision's {arch}: {str(err).splitlines()[0]}"
-            ) from err
+    spec, net = BACKBONES[arch], _backbone(arch, pretrained_state)
     from_rgb = conv1_init == Conv1Init.PRETRAINED
     if from_rgb and pretrained_state is None:
         raise TrainingError("conv1_init 'pretrained' needs pretrained weights")
     width = spec.adapt(net, from_rgb)
     outputs = K if formulation == Formulation.CLASSIFICATION else 1
     return StereoNet(arch, net, width, outputs)
+
+
+def _lidar_backbone(
+    arch: Arch, pretrained_state: Mapping[str, torch.Tensor] | None
+) -> tuple[nn.Module, int]:
+    """A backbone whose conv1 takes the range image's channels, padded circularly in width."""
+    net = _backbone(arch, pretrained_state)
+    width = BACKBONES[arch].adapt(net, False, channels=3)
+    _circular_in_azimuth(net)
+    return net, width
+
+
+def build_network(
+    model: ModelConfig, K: int, pretrained_state: Mapping[str, torch.Tensor] | None
+) -> StereoNet:
+    """The network ``train.model.input`` asks for (stereo, lidar or both); seed torch first.
+
+    The lidar branch's conv1 is random whatever ``conv1_init`` says (it sees no RGB); its
+    other layers take ``pretrained_state`` like the stereo backbone.
+    """
+    outputs = K if model.formulation == Formulation.CLASSIFICATION else 1
+    stereo = build_model(model.arch, K, model.formulation, model.conv1_init, pretrained_state)
+    if model.input == InputKind.STEREO:
+        return stereo
+    if model.range_image is None:
+        raise TrainingError(f"model.input {model.input.value!r} needs model.range_image")
+    lidar, width = _lidar_backbone(model.arch, pretrained_state)
+    max_range = model.range_image.max_range
+    if model.input == InputKind.LIDAR:
+        return LidarNet(model.arch, lidar, width, outputs, max_range)
+    return FusedNet(model.arch, stereo.backbone, lidar, width, outputs, max_range)

@@ -50,7 +50,7 @@ def profile_training(
     if steps < 1 or warmup < 0:
         raise TrainingError(f"--profile-steps {steps}: expected >= 1 (warm-up {warmup} >= 0)")
     cfg = parse_train_config(config)
-    splits = load_splits(cfg.table, cfg.K, cfg.fold)
+    splits = load_splits(cfg.table, cfg.K, cfg.fold, cfg.model.input.columns)
     datasets = build_datasets(cfg, splits)
     device = device_for(cfg)
     pretrained = pretrained_state(cfg)

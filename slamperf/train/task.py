@@ -70,6 +70,7 @@ def run_tags(row: ManifestRow, config: Mapping[str, Any]) -> dict[str, str]:
     derived = (
         ("freeze", "train.freeze.schedule"),
         ("loss", "train.loss.kind"),
+        ("input", "train.model.input"),
         ("split", "labels.split.kind"),
     )
     for tag, key in derived:

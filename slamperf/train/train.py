@@ -49,13 +49,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
 import torch
 import yaml
 from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
 from slamperf.atomic import write_text
-from slamperf.cache.dataset import CachedStereoDataset
+from slamperf.cache.dataset import CachedLidarDataset, CachedStereoDataset
 from slamperf.errors import DatasetError, TrainingError
 from slamperf.train import checkpoint, freezing, weights
 from slamperf.train.augment import augment
@@ -67,12 +68,12 @@ from slamperf.train.calibration import (
     nll,
     ood_threshold,
 )
-from slamperf.train.config import Device, Formulation, TrainConfig, parse_train_config
-from slamperf.train.data import Splits, StereoDataset, load_splits
+from slamperf.train.config import Device, Formulation, InputKind, TrainConfig, parse_train_config
+from slamperf.train.data import FusedDataset, LidarDataset, Splits, StereoDataset, load_splits
 from slamperf.train.feed import STOP_SIGNALS, EpochBatches, Feed, StepMeter, seed_for
 from slamperf.train.losses import total_loss
 from slamperf.train.metrics import class_metrics
-from slamperf.train.model import StereoNet, build_model
+from slamperf.train.model import StereoNet, build_network
 from slamperf.train.observer import TrainingObserver
 from slamperf.train.optim import build_optimizer, build_scheduler
 from slamperf.train.state import CHECKPOINT, Run, TrainState, clock
@@ -127,26 +128,59 @@ def device_for(cfg: TrainConfig) -> torch.device:
     return torch.device(cfg.device.value)
 
 
-def build_datasets(cfg: TrainConfig, splits: Splits) -> dict[str, Dataset]:
-    """Split name -> Dataset of (uint8 pair, classes, errors): from ``cfg.cache`` when set.
-
-    A cache is checked, never rebuilt here: parameters (model.input_size, the resize filter),
-    array length on disk, each row's frame and image paths, source files unchanged since
-    caching. Rebuilding belongs to ``slamperf cache build`` (its own stage), because the
-    array tasks of a grid share one cache and must not write it concurrently.
-    """
+def _stereo_dataset(cfg: TrainConfig, name: str, frame: pd.DataFrame) -> Dataset:
     if cfg.cache is None:
-        return {name: StereoDataset(frame, cfg.model.input_size) for name, frame in splits.items()}
+        return StereoDataset(frame, cfg.model.input_size)
+    try:
+        return CachedStereoDataset(frame, cfg.cache, cfg.model.input_size, cfg.K)
+    except DatasetError as err:
+        raise TrainingError(
+            f"train.cache {cfg.cache} does not fit table {cfg.table} ({name} split) at "
+            f"model.input_size {list(cfg.model.input_size)}: {err}"
+        ) from err
+
+
+def _lidar_dataset(cfg: TrainConfig, name: str, frame: pd.DataFrame) -> Dataset:
+    projection = cfg.model.range_image
+    assert projection is not None  # parse_train_config always sets it
+    if cfg.lidar_cache is None:
+        return LidarDataset(frame, projection)
+    try:
+        return CachedLidarDataset(frame, cfg.lidar_cache, projection, cfg.K)
+    except DatasetError as err:
+        raise TrainingError(
+            f"train.lidar_cache {cfg.lidar_cache} does not fit table {cfg.table} ({name} "
+            f"split) at model.range_image {projection.rows}x{projection.cols}: {err}"
+        ) from err
+
+
+def build_datasets(cfg: TrainConfig, splits: Splits) -> dict[str, Dataset]:
+    """Split name -> Dataset of (input, classes, errors) for ``train.model.input``: the uint8
+    pair, the float32 range image, or both as a tuple; from the caches when set.
+
+    A cache is checked, never rebuilt here: parameters (model.input_size, the resize filter;
+    model.range_image), array length on disk, each row's frame and source paths, source files
+    unchanged since caching. Rebuilding belongs to ``slamperf cache build`` (its own stage),
+    because the array tasks of a grid share one cache and must not write it concurrently.
+    """
+    kind = cfg.model.input
     out: dict[str, Dataset] = {}
     for name, frame in splits.items():
-        try:
-            out[name] = CachedStereoDataset(frame, cfg.cache, cfg.model.input_size, cfg.K)
-        except DatasetError as err:
-            raise TrainingError(
-                f"train.cache {cfg.cache} does not fit table {cfg.table} ({name} split) at "
-                f"model.input_size {list(cfg.model.input_size)}: {err}"
-            ) from err
+        if kind == InputKind.STEREO:
+            out[name] = _stereo_dataset(cfg, name, frame)
+        elif kind == InputKind.LIDAR:
+            out[name] = _lidar_dataset(cfg, name, frame)
+        else:
+            stereo, lidar = _stereo_dataset(cfg, name, frame), _lidar_dataset(cfg, name, frame)
+            out[name] = FusedDataset(stereo, lidar)
     return out
+
+
+def model_inputs(feed: Feed, x: torch.Tensor | Sequence[torch.Tensor]) -> tuple[torch.Tensor, ...]:
+    """A loader batch's input (a tensor, or a fused model's pair and range image) on the
+    device as float32: the model's positional arguments."""
+    parts = (x,) if isinstance(x, torch.Tensor) else tuple(x)
+    return tuple(feed.batch(part) for part in parts)
 
 
 def train_one_epoch(
@@ -172,27 +206,27 @@ def train_one_epoch(
     )
     if meter is not None:
         meter.begin()
-    for step, (pair, classes, errors) in enumerate(bar, start=state.step):
-        pair = feed.batch(pair)
+    for step, (x, classes, errors) in enumerate(bar, start=state.step):
+        inputs = model_inputs(feed, x)
         target = feed.to(run.targets.target(classes, errors))
         if meter is not None:
             meter.data_ready()
-        if cfg.augment.enabled:
+        if cfg.augment.enabled and cfg.model.input.stereo:  # photometric: the pair only
             gen = torch.Generator().manual_seed(seed_for(cfg.seed, state.epoch, step, 7))
-            pair = augment(pair, cfg.augment, gen)
+            inputs = (augment(inputs[0], cfg.augment, gen), *inputs[1:])
         with torch.autocast(device_type=feed.device.type, enabled=feed.amp):
-            loss, _ = total_loss(cfg.loss.kind, model(pair), target, weights_)
+            loss, _ = total_loss(cfg.loss.kind, model(*inputs), target, weights_)
         state.optimizer.zero_grad(set_to_none=True)
         state.scaler.scale(loss).backward()
         state.scaler.step(state.optimizer)
         state.scaler.update()
         value = loss.item()
-        state.running[0] += value * len(pair)
-        state.running[1] += len(pair)
+        state.running[0] += value * len(classes)
+        state.running[1] += len(classes)
         state.step = step + 1
         log.debug("epoch %d step %d loss %.5f", state.epoch, step, value)
         if meter is not None:
-            meter.step_done(len(pair))
+            meter.step_done(len(classes))
         stopping = stop.signal is not None or (meter is not None and meter.full)
         if stopping and state.step < batches.total:
             return False
@@ -215,12 +249,12 @@ def evaluate(
     batches = EpochBatches(n, cfg.batch_size, cfg.seed, shuffle=False)
     weights_ = (cfg.loss.weight_t, cfg.loss.weight_r)
     probs, truth, head_loss = [], [], np.zeros(2)
-    for pair, classes, errors in feed.loader(dataset, batches, cfg.seed, persistent=False):
+    for x, classes, errors in feed.loader(dataset, batches, cfg.seed, persistent=False):
         target = feed.to(targets.target(classes, errors))
         with torch.autocast(device_type=device.type, enabled=feed.amp):
-            out = model(feed.batch(pair))
+            out = model(*model_inputs(feed, x))
             _, (loss_t, loss_r) = total_loss(cfg.loss.kind, out, target, weights_)
-        head_loss += np.array([float(loss_t), float(loss_r)]) * len(pair)
+        head_loss += np.array([float(loss_t), float(loss_r)]) * len(classes)
         probs.append(targets.probabilities(out))
         truth.append(classes.numpy())
     all_probs, all_truth = np.concatenate(probs), np.concatenate(truth)
@@ -246,9 +280,9 @@ def split_outputs(
     feed = Feed.for_device(device, cfg.workers, cfg.amp)
     batches = EpochBatches(len(dataset), cfg.batch_size, cfg.seed, shuffle=False)
     outs, feats, truth = [], [], []
-    for pair, classes, _ in feed.loader(dataset, batches, cfg.seed, persistent=False):
+    for x, classes, _ in feed.loader(dataset, batches, cfg.seed, persistent=False):
         with torch.autocast(device_type=device.type, enabled=feed.amp):
-            features = model.features(feed.batch(pair))
+            features = model.features(*model_inputs(feed, x))
             outs.append(model.heads(features).float().cpu().numpy())
         feats.append(features.float().cpu().numpy())
         truth.append(classes.numpy())
@@ -336,10 +370,7 @@ def build_state(
     """Seeded model (on the device, channels_last on CUDA), optimiser, scheduler, AMP scaler."""
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed % 2**32)
-    model = build_model(
-        cfg.model.arch, cfg.K, cfg.model.formulation, cfg.model.conv1_init, pretrained
-    )
-    model = feed.model(model)
+    model = feed.model(build_network(cfg.model, cfg.K, pretrained))
     optimizer = build_optimizer(model, cfg.optim)
     scheduler = build_scheduler(optimizer, cfg.optim, cfg.epochs)
     scaler = torch.amp.GradScaler(feed.device.type, enabled=feed.amp)
@@ -400,7 +431,7 @@ def train(
         raise TrainingError(
             f"{run_dir}: holds a checkpoint; pass --resume to continue it or use a new directory"
         )
-    splits = load_splits(cfg.table, cfg.K, cfg.fold)
+    splits = load_splits(cfg.table, cfg.K, cfg.fold, cfg.model.input.columns)
     datasets = build_datasets(cfg, splits)
     device = device_for(cfg)
     ckpt = (
@@ -493,7 +524,9 @@ def _finish(
     if calibration is not None:
         checkpoint.save_state(state, run, calibration)
     if cfg.baselines:
-        m, mats = run_baselines(run.splits, cfg.K, cfg.seed, run.datasets)
+        m, mats = run_baselines(
+            run.splits, cfg.K, cfg.seed, run.datasets, cfg.model.input, cfg.model.range_image
+        )
         metrics.update(m)
         matrices.update(mats)
     # flat metric names at the top level (what MLflow logs); config is in config.resolved.yaml
@@ -510,7 +543,9 @@ def _finish(
     if calibration is not None:  # the feature statistics stay in the checkpoint only
         ood = {k: v for k, v in calibration["ood"].items() if k not in ("mean", "scale")}
         result["calibration"] = {**calibration, "ood": ood}
-    example = run.datasets["val"][0][0].unsqueeze(0).numpy()
+    first = run.datasets["val"][0][0]
+    # a fused model's two inputs have no single example array (MLflow then infers none)
+    example = first.unsqueeze(0).numpy() if isinstance(first, torch.Tensor) else None
     for obs in observers:
         obs.on_end(result, state.model, example)
     # Last, so a directory with result.json always has its run finished in every observer
