@@ -38,6 +38,24 @@ class _Retired(argparse.Action):
         parser.exit(2, f"{parser.prog}: error: {option_string} is now {new}; use {new}\n")
 
 
+def add_training_run(parser: argparse.ArgumentParser, help_text: str) -> None:
+    """The flags that find a model's training run in MLflow (``evaluate``, ``monitor``):
+    ``--tracking-uri`` with ``--experiment``, and ``--config-hash`` or ``--run-id``."""
+    add_tracking_uri(parser, help_text)
+    parser.add_argument(EXPERIMENT, help="MLflow experiment name of the study")
+    parser.add_argument("--config-hash", help="find the run by tag slamperf.config_hash (grid id)")
+    parser.add_argument("--run-id", help="the MLflow run id (skips the search)")
+
+
+def check_training_run(args: argparse.Namespace, command: str) -> bool:
+    """Whether :func:`add_training_run`'s flags ask for a run; refuses half of them."""
+    from slamperf.errors import ConfigError
+
+    if (args.tracking_uri is None) != (args.experiment is None):
+        raise ConfigError(f"{command}: {TRACKING_URI} and {EXPERIMENT} go together")
+    return args.tracking_uri is not None
+
+
 def add_tracking_uri(parser: argparse.ArgumentParser, help_text: str, **kwargs: Any) -> None:
     """``--tracking-uri`` (``dest="tracking_uri"``), with the retired spellings refused."""
     parser.add_argument(TRACKING_URI, help=help_text, **kwargs)

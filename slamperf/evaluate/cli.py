@@ -10,28 +10,24 @@ from __future__ import annotations
 import argparse
 import json
 
-from slamperf.errors import ConfigError
-from slamperf.flags import add_tracking_uri
+from slamperf.flags import add_training_run, check_training_run
 
 
 def _evaluate(args: argparse.Namespace) -> int:
     from slamperf.evaluate.evaluate import evaluate_run
 
-    if (args.tracking_uri is None) != (args.experiment is None):
-        raise ConfigError("evaluate: --tracking-uri and --experiment go together")
     run_id, observers = None, []
-    if args.tracking_uri:  # found before the work, so a wrong store fails fast
+    if check_training_run(args, "evaluate"):  # found before the work: a wrong store fails fast
         from slamperf.tracking.observer import MlflowObserver
-        from slamperf.tracking.runs import find_training_run
 
-        run_id = find_training_run(
+        observer = MlflowObserver.for_training(
             args.tracking_uri,
             args.experiment,
             args.run_dir,
             run_id=args.run_id,
             config_hash=args.config_hash,
         )
-        observers.append(MlflowObserver.for_run(args.tracking_uri, run_id))
+        run_id, observers = observer.run_id, [observer]
     evaluation = evaluate_run(args.run_dir, args.out, table=args.table, observers=observers)
     split = evaluation.split
     summary = {k: v for k, v in evaluation.record.items() if k.startswith(f"{split}.")}
@@ -53,8 +49,5 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     e.add_argument("run_dir", help="training run directory (checkpoint.pt, result.json, ...)")
     e.add_argument("--table", help="label table (default: the run's train.table)")
     e.add_argument("--out", required=True, help="folder for evaluation.json and the plots")
-    add_tracking_uri(e, "MLflow store holding the training's run")
-    e.add_argument("--experiment", help="MLflow experiment name of the study")
-    e.add_argument("--config-hash", help="find the run by tag slamperf.config_hash (grid id)")
-    e.add_argument("--run-id", help="the MLflow run id (skips the search)")
+    add_training_run(e, "MLflow store holding the training's run")
     e.set_defaults(func=_evaluate)

@@ -70,16 +70,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     img.set_defaults(func=_images)
 
 
-def _options(args: argparse.Namespace) -> dict[str, Any]:
+def backend_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The backend's options from ``--option KEY=VALUE`` (YAML values), ``--vocabulary`` and
+    ``--trajectory`` (where the command has them: ``slam run``, ``monitor``)."""
     options: dict[str, Any] = {}
     for item in args.option:
         key, sep, value = item.partition("=")
         if not sep or not key:
             raise SlamError(f"--option {item!r}: expected KEY=VALUE")
         options[key] = parse_value(value)
-    if args.vocabulary:
+    if getattr(args, "vocabulary", None):
         options["vocabulary"] = str(args.vocabulary)
-    if args.trajectory:
+    if getattr(args, "trajectory", None):
         options["trajectory"] = str(args.trajectory)
     return options
 
@@ -92,7 +94,7 @@ def _run(args: argparse.Namespace) -> int:
         args.out,
         runtime=Runtime(args.runtime),
         image=args.image,
-        options=_options(args),
+        options=backend_options(args),
         limits=limits,
         min_coverage=args.min_coverage,
         seed=args.seed,

@@ -60,6 +60,9 @@ EVAL_ARTIFACTS = "evaluation"
 EVALUATED_SPLIT_TAG = f"{PREFIX}evaluated_split"
 #: Metric prefix of the label set's repeat-vs-repeat ceiling (``noise.t.qwk``, …).
 NOISE_PREFIX = "noise."
+#: A monitor run (``slamperf monitor``) in the model's training run: metric prefix, folder.
+MONITOR_PREFIX = "monitor."
+MONITOR_ARTIFACTS = "monitor"
 _BATCH = 100  # MLflow accepts at most 100 params/tags and 1000 metrics per log_batch
 
 
@@ -249,26 +252,68 @@ class MlflowObserver:
         observer.run_id = run_id
         return observer
 
+    @classmethod
+    def for_training(
+        cls,
+        tracking_uri: str,
+        experiment: str,
+        run_dir: str | Path,
+        *,
+        run_id: str | None = None,
+        config_hash: str | None = None,
+    ) -> MlflowObserver:
+        """The observer of the run that logged the training of ``run_dir``
+        (:func:`slamperf.tracking.runs.find_training_run`), for what is done with its model."""
+        found = runs.find_training_run(
+            tracking_uri, experiment, run_dir, run_id=run_id, config_hash=config_hash
+        )
+        return cls.for_run(tracking_uri, found)
+
     def on_evaluation(self, record: Mapping[str, Any], files: Sequence[Path]) -> None:
         """Log the evaluation's numbers (prefix ``eval.``) and files into the training's run.
 
         Step = the run's last epoch, like the final metrics of :meth:`on_end`. The run's
         status is left as training ended it (FINISHED).
         """
-        from mlflow.entities import Metric, RunTag
+        from mlflow.entities import RunTag
 
         if self.run_id is None:
             raise TrackingError(
                 "MlflowObserver: on_evaluation needs a run (MlflowObserver.for_run)"
             )
-        step, stamp = max(int(record["epochs"]) - 1, 0), _now_ms()
         numbers = numeric_items({k: v for k, v in record.items() if "." in k})
-        metrics = [Metric(f"{EVAL_PREFIX}{k}", v, stamp, step) for k, v in numbers.items()]
+        self._log_record(numbers, files, EVAL_PREFIX, EVAL_ARTIFACTS, int(record["epochs"]) - 1)
+        self.client.log_batch(self.run_id, tags=[RunTag(EVALUATED_SPLIT_TAG, record["split"])])
+
+    def on_monitor(self, record: Mapping[str, Any], files: Sequence[Path]) -> None:
+        """Log a monitor run's numbers (prefix ``monitor.``: the alarm scores of the model
+        and the baselines, latency, skipped frames) and its stream, score and timeline
+        (artifacts ``monitor/``) into the model's training run, at the run's last step."""
+        if self.run_id is None:
+            raise TrackingError("MlflowObserver: on_monitor needs a run (MlflowObserver.for_run)")
+        history = [
+            m.step for k in ("train.loss",) for m in self.client.get_metric_history(self.run_id, k)
+        ]
+        self._log_record(
+            numeric_items(record), files, MONITOR_PREFIX, MONITOR_ARTIFACTS, max(history, default=0)
+        )
+
+    def _log_record(
+        self,
+        numbers: Mapping[str, float],
+        files: Sequence[Path],
+        prefix: str,
+        folder: str,
+        step: int,
+    ) -> None:
+        from mlflow.entities import Metric
+
+        stamp = _now_ms()
+        metrics = [Metric(f"{prefix}{k}", v, stamp, max(step, 0)) for k, v in numbers.items()]
         for chunk in _chunks(metrics, 1000):
             self.client.log_batch(self.run_id, metrics=list(chunk))
-        self.client.log_batch(self.run_id, tags=[RunTag(EVALUATED_SPLIT_TAG, record["split"])])
         for path in files:
-            self.client.log_artifact(self.run_id, str(path), EVAL_ARTIFACTS)
+            self.client.log_artifact(self.run_id, str(path), folder)
 
     # -- helpers ----------------------------------------------------------------------
 

@@ -155,12 +155,14 @@ def _onehot(classes: np.ndarray, K: int) -> np.ndarray:
     return np.eye(K)[classes]
 
 
-def _majority(train_y: np.ndarray, K: int) -> Callable[[int, np.ndarray], np.ndarray]:
+def majority_baseline(train_y: np.ndarray, K: int) -> Callable[[int, np.ndarray], np.ndarray]:
     majority = int(np.bincount(train_y, minlength=K).argmax())
     return lambda n, _x: np.tile(np.eye(K)[majority], (n, 1))
 
 
-def _prior(train_y: np.ndarray, K: int, seed: int) -> Callable[[int, np.ndarray], np.ndarray]:
+def prior_baseline(
+    train_y: np.ndarray, K: int, seed: int
+) -> Callable[[int, np.ndarray], np.ndarray]:
     prior = np.bincount(train_y, minlength=K) / train_y.size
     rng = np.random.default_rng(seed)
     # the prediction is a draw; one-hot of the draw makes argmax = the drawn class
@@ -201,12 +203,12 @@ def run_baselines(
     for h, head in enumerate(HEADS):
         train_y = splits.train[f"class_{head}"].to_numpy(np.int64)
         predictors: Mapping[str, Callable[[int, np.ndarray], np.ndarray]] = {
-            "majority": _majority(train_y, K),
-            "prior": _prior(train_y, K, seed + h),
+            "majority": majority_baseline(train_y, K),
+            "prior": prior_baseline(train_y, K, seed + h),
             "features": (
                 _features_model(features["train"], train_y, K, seed)
                 if np.unique(train_y).size > 1
-                else _majority(train_y, K)  # one class only: nothing to fit
+                else majority_baseline(train_y, K)  # one class only: nothing to fit
             ),
         }
         for name, predict in predictors.items():

@@ -86,29 +86,48 @@ class KissIcp(OptionsBackend):
         return Estimate(frames, poses, states_from_mask(np.ones(len(seq), dtype=bool)))
 
 
+class Registrar:
+    """KISS-ICP fed one scan at a time: what the batch job and an online feed share."""
+
+    def __init__(self, raw: Path, options: KissIcpOptions) -> None:
+        from kiss_icp.config import KISSConfig
+        from kiss_icp.kiss_icp import KissICP
+
+        config = KISSConfig()
+        config.data.deskew = False
+        config.data.max_range = options.max_range
+        config.data.min_range = options.min_range
+        config.mapping.voxel_size = options.voxel_size
+        config.mapping.max_points_per_voxel = options.max_points_per_voxel
+        self.raw = raw
+        self.poses: list[np.ndarray] = []
+        self.busy = 0.0
+        self._odometry = KissICP(config)
+
+    def step(self, points: np.ndarray, where: object) -> float:
+        """Register one (N, 3+) scan (``where`` names it in errors) → seconds taken."""
+        start = time.perf_counter()
+        xyz = np.ascontiguousarray(points[:, :3], dtype=np.float64)
+        self._odometry.register_frame(xyz, np.zeros(len(xyz)))
+        pose = np.array(self._odometry.last_pose, dtype=np.float64)
+        took = time.perf_counter() - start
+        if not np.isfinite(pose).all():
+            raise SlamError(f"{where}: KISS-ICP returned a non-finite pose")
+        self.busy += took
+        self.poses.append(pose)
+        return took
+
+    def finish(self) -> None:
+        """Write the velodyne-frame poses and the timing into ``raw``."""
+        print(f"kiss-icp: registered {len(self.poses)} scans in {self.busy:.2f} s")
+        write_timing(self.raw, len(self.poses), self.busy)
+        kitti.write_poses(self.raw / POSES, np.stack(self.poses))
+
+
 def register_scans(seq_dir: Path, out: Path, options: KissIcpOptions) -> None:
     """The job: register every scan with KISS-ICP; write velodyne-frame poses into ``out``."""
-    from kiss_icp.config import KISSConfig
-    from kiss_icp.kiss_icp import KissICP
-
     seq = kitti.open_sequence(seq_dir)
-    config = KISSConfig()
-    config.data.deskew = False
-    config.data.max_range = options.max_range
-    config.data.min_range = options.min_range
-    config.mapping.voxel_size = options.voxel_size
-    config.mapping.max_points_per_voxel = options.max_points_per_voxel
-    odometry = KissICP(config)
-    poses = []
-    start = time.perf_counter()
+    registrar = Registrar(out, options)
     for path in tqdm(seq.velodyne, desc="kiss-icp", unit="scan", mininterval=2.0):
-        points = kitti.load_velodyne(path)[:, :3].astype(np.float64)
-        odometry.register_frame(points, np.zeros(len(points)))
-        pose = np.array(odometry.last_pose, dtype=np.float64)
-        if not np.isfinite(pose).all():
-            raise SlamError(f"{path}: KISS-ICP returned a non-finite pose")
-        poses.append(pose)
-    elapsed = time.perf_counter() - start
-    print(f"kiss-icp: registered {len(poses)} scans in {elapsed:.2f} s")
-    write_timing(out, len(poses), elapsed)
-    kitti.write_poses(out / POSES, np.stack(poses))
+        registrar.step(kitti.load_velodyne(path), path)
+    registrar.finish()

@@ -150,6 +150,50 @@ def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return table[:, 0], poses
 
 
+class Tracker:
+    """ORB-SLAM3 fed one stereo pair at a time: what the batch job and an online feed share.
+
+    ``raw`` must hold the settings file the backend's ``job`` wrote; ``finish`` shuts the
+    system down and writes the raw files ``collect`` reads (states, TUM/KITTI, timing).
+    """
+
+    def __init__(self, raw: Path, vocabulary: Path) -> None:
+        import pyorbslam3
+
+        self.raw = raw
+        self.states: list[tuple[int, str]] = []
+        self.busy = 0.0
+        self._slam = pyorbslam3.Slam(
+            str(vocabulary), str(raw / SETTINGS_YAML), pyorbslam3.Sensor.STEREO
+        )
+
+    def step(self, left: np.ndarray, right: np.ndarray, stamp: float) -> tuple[str, float]:
+        """Track one (H, W) uint8 pair at ``stamp`` s → (state name after it, seconds taken)."""
+        start = time.perf_counter()
+        self._slam.track_stereo(left, right, float(stamp))
+        took = time.perf_counter() - start
+        self.busy += took
+        state = self._slam.tracking_state().name
+        self.states.append((len(self.states), state))
+        return state, took
+
+    def finish(self) -> None:
+        """Shut ORB-SLAM3 down and write its raw output into ``raw``."""
+        self._slam.shutdown()
+        log.info("tracked %d frames, %.2f s in track_stereo", len(self.states), self.busy)
+        write_timing(self.raw, len(self.states), self.busy)
+        self._slam.save_trajectory_tum(str(self.raw / TUM))
+        self._slam.save_trajectory_kitti(str(self.raw / KITTI))
+        with (self.raw / STATES_CSV).open("w", newline="") as fh:
+            writer = csv.writer(fh)
+            writer.writerow(("frame", "state"))
+            writer.writerows(self.states)
+
+    def close(self) -> None:
+        """Shut down without writing (a feed that stopped early)."""
+        self._slam.shutdown()
+
+
 def track(seq_dir: Path, out: Path, vocabulary: Path, pace: bool) -> None:
     """The job: track the sequence with ORB-SLAM3 and write the raw files into ``out``.
 
@@ -158,29 +202,14 @@ def track(seq_dir: Path, out: Path, vocabulary: Path, pace: bool) -> None:
     unpaced feed outruns the map and loses track. The recorded processing time is the time
     spent in ``track_stereo`` (image loading and pacing excluded).
     """
-    import pyorbslam3
-
     seq = kitti.open_sequence(seq_dir)
-    states = []
-    busy = 0.0
-    slam = pyorbslam3.Slam(str(vocabulary), str(out / SETTINGS_YAML), pyorbslam3.Sensor.STEREO)
+    tracker = Tracker(out, vocabulary)
     try:
         for i, (left, right, t) in enumerate(zip(seq.image_0, seq.image_1, seq.times, strict=True)):
-            pair = kitti.load_image(left), kitti.load_image(right)
-            start = time.perf_counter()
-            slam.track_stereo(*pair, float(t))
-            took = time.perf_counter() - start
-            busy += took
-            states.append((i, slam.tracking_state().name))
+            _, took = tracker.step(kitti.load_image(left), kitti.load_image(right), float(t))
             if pace and i + 1 < len(seq):
                 time.sleep(max(0.0, float(seq.times[i + 1] - t) - took))
-    finally:
-        slam.shutdown()
-    log.info("tracked %d frames, %.2f s in track_stereo", len(states), busy)
-    write_timing(out, len(states), busy)
-    slam.save_trajectory_tum(str(out / TUM))
-    slam.save_trajectory_kitti(str(out / KITTI))
-    with (out / STATES_CSV).open("w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(("frame", "state"))
-        writer.writerows(states)
+    except BaseException:
+        tracker.close()
+        raise
+    tracker.finish()
