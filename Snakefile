@@ -31,6 +31,8 @@ rule all:
         expand(f"{OUT.labels}/{{backend}}/table.parquet", backend=PLAN.backends),
         # with slam.repeats > 1, the label noise of every backend
         [OUT.label_noise(b) for b in PLAN.backends] if REPEATED else [],
+        # monitor runs (monitor.enabled; off in the demo)
+        expand(f"{OUT.monitor}/{{id}}/monitor.json", id=MONITORED),
 
 
 include: "workflow/rules/synth.smk"
@@ -40,5 +42,6 @@ include: "workflow/rules/cache.smk"
 include: "workflow/rules/grid.smk"
 include: "workflow/rules/train.smk"
 include: "workflow/rules/evaluate.smk"
+include: "workflow/rules/monitor.smk"
 include: "workflow/rules/figures.smk"
 include: "workflow/rules/mlflow.smk"

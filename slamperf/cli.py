@@ -55,6 +55,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "figures": ("slamperf.tracking.cli", "rebuild the paper's figures from MLflow"),
     "predict": ("slamperf.predict.cli", "online per-frame prediction on a sequence"),
     "export": ("slamperf.predict.cli", "export a trained model to TorchScript or ONNX"),
+    "monitor": ("slamperf.monitor.cli", "SLAM and the predictor side by side; alarms, scores"),
 }
 
 

@@ -297,6 +297,16 @@ COMMAND_PATHS: dict[str, Paths] = {
         values=_v("format precision"),
         beside={"out": (_sidecar, "export summary JSON")},
     ),
+    "monitor": Paths(
+        {"sequence": _paths, "model": _paths, **_TABLE, "vocabulary": _paths},
+        {"out": "monitor run"},
+        stores={"tracking_uri": Store(creates=False)},
+        values=_v(
+            "backend rate head alarm_class alarm_prob precision option experiment config_hash"
+            " run_id"
+        ),
+        bounds={"alarm_class": COUNT, "alarm_prob": Bound(0, 1)},
+    ),
 }
 
 

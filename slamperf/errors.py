@@ -52,3 +52,7 @@ class InferenceError(SlamperfError):
 
 class OutputError(SlamperfError):
     """An output path would overwrite an input, or replace what slamperf did not make."""
+
+
+class MonitorError(SlamperfError):
+    """A monitor run cannot start (model and sequence do not fit) or its stream is unusable."""

@@ -199,6 +199,8 @@ _KINDS = (
         reuse_flag="resume",
     ),
     Kind("evaluation", True, _has("evaluation.json")),
+    # an interrupted monitor run (a stream, no monitor.json) is one too: a rerun replaces it
+    Kind("monitor run", True, _has("stream.csv")),
     Kind("label plots", True, _children(r".+_(errors|hist|noise)\.(png|pdf)")),
     Kind("figures", True, _has("results.csv", "results.md")),
     Kind("grid logs", True, _only_logs),

@@ -99,6 +99,11 @@ class StudyPaths:
         return self._under("eval")
 
     @property
+    def monitor(self) -> str:
+        """Monitor runs: ``<id>/`` (stream.csv, slam/, score.json, timeline, monitor.json)."""
+        return self._under("monitor")
+
+    @property
     def figures(self) -> str:
         return self._under("figures")
 

@@ -37,6 +37,7 @@ LAYERS: tuple[frozenset[str], ...] = tuple(
         "train",  # training (one config, or one manifest row: `slamperf train`)
         "evaluate",
         "predict",  # predict / export
+        "monitor",  # SLAM and the predictor side by side, alarms scored
         "workflow",  # the Snakemake planner: knows every stage's configuration
     )
 )

@@ -96,6 +96,8 @@ def _argv(
             value = given[dest]
         elif dest in spec.values:
             value = SAMPLES[dest]
+            if action.choices and value not in action.choices:  # monitor has no replay
+                value = next(iter(action.choices))
         elif dest in spec.stores:  # also when optional: never the checkout's default store
             value = stores.get(dest, f"sqlite:///{tmp / f'store_{dest}.db'}")
         else:
@@ -246,6 +248,7 @@ MAKERS = {
                                       (p / "00" / "manifest.json").write_text("{}\n")),
     "training run": lambda p: (p.mkdir(), (p / "history.jsonl").write_text("")),
     "evaluation": lambda p: (p.mkdir(), (p / "evaluation.json").write_text("{}\n")),
+    "monitor run": lambda p: (p.mkdir(), (p / "stream.csv").write_text("frame,stamp\n")),
     "label plots": lambda p: (p.mkdir(), (p / "table_errors.png").write_bytes(b"png")),
     "figures": lambda p: (p.mkdir(), (p / "results.csv").write_text("run\n")),
     "grid logs": lambda p: (p.mkdir(), (p / "12_0.out").write_text("")),

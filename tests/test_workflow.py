@@ -152,6 +152,27 @@ def _check_demo_plan(repo: Path) -> None:
                                                 "--forcerun", "train_grid", repo=repo).stdout  # fmt: skip
 
 
+def test_the_monitor_runs_only_when_enabled(tmp_path: Path) -> None:
+    """Off in the demo (its plan above has no monitor job); on, one per grid point on the
+    split's held-out sequence (02) with the primary backend, logged into the point's run."""
+    on = tmp_path / "monitor.yaml"
+    on.write_text("monitor: {enabled: true, rate: '10'}\n")
+    done = _snakemake("-n", "-p", "--configfile", str(REPO / "configs/demo.yaml"), str(on))
+    assert done.returncode == 0, done.stderr + done.stdout
+    assert _job_counts(done.stdout)["monitor"] == 2
+    shell = [line for line in done.stdout.splitlines() if "slamperf monitor " in line]
+    demo = study_config(read_yaml(REPO / "configs/demo.yaml"))
+    ids = {p.id for p in wf.plan_study(demo).points}
+    assert wargs.monitor_points(demo, wf.plan_study(demo).points) == {}  # off by default
+    assert {line.split("--config-hash ")[1].split()[0] for line in shell} == ids
+    for line in shell:
+        flags = shlex.split(line.split("slamperf monitor", 1)[1].split(">")[0])
+        assert flags[flags.index("--backend") + 1] == "orbslam3"
+        assert flags[flags.index("--sequence") + 1].endswith("/sequences/02")
+        assert flags[flags.index("--rate") + 1] == "10"
+        assert flags[flags.index("--vocabulary") + 1] == "results/slam/demo/vocabulary.txt"
+
+
 def test_lint_clean() -> None:
     done = _snakemake("--lint")
     assert done.returncode == 0, done.stdout + done.stderr

@@ -17,9 +17,9 @@ alone is one hypothesis named ``default``. Two points that resolve to the same c
 refused: they would train the same model twice under one id.
 
 The id of a point is the hash of its resolved config without the sections that do not
-change what is trained (``grid``, ``resources``, ``mlflow``, ``figures``), so adding a point,
-moving a job to a bigger node, pointing at another store or drawing other figures keeps every
-other id and its finished result.
+change what is trained (``grid``, ``resources``, ``mlflow``, ``figures``, ``monitor``), so
+adding a point, moving a job to a bigger node, pointing at another store, drawing other
+figures or monitoring the trained models keeps every other id and its finished result.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ from slamperf.config import canonical_json, config_hash, load_config, load_study
 from slamperf.errors import ConfigError, WorkflowError
 
 #: Sections of a study config that say how/where to run, not what to train.
-NON_IDENTITY_SECTIONS: tuple[str, ...] = ("grid", "resources", "mlflow", "figures")
+NON_IDENTITY_SECTIONS: tuple[str, ...] = ("grid", "resources", "mlflow", "figures", "monitor")
 
 DEFAULT_HYPOTHESIS = "default"
 

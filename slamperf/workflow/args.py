@@ -48,12 +48,18 @@ def slam_args(config: Mapping[str, Any], backend: str, repeat: int | None = None
         args.append(f"--repeat {repeat}")
     if backend in (slam.get("image") or {}):
         args.append(f"--image {slam['image'][backend]}")
-    for key, value in (slam.get(backend) or {}).items():
+    return " ".join(args + backend_flags(config, backend))
+
+
+def backend_flags(config: Mapping[str, Any], backend: str) -> list[str]:
+    """The backend's own options (``slam.<backend>``) as ``slam run`` and ``monitor`` take them."""
+    flags = []
+    for key, value in (config["slam"].get(backend) or {}).items():
         if key in ("vocabulary", "trajectory"):
-            args.append(f"--{key} {value}")
+            flags.append(f"--{key} {value}")
         elif isinstance(value, str | int | float | bool):
-            args.append(f"--option {key}={value}")
-    return " ".join(args)
+            flags.append(f"--option {key}={value}")
+    return flags
 
 
 def point_tags(point: GridPoint) -> dict[str, str]:
@@ -124,6 +130,34 @@ def figures_for(
 def figure_kind(config: Mapping[str, Any]) -> FigureKind:
     """``figures.kind`` of the study (the schema's default, the paper's, when absent)."""
     return FigureKind((config.get("figures") or {}).get("kind", FigureKind.PAPER.value))
+
+
+def monitor_points(
+    config: Mapping[str, Any], points: list[GridPoint]
+) -> dict[str, tuple[str, str]]:
+    """Point id -> (primary backend, held-out sequence) of every point ``slamperf monitor``
+    runs for: none unless ``monitor.enabled``; only points whose split holds a sequence out
+    (the first test sequence, else the first val sequence)."""
+    if not (config.get("monitor") or {}).get("enabled"):
+        return {}
+    found = {}
+    for point in points:
+        split = point.config["labels"].get("split") or {}
+        held = list(split.get("test_sequences") or []) or list(split.get("val_sequences") or [])
+        if split.get("kind") == "sequence" and held:
+            found[point.id] = (point.config["slam"]["backends"][0], str(held[0]))
+    return found
+
+
+def monitor_args(config: Mapping[str, Any], backend: str) -> str:
+    """``slamperf monitor`` flags from the ``monitor`` section (the schema's defaults) and the
+    backend's options."""
+    section = config.get("monitor") or {}
+    args = [f"--rate {section.get('rate', 'stamps')}", f"--head {section.get('head', 't')}"]
+    args.append(f"--alarm-prob {section.get('alarm_prob', 0.5)}")
+    if "alarm_class" in section:
+        args.append(f"--alarm-class {section['alarm_class']}")
+    return " ".join(args + backend_flags(config, backend))
 
 
 def figures_args(config: Mapping[str, Any], points: list[GridPoint]) -> str:

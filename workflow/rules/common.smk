@@ -106,6 +106,8 @@ GRID = CFG.get("grid", {})
 EXECUTOR = GRID.get("executor", "array")
 
 
+
+
 def point_inputs(wildcards):
     """A point's label table and, when the workflow set one, its preprocessing cache; with
     slam.repeats > 1 also its backend's label noise (logged to MLflow with the label set)."""
@@ -125,3 +127,28 @@ def evaluate_inputs(wildcards):
         else {"result": f"{OUT.train}/{wildcards.id}/result.json"}
     )
     return {**done, **point_inputs(wildcards)}
+
+
+# monitor rule: point id -> (backend, held-out sequence) of each run (monitor.enabled)
+MONITORED = wargs.monitor_points(CFG, PLAN.points)
+
+
+def monitor_inputs(wildcards):
+    """The finished run, its table, the held-out sequence (with its ground truth), the
+    vocabulary the workflow built for the backend."""
+    backend, seq = MONITORED[wildcards.id]
+    inputs = {
+        **evaluate_inputs(wildcards),
+        "data": data_files(f"sequences/{seq}/times.txt", f"poses/{seq}.txt"),
+    }
+    if backend in VOCAB_BACKENDS:
+        inputs["vocabulary"] = f"{OUT.slam}/vocabulary.txt"
+    return inputs
+
+
+def monitor_flags(wildcards, input):
+    backend, seq = MONITORED[wildcards.id]
+    flags = f"--backend {backend} --sequence {seq_dir(seq)} {wargs.monitor_args(CFG, backend)}"
+    if "vocabulary" in input.keys():
+        flags += f" --vocabulary {input.vocabulary}"
+    return flags

@@ -1,0 +1,1 @@
+"""``slamperf monitor``: SLAM and the introspection model side by side in real time, alarms, scores."""

@@ -1,0 +1,304 @@
+"""``slamperf monitor``: the real ORB-SLAM3 and a tiny trained model side by side on a short
+rendered sequence; alarm scores against a hand computation; Ctrl-C, a dying backend and bad
+input each end in what was written kept and one line."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy.stats import spearmanr
+from sklearn.metrics import precision_recall_fscore_support
+from slam_scene import write_sequence
+from train_tables import make_table, tiny_config
+
+from slamperf import kitti
+from slamperf.cli import main
+from slamperf.label.quantiles import fit_edges
+from slamperf.label.rpe import label_files
+from slamperf.monitor.score import hold, score_alarms
+from slamperf.slam.vocabulary import build_vocabulary, orb_descriptors
+from slamperf.train.train import train
+
+N_FRAMES = 40
+K = 5
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """A rendered stereo sequence (480x160, ground truth, conditions.csv), its vocabulary and
+    a model trained one epoch on 480x160 pairs (the camera of the sequence)."""
+    root = tmp_path_factory.mktemp("monitor")
+    seq = write_sequence(root / "data", N_FRAMES, lidar=False)
+    fog = np.clip((np.arange(N_FRAMES) - 20) / 5, 0, 1) * (np.arange(N_FRAMES) < 32)
+    pd.DataFrame({"frame": np.arange(N_FRAMES), "fog": fog}).to_csv(
+        seq / "conditions.csv", index=False
+    )
+    images = [kitti.load_image(p) for p in kitti.list_frames(seq, "image_0")[::3]]
+    vocabulary = root / "voc.txt"
+    build_vocabulary(orb_descriptors(images), vocabulary)
+    table = make_table(root / "table", image_shape=(160, 480))
+    train(tiny_config(table, epochs=1), root / "run")
+    return {"root": root, "seq": seq, "vocabulary": vocabulary, "run": root / "run", "table": table}
+
+
+def _argv(world: dict[str, Path], out: Path, *extra: str, seq: Path | None = None) -> list[str]:
+    return [
+        "monitor",
+        "--sequence", str(seq or world["seq"]),
+        "--backend", "orbslam3",
+        "--model", str(world["run"]),
+        "--vocabulary", str(world["vocabulary"]),
+        "--precision", "fp32",
+        "--out", str(out),
+        *extra,
+    ]  # fmt: skip
+
+
+def _one_line(capsys: pytest.CaptureFixture[str], *words: str) -> str:
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("slamperf monitor: error: "), err
+    assert "Traceback" not in err
+    for word in words:
+        assert word in err, err
+    return err
+
+
+def test_monitor_streams_scores_and_logs(
+    world: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from mlflow import MlflowClient
+
+    from slamperf.tracking.store import init_store
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    info = init_store(uri, "demo", tmp_path / "artifacts")
+    run_id = MlflowClient(uri).create_run(info.experiment_id).info.run_id
+    out = tmp_path / "mon"
+    argv = _argv(world, out, "--rate", "20", "--alarm-class", "3", "--alarm-prob", "0.3")
+    argv += ["--tracking-uri", uri, "--experiment", "demo", "--run-id", run_id]
+    assert main(argv) == 0, capsys.readouterr().err
+    stream = pd.read_csv(out / "stream.csv", keep_default_na=False, na_values=[""])
+    np.testing.assert_array_equal(stream["frame"], np.arange(N_FRAMES))  # one row per frame
+    np.testing.assert_allclose(stream["stamp"], kitti.read_times(world["seq"] / "times.txt"))
+    kept = stream["kept_up"].to_numpy() == 1
+    assert kept.sum() + (~kept).sum() == N_FRAMES and kept[0]
+    probs_t = stream[[f"p_t_{k}" for k in range(K)]].to_numpy()
+    np.testing.assert_allclose(probs_t[kept].sum(axis=1), 1, atol=1e-5)
+    assert np.isnan(probs_t[~kept]).all()
+    np.testing.assert_allclose(stream["expected_t"][kept], probs_t[kept] @ np.arange(K), atol=1e-5)
+    p_alarm = probs_t[:, 3:].sum(axis=1)  # P(class >= 3)
+    np.testing.assert_allclose(stream["alarm_prob"][kept], p_alarm[kept], atol=1e-5)
+    held, current = [], False
+    for fresh, p in zip(kept, p_alarm, strict=True):
+        current = bool(p >= 0.3) if fresh else current
+        held.append(current)
+    np.testing.assert_array_equal(stream["alarm"].to_numpy(bool), held)
+    states = {"ok", "ok_klt", "lost", "recently_lost", "not_initialized", "system_not_ready"}
+    assert set(stream["slam_state"]) <= states
+    assert (stream["slam_state"] == "ok").mean() > 0.8  # ORB-SLAM3 tracks the rendered scene
+    assert (stream["latency_ms"][kept] > 0).all() and (stream["slam_ms"] > 0).all()
+    record = json.loads((out / "monitor.json").read_text())
+    assert record["status"] == "complete" and record["frames"] == N_FRAMES
+    assert record["skipped"] == int((~kept).sum())
+    np.testing.assert_allclose(
+        record["latency_ms_p99"], np.percentile(stream["latency_ms"][kept], 99), rtol=1e-3
+    )
+    # the score's truth is the label stage's RPE of the replay's own SLAM run
+    gt = world["seq"].parent.parent / "poses" / "00.txt"
+    errors = label_files(gt, out / "slam" / "trajectory.txt", out / "slam" / "status.csv")
+    rows = pd.read_csv(world["table"])
+    train_rows = rows[rows["split"] == "train"]
+    edges = np.quantile(train_rows["rpe_t"], np.arange(1, K) / K)
+    true_class = np.searchsorted(edges, errors.rpe_t, side="right")
+    np.testing.assert_allclose(fit_edges(train_rows["rpe_t"].to_numpy(), K, "t").edges, edges)
+    score = json.loads((out / "score.json").read_text())
+    labelled = stream.set_index("frame").loc[errors.frames]
+    bad, alarm = true_class >= 3, labelled["alarm"].to_numpy(bool)
+    assert score["model"]["frames_labelled"] == len(errors.frames)
+    assert score["model"]["frames_bad"] == int(bad.sum())
+    assert score["model"]["alarms"] == int(stream["alarm"].sum())
+    assert score["model"]["false_alarms"] == int((alarm & ~bad).sum())
+    answered = labelled["kept_up"].to_numpy() == 1
+    rho = spearmanr(labelled["expected_t"][answered], errors.rpe_t[answered]).statistic
+    np.testing.assert_allclose(score["model"]["spearman"], rho)
+    assert {"baseline.majority", "baseline.prior"} <= set(score)
+    assert score["baseline.majority"]["spearman"] != score["baseline.majority"]["spearman"]  # NaN
+    for name in ("timeline.png", "timeline.pdf"):
+        head = (out / name).read_bytes()[:4]
+        assert head == (b"\x89PNG" if name.endswith("png") else b"%PDF")
+    client = MlflowClient(uri)
+    metrics = client.get_run(run_id).data.metrics
+    np.testing.assert_allclose(metrics["monitor.skipped"], record["skipped"])
+    assert "monitor.model.alarm_f1" in metrics and "monitor.baseline.prior.alarm_f1" in metrics
+    logged = {Path(f.path).name for f in client.list_artifacts(run_id, "monitor")}
+    assert logged >= {"stream.csv", "score.json", "timeline.png", "monitor.json"}
+    # a rerun replaces the previous monitor run
+    assert main(_argv(world, out, "--rate", "max")) == 0
+    assert len(pd.read_csv(out / "stream.csv")) == N_FRAMES
+    assert (pd.read_csv(out / "stream.csv")["kept_up"] == 1).all()  # max: lock step
+
+
+def test_alarm_scores_equal_a_hand_computation() -> None:
+    """12 frames at 10 Hz, frame 5 unlabelled (SLAM had no pose), alarm class 4."""
+    frames = np.arange(12)
+    stamps = frames * 0.1
+    alarms = np.array([0, 1, 1, 0, 0, 0, 0, 0, 0, 1, 1, 1], bool)
+    true_frames = np.array([0, 1, 2, 3, 4, 6, 7, 8, 9, 10, 11])
+    true_class = np.array([0, 0, 4, 4, 0, 0, 0, 4, 4, 4, 0])
+    true_rpe = np.array([1.0, 2, 9, 8, 3, 2, 1, 7, 9, 8, 2])
+    expected = np.array([0.5, 1, 3.5, np.nan, 0.2, 0.1, 0.4, 1, 3, 3.9, 3.8, 1])
+    got = score_alarms(frames, stamps, alarms, expected, true_frames, true_rpe, true_class, 4)
+    # by hand: bad 2,3,8,9,10; alarms 1,2,9,10,11 -> TP 2,9,10; FP 1,11; FN 3,8
+    assert (got["frames_labelled"], got["frames_bad"], got["alarms"]) == (11, 5, 5)
+    assert got["alarm_precision"] == pytest.approx(3 / 5)
+    assert got["alarm_recall"] == pytest.approx(3 / 5)
+    assert got["alarm_f1"] == pytest.approx(0.6)
+    # 1.2 s of stream (1.1 s of stamps + one 0.1 s interval) = 0.02 min; 2 false alarms
+    assert got["false_alarms"] == 2 and got["false_alarms_per_min"] == pytest.approx(100)
+    # stretch 2-3: the alarm at 1 came one frame ahead; stretch 8-10: nothing in 4..7
+    assert got["stretches"] == [
+        {"start": 2, "end": 3, "lead_frames": 1},
+        {"start": 8, "end": 10, "lead_frames": None},
+    ]
+    assert (got["bad_stretches"], got["bad_stretches_missed"]) == (2, 1)
+    assert got["lead_frames_mean"] == 1 and got["lead_frames_median"] == 1
+    labelled = np.isin(frames, true_frames)
+    p, r, f, _ = precision_recall_fscore_support(
+        true_class >= 4, alarms[labelled], average="binary"
+    )
+    assert (got["alarm_precision"], got["alarm_recall"], got["alarm_f1"]) == pytest.approx(
+        (p, r, f)
+    )
+    answered = ~np.isnan(expected[labelled])  # frame 3 was skipped by the predictor
+    rho = spearmanr(expected[labelled][answered], true_rpe[answered]).statistic
+    assert got["spearman"] == pytest.approx(rho)
+    # a skipped frame keeps the decision in force
+    np.testing.assert_array_equal(
+        hold(np.array([1, 0, 0, 0, 1], bool), np.array([1, 0, 1, 0, 0], bool)),
+        [True, True, False, False, False],
+    )
+
+
+def _rows(path: Path) -> int:
+    try:
+        return max(len(path.read_text().splitlines()) - 1, 0)
+    except OSError:
+        return 0
+
+
+def _start(world: dict[str, Path], out: Path) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "slamperf.cli", *_argv(world, out, "--rate", "4")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+    )  # fmt: skip
+
+
+def _wait_rows(proc: subprocess.Popen[str], stream: Path, rows: int) -> None:
+    deadline = time.monotonic() + 240
+    while _rows(stream) < rows:
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline, "the stream never grew"
+        time.sleep(0.05)
+
+
+def _group_gone(pgid: int) -> bool:
+    for _ in range(100):
+        try:
+            os.killpg(pgid, 0)
+        except ProcessLookupError:
+            return True
+        time.sleep(0.1)
+    return False
+
+
+def test_ctrl_c_keeps_the_stream(world: dict[str, Path], tmp_path: Path) -> None:
+    out = tmp_path / "mon"
+    proc = _start(world, out)
+    _wait_rows(proc, out / "stream.csv", 4)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert err.strip().splitlines() == ["slamperf monitor: interrupted"], err
+    assert _group_gone(proc.pid), "a side process outlived the monitor"
+    stream = pd.read_csv(out / "stream.csv")
+    assert 4 <= len(stream) < N_FRAMES
+    np.testing.assert_array_equal(stream["frame"], np.arange(len(stream)))
+    assert not (out / "monitor.json").exists() and not (out / "slam").exists()
+    assert not list(out.glob(".slam-raw-*"))
+
+
+def _slam_side(pid: int) -> int:
+    """The monitor's child process that has ORB-SLAM3 loaded."""
+    for child in Path(f"/proc/{pid}/task/{pid}/children").read_text().split():
+        if "orbslam3" in Path(f"/proc/{child}/maps").read_text():
+            return int(child)
+    raise AssertionError("no child process has pyorbslam3 loaded")
+
+
+def test_a_backend_dying_mid_run_keeps_the_stream(world: dict[str, Path], tmp_path: Path) -> None:
+    out = tmp_path / "mon"
+    proc = _start(world, out)
+    _wait_rows(proc, out / "stream.csv", 4)
+    os.kill(_slam_side(proc.pid), signal.SIGKILL)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 2, err
+    line = err.strip().splitlines()
+    assert len(line) == 1 and line[0].startswith("slamperf monitor: error: orbslam3"), err
+    assert "exited with code -9" in line[0] and "stream.csv" in line[0]
+    stream = pd.read_csv(out / "stream.csv", keep_default_na=False)
+    assert 4 <= len(stream) < N_FRAMES
+    assert stream["slam_state"].iloc[0] == "ok"
+    score = json.loads((out / "score.json").read_text())
+    assert "exited with code -9" in score["slam_failure"]
+    assert score["frames_streamed"] == len(stream)
+    assert json.loads((out / "monitor.json").read_text())["status"] == "slam failed"
+    assert _group_gone(proc.pid)
+
+
+def test_a_sequence_without_ground_truth_is_streamed_not_scored(
+    world: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    seq = tmp_path / "data" / "sequences" / "00"
+    shutil.copytree(world["seq"], seq)  # no poses/00.txt beside it
+    out = tmp_path / "mon"
+    assert main(_argv(world, out, "--rate", "max", seq=seq)) == 0
+    notes = [line for line in capsys.readouterr().out.splitlines() if "note:" in line]
+    assert notes == [
+        f"slamperf monitor: note: no ground truth ({tmp_path / 'data' / 'poses' / '00.txt'} "
+        "absent): scoring skipped"
+    ]
+    assert len(pd.read_csv(out / "stream.csv")) == N_FRAMES
+    assert not (out / "score.json").exists() and (out / "timeline.png").is_file()
+
+
+def test_bad_input_is_one_line(
+    world: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # a model trained on another camera (160x48 training images)
+    other = make_table(tmp_path / "other", image_shape=(48, 160))
+    assert main(_argv(world, tmp_path / "a", "--table", str(other))) == 2
+    _one_line(capsys, "480x160 pixels", "160x48 images", str(other))
+    assert not (tmp_path / "a").exists()
+    # a sequence the stereo model cannot see: no right camera
+    seq = tmp_path / "mono" / "sequences" / "00"
+    shutil.copytree(world["seq"], seq)
+    shutil.rmtree(seq / "image_1")
+    assert main(_argv(world, tmp_path / "b", seq=seq)) == 2
+    _one_line(capsys, str(seq), "stereo")
+    # an output below a regular file cannot be written
+    (tmp_path / "file").write_text("x")
+    assert main(_argv(world, tmp_path / "file" / "out")) == 2
+    _one_line(capsys, str(tmp_path / "file"))
+    # a rate that is not one
+    assert main(_argv(world, tmp_path / "c", "--rate", "fast")) == 2
+    _one_line(capsys, "--rate fast")
