@@ -202,9 +202,13 @@ def _submit_held(manifest: Path, tmp: Path, name: str, limit: int | None = None)
     def one_poll(jobs, _poll):
         submit_end = time.perf_counter()
         start = time.perf_counter()
-        for job_id in jobs:
+        for job_id in jobs:  # a call per array, as the watcher polled before
             slurm.array_states(job_id)
             slurm.queued_tasks(job_id)
+        polled["poll_before_s"] = round(time.perf_counter() - start, 3)
+        start = time.perf_counter()
+        slurm.arrays_states(list(jobs))
+        slurm.arrays_queued(list(jobs))
         polled["poll_s"] = round(time.perf_counter() - start, 3)
         polled["arrays"] = len(jobs)
         polled["submit_end"] = submit_end

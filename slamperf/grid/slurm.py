@@ -207,6 +207,34 @@ def array_states(job_id: str) -> dict[int, TaskStatus]:
     return parse_sacct(out, job_id)
 
 
+def arrays_states(job_ids: Sequence[str]) -> dict[str, dict[int, TaskStatus]]:
+    """:func:`array_states` of several arrays in one ``sacct`` call (one launch's chunks)."""
+    out = _run(
+        ["sacct", "-X", "-n", "-P", "-j", ",".join(job_ids), "-o", "JobID,JobIDRaw,State,ExitCode"]
+    )
+    return {job_id: parse_sacct(out, job_id) for job_id in job_ids}
+
+
+def arrays_queued(job_ids: Sequence[str]) -> dict[str, set[int]]:
+    """:func:`queued_tasks` of several arrays in one ``squeue`` call.
+
+    One call per poll whatever the number of chunks (a call per array took 13.5 s a poll for
+    91 arrays on a loaded 2-core machine). When the controller has purged one of them and
+    refuses the list, each is asked on its own.
+    """
+    try:
+        out = _run(["squeue", "-h", "-r", "-j", ",".join(job_ids), "-o", "%i"], timeout=60)
+    except WorkflowError as err:
+        if "Invalid job id" in str(err):
+            return {job_id: queued_tasks(job_id) for job_id in job_ids}
+        raise
+    queued: dict[str, set[int]] = {job_id: set() for job_id in job_ids}
+    for line in out.split():
+        if (m := _TASK.match(line)) and m.group(1) in queued:
+            queued[m.group(1)].add(int(m.group(2)))
+    return queued
+
+
 def queued_tasks(job_id: str) -> set[int]:
     """Indices of array ``job_id`` still known to the controller (pending or running)."""
     try:

@@ -219,13 +219,12 @@ def _watch(jobs: Mapping[str, ArrayChunk], poll_seconds: float) -> dict[int, Tas
         while True:
             states: dict[int, TaskStatus] = {}
             queued: set[int] = set()
-            for job_id, chunk in jobs.items():
-                rows = set(chunk.rows)
-                if rows <= done.keys():
-                    continue
-                for task, status in slurm.array_states(job_id).items():
-                    states[task + chunk.offset] = status
-                queued.update(task + chunk.offset for task in slurm.queued_tasks(job_id))
+            going = [j for j, chunk in jobs.items() if not set(chunk.rows) <= done.keys()]
+            by_job = slurm.arrays_states(going)
+            for job_id, tasks in slurm.arrays_queued(going).items():
+                offset = jobs[job_id].offset
+                states.update({task + offset: st for task, st in by_job[job_id].items()})
+                queued.update(task + offset for task in tasks)
             for index in sorted(wanted - done.keys()):
                 status = states.get(index)
                 if status is None:
