@@ -320,6 +320,34 @@ def test_one_cache_per_table_and_size_set_for_every_point() -> None:
     assert sizes.caches == {} and len(sizes.points) == 4
 
 
+def test_lidar_points_get_a_lidar_cache_and_its_rule(tmp_path: Path) -> None:
+    """train.model.input lidar: no stereo cache (its table may have no images), one lidar
+    cache per table x range-image size, built by cache_lidar with --input lidar."""
+
+    def lidar(kind: str):
+        return lambda c: c["train"].setdefault("model", {}).update(input=kind)
+
+    cache = "results/cache/demo/orbslam3/lidar-64x1024"
+    table = "results/labels/demo/orbslam3/table.parquet"
+    plan = _demo_plan(lidar("lidar"))
+    assert plan.overrides == {"train.lidar_cache": cache}
+    assert plan.caches == {cache: (table, "64x1024")}
+    fused = _demo_plan(lidar("stereo+lidar"))
+    assert fused.overrides == {"train.cache": "results/cache/demo/orbslam3/64x208",
+                               "train.lidar_cache": cache}  # fmt: skip
+    moved = _demo_plan(lambda c: (lidar("lidar")(c), c["train"]["model"].update(
+        range_image={"fov_up": 2.0})))  # fmt: skip
+    assert moved.caches == {}  # the rule passes only the size: no cache for another projection
+    extra = tmp_path / "lidar.yaml"
+    extra.write_text("train: {model: {input: lidar}}\n")
+    done = _snakemake("-n", "-p", "--configfile", "configs/demo.yaml", str(extra))
+    assert done.returncode == 0, done.stderr + done.stdout
+    assert _job_counts(done.stdout)["cache_lidar"] == 1 and "cache" not in _job_counts(done.stdout)
+    assert f"slamperf cache build --input lidar --table {table} --out {cache} --size 64x1024" in (
+        done.stdout
+    )
+
+
 def _expanded(plan: wf.Plan):
     """Points as `slamperf grid expand --set ...` writes them (its manifest), via the CLI."""
     import shlex

@@ -15,6 +15,8 @@ table x model input size (``results/cache/<study>/<backend>/<H>x<W>``, built by 
 split. The workflow sets ``train.cache`` for every point by one override given to
 ``slamperf grid expand`` (:func:`plan_study` applies the same override, so both compute the same
 point ids); a grid that varies the backend or the input size trains without a cache.
+Points that read lidar scans get ``train.lidar_cache`` the same way
+(``results/cache/<study>/<backend>/lidar-<rows>x<cols>``, the ``cache_lidar`` rule).
 """
 
 from __future__ import annotations
@@ -28,7 +30,8 @@ from functools import cached_property
 from pathlib import Path
 from typing import Any
 
-from slamperf.config import read_layers, resolve_study, write_resolved
+from slamperf.cache.range_image import RangeImageParams
+from slamperf.config import canonical_json, read_layers, resolve_study, write_resolved
 from slamperf.errors import ConfigError, KittiFormatError, WorkflowError
 from slamperf.grid.expand import (
     GridPoint,
@@ -40,6 +43,7 @@ from slamperf.grid.expand import (
 )
 from slamperf.paths import StudyPaths
 from slamperf.slam.backends import check_names
+from slamperf.train.config import InputKind
 
 #: Sections the whole DAG needs.
 WORKFLOW_SECTIONS = ("study", "data", "slam", "labels", "train")
@@ -221,24 +225,47 @@ def cache_overrides(
 ) -> tuple[dict[str, Any], dict[str, tuple[str, str]]]:
     """``{"train.cache": DIR}`` and ``{DIR: (table, HxW)}`` when every point can share one cache.
 
-    One cache per primary backend's label table x input size; the grid's points must agree
-    on both (else no override: each point would need its own ``train.cache``, which a single
-    ``grid expand --set`` cannot give). Off with ``grid.cache: false`` or an explicit
-    ``train.cache`` in the study config.
+    One cache per primary backend's label table x input size; the grid's points that read
+    stereo images must agree on both (else no override: each point would need its own
+    ``train.cache``, which a single ``grid expand --set`` cannot give). Off with
+    ``grid.cache: false`` or an explicit ``train.cache`` in the study config. The same for
+    the points that read lidar scans (``train.model.input`` lidar or stereo+lidar):
+    ``train.lidar_cache`` = ``DIR/<backend>/lidar-<rows>x<cols>`` (the ``cache_lidar`` rule)
+    when they share one backend and range image, and that range image keeps the schema's
+    projection but for its size (the rule passes only the size).
     """
-    if not (config.get("grid") or {}).get("cache", True) or config["train"].get("cache"):
+    if not (config.get("grid") or {}).get("cache", True):
         return {}, {}
+    out = StudyPaths(config["study"]["name"])
+    overrides: dict[str, Any] = {}
+    caches: dict[str, tuple[str, str]] = {}
+    inputs = [(p, InputKind(p.config["train"]["model"]["input"])) for p in points]
     combos = {
         (p.config["slam"]["backends"][0], tuple(p.config["train"]["model"]["input_size"]))
-        for p in points
+        for p, kind in inputs
+        if kind.stereo
     }
-    if len(combos) != 1:
-        return {}, {}
-    (backend, (height, width)), out = combos.pop(), StudyPaths(config["study"]["name"])
-    size = f"{height}x{width}"
-    cache = f"{out.cache}/{backend}/{size}"
-    table = out.label_table(backend)
-    return {"train.cache": cache}, {cache: (table, size)}
+    if len(combos) == 1 and not config["train"].get("cache"):
+        backend, (height, width) = combos.pop()
+        size = f"{height}x{width}"
+        cache = f"{out.cache}/{backend}/{size}"
+        overrides["train.cache"], caches[cache] = cache, (out.label_table(backend), size)
+    scans = {
+        (p.config["slam"]["backends"][0], canonical_json(p.config["train"]["model"]["range_image"]))
+        for p, kind in inputs
+        if kind.lidar
+    }
+    if len(scans) == 1 and not config["train"].get("lidar_cache"):
+        backend, text = scans.pop()
+        projection = RangeImageParams.from_config(json.loads(text))
+        if projection == RangeImageParams.from_config(
+            {"rows": projection.rows, "cols": projection.cols}
+        ):
+            size = f"{projection.rows}x{projection.cols}"
+            cache = f"{out.cache}/{backend}/lidar-{size}"
+            overrides["train.lidar_cache"] = cache
+            caches[cache] = (out.label_table(backend), size)
+    return overrides, caches
 
 
 #: What a rule asks for when the config's resources section does not say.

@@ -109,11 +109,12 @@ EXECUTOR = GRID.get("executor", "array")
 
 
 def point_inputs(wildcards):
-    """A point's label table and, when the workflow set one, its preprocessing cache; with
+    """A point's label table and, when the workflow set them, its preprocessing caches; with
     slam.repeats > 1 also its backend's label noise (logged to MLflow with the label set)."""
     config = PLAN.point(wildcards.id).config
     train = config["train"]
-    inputs = {"table": train["table"], **({"cache": train["cache"]} if train.get("cache") else {})}
+    inputs = {"table": train["table"]}
+    inputs.update({key: train[key] for key in ("cache", "lidar_cache") if train.get(key)})
     if REPEATED:
         inputs["noise"] = OUT.label_noise(config["slam"]["backends"][0])
     return inputs
