@@ -27,7 +27,7 @@ import torch
 from torch import nn
 
 from slamperf.errors import InferenceError
-from slamperf.train.config import Arch, Conv1Init, Formulation
+from slamperf.train.config import Arch, Conv1Init, Formulation, InputKind
 from slamperf.train.model import StereoNet, build_model
 
 
@@ -99,6 +99,11 @@ def load_trained(model: str | Path) -> tuple[StereoNet, ModelInfo]:
         raise InferenceError(
             f"{path}: formulation {identity.get('formulation')!r}: the predictor needs a "
             "classification model (class probabilities per head)"
+        )
+    if identity.get("input", InputKind.STEREO.value) != InputKind.STEREO.value:
+        raise InferenceError(
+            f"{path}: a model.input {identity['input']!r} model; predict and export take "
+            "stereo models only so far (lidar and stereo+lidar: issue 16)"
         )
     calibration = ckpt.get("calibration") or {}
     temperature = calibration.get("temperature", {"t": 1.0, "r": 1.0})
