@@ -78,11 +78,17 @@ def test_monitor_streams_scores_and_logs(
 ) -> None:
     from mlflow import MlflowClient
 
+    from slamperf.tracking.runs import KIND_TAG, RunKind
     from slamperf.tracking.store import init_store
+    from slamperf.tracking.tables import results_table
 
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     info = init_store(uri, "demo", tmp_path / "artifacts")
-    run_id = MlflowClient(uri).create_run(info.experiment_id).info.run_id
+    run_id = (
+        MlflowClient(uri)
+        .create_run(info.experiment_id, tags={KIND_TAG: RunKind.CONFIG.value})
+        .info.run_id
+    )
     out = tmp_path / "mon"
     argv = _argv(world, out, "--rate", "20", "--alarm-class", "3", "--alarm-prob", "0.3")
     argv += ["--tracking-uri", uri, "--experiment", "demo", "--run-id", run_id]
@@ -142,6 +148,12 @@ def test_monitor_streams_scores_and_logs(
     assert "monitor.model.alarm_f1" in metrics and "monitor.baseline.prior.alarm_f1" in metrics
     logged = {Path(f.path).name for f in client.list_artifacts(run_id, "monitor")}
     assert logged >= {"stream.csv", "score.json", "timeline.png", "monitor.json"}
+    # the study's results table has the alarm scores (in the run's split-free row)
+    client.set_terminated(run_id)
+    table = results_table(client, info.experiment_id).set_index("split")
+    f1 = score["model"]["alarm_f1"]
+    assert table.loc["all", "monitor.model.alarm_f1"] == pytest.approx(f1, nan_ok=True)
+    assert table.loc["all", "monitor.skipped"] == record["skipped"]
     # a rerun replaces the previous monitor run
     assert main(_argv(world, out, "--rate", "max")) == 0
     assert len(pd.read_csv(out / "stream.csv")) == N_FRAMES
