@@ -230,7 +230,8 @@ def test_ui_lists_parent_and_child_runs(tmp_path, tmp_path_factory):
             assert re.search(r"Run Name:\s+config-0\s+config-1", compare)
             view = browser.page_text(
                 links["the grid's runs with the headline metrics"],
-                ["config-0", "config-1", "val.t.kappa"],
+                # val.r.kappa: a column header (val.t.kappa also names the sort order)
+                ["config-0", "config-1", "Metrics", "val.r.kappa"],
                 tmp_path / "view.png",
             )
             assert "grid-launch" not in view  # the view lists the configurations only
