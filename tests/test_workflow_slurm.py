@@ -62,14 +62,27 @@ def _slurm_cmd(tmp_path: Path, config: Path) -> list[str]:
             "cpus_per_task=1"]  # fmt: skip
 
 
-@pytest.fixture(scope="module")
-def slurm_demo(tmp_path_factory) -> Path:
-    """The shortened demo DAG run once through the SLURM profile; its working directory."""
-    tmp_path = tmp_path_factory.mktemp("slurm-demo")
-    cmd = _slurm_cmd(tmp_path, _config(tmp_path, "array"))
+def _run_through_slurm(tmp_path_factory, executor: str) -> Path:
+    """The shortened demo DAG with ``grid.executor`` run through the SLURM profile."""
+    tmp_path = tmp_path_factory.mktemp(f"slurm-demo-{executor}")
+    cmd = _slurm_cmd(tmp_path, _config(tmp_path, executor))
     done = subprocess.run(cmd, capture_output=True, text=True, env=_env(), timeout=3000)
     assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-4000:]
     return tmp_path
+
+
+@pytest.fixture(scope="module")
+def slurm_demo(tmp_path_factory) -> Path:
+    """The shortened demo DAG run once through the SLURM profile; its working directory.
+
+    The grid is one array job (``grid.executor: array``)."""
+    return _run_through_slurm(tmp_path_factory, "array")
+
+
+@pytest.fixture(scope="module")
+def slurm_demo_jobs(tmp_path_factory) -> Path:
+    """The same DAG with one SLURM ``train`` job per grid point (``grid.executor: jobs``)."""
+    return _run_through_slurm(tmp_path_factory, "jobs")
 
 
 @pytest.mark.slurm
@@ -124,6 +137,34 @@ def test_evaluations_land_in_the_training_runs(slurm_demo: Path) -> None:
 
 
 @pytest.mark.slurm
+@pytest.mark.parametrize("executor", ["array", "jobs"])
+def test_every_point_is_a_child_of_its_launch(executor: str, request) -> None:
+    """In the store after the run: one launch run, FINISHED; every point's run its child."""
+    from mlflow import MlflowClient
+
+    from slamperf.grid.manifest import read_manifest
+
+    workdir = request.getfixturevalue("slurm_demo" if executor == "array" else "slurm_demo_jobs")
+    study = f"e2e{executor}"
+    rows = read_manifest(workdir / f"results/grid/{study}/manifest.csv").rows
+    assert len(rows) == 2
+    client = MlflowClient(f"sqlite:///{workdir}/results/mlflow/mlflow.db")
+    exp = client.get_experiment_by_name(study).experiment_id
+    by_kind: dict[str | None, list] = {}
+    for run in client.search_runs([exp], max_results=1000):
+        by_kind.setdefault(run.data.tags.get("slamperf.kind"), []).append(run)
+    assert sorted(by_kind, key=str) == ["config", "launch"], {k: len(v) for k, v in by_kind.items()}
+    (launch,) = by_kind["launch"]
+    assert launch.info.status == "FINISHED"  # closed once every point was done
+    points = by_kind["config"]
+    assert sorted(r.data.tags["slamperf.config_hash"] for r in points) == sorted(
+        r.id for r in rows
+    )  # one run per point, none twice
+    assert {r.data.tags.get("mlflow.parentRunId") for r in points} == {launch.info.run_id}
+    assert {r.info.status for r in points} == {"FINISHED"}
+
+
+@pytest.mark.slurm
 def test_report_embeds_every_figure(slurm_demo: Path) -> None:
     """``snakemake --report`` after the run: one HTML file holding every figure the rules mark."""
     import base64
@@ -147,6 +188,23 @@ def test_report_embeds_every_figure(slurm_demo: Path) -> None:
         assert base64.b64encode(path.read_bytes()).decode() in html, path
     for caption in ("rebuilt by ``slamperf figures``", "quantile classes", "held-out split"):
         assert caption.split("``")[0] in html
+    # the compact results table (results.html) is in it too, embedded like the figures,
+    # one row per configuration with its final val QWK as the store has it
+    from mlflow import MlflowClient
+
+    table = results / "figures/e2earray/results.html"
+    assert base64.b64encode(table.read_bytes()).decode() in html
+    page = table.read_text()
+    assert "<th>val t QWK</th>" in page and "<th>val r QWK</th>" in page
+    client = MlflowClient(f"sqlite:///{results}/mlflow/mlflow.db")
+    exp = client.get_experiment_by_name("e2earray").experiment_id
+    points = client.search_runs([exp], "tags.`slamperf.kind` = 'config'")
+    assert len(points) == 2
+    for run in points:
+        row = re.search(rf"<tr><td>{re.escape(run.info.run_name)}</td>.*?</tr>", page)
+        assert row, run.info.run_name
+        kappa = f"{run.data.metrics['val.t.kappa']:.3f}"
+        assert re.search(rf">(<b>)?{re.escape(kappa)}(</b>)?<", row.group(0)), (kappa, row)
 
 
 def _sacct(*jobs: str) -> dict[str, tuple[str, str]]:
