@@ -142,8 +142,8 @@ def _v(names: str) -> frozenset[str]:
     return frozenset(names.split())
 
 
-_TABLE = {"table": _table_and_sidecar}
-_SIDE = {"out": (_sidecar, "label sidecar")}
+_TABLE: dict[str, Callable[[Any], list[Path]]] = {"table": _table_and_sidecar}
+_SIDE: dict[str, tuple[Callable[[Path], Path], str]] = {"out": (_sidecar, "label sidecar")}
 
 COMMAND_PATHS: dict[str, Paths] = {
     "synth": Paths(
@@ -338,7 +338,7 @@ def leaf(
     while True:
         sub = next((a for a in parser._actions if isinstance(a, argparse._SubParsersAction)), None)
         chosen = getattr(args, sub.dest, None) if sub is not None else None
-        if chosen is None or chosen not in sub.choices:
+        if sub is None or chosen is None or chosen not in sub.choices:
             return " ".join(names), parser
         names.append(chosen)
         parser = sub.choices[chosen]
@@ -395,13 +395,13 @@ def check_command(parser: argparse.ArgumentParser, args: argparse.Namespace) -> 
                 outputs.append(Output(f"{shown[dest]} (beside)", derive(path), KINDS[beside_kind]))
     uris = store_uris(name, args)
     for dest, uri in uris:
-        path = store_path(shown[dest], uri)  # an unknown scheme fails here, before any work
-        if path is None:
+        db = store_path(shown[dest], uri)  # an unknown scheme fails here, before any work
+        if db is None:
             continue
         if spec.stores[dest].creates:
-            outputs.append(Output(shown[dest], path, KINDS["MLflow SQLite store"]))
+            outputs.append(Output(shown[dest], db, KINDS["MLflow SQLite store"]))
         else:
-            inputs.append(Input(shown[dest], path))
+            inputs.append(Input(shown[dest], db))
     check(name, inputs, outputs, vars(args))
     for dest, uri in uris:
         check_store(shown[dest], uri, creates=spec.stores[dest].creates)

@@ -155,8 +155,11 @@ def _describe(error: jsonschema.ValidationError, prefix: tuple[Any, ...]) -> lis
     """One or more (key path, message) problems for a validation error."""
     path = prefix + tuple(error.absolute_path)
     if error.validator == "additionalProperties" and isinstance(error.instance, dict):
-        allowed = sorted(error.schema.get("properties", {}))
-        patterns = list(error.schema.get("patternProperties", {}))
+        # the object schema holding additionalProperties (jsonschema also types it as a bool
+        # schema, ``true``/``false``, which has no keywords)
+        schema = error.schema if isinstance(error.schema, Mapping) else {}
+        allowed = sorted(schema.get("properties", {}))
+        patterns = list(schema.get("patternProperties", {}))
         problems: list[Problem] = []
         for key in error.instance:
             if key in allowed or any(re.search(p, str(key)) for p in patterns):
@@ -171,8 +174,13 @@ def _describe(error: jsonschema.ValidationError, prefix: tuple[Any, ...]) -> lis
                 (at, f"unknown key; {hint_text}allowed here: {', '.join(allowed) or 'none'}")
             )
         return problems
-    if error.validator == "required" and isinstance(error.instance, dict):
-        missing = [k for k in error.validator_value if k not in error.instance]
+    required = error.validator_value  # the schema's list of required keys
+    if (
+        error.validator == "required"
+        and isinstance(error.instance, dict)
+        and isinstance(required, list)
+    ):
+        missing = [k for k in required if k not in error.instance]
         return [((*path, key), "required key is missing") for key in missing]
     if error.context:  # anyOf/oneOf: name every branch, or the nested one that came closest
         if all(not e.relative_path for e in error.context):

@@ -449,7 +449,15 @@ def open_sequence(seq_dir: PathLike) -> KittiSequence:
             f"{path}: no sensor folder, expected at least one of "
             + ", ".join(s.value for s in Sensor)
         )
-    seq = KittiSequence(path.name, path, calib, times, **frames)
+    seq = KittiSequence(
+        path.name,
+        path,
+        calib,
+        times,
+        image_0=frames.get(Sensor.IMAGE_0.value, ()),
+        image_1=frames.get(Sensor.IMAGE_1.value, ()),
+        velodyne=frames.get(Sensor.VELODYNE.value, ()),
+    )
     if seq.poses_path.exists():
         poses = read_poses(seq.poses_path)
         _check_count(str(seq.poses_path), poses, len(times), times_path)

@@ -380,10 +380,10 @@ def build_sequence(
             os.posix_fallocate(fh.fileno(), 0, os.fstat(fh.fileno()).st_size)
         for i, key in enumerate(keys):
             j = reusable.get(json.dumps(key))
-            if j is None:
+            if j is None or old is None:  # (reusable is empty without an old cache)
                 todo.append(i)
             else:
-                out[i] = old.pairs[j]  # type: ignore[union-attr]
+                out[i] = old.pairs[j]
         if bar is not None:
             bar.update(len(sources) - len(todo))
 

@@ -19,7 +19,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import pandas as pd
 import yaml
@@ -145,7 +145,10 @@ class Manifest:
 
 
 def _frame(path: Path) -> pd.DataFrame:
-    """The manifest's cells as text, its required columns checked."""
+    """The manifest's cells as text, its required columns checked.
+
+    Its column names and cells are str (pandas types a record as Hashable -> Any).
+    """
     fmt = ManifestFormat.of(path)
     if not path.is_file():
         raise WorkflowError(f"{path}: manifest not found")
@@ -178,7 +181,8 @@ def read_manifest(path: str | Path) -> Manifest:
     path = Path(path)
     frame = _frame(path)
     rows: list[ManifestRow] = []
-    for line, rec in enumerate(frame.to_dict("records"), start=2):
+    records = cast(list[dict[str, str]], frame.to_dict("records"))  # text, see _frame
+    for line, rec in enumerate(records, start=2):
         try:
             index = int(rec["index"])
         except ValueError:
@@ -205,4 +209,4 @@ def read_manifest_row(path: str | Path, index: int) -> ManifestRow:
         read_manifest(path)  # raises, naming the first bad line
     if not 0 <= index < len(frame):
         raise WorkflowError(f"{path}: no row with index {index} (manifest has {len(frame)} rows)")
-    return _row(path.parent, frame.iloc[index].to_dict(), index)
+    return _row(path.parent, cast(dict[str, str], frame.iloc[index].to_dict()), index)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
@@ -21,7 +21,10 @@ from slamperf.config import load_config
 from slamperf.errors import SlamError
 from slamperf.kitti import Calib
 
-T = TypeVar("T")
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
+T = TypeVar("T", bound="DataclassInstance")
 
 
 def backend_section(backend: str, options: Mapping[str, Any]) -> dict[str, Any]:
@@ -39,7 +42,7 @@ def parse_options(cls: type[T], backend: str, options: Mapping[str, Any]) -> T:
     integer in YAML is a valid number).
     """
     values = backend_section(backend, options)
-    for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+    for f in dataclasses.fields(cls):
         if f.type in (float, "float") and isinstance(values.get(f.name), int):
             values[f.name] = float(values[f.name])
     return cls(**values)

@@ -95,7 +95,7 @@ def orb_descriptors(images: Sequence[np.ndarray], n_features: int = 1000) -> lis
     """ORB descriptors per image, each (n_i, 32) uint8, with OpenCV's ORB (as ORB-SLAM uses)."""
     import cv2
 
-    orb = cv2.ORB_create(nfeatures=n_features)
+    orb = cv2.ORB.create(nfeatures=n_features)
     out = []
     for img in tqdm(images, desc="ORB descriptors", unit="image", leave=False):
         _, desc = orb.detectAndCompute(img, None)

@@ -96,12 +96,12 @@ class LidarRenderer:
                 best_v[upd] = r[upd]
                 ids[:, a:b][upd] = q
         flat = np.flatnonzero(ids.reshape(-1) >= 0)
-        q = ids.reshape(-1)[flat]
+        hit = ids.reshape(-1)[flat]  # the polygon each return hit
         exact = best.reshape(-1)[flat]
         measured = exact + rng.standard_normal(len(exact)) * range_noise
         ok = (measured > self.model.min_range) & (measured < self.model.max_range)
         if drop_density > 0:
             ok &= rng.random(len(measured)) > 1.0 - np.exp(-drop_density * exact)
-        refl = np.clip(polys.reflect[q] + 0.05 * rng.standard_normal(len(q)), 0.0, 1.0)
+        refl = np.clip(polys.reflect[hit] + 0.05 * rng.standard_normal(len(hit)), 0.0, 1.0)
         pts = np.concatenate([self.dirs[flat] * measured[:, None], refl[:, None]], axis=1)[ok]
-        return Scan(pts.astype(np.float32), q[ok])
+        return Scan(pts.astype(np.float32), hit[ok])

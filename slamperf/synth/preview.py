@@ -72,7 +72,7 @@ def write_preview(seq_dir: Path, out: Path) -> Path:
         lim = [-_BEV_RANGE, _BEV_RANGE]
         hist, _, _ = np.histogram2d(pts[:, 0], pts[:, 1], bins=160, range=[lim, lim])
         # Rows: x (forward) from the top down; columns: y (left) from the left.
-        ax.imshow(np.log1p(hist)[::-1, ::-1], cmap="magma", extent=[lim[1], lim[0], lim[0], lim[1]])
+        ax.imshow(np.log1p(hist)[::-1, ::-1], cmap="magma", extent=(lim[1], lim[0], lim[0], lim[1]))
         ax.set_title(f"lidar BEV ({len(pts)} pts, x up)", fontsize=8)
         ax.tick_params(labelsize=6)
     ax = fig.add_subplot(grid[len(frames), :])

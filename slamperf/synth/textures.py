@@ -14,6 +14,7 @@ import functools
 
 import cv2
 import numpy as np
+import numpy.typing as npt
 
 N_PARAMS = 6
 #: params columns: 0 base intensity (0–255), 1 detail in [0, 1] (1 = full texture, 0 = blank),
@@ -75,7 +76,7 @@ def fade(footprint: np.ndarray, scale: float) -> np.ndarray:
     return np.clip(np.float32(2.5) - footprint * np.float32(1.0 / scale), 0.0, 1.0)
 
 
-def cell_hash(a: np.ndarray, b: np.ndarray, c: np.ndarray | float = 0.0) -> np.ndarray:
+def cell_hash(a: npt.ArrayLike, b: npt.ArrayLike, c: npt.ArrayLike = 0.0) -> np.ndarray:
     """Deterministic pseudo-random value in [0, 1) per integer cell (a, b, c)."""
     ia = np.asarray(a).astype(np.int64)
     ib = np.asarray(b).astype(np.int64)

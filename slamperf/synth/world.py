@@ -19,6 +19,7 @@ turns) is left out, so the camera never drives through a wall.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -106,7 +107,7 @@ class World:
         traffic: list[Vehicle],
         moving: np.ndarray,
         cam_s: np.ndarray,
-        no_traffic: list[tuple[float, float]] = (),
+        no_traffic: Sequence[tuple[float, float]] = (),
     ) -> None:
         self.path = path
         self.static = static
@@ -178,13 +179,15 @@ class _Builder:
     def clear(self, points: np.ndarray, clearance: float) -> bool:
         """True when no (k, 3) point is within ``clearance`` m (horizontally) of the path."""
         d, _ = self.path_tree.query(np.asarray(points)[:, [0, 2]])
-        return bool((d >= clearance).all())
+        return bool(np.all(d >= clearance))
 
     def lat(self, k: int, lateral: float) -> np.ndarray:
         return self.path.ground[k] + self.path.right[k] * lateral
 
     def strip(self, k: int, a: float, b: float, material: Material, params: tuple) -> None:
-        """Ground strip between laterals a < b over segment k (two triangles: ground may bend)."""
+        """Ground strip between laterals a and b (either order) over segment k (two
+        triangles: ground may bend)."""
+        a, b = min(a, b), max(a, b)
         p = self.path
         c = [self.lat(k, a), self.lat(k, b), self.lat(k + 1, b), self.lat(k + 1, a)]
         origin = p.ground[k] - p.tangent[k] * p.s[k]
@@ -264,20 +267,14 @@ class _Builder:
             k1 = min(k + length, n)
             if open_:
                 for j in range(k, k1):
-                    self.strip(
-                        j,
-                        min(edge, edge + side * 40.0),
-                        max(edge, edge + side * 40.0),
-                        Material.GRASS,
-                        (95.0, 1.0),
-                    )
+                    self.strip(j, edge, edge + side * 40.0, Material.GRASS, (95.0, 1.0))
                 if prev is not None:
                     self.side_wall(k, prev[0], side, prev[1], prev[2])
                 prev = None
             elif r.random() < 0.2:
                 for j in range(k, k1):
-                    self.strip(j, *sorted((edge, walk)), Material.SIDEWALK, (150.0, 1.0))
-                    self.strip(j, *sorted((walk, walk + side * 16.0)), Material.PLAZA, (120.0, 1.0))
+                    self.strip(j, edge, walk, Material.SIDEWALK, (150.0, 1.0))
+                    self.strip(j, walk, walk + side * 16.0, Material.PLAZA, (120.0, 1.0))
                 st = self.style()
                 self.wall(k, k1, walk + side * 18.0, float(r.uniform(8, 14)), st)
                 if prev is not None:
@@ -300,9 +297,9 @@ class _Builder:
         walk = edge + side * SIDEWALK
         for j in range(k0, k1):
             d = 1.0 - 0.85 * self.poor[j]
-            self.strip(j, *sorted((edge, walk)), Material.SIDEWALK, (150.0, d))
+            self.strip(j, edge, walk, Material.SIDEWALK, (150.0, d))
             if abs(lat - walk) > 0.05:
-                self.strip(j, *sorted((walk, lat)), Material.PLAZA, (125.0, d))
+                self.strip(j, walk, lat, Material.PLAZA, (125.0, d))
         self.wall(k0, k1, lat, height, st)
         # Side walls where the frontage steps: at the start (against the previous block)
         # and always at the end of a block (the next may be a gap).

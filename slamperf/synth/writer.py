@@ -20,6 +20,7 @@ import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeVar
 
 import cv2
 import numpy as np
@@ -59,7 +60,10 @@ class Preset(enum.Enum):
     CLEAN = "clean"
 
 
-def parse_enum(kind: type[enum.Enum], value: str, what: str) -> enum.Enum:
+EnumT = TypeVar("EnumT", bound=enum.Enum)
+
+
+def parse_enum(kind: type[EnumT], value: str, what: str) -> EnumT:
     """``kind(value)`` or a :class:`SynthError` listing the accepted values."""
     try:
         return kind(value)

@@ -18,13 +18,19 @@ import json
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar, Protocol
+from typing import TYPE_CHECKING, Any, ClassVar, Generic, Protocol, TypeVar
 
 from slamperf import kitti
 from slamperf.errors import SlamError
 from slamperf.kitti import KittiSequence
 from slamperf.slam.contract import Estimate
 from slamperf.slam.settings import parse_options
+
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
+#: A backend's options dataclass.
+OptionsT = TypeVar("OptionsT", bound="DataclassInstance")
 
 CONTAINER_SEQUENCE = "/data/sequence"
 CONTAINER_OUT = "/out"
@@ -136,19 +142,20 @@ class Backend(Protocol):
         ...
 
 
-class OptionsBackend:
+class OptionsBackend(Generic[OptionsT]):
     """The members most backends share: typed options parsed from ``slam.<name>``, settings.
 
-    A backend subclasses this, sets the :class:`Backend` class variables and
-    ``options_type`` (a frozen dataclass), and adds ``version``, ``check``, ``job``,
-    ``collect``; it overrides ``settings``/``inputs`` where it has more to record or mount.
+    A backend subclasses this as ``OptionsBackend[ItsOptions]``, sets the :class:`Backend`
+    class variables and ``options_type = ItsOptions`` (a frozen dataclass), and adds
+    ``version``, ``check``, ``job``, ``collect``; it overrides ``settings``/``inputs`` where
+    it has more to record or mount.
     """
 
     name: ClassVar[str]
-    options_type: ClassVar[type]
+    options_type: type[OptionsT]  # a class attribute (ClassVar cannot hold the type variable)
 
     def __init__(self, options: Mapping[str, Any]) -> None:
-        self.options = parse_options(self.options_type, self.name, options)
+        self.options: OptionsT = parse_options(self.options_type, self.name, options)
 
     def settings(self) -> dict[str, Any]:
         return dataclasses.asdict(self.options)

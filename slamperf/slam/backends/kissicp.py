@@ -37,14 +37,14 @@ from slamperf.slam.settings import KissIcpOptions
 POSES = "kissicp_velodyne_poses.txt"  # 12-column, velodyne frame, one row per scan
 
 
-class KissIcp(OptionsBackend):
+class KissIcp(OptionsBackend[KissIcpOptions]):
     """``kiss-icp``: LiDAR odometry; the project's own LOAM-class lidar backend."""
 
     name: ClassVar[str] = "kiss-icp"
     modality: ClassVar[Modality] = Modality.LIDAR
     native: ClassVar[bool] = True
     image: ClassVar[str] = PROJECT_IMAGE
-    options_type: ClassVar[type] = KissIcpOptions
+    options_type = KissIcpOptions
     options: KissIcpOptions
 
     def settings(self) -> dict[str, Any]:

@@ -49,14 +49,14 @@ class LoamOptions:
     scan_timeout_s: float = 60.0
 
 
-class Loam(OptionsBackend):
+class Loam(OptionsBackend[LoamOptions]):
     """``loam``: A-LOAM lidar odometry and mapping, only in its container."""
 
     name: ClassVar[str] = "loam"
     modality: ClassVar[Modality] = Modality.LIDAR
     native: ClassVar[bool] = False
     image: ClassVar[str] = IMAGE
-    options_type: ClassVar[type] = LoamOptions
+    options_type = LoamOptions
     options: LoamOptions
 
     def version(self) -> str:

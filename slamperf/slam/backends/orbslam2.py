@@ -74,14 +74,14 @@ class OrbSlam2Options(OrbSlam3Options):
     env: dict[str, str] = field(default_factory=dict)
 
 
-class OrbSlam2(OptionsBackend):
+class OrbSlam2(OptionsBackend[OrbSlam2Options]):
     """``orbslam2``: ORB-SLAM2 stereo, only in a container (its image is built from source)."""
 
     name: ClassVar[str] = "orbslam2"
     modality: ClassVar[Modality] = Modality.STEREO
     native: ClassVar[bool] = False
     image: ClassVar[str] = IMAGE
-    options_type: ClassVar[type] = OrbSlam2Options
+    options_type = OrbSlam2Options
     options: OrbSlam2Options
 
     def vocabulary(self) -> Path:

@@ -52,14 +52,14 @@ KITTI = "orbslam3_kitti.txt"
 _OK = ("OK", "OK_KLT")
 
 
-class OrbSlam3(OptionsBackend):
+class OrbSlam3(OptionsBackend[OrbSlam3Options]):
     """``orbslam3``: stereo ORB-SLAM3, runs natively or in the project's image."""
 
     name: ClassVar[str] = "orbslam3"
     modality: ClassVar[Modality] = Modality.STEREO
     native: ClassVar[bool] = True
     image: ClassVar[str] = PROJECT_IMAGE
-    options_type: ClassVar[type] = OrbSlam3Options
+    options_type = OrbSlam3Options
     options: OrbSlam3Options
 
     def vocabulary(self) -> Path:

@@ -37,14 +37,14 @@ class ReplayOptions:
     trajectory: str = ""  # path of the 12- or 13-column file
 
 
-class Replay(OptionsBackend):
+class Replay(OptionsBackend[ReplayOptions]):
     """``replay``: an existing trajectory file, aligned and checked like any other run."""
 
     name: ClassVar[str] = "replay"
     modality: ClassVar[Modality] = Modality.FILE
     native: ClassVar[bool] = True
     image: ClassVar[str] = PROJECT_IMAGE
-    options_type: ClassVar[type] = ReplayOptions
+    options_type = ReplayOptions
     options: ReplayOptions
 
     def __init__(self, options: Mapping[str, Any]) -> None:
