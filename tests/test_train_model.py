@@ -13,7 +13,7 @@ from slamperf.cli import main
 from slamperf.errors import TrainingError
 from slamperf.train import freezing, weights
 from slamperf.train.config import Arch, Conv1Init, Formulation, OptimConfig, parse_train_config
-from slamperf.train.model import Group, build_model
+from slamperf.train.model import BACKBONES, Group, build_model
 from slamperf.train.optim import build_optimizer
 
 
@@ -45,6 +45,19 @@ def test_wide_input_sizes_work_without_retraining_the_layout() -> None:
     model = build_model(Arch.ALEXNET, 3, Formulation.CLASSIFICATION, Conv1Init.RANDOM, None).eval()
     for size in ((128, 416), (96, 320), (224, 224)):
         assert model(torch.zeros(1, 2, *size)).shape == (1, 2, 3)
+
+
+@pytest.mark.parametrize(
+    ("arch", "layer"), [(Arch.ALEXNET, "features.0"), (Arch.RESNET18, "conv1")]
+)
+def test_a_torchvision_layout_without_the_expected_conv1_is_named(arch: Arch, layer: str) -> None:
+    """A first layer that is not a Conv2d (another torchvision layout) is refused by name."""
+    net = BACKBONES[arch].build()
+    net.set_submodule(layer, torch.nn.Identity())
+    with pytest.raises(
+        TrainingError, match=rf"^{layer} of the torchvision model: Identity, expected Conv2d"
+    ):
+        BACKBONES[arch].adapt(net, False)
 
 
 def test_pretrained_conv1_is_rgb_filters_on_both_images_halved(alexnet_state) -> None:

@@ -53,7 +53,6 @@ from typing import Any
 import numpy as np
 import pandas as pd
 from sklearn.metrics import roc_auc_score
-from torch.utils.data import Dataset
 
 from slamperf.atomic import write_text
 from slamperf.config import read_yaml
@@ -70,7 +69,7 @@ from slamperf.train.calibration import (
     softmax,
 )
 from slamperf.train.config import Formulation, TrainConfig, parse_train_config
-from slamperf.train.data import Splits, load_splits
+from slamperf.train.data import Splits, TrainDataset, load_splits
 from slamperf.train.model import StereoNet, build_network
 from slamperf.train.observer import EvaluationObserver
 from slamperf.train.targets import Targets
@@ -163,7 +162,7 @@ def _baselines(
     split: str,
     cfg: TrainConfig,
     result: Mapping[str, Any],
-    datasets: Mapping[str, Dataset],
+    datasets: Mapping[str, TrainDataset],
 ) -> tuple[dict[str, float], dict[str, list[list[float]]], str]:
     """Baselines on ``split``: from result.json when training computed them, else fitted.
 

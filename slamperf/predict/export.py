@@ -66,7 +66,9 @@ def onnx_model(net: StereoNet, info: ModelInfo) -> onnx.ModelProto:
         torch.onnx.export(
             wrapped,
             (_example(info),),
-            buf,
+            # torch types f as a path; its TorchScript exporter (dynamo=False) writes to a
+            # file object as well
+            buf,  # type: ignore[arg-type]
             dynamo=False,
             input_names=["pair"],
             output_names=["probabilities", "ood"],

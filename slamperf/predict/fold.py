@@ -38,6 +38,8 @@ from slamperf.train.model import StereoNet
 class RawConv(nn.Module):
     """conv1 on raw (B, 2, H, W) float pixel values, plus a fixed (1, O, H', W') offset."""
 
+    offset: torch.Tensor  # a buffer
+
     def __init__(self, conv: nn.Conv2d, weight: torch.Tensor, offset: torch.Tensor) -> None:
         super().__init__()
         self.stride, self.padding, self.dilation = conv.stride, conv.padding, conv.dilation
@@ -118,5 +120,5 @@ def fold_pool_into_classifier(net: StereoNet) -> StereoNet:
         if fc.bias is not None:
             layer.bias.copy_(fc.bias)
     out.backbone.avgpool = nn.Identity()
-    out.backbone.classifier[index] = layer
+    out.backbone.set_submodule(f"classifier.{index}", layer)
     return out

@@ -171,6 +171,9 @@ class MatrixPool(nn.Module):
     ``P_h @ x @ P_w^T`` export everywhere and agree with PyTorch to float rounding.
     """
 
+    rows: torch.Tensor  # buffers: (out_h, in_h) and (in_w, out_w)
+    cols: torch.Tensor
+
     def __init__(self, in_hw: tuple[int, int], out_hw: tuple[int, int]) -> None:
         super().__init__()
         self.register_buffer("rows", _pool_matrix(in_hw[0], out_hw[0]))
@@ -178,6 +181,13 @@ class MatrixPool(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.rows @ x @ self.cols
+
+
+def _output_size(pool: nn.AdaptiveAvgPool2d, in_hw: tuple[int, int]) -> tuple[int, int]:
+    """The pool's (height, width) output for input ``in_hw``: None keeps the input's size."""
+    size = pool.output_size
+    height, width = (size, size) if size is None or isinstance(size, int) else size
+    return (in_hw[0] if height is None else height, in_hw[1] if width is None else width)
 
 
 def fixed_size(net: StereoNet, size: tuple[int, int]) -> StereoNet:
@@ -194,9 +204,7 @@ def fixed_size(net: StereoNet, size: tuple[int, int]) -> StereoNet:
     for h in hooks:
         h.remove()
     for name, module in pools.items():
-        target = module.output_size
-        target = (target, target) if isinstance(target, int) else tuple(target)
         in_hw = (int(shapes[name][0]), int(shapes[name][1]))
         parent = out.get_submodule(name.rsplit(".", 1)[0]) if "." in name else out
-        setattr(parent, name.rsplit(".", 1)[-1], MatrixPool(in_hw, target))
+        setattr(parent, name.rsplit(".", 1)[-1], MatrixPool(in_hw, _output_size(module, in_hw)))
     return out

@@ -168,6 +168,7 @@ class Predictor:
             if precision == Precision.INT8:
                 graph = quantize.quantize_onnx(graph)
             elif precision == Precision.INT8_STATIC:
+                assert calibration is not None  # refused above
                 graph = quantize.quantize_onnx_static(graph, calibration)
             return cls(ort_runner(ort_session(graph, threads)), info, backend)
         if precision == Precision.INT8:

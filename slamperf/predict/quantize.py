@@ -38,11 +38,13 @@ from onnxruntime.quantization import (
 )
 from onnxruntime.quantization.shape_inference import quant_pre_process
 from torch import nn
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader
 
 from slamperf.errors import InferenceError
 from slamperf.predict.runners import Runner
+from slamperf.train.data import PairDataset
 from slamperf.train.metrics import class_metrics
+from slamperf.train.model import StereoNet
 
 COMPARED = ("accuracy", "macro_f1", "kappa")
 _EPS = 1e-9  # 0.99 - 1.0 is -0.01000000000000001 in floats: a bound hit exactly passes
@@ -131,15 +133,16 @@ def quantize_onnx_static(model: onnx.ModelProto, calibration: np.ndarray) -> onn
     return out
 
 
-def calibration_pairs(dataset: Dataset, count: int = 128) -> np.ndarray:
+def calibration_pairs(dataset: PairDataset, count: int = 128) -> np.ndarray:
     """``count`` evenly spaced pairs of ``dataset`` -> (count, 2, H, W) uint8."""
     n = len(dataset)
     index = np.unique(np.linspace(0, n - 1, min(count, n)).round().astype(int))
     return np.stack([dataset[int(i)][0].numpy() for i in index])
 
 
-def quantize_torch(net: nn.Module) -> nn.Module:
-    """PyTorch's own dynamic int8 quantisation of ``nn.Linear`` (eager backend)."""
+def quantize_torch(net: StereoNet) -> StereoNet:
+    """PyTorch's own dynamic int8 quantisation of ``nn.Linear`` (eager backend): a copy of
+    ``net``, still a StereoNet (only its Linear submodules are swapped)."""
     return torch.ao.quantization.quantize_dynamic(net, {nn.Linear}, dtype=torch.qint8)
 
 
@@ -241,7 +244,7 @@ def compare(truth: np.ndarray, fp32: np.ndarray, int8: np.ndarray, K: int) -> Qu
 
 
 def split_probabilities(
-    runner: Runner, dataset: Dataset, batch_size: int = 16
+    runner: Runner, dataset: PairDataset, batch_size: int = 16
 ) -> tuple[np.ndarray, np.ndarray]:
     """Run ``runner`` (:mod:`slamperf.predict.runners`) over ``dataset`` in order.
 

@@ -23,7 +23,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from torch.utils.data import Dataset
 
 from slamperf.atomic import write_text
 from slamperf.cache.dataset import CachedStereoDataset
@@ -33,7 +32,7 @@ from slamperf.predict import export as ex
 from slamperf.predict import quantize
 from slamperf.predict.model_io import ModelInfo, checkpoint_path, load_trained
 from slamperf.predict.runners import Runner, ort_runner, ort_session, torch_runner
-from slamperf.train.data import StereoDataset, load_splits
+from slamperf.train.data import PairDataset, StereoDataset, load_splits
 from slamperf.train.model import StereoNet
 
 log = logging.getLogger(__name__)
@@ -114,19 +113,21 @@ def run_table(run: Path) -> Path:
     return table
 
 
-def labelled_splits(table: Path, info: ModelInfo, cache: Path | None) -> tuple[Dataset, Dataset]:
+def labelled_splits(
+    table: Path, info: ModelInfo, cache: Path | None
+) -> tuple[PairDataset, PairDataset]:
     """The table's train and val splits at the model's input size (from the cache if given)."""
     splits = load_splits(Path(table), info.K)
     if cache is not None:
-        return tuple(
-            CachedStereoDataset(f, cache, info.input_size, info.K)
-            for f in (splits.train, splits.val)
+        return (
+            CachedStereoDataset(splits.train, cache, info.input_size, info.K),
+            CachedStereoDataset(splits.val, cache, info.input_size, info.K),
         )
     return StereoDataset(splits.train, info.input_size), StereoDataset(splits.val, info.input_size)
 
 
 def _measure(
-    truth: np.ndarray, p32: np.ndarray, variant: Variant, val: Dataset
+    truth: np.ndarray, p32: np.ndarray, variant: Variant, val: PairDataset
 ) -> quantize.QuantReport:
     _, probs = quantize.split_probabilities(variant.runner, val)
     return quantize.compare(truth, p32, probs, variant.info.K)
@@ -135,7 +136,7 @@ def _measure(
 def choose(
     fp32: Variant,
     candidates: Iterable[Callable[[], Variant]],
-    val: Dataset,
+    val: PairDataset,
     rule: quantize.NegligibleRule = quantize.RULE,
 ) -> tuple[Variant, dict[str, dict[str, Any]]]:
     """The first of ``candidates`` (fastest first) whose change on ``val`` passes ``rule``.
@@ -189,7 +190,8 @@ def export_release(
         calibration = quantize.calibration_pairs(train)
     fp32 = build_variant(net, info, fmt, ExportPrecision.FP32, None)
     candidates = AUTO_ORDER[fmt] if precision == ExportPrecision.AUTO else (precision,)
-    chosen, reports = fp32, {}
+    chosen: Variant = fp32
+    reports: dict[str, dict[str, Any]] = {}
     if precision != ExportPrecision.FP32:
         builds = [partial(build_variant, net, info, fmt, c, calibration) for c in candidates]
         if val is None:  # an explicit int8 without a table: written unmeasured

@@ -143,7 +143,7 @@ class PairSource(Protocol):
 
 def pair_features(pairs: PairSource) -> np.ndarray:
     """Features of each stereo pair, at the size the Dataset gives them -> (N, 6) float64."""
-    orb = cv2.ORB_create(nfeatures=2000, edgeThreshold=15, patchSize=15)
+    orb = cv2.ORB.create(nfeatures=2000, edgeThreshold=15, patchSize=15)
     out = np.empty((len(pairs), len(FEATURE_NAMES)))
     for i in tqdm(range(len(pairs)), desc="features"):
         pair = np.ascontiguousarray(np.asarray(pairs[i][0], dtype=np.uint8))

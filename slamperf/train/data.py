@@ -19,6 +19,7 @@ import pandas as pd
 import torch
 from torch.utils.data import Dataset
 
+from slamperf.cache.dataset import CachedDataset, CachedStereoDataset
 from slamperf.cache.range_image import RangeImageParams, project_scan
 from slamperf.errors import DatasetError
 from slamperf.label.table import read_rows, read_sidecar, require_sensor
@@ -209,14 +210,24 @@ class FusedDataset(Dataset):
     """Item i: ``((pair, range image), classes, errors)`` from a stereo and a lidar Dataset
     of the same rows (a ``stereo+lidar`` model's two inputs)."""
 
-    def __init__(self, stereo: Dataset, lidar: Dataset) -> None:
+    def __init__(
+        self, stereo: StereoDataset | CachedDataset, lidar: LidarDataset | CachedDataset
+    ) -> None:
         self.stereo, self.lidar = stereo, lidar
 
     def __len__(self) -> int:
-        return len(self.stereo)  # type: ignore[arg-type]
+        return len(self.stereo)
 
     def __getitem__(
         self, index: int
     ) -> tuple[tuple[torch.Tensor, torch.Tensor], torch.Tensor, torch.Tensor]:
         pair, classes, errors = self.stereo[index]
         return (pair, self.lidar[index][0]), classes, errors
+
+
+#: A Dataset of stereo pairs (item: pair, classes, errors), decoded from the PNGs or read
+#: from the preprocessing cache. Both have a length, which torch's Dataset type does not
+#: promise.
+PairDataset = StereoDataset | CachedStereoDataset
+#: A Dataset that training builds for ``train.model.input`` (item: input, classes, errors).
+TrainDataset = StereoDataset | LidarDataset | FusedDataset | CachedDataset

@@ -17,10 +17,12 @@ import signal
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
+
+ModuleT = TypeVar("ModuleT", bound=torch.nn.Module)
 
 #: what SLURM sends before a time limit or preemption; the training loop checkpoints on them
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGUSR1)
@@ -136,7 +138,7 @@ class Feed:
     def to(self, tensor: torch.Tensor) -> torch.Tensor:
         return tensor.to(self.device, non_blocking=self.non_blocking)
 
-    def model(self, model: torch.nn.Module) -> torch.nn.Module:
+    def model(self, model: ModuleT) -> ModuleT:
         """Move ``model`` to the device (its weights channels_last on CUDA)."""
         model = model.to(self.device)
         return model.to(memory_format=torch.channels_last) if self.channels_last else model

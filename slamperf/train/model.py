@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import enum
 from collections.abc import Mapping
-from typing import Protocol
+from typing import Protocol, TypeVar
 
 import torch
 import torchvision
@@ -117,18 +117,38 @@ def _first_conv(conv: nn.Conv2d, from_rgb: bool, channels: int = 6) -> nn.Conv2d
     new = nn.Conv2d(
         channels,
         conv.out_channels,
-        kernel_size=conv.kernel_size,
-        stride=conv.stride,
-        padding=conv.padding,
+        kernel_size=_pair(conv.kernel_size),
+        stride=_pair(conv.stride),
+        padding=conv.padding if isinstance(conv.padding, str) else _pair(conv.padding),
         bias=conv.bias is not None,
     )
     init_layer(new)
     if from_rgb:
         with torch.no_grad():
             new.weight.copy_(torch.cat([conv.weight, conv.weight], dim=1) / 2)
-            if conv.bias is not None:
+            if conv.bias is not None and new.bias is not None:  # both or neither
                 new.bias.copy_(conv.bias)
     return new
+
+
+def _pair(value: tuple[int, ...]) -> tuple[int, int]:
+    """A Conv2d's (height, width) setting: torch types it as a tuple of any length."""
+    height, width = value
+    return height, width
+
+
+M = TypeVar("M", bound=nn.Module)
+
+
+def _layer(net: nn.Module, name: str, kind: type[M]) -> M:
+    """Submodule ``name`` of a torchvision model, checked to be the ``kind`` its layout has."""
+    layer = net.get_submodule(name)
+    if not isinstance(layer, kind):
+        raise TrainingError(
+            f"{name} of the torchvision model: {type(layer).__name__}, expected "
+            f"{kind.__name__} (a torchvision version with another layout?)"
+        )
+    return layer
 
 
 class AlexNetBackbone:
@@ -138,9 +158,10 @@ class AlexNetBackbone:
         return torchvision.models.alexnet(weights=None)
 
     def adapt(self, net: nn.Module, conv1_from_rgb: bool, channels: int = 6) -> int:
-        net.features[0] = _first_conv(net.features[0], conv1_from_rgb, channels)
-        width = net.classifier[6].in_features
-        net.classifier[6] = nn.Identity()
+        conv1 = _first_conv(_layer(net, "features.0", nn.Conv2d), conv1_from_rgb, channels)
+        net.set_submodule("features.0", conv1)
+        width = _layer(net, "classifier.6", nn.Linear).in_features
+        net.set_submodule("classifier.6", nn.Identity())
         return width
 
     def groups(self) -> Mapping[str, Group]:
@@ -164,9 +185,10 @@ class ResNet18Backbone:
         return torchvision.models.resnet18(weights=None)
 
     def adapt(self, net: nn.Module, conv1_from_rgb: bool, channels: int = 6) -> int:
-        net.conv1 = _first_conv(net.conv1, conv1_from_rgb, channels)
-        width = net.fc.in_features
-        net.fc = nn.Identity()
+        conv1 = _first_conv(_layer(net, "conv1", nn.Conv2d), conv1_from_rgb, channels)
+        net.set_submodule("conv1", conv1)
+        width = _layer(net, "fc", nn.Linear).in_features
+        net.set_submodule("fc", nn.Identity())
         return width
 
     def groups(self) -> Mapping[str, Group]:
@@ -234,6 +256,9 @@ def _lidar_input(image: torch.Tensor, log_max: float) -> torch.Tensor:
 
 class StereoNet(nn.Module):
     """Backbone + two heads; see the module docstring for input/output shapes."""
+
+    mean: torch.Tensor  # buffers (register_buffer), (1, 6, 1, 1) in pixel units
+    std: torch.Tensor
 
     def __init__(self, arch: Arch, backbone: nn.Module, width: int, outputs: int) -> None:
         super().__init__()

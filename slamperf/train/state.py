@@ -15,10 +15,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from torch.utils.data import Dataset
 
 from slamperf.train.config import TrainConfig
-from slamperf.train.data import Splits
+from slamperf.train.data import Splits, TrainDataset
 from slamperf.train.feed import Feed
 from slamperf.train.model import StereoNet
 from slamperf.train.targets import Targets
@@ -38,7 +37,7 @@ class Run:
     cfg: TrainConfig
     run_dir: Path
     splits: Splits
-    datasets: Mapping[str, Dataset]
+    datasets: Mapping[str, TrainDataset]
     feed: Feed
     targets: Targets
 

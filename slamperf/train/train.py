@@ -46,17 +46,17 @@ import signal
 import threading
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import pandas as pd
 import torch
 import yaml
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from slamperf.atomic import write_text
-from slamperf.cache.dataset import CachedLidarDataset, CachedStereoDataset
+from slamperf.cache.dataset import CachedDataset, CachedLidarDataset, CachedStereoDataset
 from slamperf.errors import DatasetError, TrainingError
 from slamperf.train import checkpoint, freezing, weights
 from slamperf.train.augment import augment
@@ -69,7 +69,14 @@ from slamperf.train.calibration import (
     ood_threshold,
 )
 from slamperf.train.config import Device, Formulation, InputKind, TrainConfig, parse_train_config
-from slamperf.train.data import FusedDataset, LidarDataset, Splits, StereoDataset, load_splits
+from slamperf.train.data import (
+    FusedDataset,
+    LidarDataset,
+    Splits,
+    StereoDataset,
+    TrainDataset,
+    load_splits,
+)
 from slamperf.train.feed import STOP_SIGNALS, EpochBatches, Feed, StepMeter, seed_for
 from slamperf.train.losses import total_loss
 from slamperf.train.metrics import class_metrics
@@ -128,7 +135,9 @@ def device_for(cfg: TrainConfig) -> torch.device:
     return torch.device(cfg.device.value)
 
 
-def _stereo_dataset(cfg: TrainConfig, name: str, frame: pd.DataFrame) -> Dataset:
+def _stereo_dataset(
+    cfg: TrainConfig, name: str, frame: pd.DataFrame
+) -> StereoDataset | CachedDataset:
     if cfg.cache is None:
         return StereoDataset(frame, cfg.model.input_size)
     try:
@@ -140,7 +149,9 @@ def _stereo_dataset(cfg: TrainConfig, name: str, frame: pd.DataFrame) -> Dataset
         ) from err
 
 
-def _lidar_dataset(cfg: TrainConfig, name: str, frame: pd.DataFrame) -> Dataset:
+def _lidar_dataset(
+    cfg: TrainConfig, name: str, frame: pd.DataFrame
+) -> LidarDataset | CachedDataset:
     projection = cfg.model.range_image
     assert projection is not None  # parse_train_config always sets it
     if cfg.lidar_cache is None:
@@ -154,7 +165,7 @@ def _lidar_dataset(cfg: TrainConfig, name: str, frame: pd.DataFrame) -> Dataset:
         ) from err
 
 
-def build_datasets(cfg: TrainConfig, splits: Splits) -> dict[str, Dataset]:
+def build_datasets(cfg: TrainConfig, splits: Splits) -> dict[str, TrainDataset]:
     """Split name -> Dataset of (input, classes, errors) for ``train.model.input``: the uint8
     pair, the float32 range image, or both as a tuple; from the caches when set.
 
@@ -164,7 +175,7 @@ def build_datasets(cfg: TrainConfig, splits: Splits) -> dict[str, Dataset]:
     because the array tasks of a grid share one cache and must not write it concurrently.
     """
     kind = cfg.model.input
-    out: dict[str, Dataset] = {}
+    out: dict[str, TrainDataset] = {}
     for name, frame in splits.items():
         if kind == InputKind.STEREO:
             out[name] = _stereo_dataset(cfg, name, frame)
@@ -198,7 +209,8 @@ def train_one_epoch(
     """
     cfg, feed, model = run.cfg, run.feed, state.model
     model.train()
-    batches: EpochBatches = loader.batch_sampler  # type: ignore[assignment]
+    # train_loader gives every loader an EpochBatches; DataLoader types it as any sampler
+    batches = cast(EpochBatches, loader.batch_sampler)
     batches.set_epoch(state.epoch, state.step)
     weights_ = (cfg.loss.weight_t, cfg.loss.weight_r)
     bar = tqdm(
@@ -236,7 +248,7 @@ def train_one_epoch(
 @torch.no_grad()
 def evaluate(
     model: StereoNet,
-    dataset: Dataset,
+    dataset: TrainDataset,
     cfg: TrainConfig,
     targets: Targets,
     device: torch.device,
@@ -271,7 +283,7 @@ def evaluate(
 
 @torch.no_grad()
 def split_outputs(
-    model: StereoNet, dataset: Dataset, cfg: TrainConfig, device: torch.device
+    model: StereoNet, dataset: TrainDataset, cfg: TrainConfig, device: torch.device
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Raw outputs (N, 2, n) float64 (logits for classification), penultimate features
     (N, D) float64 and classes (N, 2) of ``dataset`` in order, eval mode: what calibration
@@ -374,10 +386,10 @@ def build_state(
     optimizer = build_optimizer(model, cfg.optim)
     scheduler = build_scheduler(optimizer, cfg.optim, cfg.epochs)
     scaler = torch.amp.GradScaler(feed.device.type, enabled=feed.amp)
-    return TrainState(model, optimizer, scheduler, scaler)  # type: ignore[arg-type]
+    return TrainState(model, optimizer, scheduler, scaler)
 
 
-def train_loader(cfg: TrainConfig, feed: Feed, dataset: Dataset) -> DataLoader:
+def train_loader(cfg: TrainConfig, feed: Feed, dataset: TrainDataset) -> DataLoader:
     """One loader for the whole run, so its workers (if any) persist across epochs."""
     return feed.loader(dataset, EpochBatches(len(dataset), cfg.batch_size, cfg.seed), cfg.seed)
 
