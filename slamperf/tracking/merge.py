@@ -18,6 +18,7 @@ import tempfile
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from tqdm import tqdm
 
@@ -26,6 +27,9 @@ from slamperf.errors import TrackingError
 from slamperf.tracking.runs import PARENT_TAG
 from slamperf.tracking.store import init_store, sqlite_uri
 from slamperf.tracking.tags import PREFIX
+
+if TYPE_CHECKING:
+    from mlflow.entities import Run
 
 log = logging.getLogger(__name__)
 
@@ -107,7 +111,7 @@ class _Target:
         self.uri = uri
         self.client = MlflowClient(tracking_uri=uri)
         self.experiments: dict[str, str] = {}
-        self.copies: dict[str, object] = {}  # source run id -> copied run
+        self.copies: dict[str, Run] = {}  # source run id -> copied run
 
     def experiment(self, name: str) -> str:
         if name not in self.experiments:

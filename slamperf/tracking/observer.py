@@ -64,6 +64,7 @@ NOISE_PREFIX = "noise."
 MONITOR_PREFIX = "monitor."
 MONITOR_ARTIFACTS = "monitor"
 _BATCH = 100  # MLflow accepts at most 100 params/tags and 1000 metrics per log_batch
+_NO_RUN = "MlflowObserver: on_start must be called before other hooks"
 
 
 def _chunks(items: Sequence, size: int) -> Iterable[Sequence]:
@@ -197,7 +198,7 @@ class MlflowObserver:
             log.info("resuming run %s (config %s)", self.run_id, digest)
             self._load_logged()
         self._log_params(config)
-        self.client.log_dict(self.run_id, dict(config), "config.resolved.json")
+        self.client.log_dict(self._run, dict(config), "config.resolved.json")
         self._log_labels()
 
     def on_epoch_end(
@@ -214,7 +215,7 @@ class MlflowObserver:
             self._last_matrices = {name: [list(r) for r in m] for name, m in matrices.items()}
             if int(epoch) not in self._matrix_epochs:
                 self.client.log_dict(
-                    self.run_id,
+                    self._run,
                     {"epoch": int(epoch), "matrices": self._last_matrices},
                     _matrices_file(int(epoch)),
                 )
@@ -226,19 +227,17 @@ class MlflowObserver:
         if self._inactive():
             return
         self._log_metrics(numeric_items(result), self._last_step)
-        self.client.log_dict(
-            self.run_id, json.loads(json.dumps(result, default=str)), "result.json"
-        )
+        self.client.log_dict(self._run, json.loads(json.dumps(result, default=str)), "result.json")
         matrices = self._last_matrices or self._logged_matrices()
         if matrices:
             self.client.log_dict(
-                self.run_id, {"epoch": self._last_step, "matrices": matrices}, FINAL_MATRICES
+                self._run, {"epoch": self._last_step, "matrices": matrices}, FINAL_MATRICES
             )
             for split, fig in split_figures(matrices).items():
-                self.client.log_figure(self.run_id, fig, f"figures/{split}.matrices.png")
+                self.client.log_figure(self._run, fig, f"figures/{split}.matrices.png")
         if self.log_model and model is not None:
             self._log_model(model, input_example)
-        self.client.set_terminated(self.run_id, status="FINISHED")
+        self.client.set_terminated(self._run, status="FINISHED")
 
     # -- EvaluationObserver -----------------------------------------------------------
 
@@ -283,7 +282,7 @@ class MlflowObserver:
             )
         numbers = numeric_items({k: v for k, v in record.items() if "." in k})
         self._log_record(numbers, files, EVAL_PREFIX, EVAL_ARTIFACTS, int(record["epochs"]) - 1)
-        self.client.log_batch(self.run_id, tags=[RunTag(EVALUATED_SPLIT_TAG, record["split"])])
+        self.client.log_batch(self._run, tags=[RunTag(EVALUATED_SPLIT_TAG, record["split"])])
 
     def on_monitor(self, record: Mapping[str, Any], files: Sequence[Path]) -> None:
         """Log a monitor run's numbers (prefix ``monitor.``: the alarm scores of the model
@@ -292,7 +291,7 @@ class MlflowObserver:
         if self.run_id is None:
             raise TrackingError("MlflowObserver: on_monitor needs a run (MlflowObserver.for_run)")
         history = [
-            m.step for k in ("train.loss",) for m in self.client.get_metric_history(self.run_id, k)
+            m.step for k in ("train.loss",) for m in self.client.get_metric_history(self._run, k)
         ]
         self._log_record(
             numeric_items(record), files, MONITOR_PREFIX, MONITOR_ARTIFACTS, max(history, default=0)
@@ -311,25 +310,32 @@ class MlflowObserver:
         stamp = _now_ms()
         metrics = [Metric(f"{prefix}{k}", v, stamp, max(step, 0)) for k, v in numbers.items()]
         for chunk in _chunks(metrics, 1000):
-            self.client.log_batch(self.run_id, metrics=list(chunk))
+            self.client.log_batch(self._run, metrics=list(chunk))
         for path in files:
-            self.client.log_artifact(self.run_id, str(path), folder)
+            self.client.log_artifact(self._run, str(path), folder)
 
     # -- helpers ----------------------------------------------------------------------
 
     def _inactive(self) -> bool:
         if self.run_id is None:
-            raise TrackingError("MlflowObserver: on_start must be called before other hooks")
+            raise TrackingError(_NO_RUN)
         return self.skipped
+
+    @property
+    def _run(self) -> str:
+        """The run's id, which on_start (or for_run) sets before any other hook needs it."""
+        if self.run_id is None:
+            raise TrackingError(_NO_RUN)
+        return self.run_id
 
     def _load_logged(self) -> None:
         """Remember (key, step) pairs and matrices files already in the run (no repeats)."""
-        run = self.client.get_run(self.run_id)
+        run = self.client.get_run(self._run)
         for key in run.data.metrics:
-            for metric in self.client.get_metric_history(self.run_id, key):
+            for metric in self.client.get_metric_history(self._run, key):
                 self._logged.add((key, metric.step))
                 self._last_step = max(self._last_step, metric.step)
-        files = {f.path for f in self.client.list_artifacts(self.run_id, "matrices")}
+        files = {f.path for f in self.client.list_artifacts(self._run, "matrices")}
         self._matrix_epochs = {
             epoch for epoch in range(self._last_step + 1) if _matrices_file(epoch) in files
         }
@@ -337,7 +343,7 @@ class MlflowObserver:
     def _log_params(self, config: Mapping[str, Any]) -> None:
         from mlflow.entities import Param
 
-        existing = self.client.get_run(self.run_id).data.params
+        existing = self.client.get_run(self._run).data.params
         wanted = config_params(config)
         for key, value in wanted.items():
             if key in existing and existing[key] != value:
@@ -347,7 +353,7 @@ class MlflowObserver:
                 )
         todo = [Param(k, v) for k, v in wanted.items() if k not in existing]
         for chunk in _chunks(todo, _BATCH):
-            self.client.log_batch(self.run_id, params=list(chunk))
+            self.client.log_batch(self._run, params=list(chunk))
 
     def _log_metrics(self, metrics: Mapping[str, float], step: int) -> None:
         from mlflow.entities import Metric
@@ -362,7 +368,7 @@ class MlflowObserver:
             if math.isnan(number):
                 log.warning("run %s: metric %s is NaN at step %d", self.run_id, key, step)
         for chunk in _chunks(todo, 1000):
-            self.client.log_batch(self.run_id, metrics=list(chunk))
+            self.client.log_batch(self._run, metrics=list(chunk))
             self._logged.update((m.key, step) for m in chunk)
 
     def _log_labels(self) -> None:
@@ -370,25 +376,25 @@ class MlflowObserver:
             data = read_sidecar(self.label_sidecar) or {}
             flat = flatten(data, strict=False)
             edges = {k: flat[k] for k in sorted(flat) if "edges" in k}
-            self.client.log_artifact(self.run_id, str(self.label_sidecar), "labels")
+            self.client.log_artifact(self._run, str(self.label_sidecar), "labels")
             if edges:
-                self.client.log_dict(self.run_id, edges, "labels/quantile_edges.json")
+                self.client.log_dict(self._run, edges, "labels/quantile_edges.json")
         for plot in self.label_plots:
             if not plot.is_file():
                 raise TrackingError(f"{plot}: label plot not found")
-            self.client.log_artifact(self.run_id, str(plot), "labels")
+            self.client.log_artifact(self._run, str(plot), "labels")
         if self.label_noise:
             ceiling = noise_ceiling(read_noise(self.label_noise))
             self._log_metrics({f"{NOISE_PREFIX}{k}": v for k, v in ceiling.items()}, 0)
 
     def _logged_matrices(self) -> dict[str, list[list[float]]]:
         """The last epoch's matrices from the run's artifacts (a resume after the last epoch)."""
-        files = [f.path for f in self.client.list_artifacts(self.run_id, "matrices")]
+        files = [f.path for f in self.client.list_artifacts(self._run, "matrices")]
         epochs = sorted(p for p in files if Path(p).name.startswith("epoch_"))
         if not epochs:
             return {}
         with tempfile.TemporaryDirectory() as tmp:
-            local = Path(self.client.download_artifacts(self.run_id, epochs[-1], tmp))
+            local = Path(self.client.download_artifacts(self._run, epochs[-1], tmp))
             return json.loads(local.read_text())["matrices"]
 
     def _log_model(self, model: Any, input_example: Any) -> None:

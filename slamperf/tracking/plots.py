@@ -10,6 +10,7 @@ from __future__ import annotations
 import itertools
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import matplotlib
 
@@ -21,7 +22,10 @@ from matplotlib.figure import Figure  # noqa: E402
 
 from slamperf.atomic import atomic_path  # noqa: E402
 
-STYLE = {
+if TYPE_CHECKING:
+    from matplotlib.typing import RcKeyType
+
+STYLE: dict[RcKeyType, Any] = {
     "font.family": "DejaVu Sans",
     "font.size": 9,
     "svg.hashsalt": "slamperf",
@@ -42,7 +46,7 @@ def new_figure(width: float, height: float) -> Figure:
 
 def draw_matrix(
     ax,
-    matrix: Sequence[Sequence[float]],
+    matrix: Sequence[Sequence[float]] | np.ndarray,
     title: str,
     *,
     fmt: str = ".2f",

@@ -120,10 +120,10 @@ def _prepare(spec: ServerSpec) -> ServerSpec:
 def running(spec: ServerSpec, *, timeout: float = 120, log: Path | None = None) -> Iterator[str]:
     """Start the server in the background, yield its URL once healthy, stop it afterwards."""
     spec = _prepare(spec)
-    sink = open(log, "ab") if log else subprocess.DEVNULL  # noqa: SIM115 (closed below)
+    sink = open(log, "ab") if log else None  # noqa: SIM115 (closed below)
     process = subprocess.Popen(
         command(spec),
-        stdout=sink,
+        stdout=subprocess.DEVNULL if sink is None else sink,
         stderr=subprocess.STDOUT,
         env=dict(os.environ),
         start_new_session=True,  # its workers form one process group we can stop together
@@ -140,7 +140,7 @@ def running(spec: ServerSpec, *, timeout: float = 120, log: Path | None = None) 
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(process.pid, signal.SIGKILL)
             process.wait()
-        if log:
+        if sink is not None:
             sink.close()
 
 

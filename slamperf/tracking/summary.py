@@ -62,7 +62,9 @@ def comparison_lines(compact: pd.DataFrame) -> list[str]:
         if scores.empty:
             lines.append(f"{split} QWK {head}: no CNN run has it")
             continue
-        best = models.loc[scores.idxmax()]
+        # pandas' own idiom; pandas-stubs types idxmax's label as Hashable, which no overload
+        # of loc takes (a tuple is Hashable too)
+        best = models.loc[scores.idxmax()]  # type: ignore[call-overload]
         parts = []
         for name in BASELINES:
             rows = bases[bases["model"].str.startswith(f"baseline: {name}")][column].dropna()
