@@ -37,7 +37,7 @@ vertical field of view or the ``[min_range, max_range]`` interval are dropped.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -72,8 +72,14 @@ class RangeImageParams:
     def from_config(cls, section: Mapping[str, Any] | None = None) -> RangeImageParams:
         """From a ``range_image`` config mapping (schema-checked, defaults filled in)."""
         checked = load_config(dict(section or {}), SCHEMA, pointer=POINTER, name="range_image")
-        types = {"rows": int, "cols": int}
-        params = cls(**{f.name: types.get(f.name, float)(checked[f.name]) for f in fields(cls)})
+        params = cls(
+            rows=int(checked["rows"]),
+            cols=int(checked["cols"]),
+            fov_up=float(checked["fov_up"]),
+            fov_down=float(checked["fov_down"]),
+            min_range=float(checked["min_range"]),
+            max_range=float(checked["max_range"]),
+        )
         if params.fov_down >= params.fov_up or params.min_range >= params.max_range:
             raise DatasetError(
                 f"range_image: needs fov_down < fov_up and min_range < max_range, got {params}"

@@ -226,12 +226,12 @@ def _watch(jobs: Mapping[str, ArrayChunk], poll_seconds: float) -> dict[int, Tas
                 states.update({task + offset: st for task, st in by_job[job_id].items()})
                 queued.update(task + offset for task in tasks)
             for index in sorted(wanted - done.keys()):
-                status = states.get(index)
-                if status is None:
+                seen = states.get(index)
+                if seen is None:
                     continue
-                preempted_for_good = status.state is TaskState.PREEMPTED and index not in queued
-                if status.state.final or preempted_for_good:
-                    done[index] = status
+                preempted_for_good = seen.state is TaskState.PREEMPTED and index not in queued
+                if seen.state.final or preempted_for_good:
+                    done[index] = seen
                     bar.update(1)
             left = wanted - done.keys()
             if not left:

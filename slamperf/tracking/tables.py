@@ -25,6 +25,7 @@ from __future__ import annotations
 import html
 import math
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import pandas as pd
@@ -152,11 +153,13 @@ def compact_table(full: pd.DataFrame) -> pd.DataFrame:
         {"model": first["run_name"], "loss_fn": first["loss_fn"], "freeze": first["freeze"]}
     )
     runs = pd.concat([runs, _headline_frame(by_split, splits, "")], axis=1)
-    rows: list[dict[str, object]] = runs.reset_index(drop=True).to_dict("records")
+    # (pandas types a record as Hashable -> Any; these frames' columns are named by str)
+    rows = cast(list[dict[str, object]], runs.reset_index(drop=True).to_dict("records"))
     for name in BASELINES:
         found = _headline_frame(by_split, splits, f"baseline.{name}.")
         distinct: list[tuple[str, dict[str, float]]] = []
-        for run_name, values in zip(first["run_name"], found.to_dict("records"), strict=True):
+        records = cast(list[dict[str, float]], found.to_dict("records"))  # headline -> value
+        for run_name, values in zip(first["run_name"], records, strict=True):
             if all(math.isnan(v) for v in values.values()):
                 continue
             if not any(_same(values, seen) for _, seen in distinct):
