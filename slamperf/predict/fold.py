@@ -55,6 +55,9 @@ class RawConv(nn.Module):
 class RawInputNet(nn.Module):
     """(B, 2, H, W) uint8 -> (B, 2, outputs), the same function as ``net`` at one input size."""
 
+    feature_mean: torch.Tensor  # buffers, copied from ``net``
+    feature_scale: torch.Tensor
+
     def __init__(self, net: StereoNet, size: tuple[int, int]) -> None:
         super().__init__()
         self.backbone = copy.deepcopy(net.backbone).eval()

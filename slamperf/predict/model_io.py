@@ -21,7 +21,7 @@ import json
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import nn
@@ -29,6 +29,9 @@ from torch import nn
 from slamperf.errors import InferenceError
 from slamperf.train.config import Arch, Conv1Init, Formulation, InputKind
 from slamperf.train.model import StereoNet, build_model
+
+if TYPE_CHECKING:  # fold imports this module (MatrixPool)
+    from slamperf.predict.fold import RawInputNet
 
 
 @dataclass(frozen=True)
@@ -142,7 +145,12 @@ class ProbabilityNet(nn.Module):
     ``feature_mean``/``feature_scale``); ``temperature``: (T_t, T_r), each head's logits
     are divided by its own."""
 
-    def __init__(self, net: nn.Module, temperature: tuple[float, float] = (1.0, 1.0)) -> None:
+    net: StereoNet | RawInputNet
+    temperature: torch.Tensor  # a buffer, (1, 2, 1)
+
+    def __init__(
+        self, net: StereoNet | RawInputNet, temperature: tuple[float, float] = (1.0, 1.0)
+    ) -> None:
         super().__init__()
         self.net = net
         self.register_buffer("temperature", torch.tensor(temperature).view(1, 2, 1))

@@ -257,8 +257,12 @@ def _lidar_input(image: torch.Tensor, log_max: float) -> torch.Tensor:
 class StereoNet(nn.Module):
     """Backbone + two heads; see the module docstring for input/output shapes."""
 
-    mean: torch.Tensor  # buffers (register_buffer), (1, 6, 1, 1) in pixel units
+    # buffers (register_buffer): mean, std (1, 6, 1, 1) in pixel units; feature_mean,
+    # feature_scale (width,)
+    mean: torch.Tensor
     std: torch.Tensor
+    feature_mean: torch.Tensor
+    feature_scale: torch.Tensor
 
     def __init__(self, arch: Arch, backbone: nn.Module, width: int, outputs: int) -> None:
         super().__init__()

@@ -298,8 +298,8 @@ def split_outputs(
             outs.append(model.heads(features).float().cpu().numpy())
         feats.append(features.float().cpu().numpy())
         truth.append(classes.numpy())
-    as64 = (np.concatenate(x).astype(np.float64) for x in (outs, feats))
-    return *as64, np.concatenate(truth)
+    raw, penultimate = (np.concatenate(x).astype(np.float64) for x in (outs, feats))
+    return raw, penultimate, np.concatenate(truth)
 
 
 def calibrate(state: TrainState, run: Run) -> dict[str, Any] | None:
