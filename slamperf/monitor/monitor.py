@@ -106,6 +106,12 @@ class AlarmRule:
             )
         return AlarmRule(self.head, k, self.prob)
 
+    @property
+    def threshold(self) -> int:
+        """``alarm_class`` of a :meth:`resolved` rule (the only kind that scores frames)."""
+        assert self.alarm_class is not None, "AlarmRule.resolved(K) first"
+        return self.alarm_class
+
 
 @dataclass
 class _Side:
@@ -285,7 +291,7 @@ def run_monitor(
     from slamperf.monitor.timeline import plot_timeline
 
     status = out / SLAM_RUN / "status.csv"
-    bad_from = None if truth is None else float(truth.edges[rule.head][rule.alarm_class - 1])
+    bad_from = None if truth is None else float(truth.edges[rule.head][rule.threshold - 1])
     files += plot_timeline(
         read_stream(out / STREAM),
         read_status(status) if status.is_file() else None,
@@ -399,7 +405,7 @@ def _write_ready(
         probs, latency, prob = None, None, None
         if row.pred is not None and not row.skipped:
             probs, latency = row.pred
-            prob = float(alarm_probability(probs[rule.head][None], rule.alarm_class)[0])
+            prob = float(alarm_probability(probs[rule.head][None], rule.threshold)[0])
             state.last_alarm = prob >= rule.prob
         status, slam_ms = row.slam or (feed.FAILED, None)
         writer.write(
@@ -477,17 +483,21 @@ def _score(
     head = HEADS[rule.head]
     answered = table["kept_up"].to_numpy() == 1
     frames, stamps = table["frame"].to_numpy(), table["stamp"].to_numpy()
-    truth_args = (errors.frames, true_rpe, true_class, rule.alarm_class)
+    truth_args = (errors.frames, true_rpe, true_class, rule.threshold)
     scored = {
         "model": score_alarms(
-            frames, stamps, table["alarm"].to_numpy(bool), table[f"expected_{head}"], *truth_args
+            frames,
+            stamps,
+            table["alarm"].to_numpy(bool),
+            table[f"expected_{head}"].to_numpy(),
+            *truth_args,
         )
     }
     for name, make in baseline_probabilities(
         truth.train_counts[rule.head], len(table), seed
     ).items():
         base = make()
-        alarms = hold(alarm_probability(base, rule.alarm_class) >= rule.prob, answered)
+        alarms = hold(alarm_probability(base, rule.threshold) >= rule.prob, answered)
         expected = np.where(answered, base @ np.arange(K), np.nan)
         scored[f"baseline.{name}"] = score_alarms(frames, stamps, alarms, expected, *truth_args)
     status = read_status(out / SLAM_RUN / "status.csv")

@@ -28,7 +28,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import pandas as pd
@@ -136,19 +136,21 @@ def collect(client, experiment_id: str, where: Mapping[str, str] | None = None) 
                         )
     scores = pd.DataFrame(rows, columns=["run_id", "model", "head", "metric", "value"])
     summary = []
-    for (model, head, metric), group in scores.groupby(["model", "head", "metric"], sort=False):
+    for (model_name, head_name, metric_name), group in scores.groupby(
+        ["model", "head", "metric"], sort=False
+    ):
         if len(group) != len(runs):
             missing = sorted({r.info.run_id for r in runs} - set(group["run_id"]))
             raise TrackingError(
-                f"evidence: {model} {head}.{metric} is in {len(group)} of {len(runs)} runs "
-                f"(missing in {', '.join(missing)}); every model needs every run"
+                f"evidence: {model_name} {head_name}.{metric_name} is in {len(group)} of "
+                f"{len(runs)} runs (missing in {', '.join(missing)}); every model needs every run"
             )
         mean, low, high = bootstrap_mean(group["value"].tolist())
         summary.append(
             {
-                "model": model,
-                "head": head,
-                "metric": metric,
+                "model": model_name,
+                "head": head_name,
+                "metric": metric_name,
                 "n": len(group),
                 "mean": mean,
                 "low": low,
@@ -171,7 +173,8 @@ def evidence_figure(evidence: Evidence):
         for col, head in enumerate(Head):
             ax = axes[row][col]
             for x, model in enumerate(models):
-                mean, low, high = summary.loc[(model, str(head), metric), ["mean", "low", "high"]]
+                cells = summary.loc[(model, str(head), metric), ["mean", "low", "high"]]
+                mean, low, high = cells.to_numpy(float)
                 runs = evidence.scores.query(
                     "model == @model and head == @head.value and metric == @metric"
                 )["value"]
@@ -207,7 +210,8 @@ def evidence_markdown(evidence: Evidence) -> str:
     models = [m for m in MODELS if m in set(evidence.summary["model"])]
     for model in models:
         for head in Head:
-            cells = [model, str(head), str(int(by.loc[(model, str(head), "kappa"), "n"]))]
+            n = cast(int, by.loc[(model, str(head), "kappa"), "n"])  # one cell: a run count
+            cells = [model, str(head), str(int(n))]
             for metric in METRICS:
                 mean, low, high = by.loc[(model, str(head), metric), ["mean", "low", "high"]]
                 cells.append(f"{mean:.3f} [{low:.3f}, {high:.3f}]")

@@ -217,7 +217,8 @@ class AzimuthConv(nn.Module):
 
     def __init__(self, conv: nn.Conv2d) -> None:
         super().__init__()
-        pad_h, self.pad_w = conv.padding  # type: ignore[misc]
+        assert not isinstance(conv.padding, str)  # _circular_in_azimuth wraps numeric padding
+        pad_h, self.pad_w = _pair(conv.padding)
         conv.padding = (pad_h, 0)
         self.conv = conv
 
@@ -235,7 +236,7 @@ def _circular_in_azimuth(net: nn.Module) -> None:
     prefixes still match.
     """
     for name, child in list(net.named_children()):
-        if isinstance(child, nn.Conv2d) and child.padding[1]:  # type: ignore[index]
+        if isinstance(child, nn.Conv2d) and not isinstance(child.padding, str) and child.padding[1]:
             setattr(net, name, AzimuthConv(child))
         else:
             _circular_in_azimuth(child)
@@ -323,11 +324,11 @@ class LidarNet(StereoNet):
         super().__init__(arch, backbone, width, outputs)
         self.log_max = float(torch.log1p(torch.tensor(max_range)))
 
-    def features(self, image: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+    def features(self, image: torch.Tensor) -> torch.Tensor:
         """image: (B, 3, rows, cols) range image -> (B, width) penultimate features."""
         return self.backbone(_lidar_input(image, self.log_max))
 
-    def forward(self, image: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
         """image: (B, 3, rows, cols) range image -> (B, 2, outputs)."""
         return self.heads(self.features(image))
 

@@ -44,9 +44,10 @@ class TrainingObserver(Protocol):
         """
 
     def on_end(
-        self, result: Mapping[str, Any], model: torch.nn.Module, input_example: np.ndarray
+        self, result: Mapping[str, Any], model: torch.nn.Module, input_example: np.ndarray | None
     ) -> None:
-        """After result.json is written; ``input_example``: (1, 2, H, W) uint8 stereo pair."""
+        """After result.json is written; ``input_example``: one input of the model's kind
+        ((1, 2, H, W) uint8 stereo pair, or the range image), None for a fused model's two."""
 
 
 @runtime_checkable
