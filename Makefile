@@ -49,9 +49,11 @@ install:
 	echo "$$want" > $(STAMP); \
 	echo "install: done in $$((SECONDS - start)) s"
 
+# mypy reads its files and settings from pyproject.toml's [tool.mypy].
 lint: install
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/mypy
 
 services-up:
 	SLAMPERF_SERVICES_DIR=$(SERVICES_DIR) bash tests/services/start.sh
