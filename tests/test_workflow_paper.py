@@ -11,6 +11,7 @@ paper's 18-point grid is the SLURM tests' job, not this one's.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -63,7 +64,9 @@ def test_kitti_config_runs_both_paper_systems_in_their_images_through_labels(
     cmd = [str(BIN / "snakemake"), "--snakefile", str(REPO / "Snakefile"), "--directory",
            str(work), "--cores", "2", "--configfile", "configs/kitti.yaml", str(override),
            "--config", f"kitti_root={root}", "--until", "label"]  # fmt: skip
-    proc = subprocess.run(cmd, cwd=work, capture_output=True, text=True, timeout=2400)
+    # the rules call `slamperf`: the venv's bin first, as on a user's activated venv
+    env = {**os.environ, "PATH": f"{BIN}:{os.environ['PATH']}"}
+    proc = subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True, timeout=2400)
     assert proc.returncode == 0, proc.stderr[-4000:]
     study = work / "results"
     for backend, image in (("orbslam2", ORBSLAM2_IMAGE), ("loam", LOAM_IMAGE)):
