@@ -9,6 +9,7 @@ writable bind mount and no network. PostgreSQL: the MLflow test database takes q
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import time
 from pathlib import Path
@@ -30,12 +31,13 @@ def _sbatch(tmp_path: Path, *args: str) -> str:
     return job_id
 
 
-def _sacct_states(job_id: str, expected_rows: int) -> dict[str, tuple[str, str]]:
-    """JobID -> (State, ExitCode) from accounting, once all rows reached a final state.
+def _sacct_states(job_id: str, expected: dict[str, tuple[str, str]]) -> dict[str, tuple[str, str]]:
+    """JobID -> (State, ExitCode) from accounting, once it shows ``expected`` or time is up.
 
-    slurmctld hands job ends to slurmdbd asynchronously, so poll briefly.
+    slurmctld hands a job's start and end to slurmdbd as separate messages, so a read between
+    them can show a final state without the exit code yet: poll until the record matches and
+    return the last read otherwise, for the caller's assertion to show.
     """
-    final = {"COMPLETED", "FAILED", "CANCELLED", "TIMEOUT", "OUT_OF_MEMORY", "NODE_FAIL"}
     deadline = time.monotonic() + SACCT_WAIT_S
     while True:
         out = subprocess.run(
@@ -49,24 +51,49 @@ def _sacct_states(job_id: str, expected_rows: int) -> dict[str, tuple[str, str]]
         for line in out.splitlines():
             jid, state, code = line.split("|")
             rows[jid] = (state.split()[0], code)
-        if len(rows) >= expected_rows and all(s in final for s, _ in rows.values()):
+        if rows == expected or time.monotonic() > deadline:
             return rows
-        if time.monotonic() > deadline:
-            raise AssertionError(f"sacct for job {job_id} after {SACCT_WAIT_S} s: {rows}")
         time.sleep(0.5)
 
 
 @pytest.mark.slurm
 def test_batch_job_is_accounted_completed(tmp_path: Path) -> None:
     job_id = _sbatch(tmp_path, "--output=job.out", "--wrap", "echo ran $SLURM_JOB_ID")
-    assert _sacct_states(job_id, 1) == {job_id: ("COMPLETED", "0:0")}
+    expected = {job_id: ("COMPLETED", "0:0")}
+    assert _sacct_states(job_id, expected) == expected
     assert (tmp_path / "job.out").read_text().split() == ["ran", job_id]
+
+
+def _controller_log(job_id: str) -> list[str]:
+    """slurmctld's log lines about one job (where a job that ended oddly says why)."""
+    out = subprocess.run(["scontrol", "show", "config"], capture_output=True, text=True,
+                         check=True, timeout=60).stdout  # fmt: skip
+    (path,) = [line.split("=", 1)[1].strip() for line in out.splitlines()
+               if line.startswith("SlurmctldLogFile")]  # fmt: skip
+    pattern = re.compile(rf"JobId={job_id}\b")
+    return [line for line in Path(path).read_text().splitlines() if pattern.search(line)]
 
 
 @pytest.mark.slurm
 def test_failed_job_is_accounted_failed_with_its_exit_code(tmp_path: Path) -> None:
-    job_id = _sbatch(tmp_path, "--output=job.out", "--wrap", "exit 3")
-    assert _sacct_states(job_id, 1) == {job_id: ("FAILED", "3:0")}
+    """Accounting carries the script's own exit code.
+
+    One CI run read FAILED 0:0 once; its cause was not kept. Besides waiting out a read
+    between slurmdbd's messages (:func:`_sacct_states`): a job whose script slurmctld never saw
+    exit (no ``WEXITSTATUS`` in its log) says nothing about accounting, so that case is
+    submitted once more with the controller's lines printed; a script that did exit 3 and is
+    accounted otherwise fails here with those lines.
+    """
+    for attempt in (1, 2):
+        job_id = _sbatch(tmp_path, f"--output=job{attempt}.out", "--wrap", "exit 3")
+        expected = {job_id: ("FAILED", "3:0")}
+        states = _sacct_states(job_id, expected)
+        if states == expected:
+            return
+        lines = _controller_log(job_id)
+        ran = any("WEXITSTATUS" in line for line in lines)
+        assert not ran and attempt == 1, f"sacct {states}; slurmctld: {lines}"
+        print(f"job {job_id}: sacct {states} and its script never ran: {lines}")
 
 
 @pytest.mark.slurm
@@ -74,8 +101,8 @@ def test_array_job_tasks_are_accounted_with_task_ids(tmp_path: Path) -> None:
     job_id = _sbatch(
         tmp_path, "--array=0-2", "--output=task_%a.out", "--wrap", "echo $SLURM_ARRAY_TASK_ID"
     )
-    states = _sacct_states(job_id, 3)
-    assert states == {f"{job_id}_{task}": ("COMPLETED", "0:0") for task in range(3)}
+    expected = {f"{job_id}_{task}": ("COMPLETED", "0:0") for task in range(3)}
+    assert _sacct_states(job_id, expected) == expected
     for task in range(3):
         assert (tmp_path / f"task_{task}.out").read_text().strip() == str(task)
 
