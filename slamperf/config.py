@@ -501,10 +501,13 @@ LIDAR_ONLY_KEYS = (("model", "input"), ("model", "range_image"), ("lidar_cache",
 def _hashed(mapping: Mapping[str, Any]) -> Mapping[str, Any]:
     """``mapping`` without the :data:`LIDAR_ONLY_KEYS` of a stereo ``train`` section."""
     train = mapping.get("train")
-    model = train.get("model") if isinstance(train, Mapping) else None
+    if not isinstance(train, Mapping):
+        return mapping
+    model = train.get("model")
     if not isinstance(model, Mapping) or model.get("input", "stereo") != "stereo":
         return mapping
-    section: dict[str, Any] = {**train, "model": dict(model)}  # type: ignore[dict-item]
+    section: dict[str, Any] = dict(train)  # a copy: the caller's mapping is left as it is
+    section["model"] = dict(model)
     for *parents, key in LIDAR_ONLY_KEYS:
         node = section
         for parent in parents:
