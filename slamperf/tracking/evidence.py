@@ -99,7 +99,7 @@ def collect(client, experiment_id: str, where: Mapping[str, str] | None = None) 
     A run without the CNN's metric, or with a baseline only some runs have, is refused: the
     models would be summarised over different runs.
     """
-    runs = select.finished_runs(client, experiment_id, where)
+    runs = select.finished_summaries(client, experiment_id, where)
     if not runs:
         described = ", ".join(f"{k}={v}" for k, v in (where or {}).items()) or "any tags"
         raise TrackingError(
@@ -109,10 +109,10 @@ def collect(client, experiment_id: str, where: Mapping[str, str] | None = None) 
     rows: list[dict[str, Any]] = []
     ceilings: dict[str, list[float]] = {}
     for run in runs:
-        metrics, split = run.data.metrics, run.data.tags.get(EVALUATED_SPLIT_TAG, "val")
-        for key, value in metrics.items():
+        metrics, split = run.metrics, run.tags.get(EVALUATED_SPLIT_TAG, "val")
+        for key, logged in metrics.items():
             if key.startswith(NOISE_PREFIX):
-                ceilings.setdefault(key.removeprefix(NOISE_PREFIX), []).append(float(value))
+                ceilings.setdefault(key.removeprefix(NOISE_PREFIX), []).append(float(logged))
         for model in MODELS:
             stem = f"{split}." if model == CNN else f"baseline.{model}.{split}."
             for head in Head:
@@ -121,13 +121,13 @@ def collect(client, experiment_id: str, where: Mapping[str, str] | None = None) 
                     value = _key(metrics, f"{EVAL_PREFIX}{name}", name)
                     if value is None and model == CNN:
                         raise TrackingError(
-                            f"evidence: run {run.info.run_id} has no metric {name} "
+                            f"evidence: run {run.run_id} has no metric {name} "
                             f"(nor {EVAL_PREFIX}{name}); it did not finish training"
                         )
                     if value is not None:
                         rows.append(
                             {
-                                "run_id": run.info.run_id,
+                                "run_id": run.run_id,
                                 "model": model,
                                 "head": str(head),
                                 "metric": metric,
@@ -140,7 +140,7 @@ def collect(client, experiment_id: str, where: Mapping[str, str] | None = None) 
         ["model", "head", "metric"], sort=False
     ):
         if len(group) != len(runs):
-            missing = sorted({r.info.run_id for r in runs} - set(group["run_id"]))
+            missing = sorted({r.run_id for r in runs} - set(group["run_id"]))
             raise TrackingError(
                 f"evidence: {model_name} {head_name}.{metric_name} is in {len(group)} of "
                 f"{len(runs)} runs (missing in {', '.join(missing)}); every model needs every run"

@@ -16,8 +16,10 @@ Only FINISHED runs of kind ``config`` count.
 from __future__ import annotations
 
 import json
+import math
 import tempfile
 from collections.abc import Mapping
+from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
 
@@ -26,7 +28,8 @@ import numpy as np
 import slamperf.tracking  # noqa: F401  (offline environment before mlflow is imported)
 from slamperf.errors import TrackingError
 from slamperf.tracking.observer import FINAL_MATRICES
-from slamperf.tracking.runs import KIND_TAG, RunKind
+from slamperf.tracking.runs import KIND_TAG, RUN_NAME_TAG, RunKind
+from slamperf.tracking.store import is_database_uri
 
 
 class Loss(StrEnum):
@@ -47,8 +50,13 @@ HEAD_TITLES = {Head.T: "translation RPE", Head.R: "rotation RPE"}
 
 
 def finished_runs(client, experiment_id: str, tags: Mapping[str, str] | None = None) -> list:
-    """FINISHED configuration runs whose tags equal ``tags``, ordered by run name then id."""
+    """FINISHED configuration runs whose tags equal ``tags``, ordered by run name then id.
+
+    MLflow ``Run`` objects, params included; pages of the store's largest size (50,000
+    runs), not MLflow's default 1,000. A table over many runs wants :func:`finished_summaries`.
+    """
     from mlflow.entities import ViewType
+    from mlflow.store.tracking import SEARCH_MAX_RESULTS_THRESHOLD
 
     wanted = {KIND_TAG: RunKind.CONFIG.value, **(tags or {})}
     clauses = [f"tags.`{k}` = '{v}'" for k, v in wanted.items()]
@@ -59,6 +67,7 @@ def finished_runs(client, experiment_id: str, tags: Mapping[str, str] | None = N
             [experiment_id],
             filter_string=" and ".join(clauses),
             run_view_type=ViewType.ACTIVE_ONLY,
+            max_results=SEARCH_MAX_RESULTS_THRESHOLD,
             page_token=token,
         )
         runs.extend(page)
@@ -66,6 +75,97 @@ def finished_runs(client, experiment_id: str, tags: Mapping[str, str] | None = N
         if not token:
             break
     return sorted(runs, key=lambda r: (r.info.run_name or "", r.info.run_id))
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """What the results table, the study summary and the evidence read of a run.
+
+    ``run_name`` as MLflow gives it (the ``mlflow.runName`` tag when the run's name is empty,
+    else ``None``); ``tags`` all of the run's tags; ``metrics`` each metric's latest value
+    (NaN as NaN). No params and no metric histories.
+    """
+
+    run_id: str
+    run_name: str | None
+    tags: Mapping[str, str]
+    metrics: Mapping[str, float]
+
+
+def finished_summaries(
+    client, experiment_id: str, tags: Mapping[str, str] | None = None
+) -> list[RunSummary]:
+    """:func:`finished_runs`, reduced to :class:`RunSummary` (same runs, same order).
+
+    On a database store (SQLite, PostgreSQL, ...) read straight from its tables by
+    :func:`_database_summaries`; on any other store (an ``http://`` server, a file store)
+    through ``search_runs``.
+    """
+    if is_database_uri(client.tracking_uri):
+        return _database_summaries(client.tracking_uri, experiment_id, tags or {})
+    return [
+        RunSummary(r.info.run_id, r.info.run_name, dict(r.data.tags), dict(r.data.metrics))
+        for r in finished_runs(client, experiment_id, tags)
+    ]
+
+
+def _database_summaries(uri: str, experiment_id: str, tags: Mapping[str, str]) -> list[RunSummary]:
+    """The runs of :func:`finished_runs` from the store's ``runs``, ``tags`` and
+    ``latest_metrics`` tables: three queries, whatever the number of runs.
+
+    Why not ``search_runs``: it builds an ORM object for every param, tag and latest metric
+    of every run (~90 params a run in this project, none of which a table shows); at 1,000
+    runs that was 8 of the results table's 8.6 s on a quiet machine (~40 s at load 15),
+    while these rows come back in a fraction of a second. The tables are named by MLflow's
+    own models (``mlflow.store.tracking.dbmodels``), which are the schema the installed
+    MLflow migrated the store to (the client that found the experiment checked that); the
+    selection is ``search_runs``' own: the experiment's active runs, status FINISHED, each
+    tag equal, latest metric values with ``is_nan`` turned back into NaN.
+    ``tests/test_tracking_select.py`` checks the result against ``search_runs`` on SQLite
+    and PostgreSQL.
+    """
+    import sqlalchemy as sa
+    from mlflow.store.tracking.dbmodels.models import SqlLatestMetric, SqlRun, SqlTag
+
+    wanted = {KIND_TAG: RunKind.CONFIG.value, **tags}
+    chosen = sa.select(SqlRun.run_uuid, SqlRun.name).where(
+        SqlRun.experiment_id == int(experiment_id),
+        SqlRun.lifecycle_stage == "active",
+        SqlRun.status == "FINISHED",
+        *(
+            sa.exists().where(
+                SqlTag.run_uuid == SqlRun.run_uuid, SqlTag.key == key, SqlTag.value == value
+            )
+            for key, value in wanted.items()
+        ),
+    )
+    ids = sa.select(chosen.subquery().c.run_uuid)
+    engine = sa.create_engine(uri, poolclass=sa.pool.NullPool)
+    try:
+        with engine.connect() as conn:
+            names = dict(conn.execute(chosen).tuples().all())
+            run_tags: dict[str, dict[str, str]] = {run: {} for run in names}
+            rows = sa.select(SqlTag.run_uuid, SqlTag.key, SqlTag.value)
+            for run, key, value in conn.execute(rows.where(SqlTag.run_uuid.in_(ids))):
+                run_tags[run][key] = value
+            metrics: dict[str, dict[str, float]] = {run: {} for run in names}
+            rows = sa.select(
+                SqlLatestMetric.run_uuid,
+                SqlLatestMetric.key,
+                SqlLatestMetric.value,
+                SqlLatestMetric.is_nan,
+            )
+            for run, key, value, is_nan in conn.execute(
+                rows.where(SqlLatestMetric.run_uuid.in_(ids))
+            ):
+                metrics[run][key] = math.nan if is_nan else float(value)
+    finally:
+        engine.dispose()
+    found = [
+        RunSummary(run, name or run_tags[run].get(RUN_NAME_TAG), run_tags[run], metrics[run])
+        for run, name in names.items()
+    ]
+    return sorted(found, key=lambda r: (r.run_name or "", r.run_id))
 
 
 def _describe(tags: Mapping[str, str]) -> str:

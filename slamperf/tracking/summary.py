@@ -80,11 +80,11 @@ def comparison_lines(compact: pd.DataFrame) -> list[str]:
     return lines
 
 
-def _grid_runs(client, exp_id: str, parent_run_id: str | None) -> list:
+def _grid_runs(client, exp_id: str, parent_run_id: str | None) -> list[select.RunSummary]:
     """FINISHED configuration runs of the launch ``parent_run_id`` (all of them without one)."""
-    runs = select.finished_runs(client, exp_id)
+    runs = select.finished_summaries(client, exp_id)
     if parent_run_id:
-        runs = [r for r in runs if r.data.tags.get(PARENT_TAG) == parent_run_id]
+        runs = [r for r in runs if r.tags.get(PARENT_TAG) == parent_run_id]
     return runs
 
 
@@ -96,7 +96,7 @@ def study_summary(
 
     client = MlflowClient(tracking_uri=uri)
     exp_id = experiment_id(uri, study)
-    run_ids = [r.info.run_id for r in _grid_runs(client, exp_id, parent_run_id)]
+    run_ids = [r.run_id for r in _grid_runs(client, exp_id, parent_run_id)]
     compact = compact_table(results_table(client, exp_id))
     files = sorted(p for p in Path(figures).rglob("*") if p.suffix in FIGURE_SUFFIXES)
     lines = [

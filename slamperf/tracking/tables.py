@@ -68,16 +68,15 @@ def split_key(key: str) -> tuple[str, str]:
 def results_table(client, experiment_id: str) -> pd.DataFrame:
     """One row per (run, split) of every FINISHED configuration run of the experiment."""
     rows: dict[tuple[str, str], dict[str, object]] = {}
-    for run in select.finished_runs(client, experiment_id):
-        tags = run.data.tags
+    for run in select.finished_summaries(client, experiment_id):
         ident = {
-            "run_id": run.info.run_id,
-            "run_name": run.info.run_name,
-            **{col: tags.get(f"{PREFIX}{tag}", "") for col, tag in TAG_COLUMNS.items()},
+            "run_id": run.run_id,
+            "run_name": run.run_name,
+            **{col: run.tags.get(f"{PREFIX}{tag}", "") for col, tag in TAG_COLUMNS.items()},
         }
-        for key, value in run.data.metrics.items():
+        for key, value in run.metrics.items():
             split, column = split_key(key)
-            row = rows.setdefault((run.info.run_id, split), {**ident, "split": split})
+            row = rows.setdefault((run.run_id, split), {**ident, "split": split})
             row[column] = value
     frame = pd.DataFrame(list(rows.values()))
     if frame.empty:
