@@ -1,6 +1,8 @@
-"""``slamperf monitor``: the real ORB-SLAM3 and a tiny trained model side by side on a short
-rendered sequence; alarm scores against a hand computation; Ctrl-C, a dying backend and bad
-input each end in what was written kept and one line."""
+"""``slamperf monitor``: the real ORB-SLAM3 (and KISS-ICP, and ORB-SLAM2 in its container)
+and a tiny trained model side by side on a short rendered sequence; alarm scores against a
+hand computation, the baselines' against sklearn's, the out-of-distribution columns against
+the predictor's own; Ctrl-C, a dying backend, a failing predictor and bad input each end in
+what was written kept and one line."""
 
 from __future__ import annotations
 
@@ -17,16 +19,23 @@ import numpy as np
 import pandas as pd
 import pytest
 from scipy.stats import spearmanr
-from sklearn.metrics import precision_recall_fscore_support
+from sklearn.linear_model import LogisticRegression
+from sklearn.metrics import precision_recall_fscore_support, roc_auc_score
+from sklearn.pipeline import make_pipeline
+from sklearn.preprocessing import StandardScaler
+from slam_images import build_image
 from slam_scene import write_sequence
-from train_tables import make_table, tiny_config
+from train_tables import TEST_SIZE, make_table, tiny_config
 
 from slamperf import kitti
 from slamperf.cli import main
 from slamperf.label.quantiles import fit_edges
 from slamperf.label.rpe import label_files
-from slamperf.monitor.score import hold, score_alarms
+from slamperf.monitor.score import hold, score_alarms, score_ood
+from slamperf.predict.predictor import InferenceBackend, Precision, Predictor
 from slamperf.slam.vocabulary import build_vocabulary, orb_descriptors
+from slamperf.train.baselines import pair_features
+from slamperf.train.data import load_pair
 from slamperf.train.train import train
 
 N_FRAMES = 40
@@ -35,10 +44,10 @@ K = 5
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """A rendered stereo sequence (480x160, ground truth, conditions.csv), its vocabulary and
-    a model trained one epoch on 480x160 pairs (the camera of the sequence)."""
+    """A rendered stereo + lidar sequence (480x160, ground truth, conditions.csv), its
+    vocabulary and a model trained one epoch on 480x160 pairs (the camera of the sequence)."""
     root = tmp_path_factory.mktemp("monitor")
-    seq = write_sequence(root / "data", N_FRAMES, lidar=False)
+    seq = write_sequence(root / "data", N_FRAMES)
     fog = np.clip((np.arange(N_FRAMES) - 20) / 5, 0, 1) * (np.arange(N_FRAMES) < 32)
     pd.DataFrame({"frame": np.arange(N_FRAMES), "fog": fog}).to_csv(
         seq / "conditions.csv", index=False
@@ -51,17 +60,51 @@ def world(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     return {"root": root, "seq": seq, "vocabulary": vocabulary, "run": root / "run", "table": table}
 
 
-def _argv(world: dict[str, Path], out: Path, *extra: str, seq: Path | None = None) -> list[str]:
+def _argv(
+    world: dict[str, Path],
+    out: Path,
+    *extra: str,
+    seq: Path | None = None,
+    backend: str = "orbslam3",
+    model: Path | None = None,
+) -> list[str]:
+    vocabulary = ["--vocabulary", str(world["vocabulary"])] if "orbslam" in backend else []
     return [
         "monitor",
         "--sequence", str(seq or world["seq"]),
-        "--backend", "orbslam3",
-        "--model", str(world["run"]),
-        "--vocabulary", str(world["vocabulary"]),
+        "--backend", backend,
+        "--model", str(model or world["run"]),
+        *vocabulary,
         "--precision", "fp32",
         "--out", str(out),
         *extra,
     ]  # fmt: skip
+
+
+def _features_alarms(
+    world: dict[str, Path], kept: np.ndarray, alarm_class: int, prob: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The features baseline by hand: sklearn's logistic regression on the training pairs'
+    image statistics at the model's input size, applied to the sequence's frames; (alarms
+    held over the frames the model skipped, expected class (NaN there))."""
+    rows = pd.read_csv(world["table"])
+    train_rows = rows[rows["split"] == "train"]
+    seq = world["seq"]
+    frames = [seq / cam / f"{i:06d}.png" for i in range(N_FRAMES) for cam in ("image_0", "image_1")]
+    pairs = {
+        "train": list(zip(train_rows["image_0"], train_rows["image_1"], strict=True)),
+        "stream": list(zip(frames[::2], frames[1::2], strict=True)),
+    }
+    train_x, frames_x = (
+        pair_features([(load_pair(str(a), str(b), TEST_SIZE),) for a, b in pairs[name]])
+        for name in ("train", "stream")
+    )
+    fitted = make_pipeline(StandardScaler(), LogisticRegression(max_iter=2000, random_state=0))
+    fitted.fit(train_x, train_rows["class_t"])
+    probs = np.zeros((N_FRAMES, K))
+    probs[:, fitted.classes_] = fitted.predict_proba(frames_x)
+    alarms = hold(probs[:, alarm_class:].sum(axis=1) >= prob, kept)
+    return alarms, np.where(kept, probs @ np.arange(K), np.nan)
 
 
 def _one_line(capsys: pytest.CaptureFixture[str], *words: str) -> str:
@@ -137,8 +180,46 @@ def test_monitor_streams_scores_and_logs(
     answered = labelled["kept_up"].to_numpy() == 1
     rho = spearmanr(labelled["expected_t"][answered], errors.rpe_t[answered]).statistic
     np.testing.assert_allclose(score["model"]["spearman"], rho)
-    assert {"baseline.majority", "baseline.prior"} <= set(score)
+    assert {"baseline.majority", "baseline.prior", "baseline.features"} <= set(score)
     assert score["baseline.majority"]["spearman"] != score["baseline.majority"]["spearman"]  # NaN
+    # the features baseline: fitted as training fits it, answering where the model answered
+    f_alarms, f_expected = _features_alarms(world, kept, 3, 0.3)
+    features = score["baseline.features"]
+    labelled_rows = np.isin(np.arange(N_FRAMES), errors.frames)
+    assert features["alarms"] == int(f_alarms.sum())
+    assert features["false_alarms"] == int((f_alarms[labelled_rows] & ~bad).sum())
+    f_answered = ~np.isnan(f_expected[labelled_rows])
+    want = spearmanr(f_expected[labelled_rows][f_answered], errors.rpe_t[f_answered]).statistic
+    np.testing.assert_allclose(features["spearman"], want, rtol=1e-6)
+    # the out-of-distribution score and flag: the predictor's, per answered frame
+    predictor = Predictor.load(world["run"], InferenceBackend.ONNXRUNTIME, Precision.FP32)
+    images = [kitti.list_frames(world["seq"], cam) for cam in ("image_0", "image_1")]
+    first = predictor.score(kitti.load_image(images[0][0]), kitti.load_image(images[1][0]))
+    np.testing.assert_allclose(stream["ood"][0], first.ood, rtol=1e-4)
+    ood = stream["ood"].to_numpy()
+    assert np.isnan(ood[~kept]).all() and np.isnan(stream["ood_flag"][~kept]).all()
+    assert predictor.ood_threshold is not None
+    flag = ood[kept] > predictor.ood_threshold
+    np.testing.assert_array_equal(stream["ood_flag"][kept].to_numpy(bool), flag)
+    assert record["ood_flagged"] == int(flag.sum())
+    # ... against the alarms and the truth, by hand; its AUROC for the fog frames (sklearn)
+    alarm_all = stream["alarm"].to_numpy(bool)
+    flagged = np.zeros(N_FRAMES, bool)
+    flagged[kept] = flag
+    clean = kept & ~flagged
+    bad_all = np.zeros(N_FRAMES, bool)
+    bad_all[errors.frames] = bad
+    on = score["ood"]
+    assert on["frames_answered"] == int(kept.sum()) and on["frames_flagged"] == int(flag.sum())
+    for name, group in (("flagged", flagged), ("unflagged", clean)):  # an empty one: NaN
+        alarm_share = (alarm_all & group).sum() / group.sum() if group.any() else np.nan
+        assert on[f"alarm_share_{name}"] == pytest.approx(alarm_share, nan_ok=True)
+        group = group & labelled_rows
+        bad_share = (bad_all & group).sum() / group.sum() if group.any() else np.nan
+        assert on[f"bad_share_{name}"] == pytest.approx(bad_share, nan_ok=True)
+    fog = pd.read_csv(world["seq"] / "conditions.csv")["fog"].to_numpy()[kept]
+    assert on["auroc.fog"] == pytest.approx(roc_auc_score(fog > 0, ood[kept]))
+    assert on["flagged.fog"] == pytest.approx(flag[fog > 0].mean())
     for name in ("timeline.png", "timeline.pdf"):
         head = (out / name).read_bytes()[:4]
         assert head == (b"\x89PNG" if name.endswith("png") else b"%PDF")
@@ -194,6 +275,15 @@ def test_alarm_scores_equal_a_hand_computation() -> None:
     answered = ~np.isnan(expected[labelled])  # frame 3 was skipped by the predictor
     rho = spearmanr(expected[labelled][answered], true_rpe[answered]).statistic
     assert got["spearman"] == pytest.approx(rho)
+    # the out-of-distribution flag (NaN: skipped) against the alarms and the truth:
+    # answered all but 3 and 10; flagged 1, 2, 5, 8; unflagged 0, 4, 6, 7, 9, 11
+    flag = np.array([0, 1, 1, np.nan, 0, 1, 0, 0, 1, 0, np.nan, 0])
+    got = score_ood(frames, alarms, flag, true_frames, true_rpe, true_class, 4)
+    assert (got["frames_answered"], got["frames_flagged"]) == (10, 4)
+    assert got["alarm_share_flagged"] == pytest.approx(2 / 4)  # alarms at 1, 2
+    assert got["alarm_share_unflagged"] == pytest.approx(2 / 6)  # at 9, 11
+    assert got["bad_share_flagged"] == pytest.approx(2 / 3)  # labelled 1, 2, 8: bad 2, 8
+    assert got["bad_share_unflagged"] == pytest.approx(1 / 6)  # bad: 9
     # a skipped frame keeps the decision in force
     np.testing.assert_array_equal(
         hold(np.array([1, 0, 0, 0, 1], bool), np.array([1, 0, 1, 0, 0], bool)),
@@ -314,3 +404,58 @@ def test_bad_input_is_one_line(
     # a rate that is not one
     assert main(_argv(world, tmp_path / "c", "--rate", "fast")) == 2
     _one_line(capsys, "--rate fast")
+
+
+def test_a_failing_predictor_is_one_line(
+    world: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The predictor's own failure (here: a model file that is no ONNX model) is the model's
+    path and the reason, as every other error: no side's name, no exception type."""
+    bad = tmp_path / "model.onnx"
+    bad.write_bytes(b"not a model")
+    out = tmp_path / "mon"
+    assert main(_argv(world, out, "--rate", "max", model=bad)) == 2
+    err = _one_line(capsys, f"error: {bad}: not a readable ONNX model")
+    assert "predictor:" not in err and "InferenceError" not in err
+    assert not (out / "monitor.json").exists() and not (out / "slam").exists()
+
+
+def test_monitor_beside_kiss_icp(
+    world: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """KISS-ICP on the sequence's lidar scans, fed frame by frame, beside the stereo model."""
+    out = tmp_path / "mon"
+    assert main(_argv(world, out, "--rate", "max", backend="kiss-icp")) == 0, capsys.readouterr()
+    stream = pd.read_csv(out / "stream.csv", keep_default_na=False, na_values=[""])
+    np.testing.assert_array_equal(stream["frame"], np.arange(N_FRAMES))
+    assert (stream["slam_state"] == "tracked").all() and (stream["slam_ms"] > 0).all()
+    assert (stream["kept_up"] == 1).all()  # max: lock step
+    run = json.loads((out / "slam" / "run.json").read_text())
+    assert run["backend"] == "kiss-icp" and run["fed_by"] == "slamperf monitor"
+    gt = world["seq"].parent.parent / "poses" / "00.txt"
+    errors = label_files(gt, out / "slam" / "trajectory.txt", out / "slam" / "status.csv")
+    assert np.median(errors.rpe_t) < 0.1  # it tracks the corridor (0.5 m steps)
+    score = json.loads((out / "score.json").read_text())
+    assert score["model"]["frames_labelled"] == len(errors.frames)
+    assert {"baseline.majority", "baseline.prior", "baseline.features"} <= set(score)
+    record = json.loads((out / "monitor.json").read_text())
+    assert record["status"] == "complete" and record["backend"] == "kiss-icp"
+
+
+@pytest.mark.containers
+def test_monitor_beside_orbslam2_in_its_container(
+    world: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A backend that runs as one job in its container: states ``pending`` live, the run's
+    own states in ``slam/`` at the end."""
+    build_image("orbslam2")  # a no-op when the image is up to date (CI builds it first)
+    out = tmp_path / "mon"
+    argv = _argv(world, out, "--rate", "max", backend="orbslam2")
+    assert main(argv) == 0, capsys.readouterr()
+    stream = pd.read_csv(out / "stream.csv", keep_default_na=False, na_values=[""])
+    np.testing.assert_array_equal(stream["frame"], np.arange(N_FRAMES))
+    assert (stream["slam_state"] == "pending").all() and stream["slam_ms"].isna().all()
+    run = json.loads((out / "slam" / "run.json").read_text())
+    assert run["backend"] == "orbslam2" and run["runtime"] == "podman" and run["exit_code"] == 0
+    assert len(pd.read_csv(out / "slam" / "status.csv")) == N_FRAMES
+    assert json.loads((out / "monitor.json").read_text())["status"] == "complete"

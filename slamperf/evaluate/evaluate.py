@@ -232,13 +232,13 @@ def _calibration(
     return metrics, bins
 
 
-def _ood_metrics(
-    frame: pd.DataFrame, scores: np.ndarray, threshold: float, split: str
-) -> dict[str, float]:
-    """Flag rate, and per condition of the sequences' ``conditions.csv`` the AUROC of the
-    score and the flag's recall (module docstring); ``scores[i]`` belongs to row ``i``."""
+def ood_metrics(frame: pd.DataFrame, scores: np.ndarray, threshold: float) -> dict[str, float]:
+    """Flag rate ``flagged``, and per condition ``c`` of the sequences' ``conditions.csv`` the
+    AUROC of the score (``auroc.c``) and the flag's recall (``flagged.c``) (module docstring);
+    ``frame``: rows with ``image_0`` and ``frame``; ``scores[i]`` belongs to row ``i``. The
+    monitor scores its stream's frames with it too."""
     flagged = scores > threshold
-    metrics = {f"{split}.ood.flagged": float(flagged.mean())}
+    metrics = {"flagged": float(flagged.mean())}
     parts = []
     for seq_dir, rows in frame.groupby(frame["image_0"].map(lambda p: str(Path(p).parent.parent))):
         conditions = read_conditions(Path(seq_dir))
@@ -252,10 +252,8 @@ def _ood_metrics(
         under = strengths[name].to_numpy() > 0
         if under.any() and clean.any():
             chosen = under | clean
-            metrics[f"{split}.ood.auroc.{name}"] = float(
-                roc_auc_score(under[chosen], scores[chosen])
-            )
-            metrics[f"{split}.ood.flagged.{name}"] = float(flagged[under].mean())
+            metrics[f"auroc.{name}"] = float(roc_auc_score(under[chosen], scores[chosen]))
+            metrics[f"flagged.{name}"] = float(flagged[under].mean())
     return metrics
 
 
@@ -324,7 +322,8 @@ def evaluate_run(
                 stats = FeatureStats(np.asarray(ood["mean"]), np.asarray(ood["scale"]))
                 scores = stats.score(features)
                 frame_rows = frame.reset_index(drop=True)
-                metrics.update(_ood_metrics(frame_rows, scores, float(ood["threshold"]), split))
+                flagged = ood_metrics(frame_rows, scores, float(ood["threshold"]))
+                metrics.update({f"{split}.ood.{k}": v for k, v in flagged.items()})
     base_metrics, base_matrices, source = _baselines(splits, split, cfg, result, datasets)
     names = sorted({k.split(".")[1] for k in base_metrics})
     record: dict[str, Any] = {

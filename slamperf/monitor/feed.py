@@ -6,7 +6,8 @@ sends each side frame indices over a pipe as the frames fall due; each side read
 from the sequence itself (as from a camera driver) and answers:
 
 - ``("ready", info)`` once loaded (the predictor: its :class:`ModelInfo` as a dict);
-- per frame ``("slam", i, state, ms)`` / ``("pred", i, probs (2, K) float32, ms)``;
+- per frame ``("slam", i, state, ms)`` / ``("pred", i, probs (2, K) float32, (ood score,
+  flag), ms)``;
 - ``("done", record)`` after ``None`` (end of sequence): the SLAM side has then written its
   run (:func:`slamperf.slam.contract.write_run`) into the run directory it was given;
 - ``("error", message)`` on a failure (one line), after which the side exits.
@@ -102,9 +103,17 @@ def online(backend: str) -> bool:
     return backend in (OrbSlam3.name, KissIcp.name)
 
 
-def _message(err: BaseException) -> str:
-    text = str(err).strip().splitlines()
-    return f"{type(err).__name__}: {text[0]}" if text else type(err).__name__
+def _message(err: BaseException, where: str | None = None) -> str:
+    """The failure in the project's one-line form, a path first: a :class:`SlamperfError`
+    says its own (it names the file), an ``OSError`` its file, anything else (a library's
+    ``RuntimeError``) is put after ``where`` (if given) with its type, then the only clue."""
+    text = (str(err).strip().splitlines() or [""])[0]
+    if isinstance(err, SlamperfError) and text:
+        return text
+    if isinstance(err, OSError) and err.filename is not None:
+        return f"{err.filename}: {err.strerror or text}"
+    what = type(err).__name__ + (f": {text}" if text else "")
+    return f"{where}: {what}" if where else what
 
 
 def _to_log(log_path: Path) -> None:
@@ -189,8 +198,10 @@ def predictor_side(
             left = kitti.load_image(seq.image_0[int(i)])
             right = kitti.load_image(seq.image_1[int(i)])
             start = time.perf_counter()
-            probs = predictor.predict(left, right)
-            conn.send(("pred", int(i), probs, (time.perf_counter() - start) * 1e3))
+            scored = predictor.score(left, right)
+            took = (time.perf_counter() - start) * 1e3
+            ood = (scored.ood, scored.out_of_distribution)
+            conn.send(("pred", int(i), scored.probabilities, ood, took))
         conn.send(("done", {}))
     except (SlamperfError, OSError, RuntimeError, ValueError) as err:
-        conn.send(("error", _message(err)))
+        conn.send(("error", _message(err, model)))

@@ -31,13 +31,21 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
 
 from slamperf import kitti
 from slamperf.atomic import write_text
-from slamperf.errors import InferenceError, LabelError, MonitorError, SlamError
+from slamperf.errors import DatasetError, InferenceError, LabelError, MonitorError, SlamError
 from slamperf.frames import check_stereo_frames
 from slamperf.monitor import feed
-from slamperf.monitor.score import alarm_probability, baseline_probabilities, hold, score_alarms
+from slamperf.monitor.score import (
+    alarm_probability,
+    baseline_probabilities,
+    features_probabilities,
+    hold,
+    score_alarms,
+    score_ood,
+)
 from slamperf.monitor.stream import HEADS, STREAM, StreamWriter, read_stream
 from slamperf.monitor.truth import Truth, read_truth
 from slamperf.slam.backends import make_backend
@@ -118,6 +126,7 @@ class _Side:
     name: str
     process: Any
     conn: Connection
+    where: str = ""  # what its own messages are about (the predictor: its model), if not said
     busy: int | None = None  # frame in flight (predictor)
     failure: str | None = None
 
@@ -126,12 +135,13 @@ class _Side:
             return self.conn.recv()
         except (EOFError, OSError):
             self.process.join(5)
-            return ("error", f"{self.name} process exited with code {self.process.exitcode}")
+            died = f"{self.name} process exited with code {self.process.exitcode}"
+            return ("error", f"{self.where}: the {died}" if self.where else died)
 
 
 @dataclass
 class _Row:
-    pred: tuple[np.ndarray, float] | None = None
+    pred: tuple[np.ndarray, tuple[float, bool], float] | None = None  # probs, ood, ms
     skipped: bool = False
     slam: tuple[str, float | None] | None = None
 
@@ -175,20 +185,21 @@ def _check_aspect(seq: kitti.KittiSequence, input_size: tuple[int, ...]) -> None
         )
 
 
-def _start(ctx: Any, name: str, target: Any, *args: Any) -> _Side:
+def _start(ctx: Any, name: str, where: str, target: Any, *args: Any) -> _Side:
     parent, child = ctx.Pipe()
     process = ctx.Process(target=target, args=(child, *args), name=f"slamperf-monitor-{name}")
     process.start()
     child.close()
-    return _Side(name, process, parent)
+    return _Side(name, process, parent, where)
 
 
-def _await_ready(side: _Side) -> dict[str, Any]:
+def _await_ready(side: _Side, context: str = "") -> dict[str, Any]:
+    """The side's ``ready`` info; its failure to load as one line (``context`` first)."""
     if not side.conn.poll(READY_TIMEOUT_S):
-        raise MonitorError(f"{side.name}: not ready after {READY_TIMEOUT_S:g} s")
+        raise MonitorError(f"{side.where or side.name}: not ready after {READY_TIMEOUT_S:g} s")
     message = side.recv()
     if message[0] != "ready":
-        raise (SlamError if side.name == "slam" else InferenceError)(f"{side.name}: {message[1]}")
+        raise (SlamError if side.name == "slam" else InferenceError)(f"{context}{message[1]}")
     return message[1]
 
 
@@ -237,17 +248,17 @@ def run_monitor(
     ctx = multiprocessing.get_context("spawn")
     with sigint_to_parent_only():
         slam = _start(
-            ctx, "slam", feed.slam_side, backend, str(seq.path), str(out / SLAM_RUN), options
+            ctx, "slam", "", feed.slam_side, backend, str(seq.path), str(out / SLAM_RUN), options
         )
         pred = _start(
-            ctx, "predictor", feed.predictor_side, str(model), precision,
+            ctx, "predictor", str(model), feed.predictor_side, str(model), precision,
             str(table) if table else None, str(seq.path), str(out / PREDICTOR_LOG),
         )  # fmt: skip
     sides = (slam, pred)
     started = time.time()
     try:
         info = _await_ready(pred)
-        _await_ready(slam)
+        _await_ready(slam, f"{backend} on {seq.path}: ")
         K = int(info["K"])
         if truth is not None and truth.K != K:
             raise MonitorError(f"{model}: K={K} classes but {truth.table} has K={truth.K}")
@@ -257,6 +268,8 @@ def run_monitor(
         writer = StreamWriter(out / STREAM, K)
         try:
             _replay(seq, rate, rule, slam, pred, writer, feed.online(backend))
+        except InferenceError as err:
+            raise InferenceError(f"{err}; the stream so far is kept in {out / STREAM}") from err
         finally:
             writer.close()
         if slam.failure is None:
@@ -381,14 +394,14 @@ def _receive(side: _Side, state: _Replay, rule: AlarmRule) -> None:
         state.rows[f].slam = (status, ms)
         state.slam_outstanding -= 1
     elif kind == "pred":
-        _, f, probs, ms = message
-        state.rows[f].pred = (probs, ms)
+        _, f, probs, ood, ms = message
+        state.rows[f].pred = (probs, ood, ms)
         side.busy = None
     elif kind == "error" and side.name == "slam":
         side.failure = message[1]
         state.slam_outstanding = 0
     elif kind == "error":
-        raise InferenceError(f"predictor: {message[1]}")
+        raise InferenceError(message[1])
 
 
 def _write_ready(
@@ -402,14 +415,14 @@ def _write_ready(
             if f >= upto:
                 return
             row = row or _Row(skipped=True, slam=(feed.FAILED, None))
-        probs, latency, prob = None, None, None
+        probs, ood, latency, prob = None, None, None, None
         if row.pred is not None and not row.skipped:
-            probs, latency = row.pred
+            probs, ood, latency = row.pred
             prob = float(alarm_probability(probs[rule.head][None], rule.threshold)[0])
             state.last_alarm = prob >= rule.prob
         status, slam_ms = row.slam or (feed.FAILED, None)
         writer.write(
-            f, float(seq.times[f]), probs, prob, state.last_alarm, status, slam_ms, latency
+            f, float(seq.times[f]), probs, prob, state.last_alarm, ood, status, slam_ms, latency
         )
         del state.rows[f]
         state.next_write += 1
@@ -437,6 +450,7 @@ def _summary(stream: Path) -> dict[str, Any]:
         "latency_ms_p99": float(np.percentile(latency, 99)) if len(latency) else None,
         "slam_frames_per_s": float(len(slam_ms) / (slam_ms.sum() / 1e3)) if slam_ms.sum() else None,
         "alarms": int(table["alarm"].sum()),
+        "ood_flagged": int((table["ood_flag"] == 1).sum()),
     }
 
 
@@ -493,13 +507,19 @@ def _score(
             *truth_args,
         )
     }
-    for name, make in baseline_probabilities(
-        truth.train_counts[rule.head], len(table), seed
-    ).items():
+    baselines = baseline_probabilities(truth.train_counts[rule.head], len(table), seed)
+    input_size = tuple(record["model_info"]["input_size"])
+    try:
+        features = _features(seq, truth, rule, frames, input_size, seed)
+        baselines["features"] = lambda: features
+    except DatasetError as err:  # e.g. the training images moved: nothing to fit it on
+        _note(record, f"no features baseline: {err}")
+    for name, make in baselines.items():
         base = make()
         alarms = hold(alarm_probability(base, rule.threshold) >= rule.prob, answered)
         expected = np.where(answered, base @ np.arange(K), np.nan)
         scored[f"baseline.{name}"] = score_alarms(frames, stamps, alarms, expected, *truth_args)
+    scored["ood"] = _score_ood(seq, table, record["model_info"].get("ood_threshold"), truth_args)
     status = read_status(out / SLAM_RUN / "status.csv")
     return {
         "component": component,
@@ -510,3 +530,62 @@ def _score(
         "slam_reinitialised_frames": int(status.reinitialised.sum()),
         **scored,
     }, (errors.frames, true_rpe)
+
+
+class _Frames:
+    """The stream's stereo pairs at the model's input size (a ``PairSource``)."""
+
+    def __init__(self, seq: kitti.KittiSequence, frames: np.ndarray, size: tuple[int, int]):
+        self.seq, self.frames, self.size = seq, frames, size
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, index: int) -> tuple[np.ndarray]:
+        from slamperf.train.data import load_pair
+
+        f = int(self.frames[index])
+        return (load_pair(str(self.seq.image_0[f]), str(self.seq.image_1[f]), self.size),)
+
+
+def _features(
+    seq: kitti.KittiSequence,
+    truth: Truth,
+    rule: AlarmRule,
+    frames: np.ndarray,
+    input_size: tuple[int, ...],
+    seed: int,
+) -> np.ndarray:
+    """The features baseline's (n, K) probabilities per stream row: fitted on the training
+    split's pairs, applied to the frames, both at the model's input size as in training."""
+    from slamperf.train.data import StereoDataset, load_splits
+
+    train = load_splits(truth.table, truth.K, truth.fold).train
+    size = (int(input_size[0]), int(input_size[1]))
+    train_y = train[f"class_{HEADS[rule.head]}"].to_numpy(np.int64)
+    return features_probabilities(
+        StereoDataset(train, size), train_y, _Frames(seq, frames, size), truth.K, seed
+    )
+
+
+def _score_ood(
+    seq: kitti.KittiSequence,
+    table: pd.DataFrame,
+    threshold: float | None,
+    truth_args: tuple[np.ndarray, np.ndarray, np.ndarray, int],
+) -> dict[str, Any]:
+    """:func:`score_ood` of the stream, and where the sequence has ``conditions.csv`` the
+    flag's AUROC and recall per condition, as ``evaluate`` reports them (answered frames)."""
+    from slamperf.evaluate.evaluate import ood_metrics
+
+    frames = table["frame"].to_numpy()
+    scored = score_ood(frames, table["alarm"].to_numpy(bool), table["ood_flag"].to_numpy(),
+                       *truth_args)  # fmt: skip
+    answered = table["kept_up"].to_numpy() == 1
+    if threshold is None or not answered.any():
+        return scored  # a model without feature statistics flags nothing
+    rows = pd.DataFrame(
+        {"frame": frames[answered], "image_0": [str(seq.image_0[f]) for f in frames[answered]]}
+    )
+    metrics = ood_metrics(rows, table["ood"].to_numpy(np.float64)[answered], float(threshold))
+    return {**scored, **{k: v for k, v in metrics.items() if k != "flagged"}}

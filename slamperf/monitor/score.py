@@ -14,6 +14,17 @@ ground truth (:mod:`slamperf.label.rpe`), classed with the model's training edge
   is *missed* (no warning before it began);
 - Spearman ρ of the predicted expected class against the true RPE, over labelled frames the
   predictor answered (skipped frames have no prediction of their own).
+
+The baselines (majority, prior, and the hand-engineered features of
+:mod:`slamperf.train.baselines`, fitted on the model's training split) answer the frames
+the model answered and hold their decision over the ones it skipped, so they are scored on
+the same frames with the same alarm rule.
+
+:func:`score_ood` relates the out-of-distribution flag to the alarms and to the truth: on
+the frames the predictor answered, the share of flagged and of unflagged frames that were in
+alarm, and among the labelled ones the share that were bad. A flag that marks where the
+model is unreliable (a condition the training never saw) shows up as flagged frames whose
+alarms are less often right.
 """
 
 from __future__ import annotations
@@ -26,7 +37,13 @@ import numpy as np
 from scipy.stats import spearmanr
 
 from slamperf.label.plots import spans
-from slamperf.train.baselines import majority_baseline, prior_baseline
+from slamperf.train.baselines import (
+    PairSource,
+    features_baseline,
+    majority_baseline,
+    pair_features,
+    prior_baseline,
+)
 
 
 def alarm_probability(probs: np.ndarray, alarm_class: int) -> np.ndarray:
@@ -54,6 +71,25 @@ def _rho(x: np.ndarray, y: np.ndarray) -> float:
     return float(spearmanr(x, y).statistic)
 
 
+def _on_stream(
+    frames: np.ndarray,
+    true_frames: np.ndarray,
+    true_rpe: np.ndarray,
+    true_class: np.ndarray,
+    alarm_class: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The truth per stream row: (N,) labelled, bad (class ≥ alarm_class), RPE (NaN)."""
+    position = {int(f): i for i, f in enumerate(np.asarray(frames, dtype=np.int64))}
+    labelled = np.zeros(len(frames), dtype=bool)
+    bad = np.zeros(len(frames), dtype=bool)
+    rpe = np.full(len(frames), np.nan)
+    for f, value, c in zip(true_frames, true_rpe, true_class, strict=True):
+        i = position.get(int(f))
+        if i is not None:
+            labelled[i], bad[i], rpe[i] = True, c >= alarm_class, value
+    return labelled, bad, rpe
+
+
 def score_alarms(
     frames: np.ndarray,
     stamps: np.ndarray,
@@ -74,14 +110,7 @@ def score_alarms(
     frames = np.asarray(frames, dtype=np.int64)
     alarms = np.asarray(alarms, dtype=bool)
     expected = np.asarray(expected, dtype=np.float64)
-    position = {int(f): i for i, f in enumerate(frames)}
-    labelled = np.zeros(len(frames), dtype=bool)
-    bad = np.zeros(len(frames), dtype=bool)
-    rpe = np.full(len(frames), np.nan)
-    for f, value, c in zip(true_frames, true_rpe, true_class, strict=True):
-        i = position.get(int(f))
-        if i is not None:
-            labelled[i], bad[i], rpe[i] = True, c >= alarm_class, value
+    labelled, bad, rpe = _on_stream(frames, true_frames, true_rpe, true_class, alarm_class)
     tp = int((alarms & bad).sum())
     fp = int((alarms & labelled & ~bad).sum())
     fn = int((~alarms & bad).sum())
@@ -137,3 +166,43 @@ def baseline_probabilities(
         "majority": lambda: majority_baseline(train_y, K)(n, np.zeros((n, 0))),
         "prior": lambda: prior_baseline(train_y, K, seed)(n, np.zeros((n, 0))),
     }
+
+
+def score_ood(
+    frames: np.ndarray,
+    alarms: np.ndarray,
+    ood_flag: np.ndarray,
+    true_frames: np.ndarray,
+    true_rpe: np.ndarray,
+    true_class: np.ndarray,
+    alarm_class: int,
+) -> dict[str, Any]:
+    """The out-of-distribution flag against the alarms and the truth (module docstring).
+
+    ``frames``, ``alarms`` (bool), ``ood_flag`` (0/1, NaN where the predictor skipped): (N,)
+    per stream row; ``true_*`` as for :func:`score_alarms`. Shares are NaN where their group
+    is empty.
+    """
+    flag = np.asarray(ood_flag, dtype=np.float64)
+    answered = ~np.isnan(flag)
+    flagged, clean = answered & (flag == 1), answered & (flag == 0)
+    alarms = np.asarray(alarms, dtype=bool)
+    labelled, bad, _ = _on_stream(frames, true_frames, true_rpe, true_class, alarm_class)
+    return {
+        "frames_answered": int(answered.sum()),
+        "frames_flagged": int(flagged.sum()),
+        "alarm_share_flagged": _ratio(int((alarms & flagged).sum()), int(flagged.sum())),
+        "alarm_share_unflagged": _ratio(int((alarms & clean).sum()), int(clean.sum())),
+        "bad_share_flagged": _ratio(int((bad & flagged).sum()), int((labelled & flagged).sum())),
+        "bad_share_unflagged": _ratio(int((bad & clean).sum()), int((labelled & clean).sum())),
+    }
+
+
+def features_probabilities(
+    train_pairs: PairSource, train_y: np.ndarray, pairs: PairSource, K: int, seed: int
+) -> np.ndarray:
+    """The ``features`` baseline on the stream: fitted on ``train_pairs`` (the training
+    split's pairs at the model's input size) with classes ``train_y`` (N,), applied to
+    ``pairs`` (one per stream row, the same size) -> (n, K) probabilities."""
+    predict = features_baseline(pair_features(train_pairs), train_y, K, seed)
+    return predict(len(pairs), pair_features(pairs))

@@ -8,7 +8,9 @@ interrupted run keeps every row it wrote. Columns:
 (the predictor's class probabilities; empty when it skipped the frame), ``expected_t,
 expected_r`` (Σ k·p_k; empty when skipped), ``alarm_prob`` (P(class ≥ alarm class) of the
 alarm head; empty when skipped), ``alarm`` (0/1: the decision in force at the frame; a skipped
-frame keeps the last one, as a robot acts on the newest answer it has), ``slam_state`` (the
+frame keeps the last one, as a robot acts on the newest answer it has), ``ood``, ``ood_flag``
+(the frame's out-of-distribution score and 0/1 whether it is above the model's threshold, as
+in ``slamperf predict``'s table; empty when skipped), ``slam_state`` (the
 SLAM system's tracking state after the frame as it reported it live, lower case: ``ok``,
 ``lost``, ... for ORB-SLAM3, ``tracked`` for KISS-ICP, ``pending`` for a backend that runs as a
 whole job in its container and reports states only at the end, ``failed`` after the backend
@@ -36,8 +38,8 @@ HEADS = ("t", "r")
 def columns(K: int) -> list[str]:
     """The stream's header for K classes."""
     probs = [f"p_{head}_{k}" for head in HEADS for k in range(K)]
-    tail = ["expected_t", "expected_r", "alarm_prob", "alarm", "slam_state", "slam_ms"]
-    return ["frame", "stamp", *probs, *tail, "latency_ms", "kept_up"]
+    tail = ["expected_t", "expected_r", "alarm_prob", "alarm", "ood", "ood_flag", "slam_state"]
+    return ["frame", "stamp", *probs, *tail, "slam_ms", "latency_ms", "kept_up"]
 
 
 def _number(value: float | None, fmt: str = "{:.6g}") -> str:
@@ -66,11 +68,13 @@ class StreamWriter:
         probs: np.ndarray | None,
         alarm_prob: float | None,
         alarm: bool,
+        ood: tuple[float, bool] | None,
         slam_state: str,
         slam_ms: float | None,
         latency_ms: float | None,
     ) -> None:
-        """One frame; ``probs`` (2, K) or None when the predictor skipped the frame."""
+        """One frame; ``probs`` (2, K) and ``ood`` (score, flag), or None when the predictor
+        skipped the frame."""
         if probs is None:
             cells = [""] * (2 * self.K + 2)
         else:
@@ -84,6 +88,7 @@ class StreamWriter:
                 *cells,
                 _number(alarm_prob),
                 int(alarm),
+                *(("", "") if ood is None else (_number(ood[0]), int(ood[1]))),
                 slam_state,
                 _number(slam_ms, "{:.3f}"),
                 _number(latency_ms, "{:.3f}"),

@@ -3,7 +3,8 @@
 Top: the true RPE of the alarm head per frame (the SLAM run against the ground truth; frames
 from the bad class up drawn in red, the class's lower edge dashed), SLAM's lost and
 re-initialised frames as ticks. Bottom: the predicted expected class (left axis) and the
-alarm probability (right axis, the alarm threshold dotted), alarms as bands. The sequence's
+alarm probability (right axis, the alarm threshold dotted), alarms as bands, frames the
+out-of-distribution flag marked as ticks along the bottom. The sequence's
 conditions (``conditions.csv``, where a strength is on) are shaded on both.
 """
 
@@ -88,6 +89,10 @@ def plot_timeline(
     for r, (a, b) in enumerate(spans(stream["alarm"].to_numpy(bool))):
         bottom.axvspan(frames[a] - 0.5, frames[b] + 0.5, color="tab:red", alpha=0.25, lw=0,
                        label="alarm" if r == 0 else None)  # fmt: skip
+    flagged = frames[stream["ood_flag"].to_numpy() == 1]
+    if len(flagged):
+        bottom.plot(flagged, np.zeros(len(flagged)), "|", color="tab:green", ms=10,
+                    transform=bottom.get_xaxis_transform(), label="out of distribution")  # fmt: skip
     _shade([top, bottom], read_conditions(seq_dir))
     bottom.set_xlabel("frame")
     for ax in (top, bottom, right):

@@ -25,7 +25,8 @@ from slamperf.label.table import read_rows, read_sidecar
 @dataclass(frozen=True)
 class Truth:
     """``edges[h]`` (K−1,) interior edges of head h (t: rpe_t metres, r: rpe_r degrees);
-    ``train_counts[h]`` (K,); ``image_size`` (height, width) of the training images or None."""
+    ``train_counts[h]`` (K,); ``image_size`` (height, width) of the training images or None;
+    ``fold``: the numbered fold whose classes these are (a loso table), else None."""
 
     table: Path
     K: int
@@ -34,6 +35,7 @@ class Truth:
     delta: int
     anchor: Anchor
     image_size: tuple[int, int] | None
+    fold: int | None = None
 
     def classes(self, head: int, values: np.ndarray) -> np.ndarray:
         """(N,) RPE values of the head's component → (N,) classes 0..K−1."""
@@ -83,4 +85,5 @@ def read_truth(table: Path, sequence: str) -> Truth:
         int(config.get("delta", 1)),
         Anchor(config.get("anchor", Anchor.START.value)),
         _image_size(rows),
+        None if fold is None or fold.get("index") is None else int(fold["index"]),
     )

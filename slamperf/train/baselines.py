@@ -169,9 +169,14 @@ def prior_baseline(
     return lambda n, _x: _onehot(rng.choice(K, size=n, p=prior), K)
 
 
-def _features_model(
+def features_baseline(
     train_x: np.ndarray, train_y: np.ndarray, K: int, seed: int
 ) -> Callable[[int, np.ndarray], np.ndarray]:
+    """The ``features`` baseline fitted on ``train_x`` (N, F), ``train_y`` (N,): a predictor
+    (n, x (n, F)) -> (n, K) probabilities; the majority's when training has one class only
+    (nothing to fit). The monitor fits it the same way on the same training pairs."""
+    if np.unique(train_y).size < 2:
+        return majority_baseline(train_y, K)
     model = make_pipeline(StandardScaler(), LogisticRegression(max_iter=2000, random_state=seed))
     model.fit(train_x, train_y)
     classes = model.classes_
@@ -205,11 +210,7 @@ def run_baselines(
         predictors: Mapping[str, Callable[[int, np.ndarray], np.ndarray]] = {
             "majority": majority_baseline(train_y, K),
             "prior": prior_baseline(train_y, K, seed + h),
-            "features": (
-                _features_model(features["train"], train_y, K, seed)
-                if np.unique(train_y).size > 1
-                else majority_baseline(train_y, K)  # one class only: nothing to fit
-            ),
+            "features": features_baseline(features["train"], train_y, K, seed),
         }
         for name, predict in predictors.items():
             for split, frame in splits.items():
