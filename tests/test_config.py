@@ -381,3 +381,25 @@ def test_command_line_values_read_as_yaml_files_are() -> None:
     assert config.parse_value("[1, 2]") == [1, 2] and config.parse_value("'00'") == "00"
     with pytest.raises(ConfigError, match=r"'\[1': not a YAML value"):
         config.parse_value("[1")
+
+
+def test_plain_copy_is_a_deep_copy_that_shares_nothing_mutable() -> None:
+    import copy
+
+    value = {"a": [1, {"b": [2.5, "x"]}], "t": ({"c": 1}, 2), "n": None}
+    copied = config.plain_copy(value)
+    assert copied == copy.deepcopy(value) and type(copied["t"]) is tuple
+    copied["a"][1]["b"].append(3)
+    copied["t"][0]["c"] = 9
+    assert value == {"a": [1, {"b": [2.5, "x"]}], "t": ({"c": 1}, 2), "n": None}
+
+
+def test_dump_yaml_writes_what_safe_dump_writes_and_reads_back(tmp_path: Path) -> None:
+    import yaml
+
+    data = {"z": {"lr": 1e-3, "name": "ünï", "list": [1, 2.0, "3"], "on": True}, "a": None}
+    text = config.dump_yaml(data)
+    assert text == yaml.safe_dump(data, sort_keys=False)
+    assert config.dump_yaml(data, sort_keys=True) == yaml.safe_dump(data, sort_keys=True)
+    (tmp_path / "c.yaml").write_text(text)
+    assert config.read_yaml(tmp_path / "c.yaml") == data

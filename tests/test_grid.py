@@ -150,6 +150,27 @@ def test_manifest_round_trip_csv_and_parquet(tmp_path: Path) -> None:
     assert list(frame.columns[:5]) == ["index", "id", "hypothesis", "config", "run_dir"]
 
 
+def test_manifest_configs_are_the_text_pyyaml_writes(tmp_path: Path) -> None:
+    """Each config file is what ``yaml.safe_dump`` (PyYAML's Python emitter) writes of the
+    point's config, though shared sections are written once and libyaml emits them."""
+    from slamperf.grid.expand import GridPoint
+
+    shared = {"z_last": [1, 2.0, "3", True, None], "a": {"é": "ünï", "lr": 1e-3, "neg": -0.0}}
+    configs = [
+        {"study": {"name": "t", "seed": 1}, "train": shared},
+        {"study": {"name": "t", "seed": 1.0}, "train": shared},  # 1 and 1.0 differ
+        {"study": {"name": "t", "seed": "1"}, "train": {**shared, "k": {1: "v"}}},
+        {"study": {"name": "t", "seed": True}, "train": {**shared, "k": {"1": "v"}}},
+        {"train": shared, "study": {"name": "t"}},  # section order kept
+        {},
+    ]
+    points = [GridPoint(i, f"{i:04x}", "h", {}, c) for i, c in enumerate(configs)]
+    manifest = write_manifest(points, tmp_path / "manifest.csv", tmp_path / "runs")
+    for row, config in zip(read_manifest(manifest).rows, configs, strict=True):
+        assert row.config_path.read_text() == yaml.safe_dump(config, sort_keys=False)
+        assert row.load_config() == config
+
+
 def test_manifest_paths_relative_and_missing(tmp_path: Path) -> None:
     points = _points()[:3]
     write_manifest(points, tmp_path / "a" / "manifest.csv", tmp_path / "a" / "runs")

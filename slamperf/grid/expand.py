@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from slamperf.config import canonical_json, config_hash, load_config, load_study
+from slamperf.config import canonical_json, config_hash, load_config, load_study, plain_copy
 from slamperf.errors import ConfigError, WorkflowError
 
 #: Sections of a study config that say how/where to run, not what to train.
@@ -135,7 +135,7 @@ def _validated(
             raise ConfigError(str(err).replace("<mapping>", where, 1)) from err
         for name, value in checked.items():
             cache[keys[name]] = value
-    return {name: copy.deepcopy(cache[key]) for name, key in keys.items()}
+    return {name: plain_copy(cache[key]) for name, key in keys.items()}
 
 
 #: Keys added after studies had run, with the value that means "as before": a config that
@@ -206,7 +206,7 @@ def expand_grid(
         for shared in _product(spec.product):
             for own in _product(hyp.product):
                 overrides = {**shared, **own, **hyp.set}
-                config = copy.deepcopy(base_row)
+                config = plain_copy(base_row)
                 for key, value in overrides.items():
                     set_dotted(config, key, value, source)
                 config = _validated(config, f"{source}: point {len(points)} ({hyp.name})", cache)

@@ -15,17 +15,16 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
 from typing import Any, cast
 
 import pandas as pd
-import yaml
 
 from slamperf.atomic import atomic_path, write_text
-from slamperf.config import read_yaml
+from slamperf.config import dump_yaml, read_yaml
 from slamperf.errors import WorkflowError
 from slamperf.grid.expand import GridPoint
 
@@ -86,9 +85,10 @@ def write_manifest(points: Sequence[GridPoint], out: str | Path, runs_dir: str |
     folder.mkdir(parents=True, exist_ok=True)
     runs_dir = Path(runs_dir)
     records = []
+    sections: dict[str, str] = {}
     for point in points:
         config_path = folder / "configs" / f"{point.id}.yaml"
-        write_text(config_path, yaml.safe_dump(dict(point.config), sort_keys=False))
+        write_text(config_path, _config_text(point.config, sections))
         record: dict[str, Any] = {
             "index": point.index,
             "id": point.id,
@@ -108,6 +108,26 @@ def write_manifest(points: Sequence[GridPoint], out: str | Path, runs_dir: str |
         else:
             frame.to_parquet(tmp, index=False)
     return out
+
+
+def _config_text(config: Mapping[str, Any], sections: dict[str, str]) -> str:
+    """:func:`~slamperf.config.dump_yaml` of ``config``, one top-level section at a time.
+
+    A block mapping's text is its items' texts one after another, so each distinct section
+    is written out once per grid (``sections``: its ``repr`` -> its YAML; ``repr`` keeps
+    key order and tells ``1``, ``1.0``, ``True`` and ``"1"`` apart, as YAML does): the
+    points of a grid share most sections, and representing every value of every point's
+    config was most of writing a 1,000-point manifest.
+    """
+    if not config:
+        return dump_yaml(config)
+    parts = []
+    for name, value in config.items():
+        key = repr((name, value))
+        if key not in sections:
+            sections[key] = dump_yaml({name: value})
+        parts.append(sections[key])
+    return "".join(parts)
 
 
 def _columns(records: list[dict[str, Any]]) -> list[str]:

@@ -21,7 +21,6 @@ Points that read lidar scans get ``train.lidar_cache`` the same way
 
 from __future__ import annotations
 
-import copy
 import json
 import shlex
 from collections.abc import Mapping
@@ -31,7 +30,13 @@ from pathlib import Path
 from typing import Any
 
 from slamperf.cache.range_image import RangeImageParams
-from slamperf.config import canonical_json, read_layers, resolve_study, write_resolved
+from slamperf.config import (
+    canonical_json,
+    plain_copy,
+    read_layers,
+    resolve_study,
+    write_resolved,
+)
 from slamperf.errors import ConfigError, KittiFormatError, WorkflowError
 from slamperf.grid.expand import (
     GridPoint,
@@ -214,7 +219,7 @@ def _overridden(point: GridPoint, overrides: Mapping[str, Any], source: str) -> 
     """
     if not overrides:
         return point
-    config = copy.deepcopy(dict(point.config))
+    config = plain_copy(dict(point.config))
     for key, value in overrides.items():
         set_dotted(config, key, value, source)
     return replace(point, id=point_id(config), config=config)
