@@ -319,3 +319,49 @@ def test_real_orbslam2_run_kitti00(kitti_root, tmp_path):
     np.testing.assert_allclose(table["rpe_r"], full.rpe_r[:299], atol=1e-7)
     assert meta["runs"]["00"]["segments"]["n_segments"] > 0
     assert meta["split"]["folds"][0]["leakage"]["val"]["10"]["with_train_neighbour"] == 0
+
+
+def test_unseen_condition_leaves_training_only(world, tmp_path):
+    """labels.split.unseen: training frames under fog become 'unseen' (trained on by nothing),
+    the held-out sequence keeps its fog frames; edges come from the remaining train rows."""
+    from slamperf.train.data import load_splits
+
+    root, runs = world
+    fog = {"00": range(40, 60), "01": range(10, 20), "02": range(20, 30)}
+    for seq, n in (("00", 120), ("01", 80), ("02", 60)):
+        strength = np.isin(np.arange(n), list(fog[seq])) * 0.7
+        pd.DataFrame({"frame": np.arange(n), "fog": strength, "blur": 0.0}).to_csv(
+            root / "sequences" / seq / "conditions.csv", index=False
+        )
+    split = SplitConfig(kind=SplitKind.SEQUENCE, val_sequences=("02",), unseen=("fog",))
+    out = tmp_path / "t.csv"
+    table, meta = build_table(root, runs, LabelConfig(classes=4, split=split), out)
+    under = np.array([f in fog[s] for s, f in zip(table["sequence"], table["frame"], strict=True)])
+    held = (table["sequence"] == "02").to_numpy()
+    np.testing.assert_array_equal(table["split"] == "unseen", under & ~held)
+    np.testing.assert_array_equal(table["split"] == "val", held)  # fog frames included
+    assert (held & under).sum() == 10
+    train = (table["split"] == "train").to_numpy()
+    fold = meta["split"]["folds"][0]
+    np.testing.assert_allclose(
+        fold["edges"]["rpe_t"]["edges"], np.quantile(table.loc[train, "rpe_t"], [0.25, 0.5, 0.75])
+    )
+    assert meta["split"]["config"]["split"]["unseen"] == ["fog"]
+    splits = load_splits(out, 4)
+    assert len(splits.train) == train.sum() and len(splits.val) == held.sum()
+    assert not (
+        splits.train["frame"].isin(range(40, 60)) & (splits.train["sequence"] == "00")
+    ).any()
+    # `slamperf split` re-splits the same way
+    again, _ = resplit_table(out, LabelConfig(classes=4, split=split), tmp_path / "again.csv")
+    np.testing.assert_array_equal(again["split"], table["split"])
+    # without unseen the sidecar's split config is what it always was (split ids kept)
+    assert "unseen" not in SplitConfig(kind=SplitKind.SEQUENCE).as_dict()
+    # loso cannot mark frames unused; a sequence without conditions.csv is named
+    loso = LabelConfig(split=SplitConfig(kind=SplitKind.LOSO, unseen=("fog",)))
+    _assert_refused(root, runs, loso, tmp_path / "loso.csv", r"unseen: not with kind 'loso'")
+    rain = LabelConfig(split=SplitConfig(kind=SplitKind.RANDOM, unseen=("rain",)))
+    _assert_refused(root, runs, rain, tmp_path / "rain.csv", r"conditions.csv: no condition rain")
+    (root / "sequences" / "01" / "conditions.csv").unlink()
+    path = root / "sequences" / "01" / "conditions.csv"
+    _assert_refused(root, runs, LabelConfig(split=split), tmp_path / "none.csv", str(path))

@@ -16,6 +16,7 @@ from __future__ import annotations
 import enum
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -79,6 +80,38 @@ class LabelConfig:
         return out
 
 
+def under_conditions(table: pd.DataFrame, names: tuple[str, ...]) -> np.ndarray:
+    """(N,) bool: rows whose sequence's ``conditions.csv`` has a condition of ``names`` on
+    (strength > 0, as evaluate counts a frame under it) at the row's frame; the sequence
+    folder is the one of the row's ``image_0`` (else ``velodyne``) file."""
+    from slamperf.label.plots import CONDITIONS_FILE, read_conditions
+
+    source = "image_0" if "image_0" in table.columns else "velodyne"
+    if source not in table.columns:
+        raise LabelError(f"labels.split.unseen: the table has no {source} column to find "
+                         "the sequences' conditions by")  # fmt: skip
+    folders = table[source].map(lambda p: str(Path(str(p)).parent.parent))
+    out = np.zeros(len(table), dtype=bool)
+    for folder, rows in table.groupby(folders):
+        conditions = read_conditions(Path(str(folder)))
+        if conditions is None:
+            raise LabelError(
+                f"{Path(str(folder)) / CONDITIONS_FILE}: absent, but labels.split.unseen "
+                f"({', '.join(names)}) needs each sequence's conditions (synth writes them)"
+            )
+        missing = [c for c in names if c not in conditions.columns]
+        if missing:
+            raise LabelError(
+                f"{Path(str(folder)) / CONDITIONS_FILE}: no condition {', '.join(missing)} "
+                f"(labels.split.unseen); it has {', '.join(conditions.columns[1:])}"
+            )
+        on = np.asarray((conditions[list(names)].to_numpy(np.float64) > 0).any(axis=1))
+        strength = dict(zip(conditions["frame"].astype(int), on.tolist(), strict=True))
+        idx = rows.index.to_numpy()
+        out[idx] = [strength.get(int(f), False) for f in rows["frame"]]
+    return out
+
+
 def apply_labels(table: pd.DataFrame, cfg: LabelConfig) -> tuple[pd.DataFrame, dict[str, Any]]:
     """Split ``table`` (needs sequence, frame, rpe_t, rpe_r) and classify it.
 
@@ -94,7 +127,8 @@ def apply_labels(table: pd.DataFrame, cfg: LabelConfig) -> tuple[pd.DataFrame, d
     ).reset_index(drop=True)
     sequences = out["sequence"].astype(str).to_numpy()
     frames = out["frame"].to_numpy(dtype=np.int64)
-    split = make_split(sequences, frames, cfg.split)
+    unseen = under_conditions(out, cfg.split.unseen) if cfg.split.unseen else None
+    split = make_split(sequences, frames, cfg.split, unseen)
     _, seq_codes = np.unique(sequences, return_inverse=True)
     folds_meta = []
     warnings: list[str] = []

@@ -9,6 +9,11 @@
   sequence), a seeded ``val_fraction`` of them for validation; training frames within
   ``guard`` frames of a validation frame become ``guard`` and are used for nothing.
 
+With ``unseen`` (condition names; not with ``loso``, whose column holds fold numbers),
+training frames under any of those conditions become ``unseen`` and are used for nothing
+either, while validation and test frames keep them: the model is then evaluated on a
+condition it never saw (the out-of-distribution flag's question).
+
 Every split is checked: unknown sequence names, overlaps and empty parts are errors.
 """
 
@@ -41,6 +46,7 @@ class Part(enum.Enum):
     VAL = "val"
     TEST = "test"
     GUARD = "guard"
+    UNSEEN = "unseen"
 
 
 @dataclass(frozen=True)
@@ -54,6 +60,7 @@ class SplitConfig:
     test_sequences: tuple[str, ...] = ()
     block_size: int = 100
     guard: int = 10
+    unseen: tuple[str, ...] = ()
 
     @classmethod
     def from_dict(cls, section: Mapping[str, Any]) -> SplitConfig:
@@ -61,7 +68,7 @@ class SplitConfig:
         values = dict(section)
         if "kind" in values:
             values["kind"] = SplitKind(values["kind"])
-        for key in ("val_sequences", "test_sequences"):
+        for key in ("val_sequences", "test_sequences", "unseen"):
             if key in values:
                 values[key] = tuple(str(s) for s in values[key])
         return cls(**values)
@@ -76,6 +83,7 @@ class SplitConfig:
             "test_sequences": list(self.test_sequences),
             "block_size": self.block_size,
             "guard": self.guard,
+            **({"unseen": list(self.unseen)} if self.unseen else {}),  # absent: as before
         }
 
 
@@ -178,15 +186,35 @@ def _block(seq_codes: np.ndarray, frames: np.ndarray, cfg: SplitConfig) -> dict[
     return parts
 
 
-def make_split(sequences: np.ndarray, frames: np.ndarray, cfg: SplitConfig) -> Split:
-    """Split N labelled rows, given their (N,) sequence names and (N,) frame numbers."""
+def _hold_back(parts: dict[Part, np.ndarray], unseen: np.ndarray, cfg: SplitConfig) -> None:
+    """Training rows under an ``unseen`` condition (``unseen`` (N,) bool) leave training."""
+    parts[Part.UNSEEN] = parts[Part.TRAIN] & unseen
+    parts[Part.TRAIN] = parts[Part.TRAIN] & ~unseen
+    _require(parts, cfg.kind, f"labels.split.unseen {', '.join(cfg.unseen)} covers every one")
+
+
+def make_split(
+    sequences: np.ndarray,
+    frames: np.ndarray,
+    cfg: SplitConfig,
+    unseen: np.ndarray | None = None,
+) -> Split:
+    """Split N labelled rows, given their (N,) sequence names and (N,) frame numbers;
+    ``unseen`` (N,) bool: the rows under a condition of ``cfg.unseen`` (module docstring)."""
     sequences = np.asarray(sequences).astype(str)
     frames = np.asarray(frames, dtype=np.int64)
     n = len(sequences)
     if n == 0:
         raise LabelError("split: no labelled frames to split")
     names, seq_codes = np.unique(sequences, return_inverse=True)
+    if cfg.unseen and (unseen is None or len(unseen) != n):
+        raise LabelError("labels.split.unseen: the rows' conditions are needed (one per row)")
     if cfg.kind is SplitKind.LOSO:
+        if cfg.unseen:
+            raise LabelError(
+                "labels.split.unseen: not with kind 'loso' (its split column holds fold "
+                "numbers); use 'sequence' with the condition's sequences held out"
+            )
         if len(names) < 2:
             raise LabelError(
                 f"split 'loso': only one sequence ({names[0]}), need at least 2 to leave one out"
@@ -205,4 +233,7 @@ def make_split(sequences: np.ndarray, frames: np.ndarray, cfg: SplitConfig) -> S
     else:
         parts = _block(seq_codes, frames, cfg)
         held = ()
+    if cfg.unseen:
+        assert unseen is not None  # checked above
+        _hold_back(parts, np.asarray(unseen, dtype=bool), cfg)
     return Split(cfg.kind, _parts_column(parts, n), (Fold(None, held, parts),))

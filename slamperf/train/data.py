@@ -25,7 +25,9 @@ from slamperf.errors import DatasetError
 from slamperf.label.table import read_rows, read_sidecar, require_sensor
 
 NAMED_SPLITS = ("train", "val", "test")
-UNUSED_SPLITS = ("guard",)  # block splits: frames too close to validation to train on
+#: frames trained on by no model: too close to validation (block splits), or under a
+#: condition the training must not see (``labels.split.unseen``)
+UNUSED_SPLITS = ("guard", "unseen")
 
 
 def _check_classes(path: Path, table: pd.DataFrame, K: int) -> None:
