@@ -339,12 +339,17 @@ def test_ctrl_c_keeps_the_stream(world: dict[str, Path], tmp_path: Path) -> None
     assert not list(out.glob(".slam-raw-*"))
 
 
+def _side(pid: int, library: str) -> int:
+    """The monitor's child process that has ``library`` loaded."""
+    for child in Path(f"/proc/{pid}/task/{pid}/children").read_text().split():
+        if library in Path(f"/proc/{child}/maps").read_text():
+            return int(child)
+    raise AssertionError(f"no child process has {library} loaded")
+
+
 def _slam_side(pid: int) -> int:
     """The monitor's child process that has ORB-SLAM3 loaded."""
-    for child in Path(f"/proc/{pid}/task/{pid}/children").read_text().split():
-        if "orbslam3" in Path(f"/proc/{child}/maps").read_text():
-            return int(child)
-    raise AssertionError("no child process has pyorbslam3 loaded")
+    return _side(pid, "orbslam3")
 
 
 def test_a_backend_dying_mid_run_keeps_the_stream(world: dict[str, Path], tmp_path: Path) -> None:
@@ -418,6 +423,24 @@ def test_a_failing_predictor_is_one_line(
     err = _one_line(capsys, f"error: {bad}: not a readable ONNX model")
     assert "predictor:" not in err and "InferenceError" not in err
     assert not (out / "monitor.json").exists() and not (out / "slam").exists()
+
+
+def test_a_predictor_dying_mid_run_is_one_line(world: dict[str, Path], tmp_path: Path) -> None:
+    """The predictor's process killed mid-run: one line naming the model and the stream kept,
+    exit 2, nothing that looks finished."""
+    out = tmp_path / "mon"
+    proc = _start(world, out)
+    _wait_rows(proc, out / "stream.csv", 4)
+    os.kill(_side(proc.pid, "onnxruntime"), signal.SIGKILL)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 2, err
+    assert err.strip().splitlines() == [
+        f"slamperf monitor: error: {world['run']}: the predictor process exited with code -9; "
+        f"the stream so far is kept in {out / 'stream.csv'}"
+    ], err
+    assert 4 <= len(pd.read_csv(out / "stream.csv")) < N_FRAMES
+    assert not (out / "monitor.json").exists() and not (out / "slam").exists()
+    assert _group_gone(proc.pid)
 
 
 def test_monitor_beside_kiss_icp(
