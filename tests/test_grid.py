@@ -98,6 +98,18 @@ def test_ids_are_config_hashes_stable_and_ignore_run_sections() -> None:
     assert not ({p.id for p in _points(base=other)} & {p.id for p in points})
 
 
+def test_points_share_no_mutable_part_with_each_other_or_the_base() -> None:
+    base = load_study(BASE)
+    points = expand_grid(GridSpec.from_dict(GRID), base)
+    fresh = [dict(p.config) for p in _points()]
+    for section in points[0].config.values():  # every section of one point emptied
+        if isinstance(section, dict):
+            section.clear()
+    points[1].config["labels"]["leakage_k"].append(99)
+    assert base == load_study(BASE)
+    assert [p.config for p in points[2:]] == fresh[2:]
+
+
 def test_duplicate_configurations_refused() -> None:
     grid = {"product": {"labels.classes": [3, 4]},
             "hypotheses": [{"name": "a"}, {"name": "b", "set": {"labels.classes": 3}}]}  # fmt: skip

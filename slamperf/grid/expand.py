@@ -159,6 +159,18 @@ def point_id(config: Mapping[str, Any]) -> str:
     return config_hash(hashed)
 
 
+def touched_copy(config: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """``config`` with a copy of each top-level section a dotted key of ``overrides`` goes
+    into, the other sections shared (they are only read until :func:`_validated` copies
+    them out of its cache); copying the whole base config for every point was a third of
+    expanding a large grid."""
+    out = dict(config)
+    for section in {key.split(".", 1)[0] for key in overrides}:
+        if section in out:
+            out[section] = plain_copy(out[section])
+    return out
+
+
 def _product(axes: Mapping[str, list[Any]]) -> list[dict[str, Any]]:
     keys = list(axes)
     return [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*axes.values())]
@@ -206,7 +218,7 @@ def expand_grid(
         for shared in _product(spec.product):
             for own in _product(hyp.product):
                 overrides = {**shared, **own, **hyp.set}
-                config = plain_copy(base_row)
+                config = touched_copy(base_row, overrides)
                 for key, value in overrides.items():
                     set_dotted(config, key, value, source)
                 config = _validated(config, f"{source}: point {len(points)} ({hyp.name})", cache)

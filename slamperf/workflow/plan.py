@@ -32,7 +32,6 @@ from typing import Any
 from slamperf.cache.range_image import RangeImageParams
 from slamperf.config import (
     canonical_json,
-    plain_copy,
     read_layers,
     resolve_study,
     write_resolved,
@@ -45,6 +44,7 @@ from slamperf.grid.expand import (
     point_id,
     set_dotted,
     table_path,
+    touched_copy,
 )
 from slamperf.paths import StudyPaths
 from slamperf.slam.backends import check_names
@@ -219,7 +219,7 @@ def _overridden(point: GridPoint, overrides: Mapping[str, Any], source: str) -> 
     """
     if not overrides:
         return point
-    config = plain_copy(dict(point.config))
+    config = touched_copy(point.config, overrides)
     for key, value in overrides.items():
         set_dotted(config, key, value, source)
     return replace(point, id=point_id(config), config=config)
