@@ -7,18 +7,23 @@ For each stage, the cost at three sizes and the fitted exponent b of cost = a * 
   (real sequence lengths: times.txt lines and one empty file per frame and sensor), as
   sequences x SLAM systems x grid points grow; against ``snakemake --version`` run alongside.
 - ``grid``: ``grid expand`` (expand + write the manifest) and ``grid submit`` of 18 / 1,000 /
-  5,000 points on the real SLURM: the arrays are really submitted, held (``--hold``) so that
-  nothing runs, then cancelled; watching is measured as one poll (sacct + squeue of every
-  array). ``--max-array-size`` splits as if the cluster's were that (``--submit-sizes``
-  limits which sizes are submitted). Also what one array task spends reading its row of the
-  manifest, before (the whole manifest built, as ``train --manifest`` did) and after
+  5,000 points (the paper grid + seed replicates over the KITTI study config, every section
+  in each point's config as the workflow's ``grid expand`` writes it) on the real SLURM: the
+  arrays are really submitted, held (``--hold``) so that nothing runs, then cancelled;
+  watching is measured as one poll (sacct + squeue of every array). ``--max-array-size``
+  splits as if the cluster's were that (``--submit-sizes`` limits which sizes are
+  submitted). Expand and write also as before the linear fixes (``*_before_s``:
+  ``copy.deepcopy`` of every point's config, each config file by PyYAML's Python emitter),
+  in the same process. Also what one array task spends reading its row of the manifest,
+  before (the whole manifest built, as ``train --manifest`` did) and after
   (``read_manifest_row``).
-- ``mlflow``: stores of 18 x replicates runs (the paper's points; default 36 / 108 / 306),
+- ``mlflow``: stores of 18 x replicates runs (the paper's points; default 36 / 306 / 1,008),
   each with the project's 66 metrics (K=5), params from the resolved configs and the final
   matrices artifact, the first replicate (the runs the figures draw) with all 30 epochs,
   the others with the last epoch only; on SQLite and on PostgreSQL
   (``SLAMPERF_TEST_POSTGRES_URI``, a fresh schema, dropped after): writing them, then the
-  results table and the figures (``slamperf.tracking.figures.build_figures``). Metrics go
+  results table and the figures (``slamperf.tracking.figures.build_figures``), each also
+  through ``search_runs`` as before (``*_before_s``, same process). Metrics go
   in batches of 1,000 (the observer logs one batch per epoch; the store's content is the
   same).
 - ``table``: the results table's own work (compact table, markdown, HTML) on synthetic full
@@ -104,8 +109,8 @@ def kitti_layout(root: Path, sequences: int) -> Path:
     return root
 
 
-def _dry_run(tmp: Path, root: Path, sequences: int, backends: list[str], points: int) -> dict:
-    """One ``snakemake -n`` of the KITTI study: the paper grid + seed replicates to ``points``.
+def _paper_grid(points: int) -> dict[str, Any]:
+    """The paper grid + seed replicates to ``points``.
 
     The replicates are the MSE regression with other seeds, which no figure draws: a seed
     axis over the whole paper grid is refused by the planner, as every figure would then
@@ -118,6 +123,12 @@ def _dry_run(tmp: Path, root: Path, sequences: int, backends: list[str], points:
             "name": "replicates", "set": regression["set"],
             "product": {"study.seed": list(range(1, (points - 18) // 2 + 1))},
         })  # fmt: skip
+    return grid
+
+
+def _dry_run(tmp: Path, root: Path, sequences: int, backends: list[str], points: int) -> dict:
+    """One ``snakemake -n`` of the KITTI study with :func:`_paper_grid` of ``points``."""
+    grid = _paper_grid(points)
     grid_file = tmp / f"grid-{points}.yaml"
     grid_file.write_text(yaml.safe_dump(grid))
     extra = tmp / f"extra-{sequences}-{len(backends)}-{points}.yaml"
@@ -168,10 +179,33 @@ def bench_plan(tmp: Path) -> dict[str, Any]:
 
 
 def _points(n: int) -> list:
+    """:func:`_paper_grid` of ``n`` (about n points) over the KITTI study config, as the
+    workflow's ``grid expand`` resolves it (each point's config has every section)."""
+    from slamperf.config import read_yaml, study_config
     from slamperf.grid.expand import GridSpec, expand_grid
 
-    spec = GridSpec.from_dict({"product": {"study.seed": list(range(n))}})
-    return expand_grid(spec, {"study": {"name": "scale"}})
+    config = study_config({**read_yaml(REPO / "configs/kitti.yaml"), "kitti_root": "/x"})
+    spec = GridSpec.from_dict(_paper_grid(n))
+    return expand_grid(spec, config, tables_dir="results/labels/kitti")
+
+
+@contextlib.contextmanager
+def _before_change() -> Iterator[None]:
+    """The grid code as it was before the linear fixes of 19 Dec (evening), in this process:
+    every point's config deep-copied by ``copy.deepcopy`` and every config file written
+    whole by PyYAML's Python emitter (``yaml.safe_dump``)."""
+    import copy
+
+    from slamperf.grid import expand, manifest
+
+    saved = expand.plain_copy, expand.touched_copy, manifest._config_text
+    expand.plain_copy = copy.deepcopy
+    expand.touched_copy = lambda config, _overrides: copy.deepcopy(dict(config))
+    manifest._config_text = lambda config, _sections: yaml.safe_dump(dict(config), sort_keys=False)
+    try:
+        yield
+    finally:
+        expand.plain_copy, expand.touched_copy, manifest._config_text = saved
 
 
 def _row_costs(manifest: Path, n: int) -> dict[str, float]:
@@ -251,11 +285,19 @@ def bench_grid(
 
     runs = []
     for n in sizes:
-        out: dict[str, Any] = {"points": n}
+        out: dict[str, Any] = {}
         folder = tmp / f"grid-{n}"
+        with _before_change():
+            start = time.perf_counter()
+            points = _points(n)
+            out["expand_before_s"] = round(time.perf_counter() - start, 3)
+            start = time.perf_counter()
+            write_manifest(points, folder / "before" / "manifest.csv", folder / "runs")
+            out["write_manifest_before_s"] = round(time.perf_counter() - start, 3)
         start = time.perf_counter()
         points = _points(n)
         out["expand_s"] = round(time.perf_counter() - start, 3)
+        out["points"] = n = len(points)
         start = time.perf_counter()
         manifest = write_manifest(points, folder / "manifest.csv", folder / "runs")
         out["write_manifest_s"] = round(time.perf_counter() - start, 3)
@@ -267,8 +309,9 @@ def bench_grid(
         runs.append(out)
         print(f"grid {n}: {out}", flush=True)
     fits = {}
-    for key in ("expand_s", "write_manifest_s", "submit_s", "tool_s",
-                "grid_total_row_reads_before_s", "grid_total_row_reads_after_s"):  # fmt: skip
+    for key in ("expand_s", "write_manifest_s", "submit_s", "tool_s", "expand_before_s",
+                "write_manifest_before_s", "grid_total_row_reads_before_s",
+                "grid_total_row_reads_after_s"):  # fmt: skip
         have = [r for r in runs if key in r]
         if len(have) > 1:
             fits[f"exponent_{key}"] = exponent([r["points"] for r in have], [r[key] for r in have])
@@ -363,19 +406,32 @@ def _read_side(uri: str, experiment: str, tmp: Path) -> dict[str, float]:
 
     out: dict[str, float] = {}
     client = MlflowClient(tracking_uri=uri)
-    start = time.perf_counter()
-    table = results_table(client, experiment_id(uri, experiment))
-    write_results_table(table, tmp / "results")
-    out["results_table_s"] = round(time.perf_counter() - start, 3)
-    start = time.perf_counter()
-    build_figures(
-        uri,
-        experiment,
-        tmp / "figures",
-        where={"slamperf.replicate": "0", "slamperf.split": "random"},
-    )
-    out["figures_s"] = round(time.perf_counter() - start, 3)
+    exp_id = experiment_id(uri, experiment)
+    where = {"slamperf.replicate": "0", "slamperf.split": "random"}
+    for when, patch in (("_before", _search_runs_only), ("", contextlib.nullcontext)):
+        with patch():
+            start = time.perf_counter()
+            table = results_table(client, exp_id)
+            write_results_table(table, tmp / f"results{when}")
+            out[f"results_table{when}_s"] = round(time.perf_counter() - start, 3)
+            start = time.perf_counter()
+            build_figures(uri, experiment, tmp / f"figures{when}", where=where)
+            out[f"figures{when}_s"] = round(time.perf_counter() - start, 3)
     return out
+
+
+@contextlib.contextmanager
+def _search_runs_only() -> Iterator[None]:
+    """The tables read every run through ``search_runs`` (params and all), as before 19 Dec
+    (evening): ``finished_summaries`` as on a store that is not a database."""
+    from slamperf.tracking import select
+
+    saved = select.is_database_uri
+    select.is_database_uri = lambda _uri: False
+    try:
+        yield
+    finally:
+        select.is_database_uri = saved
 
 
 def bench_table(sizes: tuple[int, ...] = (300, 1000, 3000)) -> dict[str, Any]:
@@ -465,7 +521,13 @@ def bench_mlflow(tmp: Path, replicates: tuple[int, ...], backends: tuple[str, ..
             "runs": runs,
             **{
                 f"exponent_{k}": exponent(n, [r[k] for r in runs])
-                for k in ("write_s", "results_table_s", "figures_s")
+                for k in (
+                    "write_s",
+                    "results_table_s",
+                    "figures_s",
+                    "results_table_before_s",
+                    "figures_before_s",
+                )  # fmt: skip
             },  # fmt: skip
         }
     return result
@@ -500,7 +562,7 @@ def main() -> None:
     parser.add_argument("--grid-sizes", default="18,1000,5000")
     parser.add_argument("--submit-sizes", help="grid sizes to submit (default: all)")
     parser.add_argument("--max-array-size", type=int, help="instead of the cluster's")
-    parser.add_argument("--replicates", default="2,6,17", help="x 18 runs per store")
+    parser.add_argument("--replicates", default="2,17,56", help="x 18 runs per store")
     parser.add_argument("--stores", default="sqlite,postgres")
     parser.add_argument("--merge", type=Path, help="add to this earlier scale.json's figures")
     args = parser.parse_args()
@@ -530,6 +592,13 @@ def main() -> None:
             reps = tuple(int(s) for s in args.replicates.split(","))
             figures["mlflow"] = bench_mlflow(tmp, reps, tuple(args.stores.split(",")))
     figures["load_at_end"] = os.getloadavg()[0]
+    for section in only:  # a --merge keeps each section's own date and load
+        if isinstance(figures.get(section), dict):
+            figures[section]["measured"] = {
+                "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                "load_at_start": round(figures["load_at_start"], 2),
+                "load_at_end": round(figures["load_at_end"], 2),
+            }
     figures["target_exponent"] = TARGET_EXPONENT
     write_result("scale", figures)
 
