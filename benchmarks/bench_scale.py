@@ -17,6 +17,9 @@ For each stage, the cost at three sizes and the fitted exponent b of cost = a * 
   in the same process. Also what one array task spends reading its row of the manifest,
   before (the whole manifest built, as ``train --manifest`` did) and after
   (``read_manifest_row``).
+- ``rows``: the grid section's manifest-row reads alone (before: the whole manifest built;
+  parsed: the whole CSV parsed, as ``read_manifest_row`` did before its offsets file; after:
+  the header and one record), no submission.
 - ``mlflow``: stores of 18 x replicates runs (the paper's points; default 36 / 306 / 1,008),
   each with the project's 66 metrics (K=5), params from the resolved configs and the final
   matrices artifact, the first replicate (the runs the figures draw) with all 30 epochs,
@@ -210,6 +213,7 @@ def _before_change() -> Iterator[None]:
 
 def _row_costs(manifest: Path, n: int) -> dict[str, float]:
     """Seconds one array task spends getting its row: whole manifest built vs one row."""
+    from slamperf.grid import manifest as module
     from slamperf.grid.manifest import read_manifest, read_manifest_row
 
     picks = [0, n // 2, n - 1]
@@ -217,13 +221,40 @@ def _row_costs(manifest: Path, n: int) -> dict[str, float]:
     for i in picks:
         read_manifest(manifest).row(i)
     before = (time.perf_counter() - start) / len(picks)
+    saved, module._offset_row = module._offset_row, lambda _path, _index: None
+    try:  # read_manifest_row without the offsets file: the whole CSV parsed per task
+        start = time.perf_counter()
+        for i in picks:
+            read_manifest_row(manifest, i)
+        parsed = (time.perf_counter() - start) / len(picks)
+    finally:
+        module._offset_row = saved
+    many = sorted({int(i) for i in np.linspace(0, n - 1, 50)})  # sub-millisecond: more picks
     start = time.perf_counter()
-    for i in picks:
+    for i in many:
         read_manifest_row(manifest, i)
-    after = (time.perf_counter() - start) / len(picks)
-    return {"task_row_before_s": round(before, 4), "task_row_after_s": round(after, 4),
-            "grid_total_row_reads_before_s": round(before * n, 1),
-            "grid_total_row_reads_after_s": round(after * n, 1)}  # fmt: skip
+    after = (time.perf_counter() - start) / len(many)
+    return {"task_row_before_s": round(before, 5), "task_row_parsed_s": round(parsed, 5),
+            "task_row_after_s": round(after, 5),
+            "grid_total_row_reads_before_s": round(before * n, 3),
+            "grid_total_row_reads_parsed_s": round(parsed * n, 3),
+            "grid_total_row_reads_after_s": round(after * n, 3)}  # fmt: skip
+
+
+def bench_rows(tmp: Path, sizes: tuple[int, ...]) -> dict[str, Any]:
+    """What one array task spends reading its row, without submitting (no SLURM needed)."""
+    from slamperf.grid.manifest import write_manifest
+
+    runs = []
+    for n in sizes:
+        points = _points(n)
+        folder = tmp / f"rows-{n}"
+        manifest = write_manifest(points, folder / "manifest.csv", folder / "runs")
+        runs.append({"points": len(points), **_row_costs(manifest, len(points))})
+        print(f"rows {runs[-1]}", flush=True)
+    keys = [k for k in runs[0] if k.startswith("grid_total")]
+    n = [r["points"] for r in runs]
+    return {"runs": runs, **{f"exponent_{k}": exponent(n, [r[k] for r in runs]) for k in keys}}
 
 
 def _submit_held(manifest: Path, tmp: Path, name: str, limit: int | None = None) -> dict[str, Any]:
@@ -585,6 +616,9 @@ def main() -> None:
             )
             figures["grid"] = bench_grid(tmp, sizes, submit_sizes, args.max_array_size)
             figures["grid"]["max_array_size"] = args.max_array_size or "the cluster's"
+        if "rows" in only:
+            sizes = tuple(int(s) for s in args.grid_sizes.split(","))
+            figures["rows"] = bench_rows(tmp, sizes)
         if "plan" in only:
             figures["plan"] = bench_plan(tmp)
             print(f"plan: {figures['plan']}", flush=True)

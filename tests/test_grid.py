@@ -183,6 +183,37 @@ def test_manifest_configs_are_the_text_pyyaml_writes(tmp_path: Path) -> None:
         assert row.load_config() == config
 
 
+def test_a_task_reads_its_row_through_the_offsets_and_falls_back_when_they_do_not_fit(
+    tmp_path: Path, monkeypatch
+) -> None:
+    """One array task's row from the header and its own record (quotes, commas and newlines
+    in cells included); a manifest rewritten by other means is read whole, as before."""
+    from slamperf.grid import manifest as manifest_module
+    from slamperf.grid.expand import GridPoint
+
+    tags = [{"note": 'a, "quoted"\nline'}, {"note": "plain"}, {}, {"note": "é\r\nx"}]
+    points = [
+        GridPoint(i, f"{i:04x}", "h", {"train.lr": 0.1 * i}, {"study": {"seed": i}}, t)
+        for i, t in enumerate(tags)
+    ]
+    out = write_manifest(points, tmp_path / "manifest.csv", tmp_path / "runs")
+    whole = read_manifest(out).rows
+    assert whole[0].tags == {"note": 'a, "quoted"\nline'}
+    with monkeypatch.context() as m:  # the whole file is never parsed
+        m.setattr(manifest_module, "_frame", lambda _path: pytest.fail("parsed whole"))
+        assert [read_manifest_row(out, i) for i in range(4)] == list(whole)
+    with pytest.raises(WorkflowError, match="no row with index 4"):
+        read_manifest_row(out, 4)
+    # rewritten by hand (pandas): rows reordered and renumbered, the offsets now stale
+    frame = pd.read_csv(out, dtype=str, keep_default_na=False).iloc[[1, 0, 2, 3]]
+    frame["index"] = ["0", "1", "2", "3"]
+    frame.to_csv(out, index=False)
+    assert read_manifest_row(out, 0).id == points[1].id
+    assert read_manifest_row(out, 1).tags == {"note": 'a, "quoted"\nline'}
+    (tmp_path / ".manifest.csv.rows").unlink()
+    assert read_manifest_row(out, 3).id == points[3].id
+
+
 def test_manifest_paths_relative_and_missing(tmp_path: Path) -> None:
     points = _points()[:3]
     write_manifest(points, tmp_path / "a" / "manifest.csv", tmp_path / "a" / "runs")

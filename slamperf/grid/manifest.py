@@ -3,6 +3,7 @@
 Layout next to the manifest file ``DIR/manifest.csv`` (or ``.parquet``)::
 
     DIR/configs/<id>.yaml     resolved config of each row (what the task trains)
+    DIR/.manifest.csv.rows    where each record of a CSV manifest starts (one task, one seek)
 
 Columns: ``index`` (the SLURM array task id), ``id`` (config hash), ``hypothesis``,
 ``config`` and ``run_dir`` (paths relative to the manifest's folder, so a manifest stays
@@ -13,8 +14,11 @@ and lists, comparable across rows) and one ``tag.<name>`` column per hypothesis 
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 import os
+import struct
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from enum import Enum
@@ -105,9 +109,39 @@ def write_manifest(points: Sequence[GridPoint], out: str | Path, runs_dir: str |
     with atomic_path(out) as tmp:
         if fmt is ManifestFormat.CSV:
             frame.to_csv(tmp, index=False)
+            _write_offsets(tmp, _offsets_path(out))
         else:
             frame.to_parquet(tmp, index=False)
     return out
+
+
+def _offsets_path(manifest: Path) -> Path:
+    """``DIR/.manifest.csv.rows`` beside a CSV manifest: where each of its records starts."""
+    return manifest.with_name(f".{manifest.name}.rows")
+
+
+_OFFSET = struct.Struct("<q")
+
+
+def _write_offsets(table: Path, out: Path) -> None:
+    """Byte offsets of the CSV ``table``'s records: its size, then the start of the header, of each row,
+    and the end, 8 bytes each (little-endian), so one array task reads its row with one seek.
+
+    A record ends at a line end outside quotes (CSV doubles a quote inside a quoted field,
+    so an odd count of quotes on a line toggles "inside"); written before the manifest
+    itself, which stays the last file of :func:`write_manifest`.
+    """
+    data = table.read_bytes()
+    starts, inside, at = [0], False, 0
+    for line in data.splitlines(keepends=True):
+        at += len(line)
+        inside ^= line.count(b'"') % 2 == 1
+        if not inside:
+            starts.append(at)
+    if starts[-1] != len(data):
+        starts.append(len(data))
+    with atomic_path(out) as tmp:
+        tmp.write_bytes(b"".join(_OFFSET.pack(v) for v in [len(data), *starts]))
 
 
 def _config_text(config: Mapping[str, Any], sections: dict[str, str]) -> str:
@@ -220,13 +254,58 @@ def read_manifest_row(path: str | Path, index: int) -> ManifestRow:
 
     Every task of an N-point grid reads the manifest, so building all N rows (two path
     resolutions and the JSON of every override per row) in each task made the grid's total
-    reading cost grow as N²; this parses the file and builds one row. A manifest whose index
-    column is not 0..N-1 gets :func:`read_manifest`'s message naming the line.
+    reading cost grow as N²; this builds one row, and of a CSV manifest that
+    :func:`write_manifest` wrote reads only the header and that row (:func:`_offset_row`);
+    anything else is parsed whole. A manifest whose index column is not 0..N-1 gets
+    :func:`read_manifest`'s message naming the line.
     """
     path = Path(path)
+    found = _offset_row(path, index)
+    if found is not None:
+        return _row(path.parent, found, index)
     frame = _frame(path)
     if frame["index"].tolist() != [str(i) for i in range(len(frame))]:
         read_manifest(path)  # raises, naming the first bad line
     if not 0 <= index < len(frame):
         raise WorkflowError(f"{path}: no row with index {index} (manifest has {len(frame)} rows)")
     return _row(path.parent, cast(dict[str, str], frame.iloc[index].to_dict()), index)
+
+
+def _offset_row(path: Path, index: int) -> dict[str, str] | None:
+    """Row ``index`` of a CSV manifest through its offsets file: the header and one record
+    read, whatever the number of rows (parsing the whole file per task made a 5,000-point
+    grid spend 20 ms a task, ~N² over the grid).
+
+    ``None`` (read the whole file instead) unless the offsets fit this very file (its size),
+    ``index`` is one of its rows, and the record read has the header's columns and that
+    index: a manifest edited or written by other means is read as before.
+    """
+    if ManifestFormat.of(path) is not ManifestFormat.CSV or index < 0:
+        return None
+    width = _OFFSET.size
+    try:
+        with _offsets_path(path).open("rb") as f:
+            size, head, first = (_OFFSET.unpack(f.read(width))[0] for _ in range(3))
+            f.seek(width * (index + 2))  # entries: size, header start, row 0 start, ..., end
+            start, end = (_OFFSET.unpack(f.read(width))[0] for _ in range(2))
+        if size != path.stat().st_size or not head <= first <= start <= end <= size:
+            return None
+        with path.open("rb") as f:
+            f.seek(head)
+            header_text = f.read(first - head).decode()
+            f.seek(start)
+            row_text = f.read(end - start).decode()
+    except (OSError, struct.error, UnicodeDecodeError):
+        return None
+    try:
+        header = next(csv.reader(io.StringIO(header_text)))
+        records = list(csv.reader(io.StringIO(row_text)))
+    except (csv.Error, StopIteration):
+        return None
+    if len(records) != 1 or len(records[0]) != len(header):
+        return None
+    record = dict(zip(header, records[0], strict=True))
+    if any(c not in record for c in REQUIRED_COLUMNS) or record["index"] != str(index):
+        return None
+    return record
+    return None
