@@ -7,7 +7,9 @@
   the client retries (the task fails in one line; its rerun resumes): every metric at every
   epoch, and every epoch's matrices, in the one run, once;
 - the node's ``slurmd`` SIGKILLed under a running array and started again: every task
-  completes, every point tracked once.
+  completes, every point tracked once;
+- the whole node lost (slurmd, slurmstepd, the tasks) for longer than ``SlurmdTimeout``:
+  the tasks are requeued and resume from their checkpoints into the same runs.
 """
 
 from __future__ import annotations
@@ -15,13 +17,15 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Collection, Iterator
 from pathlib import Path
 
+import psutil
 import pytest
 import yaml
 from test_tracking_concurrency import postgres_schema_uri  # noqa: F401  (a fixture)
@@ -211,6 +215,42 @@ def _slurm_config() -> dict[str, str]:
     return {k.strip(): v.strip() for k, v in pairs}
 
 
+def _alive(proc: psutil.Process) -> bool:
+    """Running, not a zombie (a SIGKILLed daemon's parent may never reap it)."""
+    try:
+        return proc.is_running() and proc.status() != psutil.STATUS_ZOMBIE
+    except psutil.Error:
+        return False
+
+
+def _slurmd(config: dict[str, str]) -> psutil.Process | None:
+    """The node's running slurmd (its pid file names a live slurmd), else None."""
+    try:
+        proc = psutil.Process(int(Path(config["SlurmdPidFile"]).read_text().split()[0]))
+        named = proc.name() == "slurmd"
+    except (OSError, ValueError, IndexError, psutil.Error):
+        return None
+    return proc if named and _alive(proc) else None
+
+
+def _start_slurmd(config: dict[str, str]) -> None:
+    """Start the node's slurmd as tests/services/start.sh does (it daemonises)."""
+    subprocess.run(["slurmd", "-f", config["SLURM_CONF"], "-N", "localhost"], check=True,
+                   stdin=subprocess.DEVNULL, capture_output=True, timeout=120)  # fmt: skip
+
+
+def _submit_grid(tmp_path: Path, manifest: Path, uri: str) -> subprocess.Popen:
+    """``slamperf grid submit`` of the manifest, as a user runs it, polling every second."""
+    cmd = [sys.executable, "-m", "slamperf", "grid", "submit", str(manifest),
+           "--log-dir", str(tmp_path / "logs"),
+           "--job-name", f"faults-{tmp_path.name[-10:]}", "--poll-seconds", "1",
+           "--tracking-uri", uri,
+           "--experiment", "faults", "--partition", os.environ.get("SLURM_PARTITION", "debug"),
+           "--mem", "2G", "--cpus-per-task", "1", "--time", "20",
+           f"--sbatch-arg=--chdir={tmp_path}", "--summary", str(tmp_path / "done.json")]  # fmt: skip
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
 def _node_takes_jobs() -> bool:
     state = subprocess.run(["sinfo", "-h", "-N", "-n", "localhost", "-o", "%t"],
                            capture_output=True, text=True, timeout=60).stdout.strip()  # fmt: skip
@@ -246,14 +286,7 @@ def test_slurmd_killed_during_an_array_task(tmp_path: Path) -> None:
 
     manifest, rows = _grid_rows(tmp_path, epochs=3)
     uri = sqlite_uri(tmp_path / "mlflow.db")
-    name = f"slurmd-{tmp_path.name[-10:]}"
-    cmd = [sys.executable, "-m", "slamperf", "grid", "submit", str(manifest),
-           "--log-dir", str(tmp_path / "logs"),
-           "--job-name", name, "--poll-seconds", "1", "--tracking-uri", uri,
-           "--experiment", "faults", "--partition", os.environ.get("SLURM_PARTITION", "debug"),
-           "--mem", "2G", "--cpus-per-task", "1", "--time", "20",
-           f"--sbatch-arg=--chdir={tmp_path}", "--summary", str(tmp_path / "done.json")]  # fmt: skip
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = _submit_grid(tmp_path, manifest, uri)
     # both tasks running, one of them past its first epoch: kill slurmd under them
     deadline = time.monotonic() + 600
     while not any((r.run_dir / "history.jsonl").exists() for r in rows):
@@ -261,12 +294,11 @@ def test_slurmd_killed_during_an_array_task(tmp_path: Path) -> None:
         assert time.monotonic() < deadline, "no task finished its first epoch"
         time.sleep(0.5)
     config = _slurm_config()
-    pid_file = Path(config["SlurmdPidFile"])
-    slurmd = int(pid_file.read_text().split()[0])
-    os.kill(slurmd, signal.SIGKILL)
+    slurmd = _slurmd(config)
+    assert slurmd is not None, "slurmd is not running"
+    slurmd.kill()
     time.sleep(5)
-    subprocess.run(["slurmd", "-f", config["SLURM_CONF"], "-N", "localhost"], check=True,
-                   stdin=subprocess.DEVNULL, capture_output=True, timeout=120)  # fmt: skip
+    _start_slurmd(config)
     while not _node_takes_jobs():
         assert time.monotonic() < deadline + 120, "the node did not come back"
         time.sleep(1)
@@ -282,3 +314,157 @@ def test_slurmd_killed_during_an_array_task(tmp_path: Path) -> None:
     for row in rows:
         assert json.loads(row.result_path.read_text())["epochs"] == 3
         _assert_logged_once(uri, experiment, parent.info.run_id, row)
+
+
+def _node_state() -> str:
+    """The node's state as ``scontrol show node`` spells it (``IDLE``, ``DOWN+NOT_RESPONDING``)."""
+    out = subprocess.run(["scontrol", "show", "node", "localhost"], capture_output=True,
+                         text=True, timeout=60).stdout  # fmt: skip
+    found = re.search(r"\bState=(\S+)", out)
+    return found.group(1) if found else f"unknown ({out.strip() or 'no answer'})"
+
+
+def _running_tasks(job_name: str) -> dict[str, str]:
+    """Running array task (``JOB_i``) → its own job id, which names its ``slurmstepd``."""
+    out = subprocess.run(["squeue", "-h", "-r", "-n", job_name, "-t", "RUNNING", "-o", "%i %A"],
+                         capture_output=True, text=True, check=True, timeout=60).stdout  # fmt: skip
+    return dict(line.split() for line in out.splitlines())
+
+
+def _power_off_node(config: dict[str, str], job_ids: Collection[str]) -> int:
+    """What a power cut does to the node: SIGKILL of slurmd, of the jobs' ``slurmstepd``
+    (``slurmstepd: [<job id>.batch]``) and of every process under them, so nothing tells
+    slurmctld anything; returns how many slurmstepd died.
+
+    Only these jobs' processes: another job on the node is not this test's to kill.
+    """
+    slurmd = _slurmd(config)
+    assert slurmd is not None, "slurmd is not running"
+    victims, steps = [slurmd], 0
+    for proc in psutil.process_iter(["cmdline"]):
+        line = " ".join(proc.info["cmdline"] or ())
+        if line.startswith("slurmstepd:") and any(f"[{job}." in line for job in job_ids):
+            with contextlib.suppress(psutil.NoSuchProcess):
+                victims += [proc, *proc.children(recursive=True)]
+                steps += 1
+    for proc in victims:  # slurmd first: it sees none of the rest go
+        with contextlib.suppress(psutil.NoSuchProcess):
+            proc.kill()
+    deadline = time.monotonic() + 60
+    while alive := [p.pid for p in victims if _alive(p)]:
+        assert time.monotonic() < deadline, f"still alive after SIGKILL: {alive}"
+        time.sleep(0.1)
+    return steps
+
+
+def _restore_node(config: dict[str, str]) -> None:
+    """However a test ended: slurmd running and the node taking jobs (later tests need it).
+
+    A node that came back DOWN or DRAINED although its slurmd answers is resumed by hand;
+    ``ReturnToService=2`` makes that unneeded after a lost slurmd (seen), so it is the
+    fallback, not the test's path.
+    """
+    if _slurmd(config) is None:
+        _start_slurmd(config)
+    deadline = time.monotonic() + 300
+    while not _node_takes_jobs():
+        state = _node_state()
+        if ("DOWN" in state or "DRAIN" in state) and "NOT_RESPONDING" not in state:
+            subprocess.run(["scontrol", "update", "NodeName=localhost", "State=RESUME"],
+                           capture_output=True, timeout=60)  # fmt: skip
+        assert time.monotonic() < deadline, f"node localhost is {state}, not back in service"
+        time.sleep(2)
+
+
+def _epochs_done(row: ManifestRow) -> int:
+    history = row.run_dir / "history.jsonl"
+    return history.read_text().count("\n") if history.exists() else 0
+
+
+@pytest.mark.slow
+@pytest.mark.slurm
+def test_node_lost_for_longer_than_slurmd_timeout_during_an_array_task(tmp_path: Path) -> None:
+    """The node lost under a 2-task array (slurmd, slurmstepd and the tasks SIGKILLed, as by a
+    power cut) for longer than SlurmdTimeout, then slurmd started again.
+
+    slurmctld marks the node DOWN and requeues both tasks (``array.sbatch``: ``--requeue``),
+    accounting records the lost attempts as NODE_FAIL, and the node returns to service when
+    its slurmd registers (``ReturnToService=2``). The requeued attempts must resume from their
+    checkpoints (not from scratch) into the same MLflow runs, each epoch logged once, and
+    ``grid submit`` must wait for them through the NODE_FAIL and exit 0. The node takes no
+    job for about SlurmdTimeout + a ping and the requeue's start delay: nothing else should
+    run on the cluster meanwhile.
+    """
+    from mlflow import MlflowClient
+
+    from slamperf.tracking.store import sqlite_uri
+
+    epochs = 4
+    manifest, rows = _grid_rows(tmp_path, epochs)
+    uri = sqlite_uri(tmp_path / "mlflow.db")
+    config = _slurm_config()
+    proc = _submit_grid(tmp_path, manifest, uri)
+    try:
+        # power off once every task has a checkpoint (one epoch done), or once one task is
+        # half done (a slow sibling may still be in epoch 0: it then starts afresh)
+        deadline = time.monotonic() + 600
+        while not (all(_epochs_done(r) >= 1 for r in rows)
+                   or any(_epochs_done(r) >= epochs // 2 for r in rows)):  # fmt: skip
+            assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() < deadline, "no task finished its first epoch in time"
+            time.sleep(0.2)
+        running = _running_tasks(f"faults-{tmp_path.name[-10:]}")
+        assert _power_off_node(config, running.values()) == len(running) == 2, running
+        lost_at = time.monotonic()
+        done_before = {r.index: _epochs_done(r) for r in rows}
+        assert any(0 < n < epochs for n in done_before.values()), done_before
+        job_id = next(iter(running)).split("_")[0]
+        client = MlflowClient(uri)
+        experiment = client.get_experiment_by_name("faults").experiment_id
+        run_ids = {r.index: run.info.run_id for r in rows for run in client.search_runs(
+            [experiment], f"tags.`slamperf.config_hash` = '{r.id}'")}  # fmt: skip
+
+        # slurmctld notices after SlurmdTimeout (+ up to a ping interval, + load): node DOWN,
+        # each lost attempt NODE_FAIL and the task pending again; the launcher waits on
+        deadline = time.monotonic() + 420
+        while True:
+            state, attempts = _node_state(), _sacct_tasks(job_id)
+            if "DOWN" in state and all("NODE_FAIL" in attempts.get(t, ()) for t in running):
+                break
+            assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() < deadline, f"node {state}, attempts {attempts}: no requeue"
+            time.sleep(2)
+        down_s = time.monotonic() - lost_at
+        _start_slurmd(config)
+        deadline = time.monotonic() + 180
+        while not _node_takes_jobs():  # no scontrol needed: slurmd's registration is enough
+            assert time.monotonic() < deadline, f"node {_node_state()} after slurmd restarted"
+            time.sleep(1)
+        out, err = proc.communicate(timeout=1200)
+    finally:
+        try:
+            if proc.poll() is None:  # the launcher cancels its array on SIGTERM
+                proc.terminate()
+                proc.communicate(timeout=120)
+        finally:
+            _restore_node(config)
+    assert proc.returncode == 0, out + err
+    tasks = _sacct_tasks(job_id)
+    assert sorted(tasks) == sorted(running), tasks
+    for task, states in tasks.items():  # the lost attempt, then the one that completed
+        assert states[0] == "NODE_FAIL" and states[-1] == "COMPLETED", (task, states, down_s)
+    (parent,) = client.search_runs([experiment], "tags.`slamperf.kind` = 'launch'")
+    for row in rows:
+        assert json.loads(row.result_path.read_text())["epochs"] == epochs
+        log = (tmp_path / "logs" / f"{job_id}_{row.index}.out").read_text()
+        assert "restart 0" in log and "restart 1" in log, log
+        resumed = [(Path(d), int(e)) for d, e in re.findall(r"resuming (\S+) at epoch (\d+)", log)]
+        if done_before[row.index]:  # from its checkpoint, not from scratch (which logs no line)
+            # the checkpoint is written just before history.jsonl: one epoch ahead at most
+            (at,) = resumed
+            assert at[0] == row.run_dir and 0 <= at[1] - done_before[row.index] <= 1, log
+        _assert_logged_once(uri, experiment, parent.info.run_id, row)
+        (run,) = client.search_runs([experiment], f"tags.`slamperf.config_hash` = '{row.id}'")
+        if row.index in run_ids:  # the run of the lost attempt, continued by the requeued one
+            assert run.info.run_id == run_ids[row.index]
+        assert run.data.tags["slamperf.slurm_restart_count"] == "1", run.data.tags

@@ -14,6 +14,7 @@ import yaml
 
 from slamperf.config import config_hash, load_study
 from slamperf.errors import ConfigError, DatasetError, WorkflowError
+from slamperf.grid import submit
 from slamperf.grid.expand import (
     GridSpec,
     expand_grid,
@@ -22,7 +23,14 @@ from slamperf.grid.expand import (
     set_dotted,
 )
 from slamperf.grid.manifest import read_manifest, read_manifest_row, write_manifest
-from slamperf.grid.slurm import TaskState, array_spec, parse_sacct, split_array
+from slamperf.grid.slurm import (
+    ArrayChunk,
+    TaskState,
+    TaskStatus,
+    array_spec,
+    parse_sacct,
+    split_array,
+)
 from slamperf.grid.submit import array_task_row
 
 # Only the study and labels sections: their schemas are the stable ones this test relies on.
@@ -320,6 +328,40 @@ def test_parse_sacct() -> None:
     cancelled = parse_sacct(text, "90")
     assert sorted(cancelled) == [0, 1, 2] and cancelled[0].raw_job_id == "91"
     assert {t.state for t in cancelled.values()} == {TaskState.CANCELLED}
+
+
+def test_watch_waits_for_a_node_failed_task_that_slurm_requeued(monkeypatch) -> None:
+    """A node lost under a ``--requeue`` task: accounting shows the old attempt's NODE_FAIL
+    while the controller holds the task pending again; only its last attempt counts.
+
+    Polls as slurmctld and slurmdbd answered them when slurmd was lost for longer than
+    SlurmdTimeout (tests/test_faults.py), plus the moment between the attempt's end record and
+    the new one that one ``sacct`` can land in. Task 1 lost its node and was not requeued.
+    """
+    polls = iter(
+        [  # (sacct -X: task → state, squeue: tasks the controller holds)
+            ({0: "RUNNING", 1: "RUNNING"}, {0, 1}),
+            ({0: "NODE_FAIL", 1: "NODE_FAIL"}, {0}),
+            ({0: "PENDING"}, {0}),
+            ({0: "RUNNING"}, {0}),
+            ({0: "COMPLETED"}, set()),
+        ]
+    )
+    seen: list[set[int]] = []  # the queue as of the last sacct (the watcher asks it next)
+
+    def states(jobs: list[str]) -> dict[str, dict[int, TaskStatus]]:
+        sacct, queued = next(polls)
+        seen.append(queued)
+        return {"7": {i: TaskStatus(i, TaskState(s), "0:0", "7") for i, s in sacct.items()}}
+
+    monkeypatch.setattr(submit.slurm, "arrays_states", states)
+    monkeypatch.setattr(submit.slurm, "arrays_queued", lambda jobs: {"7": seen[-1]})
+    done = submit._watch({"7": ArrayChunk(0, (0, 1))}, poll_seconds=0)
+    assert {i: s.state for i, s in done.items()} == {
+        0: TaskState.COMPLETED,
+        1: TaskState.NODE_FAIL,
+    }
+    assert len(seen) == 5  # every poll asked: none skipped, none after the end
 
 
 def test_cli_expand(tmp_path: Path) -> None:

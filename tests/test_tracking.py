@@ -89,8 +89,11 @@ def test_slurm_and_label_tags(tmp_path):
         "slamperf.slurm_job_id": "17",
         "slamperf.slurm_array_job_id": "16",
         "slamperf.slurm_array_task_id": "1",
+        "slamperf.slurm_restart_count": "0",
         "slamperf.node": "n01",
     }
+    requeued = tags.slurm_tags({**env, "SLURM_RESTART_COUNT": "2"})
+    assert requeued["slamperf.slurm_restart_count"] == "2"
     found = tags.label_tags(write_sidecar(tmp_path / "labels.json"))
     assert found["slamperf.dataset_sha256"] == "ab" * 32
     assert len(found["slamperf.labels_sha256"]) == 64

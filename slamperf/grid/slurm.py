@@ -50,7 +50,8 @@ class TaskState(StrEnum):
 
     @property
     def final(self) -> bool:
-        """No further change without someone resubmitting (PREEMPTED: see the watcher)."""
+        """No further change to this attempt; a ``--requeue`` task may run again (NODE_FAIL,
+        PREEMPTED): the watcher also asks the queue."""
         return self in _FINAL
 
 

@@ -14,9 +14,10 @@ most N tasks of the grid run at once; the price is a chunk's tail running below 
 next one waits. Without ``--max-parallel`` the chunks are submitted side by side.
 
 Order of events: create the MLflow store, experiment and the launch's one parent run (so no
-task races their creation), ``sbatch --array`` per chunk, poll ``sacct -X`` until every task
-is final, cancel every array on SIGINT/SIGTERM, then judge each task by its state and its
-result file.
+task races their creation), ``sbatch --array`` per chunk, poll ``sacct -X`` and ``squeue``
+until every task is final in accounting and gone from the queue (a requeued task's last
+attempt may read NODE_FAIL in accounting while it waits to run again), cancel every array on
+SIGINT/SIGTERM, then judge each task by its state and its result file.
 """
 
 from __future__ import annotations
@@ -229,8 +230,11 @@ def _watch(jobs: Mapping[str, ArrayChunk], poll_seconds: float) -> dict[int, Tas
                 seen = states.get(index)
                 if seen is None:
                     continue
-                preempted_for_good = seen.state is TaskState.PREEMPTED and index not in queued
-                if seen.state.final or preempted_for_good:
+                # An attempt's end is the task's only once the controller holds it no more: a
+                # task on a lost node (NODE_FAIL) or a preempted one (PREEMPTED) with --requeue
+                # is pending again, while accounting may still show the old attempt's state.
+                ended = seen.state.final or seen.state is TaskState.PREEMPTED
+                if ended and index not in queued:
                     done[index] = seen
                     bar.update(1)
             left = wanted - done.keys()

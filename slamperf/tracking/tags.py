@@ -69,12 +69,17 @@ def git_tags(repo: Path = _REPO) -> dict[str, str]:
 
 
 def slurm_tags(environ: Mapping[str, str] | None = None) -> dict[str, str]:
-    """SLURM job/array/task ids and the node, from the task's environment.
+    """SLURM job/array/task ids, the attempt and the node, from the task's environment.
 
-    Outside SLURM only ``slamperf.node`` is set (the host name) so a run's machine is known.
+    ``slurm_restart_count``: which attempt of a requeued job last logged into the run (SLURM
+    sets ``SLURM_RESTART_COUNT`` from the first requeue on; 0 before), always set inside a job
+    so a rerun's new job does not keep an earlier job's count. Outside SLURM only
+    ``slamperf.node`` is set (the host name) so a run's machine is known.
     """
     env = os.environ if environ is None else environ
     tags = {f"{PREFIX}{name}": env[var] for var, name in _SLURM_VARS.items() if env.get(var)}
+    if env.get("SLURM_JOB_ID"):
+        tags[f"{PREFIX}slurm_restart_count"] = env.get("SLURM_RESTART_COUNT") or "0"
     tags.setdefault(f"{PREFIX}node", socket.gethostname())
     return tags
 
