@@ -73,6 +73,30 @@ def test_resume_without_a_checkpoint_is_refused(tmp_path: Path, capsys) -> None:
     assert not run.exists()
 
 
+def test_a_grid_point_with_bad_input_says_only_the_one_line(tmp_path: Path) -> None:
+    """Was: ``INFO … row 0 (…): training into …`` before the error, and an empty run
+    directory left behind. Run as an array task runs it: its own process (the CLI's logging
+    set up as in a task's log), logging to a real store named by the environment."""
+    from slamperf.grid.expand import GridSpec, expand_grid
+    from slamperf.grid.manifest import read_manifest, write_manifest
+    from slamperf.tracking.store import init_store, sqlite_uri
+
+    table = tmp_path / "labels" / "missing.parquet"
+    points = expand_grid(GridSpec.from_dict({"hypotheses": [{"name": "final"}]}),
+                         {"study": {"name": "bad"}, "train": tiny_config(table)})  # fmt: skip
+    manifest = write_manifest(points, tmp_path / "grid" / "manifest.csv", tmp_path / "runs")
+    (row,) = read_manifest(manifest).rows
+    store = init_store(sqlite_uri(tmp_path / "mlflow.db"), "bad")
+    env = {**os.environ, "SLAMPERF_MLFLOW_TRACKING_URI": store.tracking_uri,
+           "SLAMPERF_MLFLOW_EXPERIMENT_ID": store.experiment_id}  # fmt: skip
+    argv = [sys.executable, "-m", "slamperf", "train", "--manifest", str(manifest), "--index", "0"]
+    done = subprocess.run(argv, capture_output=True, text=True, env=env, timeout=300)
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.splitlines() == [f"slamperf train: error: {table}: label table not found"]
+    assert done.stdout == ""
+    assert not row.run_dir.exists()
+
+
 @pytest.mark.parametrize(("fmt", "name"), [("onnx", "m.pt"), ("torchscript", "m.onnx")])
 def test_export_name_must_match_the_format(fmt: str, name: str, tmp_path: Path, capsys) -> None:
     """Was: ONNX written to m.pt, which predict then read as TorchScript."""

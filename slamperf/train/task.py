@@ -144,8 +144,8 @@ def run_task(
         return TrainOutcome.ALREADY_DONE
     config = row.load_config()
     observers = [_observer(row, config, tracking)] if tracking else []
-    row.run_dir.mkdir(parents=True, exist_ok=True)
-    log.info("row %d (%s, %s): training into %s", index, row.id, row.hypothesis, row.run_dir)
+    # Nothing logged or made before train() has checked its input: bad input is one line
+    # (train() says where it trains once the checks passed, and makes the run directory).
     try:
         # resume=True: continue from checkpoint.pt when a previous attempt left one
         train(config, row.run_dir, observers=observers, resume=True)
@@ -155,4 +155,5 @@ def run_task(
         return TrainOutcome.REQUEUED
     if not row.result_path.is_file():
         raise WorkflowError(f"row {index} ({row.id}): training returned without {row.result_path}")
+    log.info("row %d (%s, %s): trained into %s", index, row.id, row.hypothesis, row.run_dir)
     return TrainOutcome.TRAINED

@@ -461,6 +461,8 @@ def train(
         if ckpt is not None:
             checkpoint.restore_state(state, ckpt)
             log.info("resuming %s at epoch %d step %d", run_dir, state.epoch, state.step)
+        else:
+            log.info("training into %s (%d epochs)", run_dir, cfg.epochs)
         return _train_epochs(state, run, observers)
 
 
