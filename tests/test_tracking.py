@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 from pathlib import Path
@@ -281,6 +282,87 @@ def test_merge_copies_everything_once(tmp_path, migrated_db):
     assert len(client.search_runs([target.experiment_id])) == 5
     with pytest.raises(TrackingError, match="no such store file"):
         merge([str(tmp_path / "missing.db")], str(tmp_path / "main.db"))
+
+
+def _logged_store(path: Path, migrated_db, seed: int) -> tuple[str, list[str]]:
+    """A task store with a parent and two children logged by hand through MlflowClient:
+    histories of several steps, two values at one step, NaN and inf, params, tags, and the
+    statuses FINISHED and FAILED."""
+    from mlflow.entities import Metric, Param, RunTag
+
+    info = init_store(store_copy(migrated_db, path), "study")
+    client = MlflowClient(info.tracking_uri)
+    rng = np.random.default_rng(seed)
+    parent = client.create_run(info.experiment_id, run_name=f"launch-{seed}").info.run_id
+    ids = [parent]
+    for child, status in enumerate(("FINISHED", "FAILED")):
+        run = client.create_run(
+            info.experiment_id, tags={PARENT_TAG: parent, "slamperf.task": str(child)}
+        )
+        run_id = run.info.run_id
+        params = [Param(f"p.{i}", f"v{seed}.{child}.{i}") for i in range(130)]
+        metrics = [
+            Metric(f"m.{k}", float(rng.normal()), 1000 + step, step)
+            for k in range(12)
+            for step in range(7)
+        ]
+        metrics += [Metric("m.0", 5.5, 2000, 3), Metric("odd", math.nan, 10, 0)]
+        metrics += [Metric("odd", math.inf, 11, 1), Metric("odd", -2.0, 12, 2)]
+        client.log_batch(run_id, metrics=metrics, params=params[:100])
+        client.log_batch(run_id, params=params[100:], tags=[RunTag("x", f"{seed}-{child}")])
+        client.set_terminated(run_id, status, end_time=5000 + child)
+        ids.append(run_id)
+    client.set_terminated(parent, "FINISHED")
+    return info.tracking_uri, ids
+
+
+def _run_view(client, run) -> dict:
+    """What a run holds, as MlflowClient reads it: every metric's full history in order."""
+    merge_tags = {MERGED_FROM_TAG, MERGE_COMPLETE_TAG, PARENT_TAG}
+    return {
+        "name": run.info.run_name,
+        "status": run.info.status,
+        "start": run.info.start_time,
+        "end": run.info.end_time,
+        "params": run.data.params,
+        "tags": {k: v for k, v in run.data.tags.items() if k not in merge_tags},
+        "metrics": {
+            key: sorted(
+                (m.step, m.timestamp, "nan" if math.isnan(m.value) else m.value)
+                for m in client.get_metric_history(run.info.run_id, key)
+            )
+            for key in run.data.metrics
+        },
+    }
+
+
+def test_a_merged_store_equals_its_sources(tmp_path, migrated_db):
+    sources = [_logged_store(tmp_path / f"task{i}.db", migrated_db, i) for i in range(2)]
+    target = init_store(store_copy(migrated_db, tmp_path / "main.db"), "study")
+    report = merge([uri for uri, _ in sources], target.tracking_uri)
+    assert (report.copied, report.skipped) == (6, 0)
+    client = MlflowClient(target.tracking_uri)
+    copies = {r.data.tags[MERGED_FROM_TAG]: r for r in client.search_runs([target.experiment_id])}
+    assert len(copies) == 6
+    for uri, ids in sources:
+        src = MlflowClient(uri)
+        for run_id in ids:
+            run, copy = src.get_run(run_id), copies[run_id]
+            want = _run_view(src, run)
+            assert _run_view(client, copy) == want
+            assert len(want["params"]) in (0, 130)
+            assert sum(len(h) for h in want["metrics"].values()) in (0, 12 * 7 + 4)
+            assert copy.data.tags[MERGE_COMPLETE_TAG] == "true"
+            if run_id != ids[0]:  # the children point at the parent's copy
+                assert copy.data.tags[PARENT_TAG] == copies[ids[0]].info.run_id
+        # the histories as logged (inf is stored as the largest float, as MLflow does)
+        odd = [
+            (m.step, m.value) for m in client.get_metric_history(copies[ids[1]].info.run_id, "odd")
+        ]
+        assert math.isnan(odd[0][1]) and odd[1:] == [(1, np.finfo(float).max), (2, -2.0)]
+        step3 = [m.value for m in client.get_metric_history(copies[ids[1]].info.run_id, "m.0")
+                 if m.step == 3]  # fmt: skip
+        assert len(step3) == 2 and 5.5 in step3
 
 
 def test_cli_init_and_launch(tmp_path, capsys, migrated_db):

@@ -14,6 +14,7 @@ lives in the target (a launcher that created the parent there).
 from __future__ import annotations
 
 import logging
+import math
 import tempfile
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -25,11 +26,12 @@ from tqdm import tqdm
 import slamperf.tracking  # noqa: F401  (offline environment before mlflow is imported)
 from slamperf.errors import TrackingError
 from slamperf.tracking.runs import PARENT_TAG
-from slamperf.tracking.store import init_store, sqlite_uri
+from slamperf.tracking.store import init_store, is_database_uri, sqlite_uri
 from slamperf.tracking.tags import PREFIX
 
 if TYPE_CHECKING:
-    from mlflow.entities import Run
+    import sqlalchemy as sa
+    from mlflow.entities import Metric, Run
 
 log = logging.getLogger(__name__)
 
@@ -133,8 +135,50 @@ class _Target:
         return True
 
 
-def _copy_run(src, target: _Target, run, exp_id: str, id_map: dict[str, str]) -> str:
-    from mlflow.entities import Metric, Param
+def _database_engine(uri: str) -> sa.Engine | None:
+    """An engine on a database source store (read by :func:`_run_metrics`), else ``None``."""
+    if not is_database_uri(uri):
+        return None
+    import sqlalchemy as sa
+
+    return sa.create_engine(uri, poolclass=sa.pool.NullPool)
+
+
+def _run_metrics(src, run, engine: sa.Engine | None) -> list[Metric]:
+    """Every logged value of every metric of ``run``: the full histories.
+
+    On a database store one query for the run's rows of MLflow's ``metrics`` table
+    (``mlflow.store.tracking.dbmodels``, the schema the source's client checked; NaN as
+    MLflow's own ``SqlMetric.to_mlflow_entity`` turns it back). Why: ``get_metric_history``
+    is one query per metric, 66 a run in this project, a fifth of a merge's time. Any
+    other store (an ``http://`` server) goes through ``get_metric_history``.
+    """
+    from mlflow.entities import Metric
+
+    run_id = run.info.run_id
+    if engine is None:
+        return [
+            Metric(m.key, m.value, m.timestamp, m.step)
+            for key in run.data.metrics
+            for m in src.get_metric_history(run_id, key)
+        ]
+    import sqlalchemy as sa
+    from mlflow.store.tracking.dbmodels.models import SqlMetric
+
+    rows = sa.select(
+        SqlMetric.key, SqlMetric.value, SqlMetric.timestamp, SqlMetric.step, SqlMetric.is_nan
+    ).where(SqlMetric.run_uuid == run_id)
+    with engine.connect() as conn:
+        return [
+            Metric(key, math.nan if is_nan else float(value), timestamp, step)
+            for key, value, timestamp, step, is_nan in conn.execute(rows)
+        ]
+
+
+def _copy_run(
+    src, target: _Target, run, exp_id: str, id_map: dict[str, str], engine: sa.Engine | None
+) -> str:
+    from mlflow.entities import Param
 
     tags = dict(run.data.tags)
     parent = tags.get(PARENT_TAG)
@@ -153,11 +197,7 @@ def _copy_run(src, target: _Target, run, exp_id: str, id_map: dict[str, str]) ->
     params = [Param(k, v) for k, v in run.data.params.items()]
     for start in range(0, len(params), 100):
         client.log_batch(new_id, params=params[start : start + 100])
-    metrics = [
-        Metric(m.key, m.value, m.timestamp, m.step)
-        for key in run.data.metrics
-        for m in src.get_metric_history(run.info.run_id, key)
-    ]
+    metrics = _run_metrics(src, run, engine)
     for start in range(0, len(metrics), 1000):
         client.log_batch(new_id, metrics=metrics[start : start + 1000])
     if src.list_artifacts(run.info.run_id):
@@ -211,31 +251,41 @@ def merge(sources: Sequence[str], into: str) -> MergeReport:
         if uri == target.uri:
             raise TrackingError(f"merge: source {source} is the target store")
         src = MlflowClient(tracking_uri=uri)
-        for experiment in src.search_experiments():
-            runs = _all_runs(src, experiment.experiment_id)
-            if not runs:
-                continue
-            exp_id = target.experiment(experiment.name)
-            report.experiments.add(experiment.name)
-            id_map: dict[str, str] = {}
-            fresh: dict[str, str] = {}
-            for run in tqdm(_parents_first(runs), desc=f"merge {experiment.name}", leave=False):
-                rid = run.info.run_id
-                existing = target.copies.get(rid)
-                if existing is not None and existing.data.tags.get(MERGE_COMPLETE_TAG) == "true":
-                    id_map[rid] = existing.info.run_id
-                    report.skipped += 1
-                    continue
-                if existing is not None:
-                    target.client.delete_run(existing.info.run_id)
-                    report.redone += 1
-                id_map[rid] = fresh[rid] = _copy_run(src, target, run, exp_id, id_map)
-                report.copied += 1
-            report.models += _copy_models(src, target, experiment.experiment_id, exp_id, fresh)
-            for run in runs:
-                if run.info.run_id in fresh:
-                    _finish_copy(target.client, run, fresh[run.info.run_id])
+        engine = _database_engine(uri)
+        try:
+            _merge_source(src, engine, target, report)
+        finally:
+            if engine is not None:
+                engine.dispose()
     return report
+
+
+def _merge_source(src, engine: sa.Engine | None, target: _Target, report: MergeReport) -> None:
+    """Copy the runs of one source store (``engine``: :func:`_database_engine` of it)."""
+    for experiment in src.search_experiments():
+        runs = _all_runs(src, experiment.experiment_id)
+        if not runs:
+            continue
+        exp_id = target.experiment(experiment.name)
+        report.experiments.add(experiment.name)
+        id_map: dict[str, str] = {}
+        fresh: dict[str, str] = {}
+        for run in tqdm(_parents_first(runs), desc=f"merge {experiment.name}", leave=False):
+            rid = run.info.run_id
+            existing = target.copies.get(rid)
+            if existing is not None and existing.data.tags.get(MERGE_COMPLETE_TAG) == "true":
+                id_map[rid] = existing.info.run_id
+                report.skipped += 1
+                continue
+            if existing is not None:
+                target.client.delete_run(existing.info.run_id)
+                report.redone += 1
+            id_map[rid] = fresh[rid] = _copy_run(src, target, run, exp_id, id_map, engine)
+            report.copied += 1
+        report.models += _copy_models(src, target, experiment.experiment_id, exp_id, fresh)
+        for run in runs:
+            if run.info.run_id in fresh:
+                _finish_copy(target.client, run, fresh[run.info.run_id])
 
 
 def _finish_copy(client, run, new_id: str) -> None:
