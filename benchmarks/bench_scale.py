@@ -479,7 +479,8 @@ def bench_table(sizes: tuple[int, ...] = (300, 1000, 3000)) -> dict[str, Any]:
     for n in sizes:
         rows = []
         for i in range(n):
-            ident = {"run_id": f"{i:032x}", "run_name": f"run-{i}", "experiment_group": "exp",
+            ident = {"run_id": f"{i:032x}", "run_name": f"run-{i}", "input": "stereo",
+                     "slam_backend": "", "experiment_group": "exp",
                      "hypothesis": "h", "freeze": "+conv5", "loss_fn": "ce",
                      "config_hash": f"{i:016x}"}  # fmt: skip
             for split in ("val", "test"):

@@ -22,6 +22,13 @@ of class j over the frames of class i (the ``{split}.{head}.aggregated_probs`` t
 logs, K×K). Each figure is written as ``figN.png`` and ``figN.pdf``; the numbers behind all
 figures go to ``figures.json`` so they can be checked against the store.
 
+A study with more than one input × SLAM backend (:class:`~slamperf.tracking.select.Group`:
+tags ``slamperf.input``, a run without it stereo, and ``slamperf.slam_backend``) gets every
+figure once per group, ``figN-{group}.png``/``.pdf`` (e.g. ``fig2-lidar-kiss_icp``), its title
+naming the group and its data under the same key in ``figures.json``: a lidar and a stereo
+run of one freezing schedule are two models, and a curve or matrix mixing them would show
+neither. A study of one group keeps ``figN`` and its titles.
+
 ``kind=evidence`` (:class:`~slamperf.tracking.needs.FigureKind`) builds instead the evidence
 figure and table of :mod:`slamperf.tracking.evidence` (every model with bootstrap intervals
 over folds × seeds, and the label-noise ceiling), which need no run per freezing schedule.
@@ -64,8 +71,9 @@ class FigureSet:
     files: list[Path] = field(default_factory=list)
 
 
-def _matrices_figure(client, exp_id: str, tags: dict[str, str], split: str, label: str):
-    run = select.one_run(client, exp_id, tags, label)
+def _matrices_figure(client, exp_id: str, sel: Selection, tags: dict[str, str], label: str):
+    split = sel.split
+    run = select.one_run(client, exp_id, tags, label, sel.group)
     matrices = {
         head.value: select.final_matrix(client, run, f"{split}.{head}.aggregated_probs", label)
         for head in Head
@@ -82,11 +90,18 @@ def _matrices_figure(client, exp_id: str, tags: dict[str, str], split: str, labe
 @dataclass(frozen=True)
 class Selection:
     """What every figure shares: the matrices' split, extra tags all its runs must have, and
-    the final configuration's freezing schedule (Figures 5-6; ``all`` without pretraining)."""
+    the final configuration's freezing schedule (Figures 5-6; ``all`` without pretraining), and
+    the group drawn."""
 
     split: str = "val"
     where: Mapping[str, str] = field(default_factory=dict)
     final: str = FINAL
+    #: only this input × backend's runs, named in every title; None: the study has one
+    group: select.Group | None = None
+
+    def titled(self, label: str) -> str:
+        """``label``, with ``[lidar, kiss_icp]`` after it when drawing one group of several."""
+        return f"{label} [{self.group.label}]" if self.group else label
 
     def need(self, name: str) -> FigureNeed:
         """The tags figure ``name`` selects its runs by (:mod:`slamperf.tracking.needs`)."""
@@ -111,18 +126,18 @@ class Selection:
 
 def figure2(client, exp_id: str, sel: Selection):
     """Experiment 1, frozen baseline: aggregated probabilities per RPE component."""
-    label = f"Figure 2: frozen baseline ({sel.split})"
+    label = sel.titled(f"Figure 2: frozen baseline ({sel.split})")
     need = sel.need("fig2")
     tags = sel.tags(label, need.fixed, need.default)
-    return _matrices_figure(client, exp_id, tags, sel.split, label)
+    return _matrices_figure(client, exp_id, sel, tags, label)
 
 
 def _loss_figure(client, exp_id: str, sel: Selection, split: str, number: int):
-    label = f"Figure {number}: {'training' if split == 'train' else 'validation'} loss"
+    label = sel.titled(f"Figure {number}: {'training' if split == 'train' else 'validation'} loss")
     need = sel.need(f"fig{number}")
     tags = sel.tags(label, need.fixed, need.default)
     described = ", ".join(f"{k}={v}" for k, v in tags.items())
-    runs = select.finished_runs(client, exp_id, tags)
+    runs = select.finished_runs(client, exp_id, tags, sel.group)
     if not runs:
         raise TrackingError(
             f"{label}: no FINISHED run in experiment {exp_id} with {described}; "
@@ -171,9 +186,9 @@ def _epoch_axis(ax, epochs: list[int]) -> None:
 def _final_figure(client, exp_id: str, sel: Selection, number: int):
     need = sel.need(f"fig{number}")
     name = "EMD²" if need.fixed[LOSS_TAG] == Loss.EMD2 else "CE"
-    label = f"Figure {number}: final configuration ({sel.final}), {name} ({sel.split})"
+    label = sel.titled(f"Figure {number}: final configuration ({sel.final}), {name} ({sel.split})")
     tags = sel.tags(label, need.fixed, need.default)
-    return _matrices_figure(client, exp_id, tags, sel.split, label)
+    return _matrices_figure(client, exp_id, sel, tags, label)
 
 
 FIGURES: dict[str, Callable[[Any, str, Selection], tuple[Any, dict]]] = {
@@ -202,7 +217,8 @@ def build_figures(
     every figure's runs must also have (the results table lists all runs). ``final``: the
     freezing schedule of the final configuration that Figures 5 and 6 show. Every figure
     needs its runs: a missing or ambiguous run raises :class:`TrackingError` before anything
-    of that figure is written. ``kind=evidence``: the evidence figure and table of the runs
+    of that figure is written; with several input × backend groups each figure is drawn per
+    group (see the module docstring). ``kind=evidence``: the evidence figure and table of the runs
     with the ``where`` tags instead (``only``, ``split`` and ``final`` are the paper's).
     """
     from mlflow import MlflowClient
@@ -229,11 +245,16 @@ def build_figures(
             "ceiling": found.ceiling,
         }
     else:
-        sel = Selection(split, dict(where or {}), final)
-        for name in names:
-            fig, data = FIGURES[name](client, exp_id, sel)
-            result.files += save_figure(fig, out / name)
-            result.data[name] = data
+        where = dict(where or {})
+        runs = select.finished_summaries(client, exp_id, where)
+        groups = sorted({select.Group.of(r.tags) for r in runs})
+        drawn = [(None, "")] if len(groups) < 2 else [(g, f"-{g.slug}") for g in groups]
+        for group, suffix in drawn:
+            sel = Selection(split, where, final, group)
+            for name in names:
+                fig, data = FIGURES[name](client, exp_id, sel)
+                result.files += save_figure(fig, out / f"{name}{suffix}")
+                result.data[f"{name}{suffix}"] = data
     table = results_table(client, exp_id)
     result.files += write_results_table(table, out / "results")
     write_text(out / "figures.json", json.dumps(result.data, indent=1, sort_keys=True) + "\n")

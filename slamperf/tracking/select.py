@@ -10,7 +10,8 @@ configuration) and ``slamperf.loss`` (:class:`Loss`, ``train.loss.kind``). The
 ``slamperf.split=random``, or ``slamperf.experiment_group=exp3``) narrow every selection
 when a grid holds several runs per figure slot.
 Which tags each figure needs: :mod:`slamperf.tracking.needs`.
-Only FINISHED runs of kind ``config`` count.
+Only FINISHED runs of kind ``config`` count. :class:`Group` (``slamperf.input`` ×
+``slamperf.slam_backend``) is what the figures, the results table and the summary keep apart.
 """
 
 from __future__ import annotations
@@ -48,9 +49,50 @@ class Head(StrEnum):
 
 HEAD_TITLES = {Head.T: "translation RPE", Head.R: "rotation RPE"}
 
+#: The sensor a run's network sees (``train.model.input``, set by the grid-point training) and
+#: the SLAM system whose error it predicts (from the label set's SLAM ``run.json``).
+INPUT_TAG = "slamperf.input"
+BACKEND_TAG = "slamperf.slam_backend"
+#: A run without :data:`INPUT_TAG` predates lidar input: it saw stereo images.
+DEFAULT_INPUT = "stereo"
 
-def finished_runs(client, experiment_id: str, tags: Mapping[str, str] | None = None) -> list:
-    """FINISHED configuration runs whose tags equal ``tags``, ordered by run name then id.
+
+@dataclass(frozen=True, order=True)
+class Group:
+    """Input × SLAM backend: runs of different groups are never compared on one row or curve.
+
+    Scores of a lidar and a stereo model, or of two backends' labels (each its own label
+    table and class edges), answer different questions; the table, the summary and the
+    figures keep them apart. ``backend`` is ``""`` for a run that does not name one.
+    """
+
+    input: str
+    backend: str
+
+    @classmethod
+    def of(cls, tags: Mapping[str, str]) -> Group:
+        return cls(tags.get(INPUT_TAG) or DEFAULT_INPUT, tags.get(BACKEND_TAG) or "")
+
+    @property
+    def label(self) -> str:
+        """``lidar, kiss_icp`` (``lidar`` without a backend): figure titles, summary lines."""
+        return ", ".join(p for p in (self.input, self.backend) if p)
+
+    @property
+    def slug(self) -> str:
+        """``lidar-kiss_icp``: a file name's suffix (``+`` of ``stereo+lidar`` kept)."""
+        return "-".join(p for p in (self.input, self.backend) if p)
+
+
+def finished_runs(
+    client,
+    experiment_id: str,
+    tags: Mapping[str, str] | None = None,
+    group: Group | None = None,
+) -> list:
+    """FINISHED configuration runs whose tags equal ``tags``, ordered by run name then id;
+    with ``group`` only that :class:`Group`'s (filtered here: an untagged run is stereo, which
+    no tag filter of MLflow can say).
 
     MLflow ``Run`` objects, params included; pages of the store's largest size (50,000
     runs), not MLflow's default 1,000. A table over many runs wants :func:`finished_summaries`.
@@ -74,6 +116,8 @@ def finished_runs(client, experiment_id: str, tags: Mapping[str, str] | None = N
         token = page.token
         if not token:
             break
+    if group is not None:
+        runs = [r for r in runs if Group.of(r.data.tags) == group]
     return sorted(runs, key=lambda r: (r.info.run_name or "", r.info.run_id))
 
 
@@ -172,9 +216,18 @@ def _describe(tags: Mapping[str, str]) -> str:
     return ", ".join(f"{k}={v}" for k, v in tags.items())
 
 
-def one_run(client, experiment_id: str, tags: Mapping[str, str], figure: str):
-    """The single FINISHED run with ``tags``; a :class:`TrackingError` naming the figure if not."""
-    runs = finished_runs(client, experiment_id, tags)
+def one_run(
+    client, experiment_id: str, tags: Mapping[str, str], figure: str, group: Group | None = None
+):
+    """The single FINISHED run with ``tags`` (of ``group``); a :class:`TrackingError` naming
+    the figure if not."""
+    runs = finished_runs(client, experiment_id, tags, group)
+    if group is not None:
+        tags = {
+            **tags,
+            INPUT_TAG: group.input,
+            **({BACKEND_TAG: group.backend} if group.backend else {}),
+        }
     if not runs:
         raise TrackingError(
             f"{figure}: no FINISHED run in experiment {experiment_id} with {_describe(tags)}; "

@@ -7,7 +7,9 @@ the direct links to the grid's runs (the saved headline-metrics view,
 :mod:`slamperf.tracking.views`) and to MLflow's side-by-side comparison of them, the
 compact results table (:func:`slamperf.tracking.tables.compact_table`), and one line per
 head saying whether the CNN beats the baselines on the held-out split (test when the runs
-have one, else val), the hand-feature baseline named explicitly.
+have one, else val), the hand-feature baseline named explicitly: per input × SLAM backend
+when the study has more than one (a lidar model against its own baselines, never the
+camera model's).
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from slamperf.tracking.store import experiment_id
 from slamperf.tracking.tables import (
     BASELINES,
     COMPACT_SPLITS,
+    GROUP_COLUMNS,
     HEADS,
     compact_markdown,
     compact_table,
@@ -38,10 +41,24 @@ FIGURE_SUFFIXES = frozenset({".png", ".pdf", ".md"})
 
 
 def comparison_lines(compact: pd.DataFrame) -> list[str]:
-    """Per head: the best CNN's QWK on the held-out split against each baseline's.
+    """Per head (and per input × backend group, ``[lidar, kiss_icp] `` before each of its
+    lines, when the table has groups): the best CNN's QWK on the held-out split against
+    each baseline's.
 
-    Held-out split: ``test`` when the table has its columns with a value, else ``val``.
+    Held-out split: ``test`` when the table has its columns with a value, else ``val``
+    (chosen once for the whole table, so every group's lines compare the same split).
     """
+    if not set(GROUP_COLUMNS) <= set(compact.columns):
+        return _comparison_lines(compact, compact, "")
+    lines = []
+    for (input_, backend), part in compact.groupby(GROUP_COLUMNS, sort=False):
+        label = ", ".join(str(p) for p in (input_, backend) if p)
+        lines += _comparison_lines(compact, part, f"[{label}] ")
+    return lines
+
+
+def _comparison_lines(compact: pd.DataFrame, part: pd.DataFrame, prefix: str) -> list[str]:
+    """:func:`comparison_lines` of the rows ``part`` of ``compact``, each line ``prefix`` first."""
     split = next(
         (
             s
@@ -53,14 +70,14 @@ def comparison_lines(compact: pd.DataFrame) -> list[str]:
     )
     if split is None:
         return ["no QWK to compare (no finished run with validation metrics)"]
-    is_base = compact["model"].str.startswith("baseline: ")
-    models, bases = compact[~is_base], compact[is_base]
+    is_base = part["model"].str.startswith("baseline: ")
+    models, bases = part[~is_base], part[is_base]
     lines = []
     for head in HEADS:
         column = headline_column(split, head, "kappa")
         scores = models[column].dropna()
         if scores.empty:
-            lines.append(f"{split} QWK {head}: no CNN run has it")
+            lines.append(f"{prefix}{split} QWK {head}: no CNN run has it")
             continue
         # pandas' own idiom; pandas-stubs types idxmax's label as Hashable, which no overload
         # of loc takes (a tuple is Hashable too)
@@ -74,7 +91,7 @@ def comparison_lines(compact: pd.DataFrame) -> list[str]:
             verdict = "beats" if best[column] > value else "does not beat"
             parts.append(f"{verdict} {name} {value:.3f}")
         lines.append(
-            f"{split} QWK {head}: best CNN {best['model']} {best[column]:.3f} "
+            f"{prefix}{split} QWK {head}: best CNN {best['model']} {best[column]:.3f} "
             + ("; ".join(parts) if parts else "(no baselines logged)")
         )
     return lines

@@ -2,8 +2,10 @@
 
 Full table (``results.csv``), every final metric and baseline of every configuration, per split.
 
-Rows: one per (FINISHED configuration run, split). Columns: the run's identity (run id and
-name, ``experiment_group``, ``hypothesis``, ``freeze``, ``loss_fn`` (tag ``slamperf.loss``),
+Rows: one per (FINISHED configuration run, split), grouped by input and SLAM backend.
+Columns: the run's identity (run id and name, ``input`` (tag ``slamperf.input``, ``stereo``
+for a run without it), ``slam_backend`` (tag ``slamperf.slam_backend``, empty without it),
+``experiment_group``, ``hypothesis``, ``freeze``, ``loss_fn`` (tag ``slamperf.loss``),
 ``config_hash``), then one
 column per metric: ``{head}.{metric}`` and ``loss`` from ``{split}.{head}.{metric}`` /
 ``{split}.loss``, and ``baseline.{name}.{head}.{metric}`` from
@@ -18,6 +20,12 @@ best value of each column in bold (highest, lowest for MAE). Baselines are fitte
 on that run's training split; runs on the same label table give them the same numbers, so
 a baseline is one row unless runs disagree (then one row per distinct set of numbers,
 named after its first run).
+
+A study with more than one input × SLAM backend (:class:`~slamperf.tracking.select.Group`)
+gets ``input`` and ``backend`` columns after ``model``, one block of rows per group (its runs,
+then its baselines: a lidar run's feature baseline is fitted on scan features, another
+backend's on another label table), and each column's best in bold within its group. A study
+of one group (every study before lidar input) keeps the table it had.
 """
 
 from __future__ import annotations
@@ -44,7 +52,7 @@ TAG_COLUMNS = {
     "loss_fn": "loss",
     "config_hash": "config_hash",
 }
-ID_COLUMNS = ["run_id", "run_name", *TAG_COLUMNS, "split"]
+ID_COLUMNS = ["run_id", "run_name", "input", "slam_backend", *TAG_COLUMNS, "split"]
 
 
 def split_key(key: str) -> tuple[str, str]:
@@ -69,9 +77,12 @@ def results_table(client, experiment_id: str) -> pd.DataFrame:
     """One row per (run, split) of every FINISHED configuration run of the experiment."""
     rows: dict[tuple[str, str], dict[str, object]] = {}
     for run in select.finished_summaries(client, experiment_id):
+        group = select.Group.of(run.tags)
         ident = {
             "run_id": run.run_id,
             "run_name": run.run_name,
+            "input": group.input,
+            "slam_backend": group.backend,
             **{col: run.tags.get(f"{PREFIX}{tag}", "") for col, tag in TAG_COLUMNS.items()},
         }
         for key, value in run.metrics.items():
@@ -83,7 +94,8 @@ def results_table(client, experiment_id: str) -> pd.DataFrame:
         return pd.DataFrame(columns=ID_COLUMNS)
     metrics = sorted(c for c in frame.columns if c not in ID_COLUMNS)
     frame = frame[ID_COLUMNS + metrics]
-    order = ["experiment_group", "freeze", "loss_fn", "run_name", "run_id", "split"]
+    order = ["input", "slam_backend", "experiment_group", "freeze", "loss_fn", "run_name"]
+    order += ["run_id", "split"]
     return frame.sort_values(order, kind="stable").reset_index(drop=True)
 
 
@@ -98,6 +110,9 @@ HEADS = ("t", "r")
 BASELINES = ("majority", "prior", "features")
 COMPACT_SPLITS = ("val", "test")
 NAME_COLUMNS = ["model", "loss_fn", "freeze"]
+#: The compact table's group columns (only with more than one group), after ``model``.
+GROUP_COLUMNS = ["input", "backend"]
+LABEL_COLUMNS = frozenset(NAME_COLUMNS + GROUP_COLUMNS)
 
 
 def headline_column(split: str, head: str, metric: str) -> str:
@@ -123,22 +138,35 @@ def _headline_frame(
 def compact_table(full: pd.DataFrame) -> pd.DataFrame:
     """The compact table from :func:`results_table`'s frame; see the module docstring.
 
-    Columns: ``model`` (run name, or ``baseline: NAME``), ``loss_fn``, ``freeze``, then
-    :func:`headline_column` per split, head and metric. Rows: runs in the full table's
+    Columns: ``model`` (run name, or ``baseline: NAME``), with more than one group ``input``
+    and ``backend``, then ``loss_fn``, ``freeze``, then :func:`headline_column` per split,
+    head and metric. Rows: per group (one block without groups), runs in the full table's
     order, then the baselines in :data:`BASELINES` order.
 
     Column-wise over all runs at once: selecting each run's rows from the whole frame made
     the table cost ~13 ms a run (13 s for 1,000 runs) and grow as runs x rows.
     """
     splits = [s for s in COMPACT_SPLITS if s in set(full.get("split", []))]
-    columns = NAME_COLUMNS + [
+    headlines = [
         headline_column(split, head, metric)
         for split in splits
         for head in HEADS
         for metric in HEADLINE
     ]
     if not len(full):
-        return pd.DataFrame(columns=columns)
+        return pd.DataFrame(columns=NAME_COLUMNS + headlines)
+    keys = ["input", "slam_backend"]
+    grouped = full.drop_duplicates(keys).shape[0] > 1
+    names = [NAME_COLUMNS[0], *GROUP_COLUMNS, *NAME_COLUMNS[1:]] if grouped else NAME_COLUMNS
+    rows: list[dict[str, object]] = []
+    for (input_, backend), part in full.groupby(keys, sort=False):
+        group = {"input": input_, "backend": backend} if grouped else {}
+        rows += [{**row, **group} for row in _compact_rows(part, splits)]
+    return pd.DataFrame(rows, columns=names + headlines)
+
+
+def _compact_rows(full: pd.DataFrame, splits: list[str]) -> list[dict[str, object]]:
+    """:func:`compact_table`'s rows of one group's part of the full table."""
     first = full.drop_duplicates("run_id").set_index("run_id")  # runs in the full table's order
     order = first.index
     by_split = {
@@ -166,7 +194,7 @@ def compact_table(full: pd.DataFrame) -> pd.DataFrame:
         for run_name, values in distinct:
             label = f"baseline: {name}" + (f" ({run_name})" if len(distinct) > 1 else "")
             rows.append({"model": label, "loss_fn": "", "freeze": "", **values})
-    return pd.DataFrame(rows, columns=columns)
+    return rows
 
 
 def _same(a: dict[str, float], b: dict[str, float]) -> bool:
@@ -177,15 +205,24 @@ def _same(a: dict[str, float], b: dict[str, float]) -> bool:
 
 
 def best_rows(compact: pd.DataFrame) -> dict[str, list[int]]:
-    """Column -> row positions holding its best value (ties all count; NaN never)."""
+    """Column -> row positions holding its best value (ties all count; NaN never), within
+    each input × backend group when the table has :data:`GROUP_COLUMNS`."""
     best: dict[str, list[int]] = {}
-    for column in compact.columns[len(NAME_COLUMNS) :]:
+    if set(GROUP_COLUMNS) <= set(compact.columns):
+        keys = compact[GROUP_COLUMNS].astype(str).agg("\0".join, axis=1).to_numpy()
+    else:
+        keys = np.zeros(len(compact), dtype=object)
+    for column in (c for c in compact.columns if c not in LABEL_COLUMNS):
         higher = HEADLINE[_metric_of(column)][1]
         values = pd.to_numeric(compact[column], errors="coerce").to_numpy(dtype=float)
-        if np.isnan(values).all():
-            continue
-        target = np.nanmax(values) if higher else np.nanmin(values)
-        best[column] = [int(i) for i in np.flatnonzero(np.isclose(values, target, atol=5e-5))]
+        for key in dict.fromkeys(keys):
+            mine = np.flatnonzero(keys == key)
+            part = values[mine]
+            if np.isnan(part).all():
+                continue
+            target = np.nanmax(part) if higher else np.nanmin(part)
+            hits = mine[np.isclose(part, target, atol=5e-5)]
+            best.setdefault(column, []).extend(int(i) for i in hits)
     return best
 
 
@@ -198,12 +235,12 @@ def compact_markdown(compact: pd.DataFrame) -> str:
     """The compact table as a pipe table, 3 decimals, each column's best in bold."""
     best = best_rows(compact)
     header = "| " + " | ".join(compact.columns) + " |"
-    rule = "|" + "|".join("---" if c in NAME_COLUMNS else "---:" for c in compact.columns) + "|"
+    rule = "|" + "|".join("---" if c in LABEL_COLUMNS else "---:" for c in compact.columns) + "|"
     body = []
     for i, row in enumerate(compact.itertuples(False)):
         cells = []
         for column, value in zip(compact.columns, row, strict=True):
-            if column in NAME_COLUMNS:
+            if column in LABEL_COLUMNS:
                 cells.append(_cell(value))
                 continue
             text = "" if pd.isna(value) else f"{float(value):.3f}"
@@ -211,7 +248,7 @@ def compact_markdown(compact: pd.DataFrame) -> str:
         body.append("| " + " | ".join(cells) + " |")
     note = (
         "\nQWK: quadratic weighted kappa; MAE: macro-averaged class error (lower is better); "
-        "t/r: translational/rotational RPE head. Bold: best in its column.\n"
+        f"t/r: translational/rotational RPE head. Bold: {_bold_note(compact)}.\n"
     )
     return "\n".join([header, rule, *body]) + "\n" + note
 
@@ -224,7 +261,7 @@ def compact_html(compact: pd.DataFrame, title: str = "Results") -> str:
     for i, row in enumerate(compact.itertuples(False)):
         cells = []
         for column, value in zip(compact.columns, row, strict=True):
-            if column in NAME_COLUMNS:
+            if column in LABEL_COLUMNS:
                 cells.append(f"<td>{html.escape(str(value))}</td>")
                 continue
             text = "" if pd.isna(value) else f"{float(value):.3f}"
@@ -240,9 +277,15 @@ def compact_html(compact: pd.DataFrame, title: str = "Results") -> str:
         f"</title><style>{style}</style></head><body><table><tr>{head}</tr>"
         + "".join(body)
         + "</table><p>QWK: quadratic weighted kappa; MAE: macro-averaged class error (lower "
-        "is better); t/r: translational/rotational RPE head. Bold: best in its column.</p>"
+        f"is better); t/r: translational/rotational RPE head. Bold: {_bold_note(compact)}.</p>"
         "</body></html>\n"
     )
+
+
+def _bold_note(compact: pd.DataFrame) -> str:
+    if set(GROUP_COLUMNS) <= set(compact.columns):
+        return "best in its column within its input and backend"
+    return "best in its column"
 
 
 def _cell(value: object) -> str:
