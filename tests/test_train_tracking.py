@@ -46,3 +46,39 @@ def test_a_training_run_lands_in_mlflow(tmp_path) -> None:
         mlflow.set_tracking_uri(previous)
     example = np.zeros((1, 2, *TEST_SIZE), np.uint8)
     assert logged(torch.from_numpy(example)).shape == (1, 2, 5)
+
+
+def test_a_rerun_after_on_end_failed_past_the_model_logs_it_once(tmp_path, monkeypatch) -> None:
+    """on_end fails once the model is logged: the store refuses the run's end (FINISHED),
+    so the run stays RUNNING and result.json is not written; the rerun resumes from the
+    final checkpoint and ends again. Was: a second model logged into the run."""
+    from mlflow.exceptions import MlflowException
+
+    table = make_table(tmp_path / "data", {"train": 8, "val": 4})
+    study = {"study": {"name": "once", "seed": 0}, "train": tiny_config(table, epochs=1)}
+    store = init_store(sqlite_uri(tmp_path / "mlflow.db"), "once")
+    client = MlflowClient(store.tracking_uri)
+    first = MlflowObserver(store.tracking_uri, store.experiment_id)
+
+    def unreachable(*args, **kwargs):
+        raise MlflowException("the tracking server went away")
+
+    with monkeypatch.context() as gone:  # every client's, the fluent API's end_run too
+        gone.setattr(MlflowClient, "set_terminated", unreachable)
+        with pytest.raises(MlflowException, match="went away"):
+            train(study, tmp_path / "run", observers=[first])
+    assert not (tmp_path / "run" / "result.json").exists()
+    assert client.get_run(first.run_id).info.status == "RUNNING"
+
+    def models() -> list[tuple[str, str]]:
+        query = f"source_run_id = '{first.run_id}'"
+        found = client.search_logged_models([store.experiment_id], query)
+        return [(m.name, str(m.status)) for m in found]
+
+    assert models() == [("model", "READY")]  # logged before the failure
+    again = MlflowObserver(store.tracking_uri, store.experiment_id)
+    train(study, tmp_path / "run", observers=[again], resume=True)
+    assert again.run_id == first.run_id
+    assert client.get_run(first.run_id).info.status == "FINISHED"
+    assert models() == [("model", "READY")]
+    assert (tmp_path / "run" / "result.json").is_file()

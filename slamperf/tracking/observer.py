@@ -235,7 +235,7 @@ class MlflowObserver:
             )
             for split, fig in split_figures(matrices).items():
                 self.client.log_figure(self._run, fig, f"figures/{split}.matrices.png")
-        if self.log_model and model is not None:
+        if self.log_model and model is not None and not self._model_logged():
             self._log_model(model, input_example)
         self.client.set_terminated(self._run, status="FINISHED")
 
@@ -396,6 +396,21 @@ class MlflowObserver:
         with tempfile.TemporaryDirectory() as tmp:
             local = Path(self.client.download_artifacts(self._run, epochs[-1], tmp))
             return json.loads(local.read_text())["matrices"]
+
+    def _model_logged(self) -> bool:
+        """Whether the run holds its finished model already.
+
+        on_end runs again when a rerun resumes an attempt whose on_end failed after logging
+        the model (the store went away before the run's end was recorded, so the run stayed
+        RUNNING and training wrote no result.json), and each ``log_model`` adds one more
+        model to the run. One left unfinished (PENDING, FAILED: the store went away while it
+        uploaded) does not count; the rerun logs a whole one.
+        """
+        from mlflow.entities import LoggedModelStatus
+
+        query = f"source_run_id = '{self._run}' AND name = '{MODEL_NAME}'"
+        found = self.client.search_logged_models([self.experiment_id], query)
+        return any(m.status == LoggedModelStatus.READY for m in found)
 
     def _log_model(self, model: Any, input_example: Any) -> None:
         import mlflow
