@@ -109,7 +109,7 @@ def resize_only(size: tuple[int, int]):
     return run
 
 
-def quant_reports(model: Path, val, calibration: np.ndarray) -> dict[str, dict]:
+def quant_reports(model: Path, val, calibration: tuple[np.ndarray, ...]) -> dict[str, dict]:
     """Each quantised variant against fp32 of the same backend, on the val split."""
     out = {}
     for backend, precision in VARIANTS:
@@ -147,7 +147,7 @@ def noise_floor(model: Path, val, seed: int = 0) -> dict:
 def auto_choice(model: Path, train, val) -> str:
     """The precision ``slamperf export --format onnx --precision auto`` writes for ``model``."""
     net, info = load_trained(model)
-    calibration = quantize.calibration_pairs(train)
+    calibration = quantize.calibration_inputs(train)
     fp32 = build_variant(net, info, ExportFormat.ONNX, ExportPrecision.FP32, None)
     builds = [partial(build_variant, net, info, ExportFormat.ONNX, p, calibration)
               for p in AUTO_ORDER[ExportFormat.ONNX]]  # fmt: skip
@@ -193,7 +193,7 @@ def main() -> None:
         print(f"note: {model} has input size {size}, the default is {default_size()}")
     build_cache(table, ROOT / "cache", PreprocessParams(size))
     train, val = labelled_splits(table, info, ROOT / "cache")
-    calibration = quantize.calibration_pairs(train)
+    calibration = quantize.calibration_inputs(train)
     frames, source = camera_frames()
     figures: dict = {"frames": source, "threads": 1, "rounds": args.rounds, "model": str(model),
                      "table": str(table), "val_frames": len(val),

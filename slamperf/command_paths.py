@@ -292,7 +292,7 @@ COMMAND_PATHS: dict[str, Paths] = {
         bounds={"threads": COUNT},
     ),
     "export": Paths(
-        {"model": _paths, **_TABLE, "cache": _paths},
+        {"model": _paths, **_TABLE, "cache": _paths, "lidar_cache": _paths},
         {"out": "model export"},
         values=_v("format precision"),
         beside={"out": (_sidecar, "export summary JSON")},

@@ -13,8 +13,7 @@ from train_tables import make_table, tiny_config
 
 from slamperf.cache.cache import LidarParams, build_cache
 from slamperf.cache.range_image import RangeImageParams
-from slamperf.errors import ConfigError, DatasetError, InferenceError, TrainingError
-from slamperf.predict.model_io import load_trained
+from slamperf.errors import ConfigError, DatasetError, TrainingError
 from slamperf.train.baselines import scan_features
 from slamperf.train.config import InputKind, parse_train_config
 from slamperf.train.data import LidarDataset, load_splits
@@ -126,14 +125,3 @@ def test_a_lidar_model_needs_scans(tmp_path: Path) -> None:
     table = make_table(tmp_path / "data")  # velodyne paths that do not exist
     with pytest.raises(DatasetError, match=r"row 0, column velodyne: scan .* does not exist"):
         train(_config(table, "lidar"), tmp_path / "run")
-
-
-def test_predict_and_export_refuse_a_lidar_checkpoint_by_name(tmp_path: Path) -> None:
-    """Not yet supported there: one line naming the file and the input, not a state-dict
-    mismatch against a stereo network."""
-    path = tmp_path / "checkpoint.pt"
-    identity = {"arch": "alexnet", "K": 5, "formulation": "classification",
-                "input_size": [64, 192], "input": "lidar", "range_image": [64, 256]}  # fmt: skip
-    torch.save({"identity": identity, "model": {}}, path)
-    with pytest.raises(InferenceError, match=rf"{path}: a model.input 'lidar' model; predict"):
-        load_trained(path)

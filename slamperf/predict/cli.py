@@ -51,6 +51,7 @@ def _export(args: argparse.Namespace) -> int:
         ExportPrecision(args.precision),
         Path(args.table) if args.table else None,
         Path(args.cache) if args.cache else None,
+        Path(args.lidar_cache) if args.lidar_cache else None,
     )
     print(json.dumps(summary, indent=1, sort_keys=True))
     return 0
@@ -58,7 +59,9 @@ def _export(args: argparse.Namespace) -> int:
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
-        "predict", help="stream a sequence's stereo frames through the online predictor"
+        "predict",
+        help="stream a sequence's frames (stereo pairs, velodyne scans or both, as the model "
+        "reads) through the online predictor",
     )
     p.add_argument("--model", required=True, help="training run directory, checkpoint or export")
     p.add_argument("--sequence", required=True, help="KITTI-layout sequence folder")
@@ -92,5 +95,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     e.add_argument(
         "--table", help="label table: val split measures int8 vs fp32, train split calibrates"
     )
-    e.add_argument("--cache", help="preprocessing cache of that table (faster)")
+    e.add_argument("--cache", help="stereo preprocessing cache of that table (faster)")
+    e.add_argument(
+        "--lidar-cache", help="lidar cache of that table (cache build --input lidar; faster)"
+    )
     e.set_defaults(func=_export)

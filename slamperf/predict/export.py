@@ -1,11 +1,14 @@
 """Export a trained model to TorchScript or ONNX, with its identity embedded in the file.
 
-Both formats take ``pair`` (B, 2, H, W) uint8 at the model's input size and return
+Both formats take the model's inputs (:attr:`~slamperf.predict.model_io.ModelInfo.inputs`:
+``pair`` (B, 2, H, W) uint8 at the model's input size for a stereo model, ``range_image``
+(B, 3, rows, cols) float32 for a lidar model, both for ``stereo+lidar``) and return
 ``probabilities`` (B, 2, K) float32, calibrated with the run's temperatures, and ``ood``
 (B,) float32 out-of-distribution scores (see :mod:`slamperf.predict.model_io`). The file carries
 :class:`~slamperf.predict.model_io.ModelInfo` (TorchScript: extra file ``slamperf.json``;
-ONNX: metadata property ``slamperf``), so a predictor loading it knows K and the input size
-without the training run. Agreement with PyTorch is tested to :data:`FP32_TOLERANCE`.
+ONNX: metadata property ``slamperf``), so a predictor loading it knows K, the input kind and
+sizes and a lidar model's projection parameters without the training run. Agreement with
+PyTorch is tested to :data:`FP32_TOLERANCE`.
 """
 
 from __future__ import annotations
@@ -39,40 +42,40 @@ class ExportFormat(enum.StrEnum):
     ONNX = "onnx"
 
 
-def _example(info: ModelInfo) -> torch.Tensor:
-    return torch.zeros(1, 2, *info.input_size, dtype=torch.uint8)
-
-
 def torchscript_module(net: StereoNet, info: ModelInfo) -> torch.jit.ScriptModule:
     """Trace the probability network (its control flow does not depend on the data)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FutureWarning)  # torch.jit is deprecated, still supported
-        return torch.jit.trace(ProbabilityNet(net, info.temperature).eval(), (_example(info),))
+        return torch.jit.trace(ProbabilityNet(net, info.temperature).eval(), info.examples())
 
 
 def onnx_model(net: StereoNet, info: ModelInfo) -> onnx.ModelProto:
     """ONNX graph with a dynamic batch axis and the model identity as metadata.
 
-    Fixed to the input size (the predictor resizes to it): adaptive pooling as matrix
-    products or, where it only enlarges the map, folded into the first fully connected
-    layer; input normalisation folded into conv1 (:mod:`slamperf.predict.fold`).
+    Fixed to the input sizes (the predictor resizes and projects to them): adaptive pooling
+    as matrix products or, where it only enlarges the map, folded into the first fully
+    connected layer; the stereo input's normalisation folded into conv1, a range image's
+    scaling kept in the graph (:mod:`slamperf.predict.fold`).
     """
     size = info.input_size
-    fixed = fold_pool_into_classifier(fixed_size(net, size))
-    wrapped = ProbabilityNet(RawInputNet(fixed, size), info.temperature).eval()
+    range_size = info.projection.size if info.kind.lidar else None
+    fixed = fold_pool_into_classifier(fixed_size(net, size, range_size))
+    inner: StereoNet | RawInputNet = RawInputNet(fixed, size) if info.kind.stereo else fixed
+    wrapped = ProbabilityNet(inner, info.temperature).eval()
+    names = [spec.name for spec in info.inputs]
     buf = io.BytesIO()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the TorchScript-based exporter's deprecation notices
         torch.onnx.export(
             wrapped,
-            (_example(info),),
+            info.examples(),
             # torch types f as a path; its TorchScript exporter (dynamo=False) writes to a
             # file object as well
             buf,  # type: ignore[arg-type]
             dynamo=False,
-            input_names=["pair"],
+            input_names=names,
             output_names=["probabilities", "ood"],
-            dynamic_axes={"pair": {0: "batch"}, "probabilities": {0: "batch"}, "ood": {0: "batch"}},
+            dynamic_axes={name: {0: "batch"} for name in [*names, "probabilities", "ood"]},
             opset_version=ONNX_OPSET,
         )
     model = onnx.load_from_string(buf.getvalue())

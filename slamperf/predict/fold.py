@@ -13,11 +13,13 @@ so conv1 can read the two raw [0, 255] planes directly:
   value ``mean``: the border outputs see a different constant than the interior ones.
 
 The result equals the original network to float rounding (tested), and an int8 graph
-quantises its input, raw uint8 values, without loss.
+quantises its input, raw uint8 values, without loss. A ``stereo+lidar`` model's stereo branch
+is folded the same way; its lidar branch (and a lidar model) keeps the range scaling of
+:func:`slamperf.train.model.lidar_input`, which is not linear (``log1p``), inside the graph.
 
 Adaptive pooling into the first fully connected layer (:func:`fold_pool_into_classifier`):
 AlexNet pools its conv5 map to 6x6 before a 9216 -> 4096 layer. Below 128x416 input that
-map is smaller than 6x6 (64x208: 1x5), so the pooling only copies and averages it up to
+map is smaller than 6x6 (64x208: 1x5; a 64x1024 range image: 1x31), so the pooling only copies and averages it up to
 9216 values; pooling and layer are both linear, so one layer reading the 1280 values of
 the map itself does the same with 7.2x fewer weights: that layer's ~150 MB of fp32 weights,
 most of a frame's time on one CPU thread, shrink to ~21 MB.
@@ -32,7 +34,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from slamperf.predict.model_io import MatrixPool
-from slamperf.train.model import StereoNet
+from slamperf.train.model import FusedNet, StereoNet, lidar_input
 
 
 class RawConv(nn.Module):
@@ -53,7 +55,8 @@ class RawConv(nn.Module):
 
 
 class RawInputNet(nn.Module):
-    """(B, 2, H, W) uint8 -> (B, 2, outputs), the same function as ``net`` at one input size."""
+    """(B, 2, H, W) uint8 [, (B, 3, rows, cols) range image] -> (B, 2, outputs), the same
+    function as ``net`` (a StereoNet or FusedNet) at one input size."""
 
     feature_mean: torch.Tensor  # buffers, copied from ``net``
     feature_scale: torch.Tensor
@@ -62,6 +65,12 @@ class RawInputNet(nn.Module):
         super().__init__()
         self.backbone = copy.deepcopy(net.backbone).eval()
         self.head_t, self.head_r = copy.deepcopy(net.head_t), copy.deepcopy(net.head_r)
+        # a fused model's lidar branch, unchanged
+        self.lidar_backbone: nn.Module | None = None
+        self.log_max = 1.0
+        if isinstance(net, FusedNet):
+            self.lidar_backbone = copy.deepcopy(net.lidar_backbone).eval()
+            self.log_max = net.log_max
         name, conv = next(
             (n, m) for n, m in self.backbone.named_modules() if isinstance(m, nn.Conv2d)
         )
@@ -80,41 +89,60 @@ class RawInputNet(nn.Module):
         self.register_buffer("feature_mean", net.feature_mean.clone())
         self.register_buffer("feature_scale", net.feature_scale.clone())
 
-    def features(self, pair: torch.Tensor) -> torch.Tensor:
-        """(B, 2, H, W) uint8 -> (B, width), as :meth:`StereoNet.features`."""
-        return self.backbone(pair.float())
+    def features(self, pair: torch.Tensor, image: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, 2, H, W) uint8 [, range image] -> (B, width), as :meth:`StereoNet.features`
+        (:meth:`FusedNet.features`)."""
+        stereo = self.backbone(pair.float())
+        if self.lidar_backbone is None:
+            return stereo
+        assert image is not None, "a stereo+lidar model reads a range image too"
+        return torch.cat([stereo, self.lidar_backbone(lidar_input(image, self.log_max))], dim=1)
 
     def heads(self, features: torch.Tensor) -> torch.Tensor:
         return torch.stack([self.head_t(features), self.head_r(features)], dim=1)
 
-    def forward(self, pair: torch.Tensor) -> torch.Tensor:
-        return self.heads(self.features(pair))
+    def forward(self, pair: torch.Tensor, image: torch.Tensor | None = None) -> torch.Tensor:
+        return self.heads(self.features(pair, image))
 
 
 def fold_pool_into_classifier(net: StereoNet) -> StereoNet:
-    """A copy of ``net`` whose classifier's first layer reads the pooling's input directly.
+    """A copy of ``net`` whose classifiers' first layers read the pooling's input directly.
 
     ``net`` must come from :func:`slamperf.predict.model_io.fixed_size` (its adaptive
     pooling a :class:`~slamperf.predict.model_io.MatrixPool`). With pooled ``y = P_h x P_w^T``
     and ``fc(y) = W y + b``: ``W'[o, c, a, b] = sum_ij W[o, c, i, j] P_h[i, a] P_w[j, b]``.
-    Returned unchanged where that would not shrink the layer (the pooling's input is at
+    Each backbone (``net.branches``: a fused model has two) is folded where that shrinks
+    its layer; ``net`` is returned unchanged where none would (the pooling's input is at
     least as large as its output, e.g. AlexNet at 128x416) or the backbone has no
     pooling -> Dropout -> Linear classifier (ResNets pool to 1x1 and stay as they are).
     """
-    backbone = net.backbone
+    folds = {b: _pool_fold(getattr(net, b)) for b in net.branches}
+    if not any(folds.values()):
+        return net
+    out = copy.deepcopy(net).eval()
+    for branch, fold in folds.items():
+        if fold is not None:
+            index, layer = fold
+            backbone = getattr(out, branch)
+            backbone.avgpool = nn.Identity()
+            backbone.set_submodule(f"classifier.{index}", layer)
+    return out
+
+
+def _pool_fold(backbone: nn.Module) -> tuple[int, nn.Linear] | None:
+    """(index in the classifier, the folded first layer) of one backbone, or None."""
     pool = getattr(backbone, "avgpool", None)
     classifier = getattr(backbone, "classifier", None)
     if not isinstance(pool, MatrixPool) or not isinstance(classifier, nn.Sequential):
-        return net
+        return None
     index = next((i for i, m in enumerate(classifier) if not isinstance(m, nn.Dropout)), None)
     fc = classifier[index] if index is not None else None
     (out_h, in_h), (in_w, out_w) = pool.rows.shape, pool.cols.shape
-    if not isinstance(fc, nn.Linear) or in_h * in_w >= out_h * out_w:
-        return net
+    if index is None or not isinstance(fc, nn.Linear) or in_h * in_w >= out_h * out_w:
+        return None
     channels = fc.in_features // (out_h * out_w)
     if channels * out_h * out_w != fc.in_features:
         raise ValueError(f"{fc}: in_features is not channels x {out_h} x {out_w}")
-    out = copy.deepcopy(net).eval()
     with torch.no_grad():
         weight = fc.weight.view(fc.out_features, channels, out_h, out_w)
         folded = torch.einsum("ocij,ia,bj->ocab", weight, pool.rows, pool.cols)
@@ -122,6 +150,4 @@ def fold_pool_into_classifier(net: StereoNet) -> StereoNet:
         layer.weight.copy_(folded.reshape(fc.out_features, -1))
         if fc.bias is not None:
             layer.bias.copy_(fc.bias)
-    out.backbone.avgpool = nn.Identity()
-    out.backbone.set_submodule(f"classifier.{index}", layer)
-    return out
+    return index, layer

@@ -1,14 +1,19 @@
 """Trained models for inference: load a run's checkpoint, wrap it to output probabilities.
 
 A training run directory holds ``checkpoint.pt`` (docs/design.md); its ``identity`` (arch,
-K, formulation, input size) says how to rebuild the network. Inference always works on
-``(B, 2, H, W)`` uint8 stereo pairs already resized to the model's input size and returns
-``(B, 2, K)`` float32 class probabilities (softmax over K of the logits divided by the
+K, formulation, input size, input kind) says how to rebuild the network. Inference works
+on the model's inputs (:attr:`ModelInfo.inputs`, batch first): a stereo model's ``pair``
+``(B, 2, H, W)`` uint8 already resized to its input size, a lidar model's ``range_image``
+``(B, 3, rows, cols)`` float32 as :func:`slamperf.cache.range_image.project` makes it from
+a scan (with the run's own projection parameters, :attr:`ModelInfo.range_image`), a
+``stereo+lidar`` model's both, in that order. It returns ``(B, 2, K)`` float32 class
+probabilities (softmax over K of the logits divided by the
 head's temperature; row 0 translational head, row 1 rotational head) and ``(B,)`` float32
 out-of-distribution scores (the distance of the penultimate features to the training
 split's, :class:`slamperf.train.calibration.FeatureStats`; above
 :attr:`ModelInfo.ood_threshold` a frame is flagged), so every backend and exported file has
-that one signature: input ``pair``, outputs ``probabilities`` and ``ood``. The temperatures (:mod:`slamperf.train.calibration`,
+that one signature: inputs ``pair`` and/or ``range_image``, outputs ``probabilities`` and
+``ood``. The temperatures (:mod:`slamperf.train.calibration`,
 fitted on val after training; 1.0 for a checkpoint without them) travel in
 :class:`ModelInfo`, so an export made from the run applies the same ones and says so in its
 metadata.
@@ -23,27 +28,70 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
 import torch
 from torch import nn
 
-from slamperf.errors import InferenceError
-from slamperf.train.config import Arch, Conv1Init, Formulation, InputKind
-from slamperf.train.model import StereoNet, build_model
+from slamperf.cache.range_image import CHANNELS, RangeImageParams
+from slamperf.errors import InferenceError, SlamperfError
+from slamperf.train.config import Arch, Conv1Init, Formulation, InputKind, ModelConfig
+from slamperf.train.model import StereoNet, build_network
 
 if TYPE_CHECKING:  # fold imports this module (MatrixPool)
     from slamperf.predict.fold import RawInputNet
 
 
 @dataclass(frozen=True)
+class InputSpec:
+    """One input of a model: its name in every exported file, shape of one item, dtype."""
+
+    name: str
+    shape: tuple[int, int, int]
+    dtype: type[np.generic]
+
+    def describe(self) -> str:
+        return f"(B, {', '.join(map(str, self.shape))}) {np.dtype(self.dtype).name}"
+
+
+@dataclass(frozen=True)
 class ModelInfo:
-    """What a consumer of a model must know: its classes and input size."""
+    """What a consumer of a model must know: its classes, its inputs and their sizes."""
 
     arch: str
     K: int
-    input_size: tuple[int, int]  # (height, width)
+    input_size: tuple[int, int]  # (height, width) of the stereo images
     precision: str = "fp32"  # "int8" after quantisation of the linear layers
     temperature: tuple[float, float] = (1.0, 1.0)  # (T_t, T_r) the logits are divided by
     ood_threshold: float | None = None  # flag above it; None: no feature statistics fitted
+    input: str = InputKind.STEREO.value  # an InputKind value: the sensors the model reads
+    # a lidar model's projection (scan -> range image), exactly as in training
+    range_image: RangeImageParams | None = None
+
+    @property
+    def kind(self) -> InputKind:
+        return InputKind(self.input)
+
+    @property
+    def projection(self) -> RangeImageParams:
+        """The range-image parameters of a model that reads scans (a bug to ask otherwise)."""
+        assert self.range_image is not None, f"a {self.input} model has no range image"
+        return self.range_image
+
+    @property
+    def inputs(self) -> tuple[InputSpec, ...]:
+        """The model's positional inputs, in order: ``pair`` (stereo), ``range_image`` (lidar)."""
+        out = []
+        if self.kind.stereo:
+            out.append(InputSpec("pair", (2, *self.input_size), np.uint8))
+        if self.kind.lidar:
+            out.append(InputSpec("range_image", (len(CHANNELS), *self.projection.size), np.float32))
+        return tuple(out)
+
+    def examples(self, batch: int = 1) -> tuple[torch.Tensor, ...]:
+        """Zero inputs of every :attr:`inputs` (tracing, shape inference)."""
+        return tuple(
+            torch.from_numpy(np.zeros((batch, *spec.shape), spec.dtype)) for spec in self.inputs
+        )
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -53,6 +101,8 @@ class ModelInfo:
             "precision": self.precision,
             "temperature": list(self.temperature),
             "ood_threshold": self.ood_threshold,
+            "input": self.input,
+            "range_image": None if self.range_image is None else self.range_image.as_dict(),
         }
 
     @classmethod
@@ -65,14 +115,37 @@ class ModelInfo:
                 raise ValueError("temperatures must be positive")
             threshold = data.get("ood_threshold")
             threshold = None if threshold is None else float(threshold)
-            return cls(
-                str(data["arch"]), int(data["K"]), (height, width), precision, (t, r), threshold
-            )
+            kind = InputKind(data.get("input", InputKind.STEREO.value))
         except (KeyError, TypeError, ValueError) as err:
             raise InferenceError(
                 f"{where}: model metadata {dict(data)!r} lacks arch, K or input_size [H, W] "
-                "(or has a temperature that is not two positive numbers)"
+                "(or has a temperature that is not two positive numbers, or an input that is "
+                f"not one of {[k.value for k in InputKind]})"
             ) from err
+        projection = None
+        if kind.lidar:
+            section = data.get("range_image")
+            if not isinstance(section, Mapping):
+                raise InferenceError(
+                    f"{where}: a {kind.value} model without its range_image parameters "
+                    "(rows, cols, fov_up, fov_down, min_range, max_range)"
+                )
+            try:
+                projection = RangeImageParams.from_config(
+                    {k: v for k, v in section.items() if k != "channels"}
+                )
+            except SlamperfError as err:
+                raise InferenceError(f"{where}: range_image: {err}") from err
+        return cls(
+            str(data["arch"]),
+            int(data["K"]),
+            (height, width),
+            precision,
+            (t, r),
+            threshold,
+            kind.value,
+            projection,
+        )
 
     def to_json(self) -> str:
         return json.dumps(self.as_dict(), sort_keys=True)
@@ -88,25 +161,36 @@ def checkpoint_path(model: str | Path) -> Path:
     return path
 
 
-def load_trained(model: str | Path) -> tuple[StereoNet, ModelInfo]:
-    """Rebuild the network of a run directory / checkpoint in eval mode on the CPU."""
-    path = checkpoint_path(model)
+def _read_checkpoint(path: Path, mmap: bool = False) -> dict[str, Any]:
+    """The checkpoint's payload (``mmap``: tensors mapped, not read: for its identity)."""
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        ckpt = torch.load(path, map_location="cpu", weights_only=False, mmap=mmap)
     except Exception as err:  # torch raises several types for unreadable files
         raise InferenceError(f"{path}: not a readable checkpoint: {err}") from err
     if not isinstance(ckpt, dict) or "identity" not in ckpt or "model" not in ckpt:
         raise InferenceError(f"{path}: not a slamperf training checkpoint (identity, model)")
+    return ckpt
+
+
+def trained_input(model: str | Path) -> InputKind:
+    """The sensors a run directory's / checkpoint's model reads, without building it."""
+    path = checkpoint_path(model)
+    value = _read_checkpoint(path, mmap=True)["identity"].get("input", InputKind.STEREO.value)
+    try:
+        return InputKind(value)
+    except ValueError as err:
+        raise InferenceError(f"{path}: identity input {value!r} is not a model input") from err
+
+
+def load_trained(model: str | Path) -> tuple[StereoNet, ModelInfo]:
+    """Rebuild the network of a run directory / checkpoint in eval mode on the CPU."""
+    path = checkpoint_path(model)
+    ckpt = _read_checkpoint(path)
     identity = ckpt["identity"]
     if identity.get("formulation") != Formulation.CLASSIFICATION.value:
         raise InferenceError(
             f"{path}: formulation {identity.get('formulation')!r}: the predictor needs a "
             "classification model (class probabilities per head)"
-        )
-    if identity.get("input", InputKind.STEREO.value) != InputKind.STEREO.value:
-        raise InferenceError(
-            f"{path}: a model.input {identity['input']!r} model; predict and export take "
-            "stereo models only so far (lidar and stereo+lidar: issue 16)"
         )
     calibration = ckpt.get("calibration") or {}
     temperature = calibration.get("temperature", {"t": 1.0, "r": 1.0})
@@ -116,10 +200,21 @@ def load_trained(model: str | Path) -> tuple[StereoNet, ModelInfo]:
             **identity,
             "temperature": [temperature.get("t"), temperature.get("r")],
             "ood_threshold": ood.get("threshold"),
+            "range_image": _trained_projection(path, ckpt),
         },
         str(path),
     )
-    net = build_model(Arch(info.arch), info.K, Formulation.CLASSIFICATION, Conv1Init.RANDOM, None)
+    config = ModelConfig(
+        Arch(info.arch),
+        Formulation.CLASSIFICATION,
+        pretrained=False,
+        weights=None,
+        conv1_init=Conv1Init.RANDOM,
+        input_size=info.input_size,
+        input=info.kind,
+        range_image=info.range_image,
+    )
+    net = build_network(config, info.K, None)
     try:
         net.load_state_dict(ckpt["model"])
     except RuntimeError as err:
@@ -138,9 +233,33 @@ def load_trained(model: str | Path) -> tuple[StereoNet, ModelInfo]:
     return net.eval(), info
 
 
+def _trained_projection(path: Path, ckpt: Mapping[str, Any]) -> Mapping[str, Any] | None:
+    """The range-image parameters a lidar model was trained with (its resolved config's
+    ``train.model.range_image``), checked against the identity's rows x cols; None for a
+    stereo model."""
+    identity = ckpt["identity"]
+    if not InputKind(identity.get("input", InputKind.STEREO.value)).lidar:
+        return None
+    config = ckpt.get("config") or {}
+    section = ((config.get("train") or {}).get("model") or {}).get("range_image")
+    if not isinstance(section, Mapping):
+        raise InferenceError(
+            f"{path}: a model.input {identity['input']!r} checkpoint without "
+            "config.train.model.range_image: the scans cannot be projected as in training"
+        )
+    size = [section.get("rows"), section.get("cols")]
+    if identity.get("range_image") not in (None, size):
+        raise InferenceError(
+            f"{path}: identity range_image {identity['range_image']} but its config "
+            f"projects to {size} (rows, cols)"
+        )
+    return section
+
+
 class ProbabilityNet(nn.Module):
-    """(B, 2, H, W) uint8 -> ((B, 2, K) float32 calibrated probabilities, (B,) float32
-    out-of-distribution scores); the exported signature. ``net``: a StereoNet or a
+    """The model's inputs (:attr:`ModelInfo.inputs`) -> ((B, 2, K) float32 calibrated
+    probabilities, (B,) float32 out-of-distribution scores); the exported signature.
+    ``net``: a StereoNet (or LidarNet, FusedNet) or a
     :class:`~slamperf.predict.fold.RawInputNet` (``features``, ``heads``, the buffers
     ``feature_mean``/``feature_scale``); ``temperature``: (T_t, T_r), each head's logits
     are divided by its own."""
@@ -155,8 +274,8 @@ class ProbabilityNet(nn.Module):
         self.net = net
         self.register_buffer("temperature", torch.tensor(temperature).view(1, 2, 1))
 
-    def forward(self, pair: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        features = self.net.features(pair)
+    def forward(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        features = self.net.features(*inputs)
         probs = torch.softmax(self.net.heads(features).float() / self.temperature, dim=2)
         z = (features.float() - self.net.feature_mean) / self.net.feature_scale
         return probs, (z * z).mean(dim=1)
@@ -198,9 +317,20 @@ def _output_size(pool: nn.AdaptiveAvgPool2d, in_hw: tuple[int, int]) -> tuple[in
     return (in_hw[0] if height is None else height, in_hw[1] if width is None else width)
 
 
-def fixed_size(net: StereoNet, size: tuple[int, int]) -> StereoNet:
-    """A copy of ``net`` with every AdaptiveAvgPool2d replaced by a :class:`MatrixPool`."""
+def fixed_size(
+    net: StereoNet, size: tuple[int, int], range_size: tuple[int, int] | None = None
+) -> StereoNet:
+    """A copy of ``net`` with every AdaptiveAvgPool2d replaced by a :class:`MatrixPool`, for
+    stereo input ``size`` (H, W) and, for a model that reads scans, range images of
+    ``range_size`` (rows, cols)."""
     out = copy.deepcopy(net).eval()
+    info = ModelInfo(
+        net.arch.value,
+        net.outputs,
+        size,
+        input=net.input_kind.value,
+        range_image=None if range_size is None else _sized(range_size),
+    )
     shapes: dict[str, tuple[int, int]] = {}
     pools = {n: m for n, m in out.named_modules() if isinstance(m, nn.AdaptiveAvgPool2d)}
     hooks = [
@@ -208,7 +338,7 @@ def fixed_size(net: StereoNet, size: tuple[int, int]) -> StereoNet:
         for n, m in pools.items()
     ]
     with torch.no_grad():
-        out(torch.zeros(1, 2, *size, dtype=torch.uint8))
+        out(*info.examples())
     for h in hooks:
         h.remove()
     for name, module in pools.items():
@@ -216,3 +346,8 @@ def fixed_size(net: StereoNet, size: tuple[int, int]) -> StereoNet:
         parent = out.get_submodule(name.rsplit(".", 1)[0]) if "." in name else out
         setattr(parent, name.rsplit(".", 1)[-1], MatrixPool(in_hw, _output_size(module, in_hw)))
     return out
+
+
+def _sized(range_size: tuple[int, int]) -> RangeImageParams:
+    """Projection parameters of ``range_size`` (only the size matters to shapes)."""
+    return RangeImageParams.from_config({"rows": range_size[0], "cols": range_size[1]})

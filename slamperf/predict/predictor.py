@@ -1,4 +1,5 @@
-"""The online predictor: two uint8 camera images in, per-head class probabilities out.
+"""The online predictor: two uint8 camera images (or a lidar scan, or both) in, per-head
+class probabilities out.
 
 ``Predictor.load(model).predict(left, right)`` is what a robot's process embeds: ``left``
 and ``right`` are the raw grey frames of camera 0 and camera 1 ((H, W) uint8, equal
@@ -10,6 +11,12 @@ temperature per head training fitted on val (:mod:`slamperf.train.calibration`).
 flag (:class:`Prediction`): probabilities of a frame unlike the training data mean little,
 however calibrated, and a consumer (``slamperf monitor``) should say so instead of acting on
 them. ``Predictor.temperature`` and ``Predictor.ood_threshold`` say what was fitted.
+
+A lidar model (``train.model.input: lidar``) takes the scan instead: ``predict(scan=points)``
+with ``points`` (N, 4) x, y, z, reflectance as :func:`slamperf.kitti.load_velodyne` reads a
+``.bin``; it is projected to the range image with the run's own parameters by the one
+projection training and the cache use (:func:`slamperf.cache.range_image.project`). A
+``stereo+lidar`` model takes both: ``predict(left, right, scan=points)``.
 
 Backends (:class:`InferenceBackend`): PyTorch eager, TorchScript, ONNX Runtime (CPU, full graph
 optimisation). ``model`` is a training run directory / checkpoint (any backend, exported in
@@ -27,7 +34,7 @@ import enum
 import tempfile
 import warnings
 import zipfile
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -36,12 +43,14 @@ import cv2
 import numpy as np
 import torch
 
+from slamperf.cache.range_image import project
 from slamperf.errors import InferenceError
 from slamperf.predict import export as export_mod
 from slamperf.predict import quantize, release
 from slamperf.predict.export import ExportFormat
-from slamperf.predict.model_io import ModelInfo, ProbabilityNet, load_trained
+from slamperf.predict.model_io import ModelInfo, ProbabilityNet, load_trained, trained_input
 from slamperf.predict.runners import Runner, ort_runner, ort_session, torch_runner
+from slamperf.train.config import InputKind
 
 
 class InferenceBackend(enum.StrEnum):
@@ -66,6 +75,15 @@ def _is_torchscript(path: Path) -> bool:
         return any(n.endswith(f"extra/{export_mod.META_KEY}.json") for n in z.namelist())
 
 
+def model_input(model: str | Path) -> InputKind:
+    """The sensors ``model`` (a run directory, checkpoint or exported file) reads, without
+    loading its network: what a caller must check its sequence for before streaming it."""
+    path = Path(model)
+    if path.is_file() and (path.suffix == ".onnx" or _is_torchscript(path)):
+        return export_mod.read_info(path)[1].kind
+    return trained_input(path)
+
+
 @dataclass(frozen=True)
 class Prediction:
     """One frame: calibrated probabilities (2, K) float32 and its out-of-distribution score.
@@ -82,7 +100,7 @@ class Prediction:
 
 
 class Predictor:
-    """Per-frame stereo-pair classifier; see the module docstring for shapes."""
+    """Per-frame classifier of a stereo pair, a scan or both; see the module docstring."""
 
     def __init__(
         self,
@@ -95,7 +113,8 @@ class Predictor:
         self.info = info
         self.backend = backend
         self.validation = validation  # what export measured (export.read_validation)
-        self._batch = np.empty((1, 2, *info.input_size), np.uint8)
+        # one batch-of-1 buffer per model input (ModelInfo.inputs)
+        self._batch = [np.empty((1, *spec.shape), spec.dtype) for spec in info.inputs]
 
     @property
     def temperature(self) -> tuple[float, float]:
@@ -120,7 +139,7 @@ class Predictor:
         backend: InferenceBackend = InferenceBackend.ONNXRUNTIME,
         precision: Precision | None = None,
         threads: int | None = None,
-        calibration: np.ndarray | None = None,
+        calibration: np.ndarray | Sequence[np.ndarray] | None = None,
         table: Path | None = None,
     ) -> Predictor:
         """Load ``model`` for ``backend``; ``threads`` (eager/TorchScript: process-wide torch
@@ -128,7 +147,9 @@ class Predictor:
         None keeps the defaults.
 
         ``precision``: None = an exported file's own, fp32 for a run; ``calibration``:
-        (N, 2, H, W) uint8 training pairs, needed for ``int8-static`` of a run; ``table``:
+        training frames per model input ((N, 2, H, W) uint8 pairs, (N, 3, rows, cols) range
+        images; :func:`slamperf.predict.quantize.calibration_inputs`), needed for
+        ``int8-static`` of a run; ``table``:
         the label table whose val split ``auto`` measures on (default: the run's own,
         :func:`slamperf.predict.release.run_table`).
         """
@@ -225,12 +246,33 @@ class Predictor:
             )
         return image
 
-    def predict(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
-        """left, right: (H, W) uint8 frames of camera 0 / 1 -> (2, K) float32 probabilities."""
-        return self.score(left, right).probabilities
+    def predict(
+        self,
+        left: np.ndarray | None = None,
+        right: np.ndarray | None = None,
+        *,
+        scan: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """left, right: (H, W) uint8 frames of camera 0 / 1 and/or ``scan`` (N, 4) points, as
+        the model reads (module docstring) -> (2, K) float32 probabilities."""
+        return self.score(left, right, scan=scan).probabilities
 
-    def score(self, left: np.ndarray, right: np.ndarray) -> Prediction:
-        """left, right: (H, W) uint8 frames of camera 0 / 1 -> :class:`Prediction`."""
+    def _sensors(self, left: object, right: object, scan: object) -> None:
+        """Refuse a frame without the sensors the model reads, or with one it does not."""
+        kind = self.info.kind
+        stereo = left is not None or right is not None
+        if kind.stereo and (left is None or right is None):
+            raise InferenceError(
+                f"a {kind} model reads the stereo pair: give both left and right images"
+            )
+        if kind.lidar and scan is None:
+            raise InferenceError(f"a {kind} model reads the lidar scan: give scan=(N, 4) points")
+        if stereo and not kind.stereo:
+            raise InferenceError(f"a {kind} model reads no camera images; give only the scan")
+        if scan is not None and not kind.lidar:
+            raise InferenceError(f"a {kind} model reads no lidar scan; give only the images")
+
+    def _put_pair(self, buffer: np.ndarray, left: object, right: object) -> None:
         left = self._check_image("left", left)
         right = self._check_image("right", right)
         if left.shape != right.shape:
@@ -241,12 +283,25 @@ class Predictor:
         height, width = self.info.input_size
         for i, image in enumerate((left, right)):
             if image.shape == (height, width):
-                self._batch[0, i] = image
+                buffer[0, i] = image
             else:
-                cv2.resize(
-                    image, (width, height), dst=self._batch[0, i], interpolation=cv2.INTER_AREA
-                )
-        probs, ood = self.runner(self._batch)
+                cv2.resize(image, (width, height), dst=buffer[0, i], interpolation=cv2.INTER_AREA)
+
+    def score(
+        self,
+        left: np.ndarray | None = None,
+        right: np.ndarray | None = None,
+        *,
+        scan: np.ndarray | None = None,
+    ) -> Prediction:
+        """One frame (see :meth:`predict`) -> :class:`Prediction`."""
+        self._sensors(left, right, scan)
+        for spec, buffer in zip(self.info.inputs, self._batch, strict=True):
+            if spec.name == "pair":
+                self._put_pair(buffer, left, right)
+            else:
+                buffer[0] = project(np.asarray(scan), self.info.projection, "scan")
+        probs, ood = self.runner(*self._batch)
         return Prediction(probs[0].copy(), float(ood[0]), bool(self.flags(ood)[0]))
 
     def predict_pairs(self, pairs: np.ndarray) -> np.ndarray:
@@ -256,13 +311,34 @@ class Predictor:
     def score_pairs(self, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """pairs: (B, 2, H, W) uint8 at the input size -> probabilities (B, 2, K) float32,
         out-of-distribution scores (B,) float32 (flag them with :meth:`flags`)."""
-        want = (2, *self.info.input_size)
-        if pairs.dtype != np.uint8 or pairs.ndim != 4 or pairs.shape[1:] != want:
+        return self.score_batch(pairs)
+
+    def predict_batch(self, *inputs: np.ndarray) -> np.ndarray:
+        """The model's inputs, batch first (:attr:`ModelInfo.inputs`) -> (B, 2, K) float32."""
+        return self.score_batch(*inputs)[0]
+
+    def score_batch(self, *inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The model's inputs, batch first and at their sizes (stereo pairs resized, range
+        images projected) -> probabilities (B, 2, K) float32, out-of-distribution scores
+        (B,) float32."""
+        specs = self.info.inputs
+        if len(inputs) != len(specs):
+            names = ", ".join(spec.name for spec in specs)
             raise InferenceError(
-                f"pairs: expected (B, {want[0]}, {want[1]}, {want[2]}) uint8 at the model's input "
-                f"size, got {pairs.dtype} {pairs.shape}"
+                f"a {self.info.input} model takes {len(specs)} input(s) ({names}), "
+                f"got {len(inputs)}"
             )
-        return self.runner(np.ascontiguousarray(pairs))
+        for spec, x in zip(specs, inputs, strict=True):
+            if x.dtype != spec.dtype or x.ndim != 4 or x.shape[1:] != spec.shape:
+                raise InferenceError(
+                    f"{spec.name}: expected {spec.describe()} at the model's input size, got "
+                    f"{x.dtype} {x.shape}"
+                )
+            if len(x) != len(inputs[0]):
+                raise InferenceError(
+                    f"{spec.name}: {len(x)} frames but {specs[0].name} has {len(inputs[0])}"
+                )
+        return self.runner(*(np.ascontiguousarray(x) for x in inputs))
 
 
 def expected_class(probs: np.ndarray) -> np.ndarray:

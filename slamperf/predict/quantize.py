@@ -21,7 +21,7 @@ and the change of accuracy, macro-F1 and quadratic kappa).
 from __future__ import annotations
 
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -42,7 +42,7 @@ from torch.utils.data import DataLoader
 
 from slamperf.errors import InferenceError
 from slamperf.predict.runners import Runner
-from slamperf.train.data import PairDataset
+from slamperf.train.data import TrainDataset
 from slamperf.train.metrics import class_metrics
 from slamperf.train.model import StereoNet
 
@@ -91,24 +91,43 @@ def quantize_onnx(model: onnx.ModelProto) -> onnx.ModelProto:
 
 
 class _Frames(CalibrationDataReader):
-    """Feeds calibration pairs one at a time, as the deployed model sees them (batch 1)."""
+    """Feeds calibration frames one at a time, as the deployed model sees them (batch 1):
+    each of the graph's inputs ``names`` from its array in ``inputs``."""
 
-    def __init__(self, pairs: np.ndarray) -> None:
-        self._it = iter(pairs)
+    def __init__(self, names: Sequence[str], inputs: Sequence[np.ndarray]) -> None:
+        self._names = list(names)
+        self._it = zip(*inputs, strict=True)
 
     def get_next(self) -> dict[str, np.ndarray] | None:
-        pair = next(self._it, None)
-        return None if pair is None else {"pair": np.ascontiguousarray(pair[None])}
+        frame = next(self._it, None)
+        if frame is None:
+            return None
+        return {n: np.ascontiguousarray(x[None]) for n, x in zip(self._names, frame, strict=True)}
 
 
-def quantize_onnx_static(model: onnx.ModelProto, calibration: np.ndarray) -> onnx.ModelProto:
-    """QDQ int8 convolutions and backbone linear layers; ``calibration`` (N, 2, H, W) uint8.
+def _inputs(calibration: np.ndarray | Sequence[np.ndarray]) -> tuple[np.ndarray, ...]:
+    """One array per model input (a bare array: a one-input model's)."""
+    return (calibration,) if isinstance(calibration, np.ndarray) else tuple(calibration)
+
+
+def quantize_onnx_static(
+    model: onnx.ModelProto, calibration: np.ndarray | Sequence[np.ndarray]
+) -> onnx.ModelProto:
+    """QDQ int8 convolutions and backbone linear layers; ``calibration``: per model input
+    (in order) N frames, e.g. (N, 2, H, W) uint8 pairs, (N, 3, rows, cols) range images.
 
     The two heads and the softmax stay fp32: quantising them would round the logits and
     the probabilities themselves to 256 levels.
     """
-    if calibration.ndim != 4 or calibration.dtype != np.uint8 or len(calibration) == 0:
-        raise ValueError(f"calibration: expected (N, 2, H, W) uint8, got {calibration.shape}")
+    arrays = _inputs(calibration)
+    names = [i.name for i in model.graph.input]
+    if (
+        len(arrays) != len(names)
+        or any(a.ndim != 4 or len(a) != len(arrays[0]) for a in arrays)
+        or len(arrays[0]) == 0
+    ):
+        shapes = [a.shape for a in arrays]
+        raise ValueError(f"calibration: expected N > 0 frames of each of {names}, got {shapes}")
     heads = _head_nodes(model)
     with tempfile.TemporaryDirectory() as tmp:
         src, pre, dst = (Path(tmp) / f"{n}.onnx" for n in ("fp32", "pre", "int8"))
@@ -119,7 +138,7 @@ def quantize_onnx_static(model: onnx.ModelProto, calibration: np.ndarray) -> onn
         quantize_static(
             str(pre),
             str(dst),
-            _Frames(calibration),
+            _Frames(names, arrays),
             quant_format=QuantFormat.QDQ,
             per_channel=True,
             activation_type=QuantType.QUInt8,
@@ -133,11 +152,20 @@ def quantize_onnx_static(model: onnx.ModelProto, calibration: np.ndarray) -> onn
     return out
 
 
-def calibration_pairs(dataset: PairDataset, count: int = 128) -> np.ndarray:
-    """``count`` evenly spaced pairs of ``dataset`` -> (count, 2, H, W) uint8."""
+def _arrays(inputs: torch.Tensor | Sequence[torch.Tensor]) -> tuple[np.ndarray, ...]:
+    """A Dataset item's or loader batch's input (a tensor, or a fused model's pair and range
+    image) as the runners' positional arrays."""
+    parts = (inputs,) if isinstance(inputs, torch.Tensor) else tuple(inputs)
+    return tuple(part.numpy() for part in parts)
+
+
+def calibration_inputs(dataset: TrainDataset, count: int = 128) -> tuple[np.ndarray, ...]:
+    """``count`` evenly spaced frames of ``dataset``, one array per model input: e.g.
+    ((count, 2, H, W) uint8,) for stereo pairs."""
     n = len(dataset)
     index = np.unique(np.linspace(0, n - 1, min(count, n)).round().astype(int))
-    return np.stack([dataset[int(i)][0].numpy() for i in index])
+    frames = [_arrays(dataset[int(i)][0]) for i in index]
+    return tuple(np.stack(part) for part in zip(*frames, strict=True))
 
 
 def quantize_torch(net: StereoNet) -> StereoNet:
@@ -244,14 +272,14 @@ def compare(truth: np.ndarray, fp32: np.ndarray, int8: np.ndarray, K: int) -> Qu
 
 
 def split_probabilities(
-    runner: Runner, dataset: PairDataset, batch_size: int = 16
+    runner: Runner, dataset: TrainDataset, batch_size: int = 16
 ) -> tuple[np.ndarray, np.ndarray]:
     """Run ``runner`` (:mod:`slamperf.predict.runners`) over ``dataset`` in order.
 
     Returns (truth (N, 2) int64 classes, probabilities (N, 2, K) float32).
     """
     truth, probs = [], []
-    for pairs, classes, _ in DataLoader(dataset, batch_size=batch_size):
-        probs.append(runner(pairs.numpy())[0])
+    for inputs, classes, _ in DataLoader(dataset, batch_size=batch_size):
+        probs.append(runner(*_arrays(inputs))[0])
         truth.append(classes.numpy())
     return np.concatenate(truth), np.concatenate(probs)

@@ -23,16 +23,23 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
 
 from slamperf.atomic import write_text
-from slamperf.cache.dataset import CachedStereoDataset
+from slamperf.cache.dataset import CachedLidarDataset, CachedStereoDataset
 from slamperf.config import read_yaml
 from slamperf.errors import ConfigError, InferenceError
 from slamperf.predict import export as ex
 from slamperf.predict import quantize
 from slamperf.predict.model_io import ModelInfo, checkpoint_path, load_trained
 from slamperf.predict.runners import Runner, ort_runner, ort_session, torch_runner
-from slamperf.train.data import PairDataset, StereoDataset, load_splits
+from slamperf.train.data import (
+    FusedDataset,
+    LidarDataset,
+    StereoDataset,
+    TrainDataset,
+    load_splits,
+)
 from slamperf.train.model import StereoNet
 
 log = logging.getLogger(__name__)
@@ -74,7 +81,7 @@ def build_variant(
     info: ModelInfo,
     fmt: ex.ExportFormat,
     precision: ExportPrecision,
-    calibration: np.ndarray | None,
+    calibration: np.ndarray | tuple[np.ndarray, ...] | None,
 ) -> Variant:
     info = dataclasses.replace(info, precision=precision.value)
     if fmt == ex.ExportFormat.ONNX:
@@ -114,20 +121,43 @@ def run_table(run: Path) -> Path:
 
 
 def labelled_splits(
-    table: Path, info: ModelInfo, cache: Path | None
-) -> tuple[PairDataset, PairDataset]:
-    """The table's train and val splits at the model's input size (from the cache if given)."""
-    splits = load_splits(Path(table), info.K)
-    if cache is not None:
-        return (
-            CachedStereoDataset(splits.train, cache, info.input_size, info.K),
-            CachedStereoDataset(splits.val, cache, info.input_size, info.K),
-        )
-    return StereoDataset(splits.train, info.input_size), StereoDataset(splits.val, info.input_size)
+    table: Path, info: ModelInfo, cache: Path | None, lidar_cache: Path | None = None
+) -> tuple[TrainDataset, TrainDataset]:
+    """The table's train and val splits as the model's inputs (:attr:`ModelInfo.inputs`):
+    stereo pairs at its input size (from ``cache`` if given), range images of its projection
+    (from ``lidar_cache`` if given), or both."""
+    kind = info.kind
+    if cache is not None and not kind.stereo:
+        raise InferenceError(f"--cache {cache}: a {kind} model reads no stereo pairs")
+    if lidar_cache is not None and not kind.lidar:
+        raise InferenceError(f"--lidar-cache {lidar_cache}: a {kind} model reads no scans")
+    splits = load_splits(Path(table), info.K, columns=kind.columns)
+
+    def inputs(frame: pd.DataFrame) -> TrainDataset:
+        stereo = lidar = None
+        if kind.stereo:
+            stereo = (
+                StereoDataset(frame, info.input_size)
+                if cache is None
+                else CachedStereoDataset(frame, cache, info.input_size, info.K)
+            )
+        if kind.lidar:
+            lidar = (
+                LidarDataset(frame, info.projection)
+                if lidar_cache is None
+                else CachedLidarDataset(frame, lidar_cache, info.projection, info.K)
+            )
+        if stereo is not None and lidar is not None:
+            return FusedDataset(stereo, lidar)
+        out = stereo if stereo is not None else lidar
+        assert out is not None  # every kind reads a sensor
+        return out
+
+    return inputs(splits.train), inputs(splits.val)
 
 
 def _measure(
-    truth: np.ndarray, p32: np.ndarray, variant: Variant, val: PairDataset
+    truth: np.ndarray, p32: np.ndarray, variant: Variant, val: TrainDataset
 ) -> quantize.QuantReport:
     _, probs = quantize.split_probabilities(variant.runner, val)
     return quantize.compare(truth, p32, probs, variant.info.K)
@@ -136,7 +166,7 @@ def _measure(
 def choose(
     fp32: Variant,
     candidates: Iterable[Callable[[], Variant]],
-    val: PairDataset,
+    val: TrainDataset,
     rule: quantize.NegligibleRule = quantize.RULE,
 ) -> tuple[Variant, dict[str, dict[str, Any]]]:
     """The first of ``candidates`` (fastest first) whose change on ``val`` passes ``rule``.
@@ -170,11 +200,13 @@ def export_release(
     precision: ExportPrecision = ExportPrecision.FP32,
     table: Path | None = None,
     cache: Path | None = None,
+    lidar_cache: Path | None = None,
 ) -> dict[str, Any]:
     """Export ``model`` (run dir / checkpoint) to ``out``; returns what was written and why.
 
     int8 variants are measured against fp32 on the table's val split when a table is given
-    (``int8-static`` and ``auto`` need one: calibration uses the train split).
+    (``int8-static`` and ``auto`` need one: calibration uses the train split); ``cache`` and
+    ``lidar_cache`` (a model that reads scans) are that table's preprocessing caches.
     """
     net, info = load_trained(model)
     if precision in (ExportPrecision.AUTO, ExportPrecision.INT8_STATIC) and table is None:
@@ -186,8 +218,9 @@ def export_release(
         raise InferenceError("int8-static is an ONNX Runtime variant: use --format onnx")
     train = val = calibration = None
     if table is not None and precision != ExportPrecision.FP32:
-        train, val = labelled_splits(table, info, cache)  # refuse bad input before exporting
-        calibration = quantize.calibration_pairs(train)
+        # refuse bad input before exporting
+        train, val = labelled_splits(table, info, cache, lidar_cache)
+        calibration = quantize.calibration_inputs(train)
     fp32 = build_variant(net, info, fmt, ExportPrecision.FP32, None)
     candidates = AUTO_ORDER[fmt] if precision == ExportPrecision.AUTO else (precision,)
     chosen: Variant = fp32
@@ -209,7 +242,7 @@ def export_release(
         "source": str(model),
         "table": None if table is None else str(table),
         "quantization": reports,
-        "calibration_frames": 0 if calibration is None else len(calibration),
+        "calibration_frames": 0 if calibration is None else len(calibration[0]),
     }
     if fmt == ex.ExportFormat.ONNX:
         ex.write_onnx(chosen.artefact, chosen.info, out, summary)

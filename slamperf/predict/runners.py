@@ -1,5 +1,7 @@
-"""Runners: one callable per backend, ``(B, 2, H, W) uint8 -> (probabilities (B, 2, K),
-out-of-distribution scores (B,))``, both float32 (:mod:`slamperf.predict.model_io`).
+"""Runners: one callable per backend, ``*inputs -> (probabilities (B, 2, K),
+out-of-distribution scores (B,))``, both float32; the inputs are the model's
+(:attr:`slamperf.predict.model_io.ModelInfo.inputs`, in order: a stereo model's
+``(B, 2, H, W)`` uint8 pairs, a lidar model's ``(B, 3, rows, cols)`` float32 range images).
 
 Shared by the predictor (which adds resizing and checks) and by export's validation of
 quantised variants, so both measure exactly the code that serves a robot.
@@ -16,13 +18,13 @@ import onnxruntime as ort
 import torch
 
 Outputs = tuple[np.ndarray, np.ndarray]  # probabilities (B, 2, K), ood scores (B,)
-Runner = Callable[[np.ndarray], Outputs]  # (B, 2, H, W) uint8 -> Outputs
+Runner = Callable[..., Outputs]  # (*inputs: np.ndarray) -> Outputs
 
 
 def torch_runner(module: torch.nn.Module) -> Runner:
-    def run(pairs: np.ndarray) -> Outputs:
+    def run(*inputs: np.ndarray) -> Outputs:
         with torch.inference_mode():
-            probs, ood = module(torch.from_numpy(pairs))
+            probs, ood = module(*(torch.from_numpy(x) for x in inputs))
             return probs.numpy(), ood.numpy()
 
     return run
@@ -40,8 +42,10 @@ def ort_session(model: onnx.ModelProto | Path, threads: int | None) -> ort.Infer
 
 
 def ort_runner(session: ort.InferenceSession) -> Runner:
-    def run(pairs: np.ndarray) -> Outputs:
-        probs, ood = session.run(["probabilities", "ood"], {"pair": pairs})
+    names = [i.name for i in session.get_inputs()]
+
+    def run(*inputs: np.ndarray) -> Outputs:
+        probs, ood = session.run(["probabilities", "ood"], dict(zip(names, inputs, strict=True)))
         return probs, ood
 
     return run

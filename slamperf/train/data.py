@@ -19,7 +19,7 @@ import pandas as pd
 import torch
 from torch.utils.data import Dataset
 
-from slamperf.cache.dataset import CachedDataset, CachedStereoDataset
+from slamperf.cache.dataset import CachedDataset
 from slamperf.cache.range_image import RangeImageParams, project_scan
 from slamperf.errors import DatasetError
 from slamperf.label.table import read_rows, read_sidecar, require_sensor
@@ -227,9 +227,7 @@ class FusedDataset(Dataset):
         return (pair, self.lidar[index][0]), classes, errors
 
 
-#: A Dataset of stereo pairs (item: pair, classes, errors), decoded from the PNGs or read
-#: from the preprocessing cache. Both have a length, which torch's Dataset type does not
-#: promise.
-PairDataset = StereoDataset | CachedStereoDataset
-#: A Dataset that training builds for ``train.model.input`` (item: input, classes, errors).
+#: A Dataset that training builds for ``train.model.input`` (item: input, classes, errors),
+#: decoded from the sources or read from the preprocessing caches. Each has a length, which
+#: torch's Dataset type does not promise.
 TrainDataset = StereoDataset | LidarDataset | FusedDataset | CachedDataset

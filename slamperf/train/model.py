@@ -248,7 +248,7 @@ def _stereo_input(pair: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> 
     return (x - mean) / std
 
 
-def _lidar_input(image: torch.Tensor, log_max: float) -> torch.Tensor:
+def lidar_input(image: torch.Tensor, log_max: float) -> torch.Tensor:
     """(B, 3, rows, cols) range (m), reflectance, valid -> each channel in [0, 1], and 0 in
     every channel where no point landed (an empty pixel adds nothing to a convolution)."""
     image = image.float()
@@ -326,7 +326,7 @@ class LidarNet(StereoNet):
 
     def features(self, image: torch.Tensor) -> torch.Tensor:
         """image: (B, 3, rows, cols) range image -> (B, width) penultimate features."""
-        return self.backbone(_lidar_input(image, self.log_max))
+        return self.backbone(lidar_input(image, self.log_max))
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         """image: (B, 3, rows, cols) range image -> (B, 2, outputs)."""
@@ -356,7 +356,7 @@ class FusedNet(StereoNet):
         """pair (B, 2, H, W) grey, image (B, 3, rows, cols) -> (B, 2 * width): both branches'
         penultimate features, stereo first."""
         stereo = self.backbone(_stereo_input(pair, self.mean, self.std))
-        lidar = self.lidar_backbone(_lidar_input(image, self.log_max))
+        lidar = self.lidar_backbone(lidar_input(image, self.log_max))
         return torch.cat([stereo, lidar], dim=1)
 
     def forward(self, pair: torch.Tensor, image: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
