@@ -179,8 +179,9 @@ def slam_side(
 def predictor_side(
     conn: Connection, model: str, precision: str, table: str | None, seq_dir: str, log: str
 ) -> None:
-    """Process target: the predictor on one thread, answering each frame the parent sends;
-    what the libraries print goes to ``log``."""
+    """Process target: the predictor on one thread, answering each frame the parent sends
+    (read from the sensors the model reads: images, scans or both); what the libraries
+    print goes to ``log``."""
     _to_log(Path(log))
     try:
         from slamperf.predict.predictor import InferenceBackend, Precision, Predictor
@@ -192,13 +193,14 @@ def predictor_side(
             threads=1,
             table=Path(table) if table else None,
         )
+        from slamperf.predict.stream import frame_inputs
+
         seq = kitti.open_sequence(Path(seq_dir))
         conn.send(("ready", {**predictor.info.as_dict(), "validation": predictor.validation}))
         while (i := conn.recv()) is not None:
-            left = kitti.load_image(seq.image_0[int(i)])
-            right = kitti.load_image(seq.image_1[int(i)])
+            inputs = frame_inputs(seq, int(i), predictor.info.kind)
             start = time.perf_counter()
-            scored = predictor.score(left, right)
+            scored = predictor.score(**inputs)
             took = (time.perf_counter() - start) * 1e3
             ood = (scored.ood, scored.out_of_distribution)
             conn.send(("pred", int(i), scored.probabilities, ood, took))

@@ -48,8 +48,10 @@ from slamperf.monitor.score import (
 )
 from slamperf.monitor.stream import HEADS, STREAM, StreamWriter, read_stream
 from slamperf.monitor.truth import Truth, read_truth
+from slamperf.predict.model_io import ModelInfo
 from slamperf.slam.backends import make_backend
 from slamperf.slam.contract import read_status
+from slamperf.train.config import InputKind
 from slamperf.workers import sigint_to_parent_only
 
 log = logging.getLogger(__name__)
@@ -157,11 +159,17 @@ class _Replay:
     slam_outstanding: int = 0
 
 
-def _check_input(seq: kitti.KittiSequence, backend: str, truth: Truth | None) -> tuple[int, int]:
-    """Refuse a sequence the predictor or the backend cannot use; returns the image size."""
+def _check_input(seq: kitti.KittiSequence, kind: InputKind, truth: Truth | None) -> None:
+    """Refuse a sequence without the sensors the predictor (a ``kind`` model) reads, or
+    whose camera is not the one it was trained on."""
+    if kind.lidar and not seq.velodyne:
+        raise MonitorError(f"{seq.path}: no velodyne scans; the predictor is a {kind} model")
+    if not kind.stereo:
+        return  # a range image has no scale to mismatch: its projection comes with the model
     if not seq.image_0 or not seq.image_1:
         raise MonitorError(
-            f"{seq.path}: no image_0/image_1 frames; the predictor is a stereo-camera model"
+            f"{seq.path}: no image_0/image_1 frames; the predictor is a {kind} model that "
+            "reads stereo-camera pairs"
         )
     size = check_stereo_frames(seq)
     if truth is not None and truth.image_size is not None and truth.image_size != size:
@@ -170,7 +178,6 @@ def _check_input(seq: kitti.KittiSequence, backend: str, truth: Truth | None) ->
             f"{seq.image_0[0]}: {w}x{h} pixels, but the model was trained on {tw}x{th} images "
             f"({truth.table}); it would see the scene at another scale"
         )
-    return size
 
 
 def _check_aspect(seq: kitti.KittiSequence, input_size: tuple[int, ...]) -> None:
@@ -239,7 +246,10 @@ def run_monitor(
     seq = kitti.open_sequence(Path(sequence))
     table = table or _run_table(model)
     truth = read_truth(table, seq.sequence_id) if table is not None else None
-    _check_input(seq, backend, truth)
+    from slamperf.predict.predictor import model_input
+
+    kind = model_input(model)
+    _check_input(seq, kind, truth)
     options = dict(options or {})
     make_backend(backend, options).check(seq)
     if out.exists():
@@ -263,7 +273,7 @@ def run_monitor(
         if truth is not None and truth.K != K:
             raise MonitorError(f"{model}: K={K} classes but {truth.table} has K={truth.K}")
         rule = rule.resolved(K)
-        if truth is None or truth.image_size is None:
+        if kind.stereo and (truth is None or truth.image_size is None):
             _check_aspect(seq, tuple(info["input_size"]))
         writer = StreamWriter(out / STREAM, K)
         try:
@@ -508,9 +518,9 @@ def _score(
         )
     }
     baselines = baseline_probabilities(truth.train_counts[rule.head], len(table), seed)
-    input_size = tuple(record["model_info"]["input_size"])
+    info = ModelInfo.from_mapping(record["model_info"], record["model"])
     try:
-        features = _features(seq, truth, rule, frames, input_size, seed)
+        features = _features(seq, truth, rule, frames, info, seed)
         baselines["features"] = lambda: features
     except DatasetError as err:  # e.g. the training images moved: nothing to fit it on
         _note(record, f"no features baseline: {err}")
@@ -533,19 +543,27 @@ def _score(
 
 
 class _Frames:
-    """The stream's stereo pairs at the model's input size (a ``PairSource``)."""
+    """The stream's frames as the model reads them (a ``PairSource``): stereo pairs at its
+    input size, range images of its projection, or both (a fused model's item)."""
 
-    def __init__(self, seq: kitti.KittiSequence, frames: np.ndarray, size: tuple[int, int]):
-        self.seq, self.frames, self.size = seq, frames, size
+    def __init__(self, seq: kitti.KittiSequence, frames: np.ndarray, info: ModelInfo) -> None:
+        self.seq, self.frames, self.info = seq, frames, info
 
     def __len__(self) -> int:
         return len(self.frames)
 
-    def __getitem__(self, index: int) -> tuple[np.ndarray]:
+    def __getitem__(self, index: int) -> tuple[Any]:
+        from slamperf.cache.range_image import project_scan
         from slamperf.train.data import load_pair
 
         f = int(self.frames[index])
-        return (load_pair(str(self.seq.image_0[f]), str(self.seq.image_1[f]), self.size),)
+        parts: list[np.ndarray] = []
+        if self.info.kind.stereo:
+            left, right = str(self.seq.image_0[f]), str(self.seq.image_1[f])
+            parts.append(load_pair(left, right, self.info.input_size))
+        if self.info.kind.lidar:
+            parts.append(project_scan(self.seq.velodyne[f], self.info.projection))
+        return (parts[0] if len(parts) == 1 else tuple(parts),)
 
 
 def _features(
@@ -553,18 +571,25 @@ def _features(
     truth: Truth,
     rule: AlarmRule,
     frames: np.ndarray,
-    input_size: tuple[int, ...],
+    info: ModelInfo,
     seed: int,
 ) -> np.ndarray:
     """The features baseline's (n, K) probabilities per stream row: fitted on the training
-    split's pairs, applied to the frames, both at the model's input size as in training."""
-    from slamperf.train.data import StereoDataset, load_splits
+    split's inputs, applied to the frames, both as the model reads them in training (pairs
+    at its input size, range images of its projection)."""
+    from slamperf.predict.release import input_dataset
+    from slamperf.train.data import load_splits
 
-    train = load_splits(truth.table, truth.K, truth.fold).train
-    size = (int(input_size[0]), int(input_size[1]))
+    train = load_splits(truth.table, truth.K, truth.fold, columns=info.kind.columns).train
     train_y = train[f"class_{HEADS[rule.head]}"].to_numpy(np.int64)
     return features_probabilities(
-        StereoDataset(train, size), train_y, _Frames(seq, frames, size), truth.K, seed
+        input_dataset(train, info),
+        train_y,
+        _Frames(seq, frames, info),
+        truth.K,
+        seed,
+        info.kind,
+        info.range_image,
     )
 
 
@@ -584,8 +609,11 @@ def _score_ood(
     answered = table["kept_up"].to_numpy() == 1
     if threshold is None or not answered.any():
         return scored  # a model without feature statistics flags nothing
+    # ood_metrics finds the sequence folder (its conditions.csv) as the parent of the rows'
+    # sensor folder: a lidar-only sequence's scans lie in the same layout
+    sensor = seq.image_0 or seq.velodyne
     rows = pd.DataFrame(
-        {"frame": frames[answered], "image_0": [str(seq.image_0[f]) for f in frames[answered]]}
+        {"frame": frames[answered], "image_0": [str(sensor[f]) for f in frames[answered]]}
     )
     metrics = ood_metrics(rows, table["ood"].to_numpy(np.float64)[answered], float(threshold))
     return {**scored, **{k: v for k, v in metrics.items() if k != "flagged"}}

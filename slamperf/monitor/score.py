@@ -36,14 +36,16 @@ from typing import Any
 import numpy as np
 from scipy.stats import spearmanr
 
+from slamperf.cache.range_image import RangeImageParams
 from slamperf.label.plots import spans
 from slamperf.train.baselines import (
     PairSource,
     features_baseline,
+    input_features,
     majority_baseline,
-    pair_features,
     prior_baseline,
 )
+from slamperf.train.config import InputKind
 
 
 def alarm_probability(probs: np.ndarray, alarm_class: int) -> np.ndarray:
@@ -199,10 +201,17 @@ def score_ood(
 
 
 def features_probabilities(
-    train_pairs: PairSource, train_y: np.ndarray, pairs: PairSource, K: int, seed: int
+    train_pairs: PairSource,
+    train_y: np.ndarray,
+    pairs: PairSource,
+    K: int,
+    seed: int,
+    kind: InputKind = InputKind.STEREO,
+    projection: RangeImageParams | None = None,
 ) -> np.ndarray:
     """The ``features`` baseline on the stream: fitted on ``train_pairs`` (the training
-    split's pairs at the model's input size) with classes ``train_y`` (N,), applied to
-    ``pairs`` (one per stream row, the same size) -> (n, K) probabilities."""
-    predict = features_baseline(pair_features(train_pairs), train_y, K, seed)
-    return predict(len(pairs), pair_features(pairs))
+    split's inputs of a ``kind`` model: pairs at its input size, range images of its
+    ``projection``, or both) with classes ``train_y`` (N,), applied to ``pairs`` (one per
+    stream row, the same inputs) -> (n, K) probabilities."""
+    predict = features_baseline(input_features(train_pairs, kind, projection), train_y, K, seed)
+    return predict(len(pairs), input_features(pairs, kind, projection))

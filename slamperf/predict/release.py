@@ -120,40 +120,50 @@ def run_table(run: Path) -> Path:
     return table
 
 
+def input_dataset(
+    frame: pd.DataFrame,
+    info: ModelInfo,
+    cache: Path | None = None,
+    lidar_cache: Path | None = None,
+) -> TrainDataset:
+    """Label-table rows as the model's inputs (:attr:`ModelInfo.inputs`): stereo pairs at
+    its input size (from ``cache`` if given), range images of its projection (from
+    ``lidar_cache`` if given), or both."""
+    kind = info.kind
+    stereo = lidar = None
+    if kind.stereo:
+        stereo = (
+            StereoDataset(frame, info.input_size)
+            if cache is None
+            else CachedStereoDataset(frame, cache, info.input_size, info.K)
+        )
+    if kind.lidar:
+        lidar = (
+            LidarDataset(frame, info.projection)
+            if lidar_cache is None
+            else CachedLidarDataset(frame, lidar_cache, info.projection, info.K)
+        )
+    if stereo is not None and lidar is not None:
+        return FusedDataset(stereo, lidar)
+    out = stereo if stereo is not None else lidar
+    assert out is not None  # every kind reads a sensor
+    return out
+
+
 def labelled_splits(
     table: Path, info: ModelInfo, cache: Path | None, lidar_cache: Path | None = None
 ) -> tuple[TrainDataset, TrainDataset]:
-    """The table's train and val splits as the model's inputs (:attr:`ModelInfo.inputs`):
-    stereo pairs at its input size (from ``cache`` if given), range images of its projection
-    (from ``lidar_cache`` if given), or both."""
+    """The table's train and val splits as the model's inputs (:func:`input_dataset`)."""
     kind = info.kind
     if cache is not None and not kind.stereo:
         raise InferenceError(f"--cache {cache}: a {kind} model reads no stereo pairs")
     if lidar_cache is not None and not kind.lidar:
         raise InferenceError(f"--lidar-cache {lidar_cache}: a {kind} model reads no scans")
     splits = load_splits(Path(table), info.K, columns=kind.columns)
-
-    def inputs(frame: pd.DataFrame) -> TrainDataset:
-        stereo = lidar = None
-        if kind.stereo:
-            stereo = (
-                StereoDataset(frame, info.input_size)
-                if cache is None
-                else CachedStereoDataset(frame, cache, info.input_size, info.K)
-            )
-        if kind.lidar:
-            lidar = (
-                LidarDataset(frame, info.projection)
-                if lidar_cache is None
-                else CachedLidarDataset(frame, lidar_cache, info.projection, info.K)
-            )
-        if stereo is not None and lidar is not None:
-            return FusedDataset(stereo, lidar)
-        out = stereo if stereo is not None else lidar
-        assert out is not None  # every kind reads a sensor
-        return out
-
-    return inputs(splits.train), inputs(splits.val)
+    return (
+        input_dataset(splits.train, info, cache, lidar_cache),
+        input_dataset(splits.val, info, cache, lidar_cache),
+    )
 
 
 def _measure(
