@@ -29,6 +29,12 @@ For each stage, the cost at three sizes and the fitted exponent b of cost = a * 
   through ``search_runs`` as before (``*_before_s``, same process). Metrics go
   in batches of 1,000 (the observer logs one batch per epoch; the store's content is the
   same).
+- ``merge``: ``slamperf mlflow merge`` of per-task SQLite stores as an array of a grid
+  leaves them (``--merge-sizes``, default 18 / 100 / 300: one store and artifact folder per
+  task, one run each with all 30 epochs of the project's metrics, its params and tags, a
+  parent link to the launch's run in the target) into a copy of the target; also as before
+  its one-query-per-run metric read (``*_before_s``: ``get_metric_history`` per metric),
+  in the same process.
 - ``table``: the results table's own work (compact table, markdown, HTML) on synthetic full
   tables of 300 / 1,000 / 3,000 runs, no store.
 - ``labels``: RPE + classes + split per frame on a quarter, half and all of KITTI 00-10.
@@ -370,55 +376,70 @@ def _paper_points() -> tuple:
     return tuple(expand_grid(grid_spec(config), config))
 
 
-def _fill_store(uri: str, experiment: str, replicates: int, tmp: Path) -> dict[str, float]:
-    """Log 18 x ``replicates`` FINISHED runs as the grid-point training leaves them."""
-    from mlflow import MlflowClient
+def _final_matrices() -> dict[str, Any]:
+    """``matrices/final.json`` as the observer logs it at the end of a run."""
+    eye = (np.full((K, K), 0.1) + np.eye(K) * 0.5).tolist()
+    return {"epoch": EPOCHS - 1, "matrices": {f"{s}.{h}.{m}": eye for s in SPLITS
+                                              for h in HEADS
+                                              for m in ("confusion", "aggregated_probs")}}  # fmt: skip
+
+
+def _log_run(
+    client, exp_id: str, point, rep: int, epochs: range | list[int], rng, tmp: Path,
+    extra_tags: dict[str, str] | None = None,
+) -> str:  # fmt: skip
+    """One FINISHED run of grid point ``point`` as its training leaves it: tags, params of
+    the resolved config, the project's metrics at ``epochs``, the final matrices."""
     from mlflow.entities import Metric, Param, RunTag
 
     from slamperf.grid.manifest import ManifestRow
     from slamperf.tracking.observer import FINAL_MATRICES
     from slamperf.tracking.params import config_params
     from slamperf.tracking.runs import KIND_TAG, RunKind
-    from slamperf.tracking.store import init_store
     from slamperf.train.task import run_tags
+
+    row = ManifestRow(point.index, point.id, point.hypothesis, tmp / "c.yaml", tmp, {},
+                      dict(point.tags))  # fmt: skip
+    tags = {**run_tags(row, point.config), KIND_TAG: RunKind.CONFIG.value,
+            "slamperf.replicate": str(rep), **(extra_tags or {})}  # fmt: skip
+    run = client.create_run(exp_id, tags=tags, run_name=f"{point.hypothesis}-{point.index}-{rep}")
+    run_id = run.info.run_id
+    params = [Param(k, v) for k, v in config_params(point.config).items()]
+    for i in range(0, len(params), 100):
+        client.log_batch(run_id, params=params[i : i + 100])
+    now = int(time.time() * 1000)
+    values = rng.uniform(0, 1, (EPOCHS, len(SPLITS) * len(HEADS) * len(METRICS) + 2))
+    names = [f"{s}.{h}.{m}" for s in SPLITS for h in HEADS for m in METRICS]
+    names += [f"{s}.loss" for s in SPLITS]
+    metrics = [Metric(n, float(v), now, epoch)
+               for epoch in epochs
+               for n, v in zip(names, values[epoch], strict=True)]  # fmt: skip
+    for i in range(0, len(metrics), 1000):
+        client.log_batch(run_id, metrics=metrics[i : i + 1000])
+    client.log_text(run_id, json.dumps(_final_matrices()), FINAL_MATRICES)
+    client.log_batch(run_id, tags=[RunTag("slamperf.done", "1")])
+    client.set_terminated(run_id, "FINISHED")
+    return run_id
+
+
+def _fill_store(uri: str, experiment: str, replicates: int, tmp: Path) -> dict[str, float]:
+    """Log 18 x ``replicates`` FINISHED runs as the grid-point training leaves them."""
+    from mlflow import MlflowClient
+
+    from slamperf.tracking.store import init_store
 
     info = init_store(uri, experiment, tmp / "artifacts")
     client = MlflowClient(tracking_uri=info.tracking_uri)
     rng = np.random.default_rng(0)
-    eye = (np.full((K, K), 0.1) + np.eye(K) * 0.5).tolist()
-    final = {"epoch": EPOCHS - 1, "matrices": {f"{s}.{h}.{m}": eye for s in SPLITS
-                                               for h in HEADS
-                                               for m in ("confusion", "aggregated_probs")}}  # fmt: skip
     spent = [0.0, 0.0]  # replicate 0 (30 epochs), the others (last epoch)
     for rep in range(replicates):
         start = time.perf_counter()
         for point in _paper_points():
-            row = ManifestRow(point.index, point.id, point.hypothesis, tmp / "c.yaml", tmp,
-                              {}, dict(point.tags))  # fmt: skip
-            tags = {**run_tags(row, point.config), KIND_TAG: RunKind.CONFIG.value,
-                    "slamperf.replicate": str(rep)}  # fmt: skip
-            run = client.create_run(info.experiment_id, tags=tags,
-                                    run_name=f"{point.hypothesis}-{point.index}-{rep}")  # fmt: skip
-            run_id = run.info.run_id
-            params = [Param(k, v) for k, v in config_params(point.config).items()]
-            for i in range(0, len(params), 100):
-                client.log_batch(run_id, params=params[i : i + 100])
-            now = int(time.time() * 1000)
-            values = rng.uniform(0, 1, (EPOCHS, len(SPLITS) * len(HEADS) * len(METRICS) + 2))
-            metrics = []
             # every epoch for the runs the figures draw, the last one for the rest: the
             # results table reads latest values only (and a full history costs ~1.7 s/run
             # to write here, which would make a 1,000-run store a half-hour job)
-            for epoch in range(EPOCHS) if rep == 0 else [EPOCHS - 1]:
-                names = [f"{s}.{h}.{m}" for s in SPLITS for h in HEADS for m in METRICS]
-                names += [f"{s}.loss" for s in SPLITS]
-                metrics += [Metric(n, float(v), now, epoch)
-                            for n, v in zip(names, values[epoch], strict=True)]  # fmt: skip
-            for i in range(0, len(metrics), 1000):
-                client.log_batch(run_id, metrics=metrics[i : i + 1000])
-            client.log_text(run_id, json.dumps(final), FINAL_MATRICES)
-            client.log_batch(run_id, tags=[RunTag("slamperf.done", "1")])
-            client.set_terminated(run_id, "FINISHED")
+            epochs = range(EPOCHS) if rep == 0 else [EPOCHS - 1]
+            _log_run(client, info.experiment_id, point, rep, epochs, rng, tmp)
         spent[rep > 0] += time.perf_counter() - start
     light = 18 * (replicates - 1)
     return {
@@ -565,6 +586,95 @@ def bench_mlflow(tmp: Path, replicates: tuple[int, ...], backends: tuple[str, ..
     return result
 
 
+# ---------------------------------------------------------------- merge
+
+
+def _task_stores(tmp: Path, count: int) -> tuple[list[str], Path, dict[str, float]]:
+    """``count`` per-task SQLite stores as an array of a grid leaves them, and the target.
+
+    The target: a store with the launch's parent run (``slamperf mlflow launch`` made it
+    there). Each task: its own store file and artifact folder, one FINISHED run of a grid
+    point (points of the paper grid, then replicates) with all 30 epochs of the project's
+    metrics, its params and tags, the parent link to the launch and the final matrices.
+    Each store is a copy of one migrated empty store (as the tests do), so the build does
+    not run MLflow's migrations ``count`` times.
+    """
+    import shutil
+
+    from mlflow import MlflowClient
+
+    from slamperf.tracking.runs import PARENT_TAG, start_launch_run
+    from slamperf.tracking.store import init_store, migrate, sqlite_uri
+
+    template = tmp / "template.db"
+    migrate(sqlite_uri(template))
+    target = tmp / "target.db"
+    shutil.copyfile(template, target)
+    info = init_store(sqlite_uri(target), "scale", tmp / "target-artifacts")
+    parent = start_launch_run(info.tracking_uri, info.experiment_id, {"grid": "scale"}).run_id
+    rng = np.random.default_rng(2)
+    points = _paper_points()
+    sources = []
+    start = time.perf_counter()
+    for i in range(count):
+        folder = tmp / "tasks" / f"{i:04d}"
+        folder.mkdir(parents=True)
+        shutil.copyfile(template, folder / "mlflow.db")
+        task = init_store(sqlite_uri(folder / "mlflow.db"), "scale")
+        client = MlflowClient(tracking_uri=task.tracking_uri)
+        _log_run(client, task.experiment_id, points[i % len(points)], i // len(points),
+                 range(EPOCHS), rng, folder, {PARENT_TAG: parent})  # fmt: skip
+        sources.append(str(folder / "mlflow.db"))
+    build = time.perf_counter() - start
+    return sources, target, {"build_s": round(build, 2),
+                             "build_per_store_ms": round(1000 * build / count, 1)}  # fmt: skip
+
+
+@contextlib.contextmanager
+def _metric_by_metric() -> Iterator[None]:
+    """The merge as before 19 Dec (late evening): each run's histories read by
+    ``get_metric_history``, one query per metric (as on a source that is not a database)."""
+    from slamperf.tracking import merge
+
+    saved = merge._database_engine
+    merge._database_engine = lambda _uri: None
+    try:
+        yield
+    finally:
+        merge._database_engine = saved
+
+
+def bench_merge(tmp: Path, sizes: tuple[int, ...]) -> dict[str, Any]:
+    """``slamperf mlflow merge`` of the first n per-task stores into a copy of the target."""
+    import shutil
+
+    from slamperf.tracking.merge import merge
+
+    sources, target, build = _task_stores(tmp / "merge", max(sizes))
+    print(f"merge: stores built {build}", flush=True)
+    runs = []
+    for n in sizes:
+        out: dict[str, Any] = {"runs": n}
+        for when, patch in (("_before", _metric_by_metric), ("", contextlib.nullcontext)):
+            into = target.with_name(f"into-{n}{when}.db")
+            shutil.copyfile(target, into)
+            start = time.perf_counter()
+            with patch():
+                report = merge(sources[:n], str(into))
+            spent = time.perf_counter() - start
+            if report.copied != n:
+                raise SystemExit(f"merge of {n} stores copied {report.copied} runs")
+            out[f"merge{when}_s"] = round(spent, 2)
+            out[f"merge{when}_per_run_ms"] = round(1000 * spent / n, 1)
+            into.unlink()  # the VM's disk is small: 300 runs' copies are ~0.5 GB
+        runs.append(out)
+        print(f"merge {out}", flush=True)
+    n = [r["runs"] for r in runs]
+    keys = [k for k in runs[0] if k.endswith("_s")]
+    return {"stores": build, "runs": runs,
+            **{f"exponent_{k}": exponent(n, [r[k] for r in runs]) for k in keys}}  # fmt: skip
+
+
 # ---------------------------------------------------------------- labels
 
 
@@ -596,6 +706,7 @@ def main() -> None:
     parser.add_argument("--max-array-size", type=int, help="instead of the cluster's")
     parser.add_argument("--replicates", default="2,17,56", help="x 18 runs per store")
     parser.add_argument("--stores", default="sqlite,postgres")
+    parser.add_argument("--merge-sizes", default="18,100,300", help="per-task stores merged")
     parser.add_argument("--merge", type=Path, help="add to this earlier scale.json's figures")
     args = parser.parse_args()
     only = args.only.split(",")
@@ -626,6 +737,9 @@ def main() -> None:
         if "mlflow" in only:
             reps = tuple(int(s) for s in args.replicates.split(","))
             figures["mlflow"] = bench_mlflow(tmp, reps, tuple(args.stores.split(",")))
+        if "merge" in only:
+            sizes = tuple(int(s) for s in args.merge_sizes.split(","))
+            figures["merge"] = bench_merge(tmp, sizes)
     figures["load_at_end"] = os.getloadavg()[0]
     for section in only:  # a --merge keeps each section's own date and load
         if isinstance(figures.get(section), dict):
