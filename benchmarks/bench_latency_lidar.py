@@ -1,0 +1,107 @@
+"""Online latency of a lidar model on one CPU thread, scan in, probabilities out.
+
+Issue 16's targets: median under 15 ms and p99 under 25 ms per scan at the default
+range-image size, on one thread, with quantisation chosen by the same rule as the camera
+model. End to end as a robot's process sees it: a raw (N, 4) Velodyne scan in (the six
+real KITTI HDL-64E scans, ~120k points each, or synthetic ones when ../shared is absent),
+projected by the predictor (:func:`slamperf.cache.range_image.project`), then the network
+(:meth:`slamperf.predict.predictor.Predictor.score`). Variants are timed round-robin, one
+scan each per round, so load on this shared machine hits them alike; ``projection_only``
+times the projection alone. ``auto_choice`` is the precision ``Precision.AUTO`` (what
+``slamperf export --precision auto`` writes) picks on the run's val split by
+:data:`slamperf.predict.quantize.RULE`.
+
+The model: the default lidar model trained here once (AlexNet at the default range-image
+size, from scratch) on the scans of the same synthetic world as the camera model
+(``_trained_model.py``), cached in ``results/bench/latency_model/lidar``.
+
+    .venv/bin/python benchmarks/bench_latency_lidar.py [--rounds 300]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import write_result  # noqa: E402
+from _trained_model import ROOT, labelled_world, train_config  # noqa: E402
+from bench_latency import time_round_robin  # noqa: E402
+
+from slamperf.cache.range_image import RangeImageParams, project  # noqa: E402
+from slamperf.kitti import load_velodyne  # noqa: E402
+from slamperf.predict.predictor import InferenceBackend, Precision, Predictor  # noqa: E402
+from slamperf.train.train import train  # noqa: E402
+
+REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti" / "velodyne_unposed"
+VARIANTS = (
+    (InferenceBackend.EAGER, Precision.FP32),
+    (InferenceBackend.TORCHSCRIPT, Precision.FP32),
+    (InferenceBackend.ONNXRUNTIME, Precision.FP32),
+    (InferenceBackend.ONNXRUNTIME, Precision.INT8),
+)
+
+
+def trained_lidar_run(epochs: int = 3) -> Path:
+    """The default lidar model on the camera model's world (trained once, resumable)."""
+    table = labelled_world()
+    config = train_config(table, epochs=epochs)
+    config["train"]["model"]["input"] = "lidar"
+    del config["train"]["augment"]  # photometric, for camera images only
+    run = ROOT / "lidar"
+    train(config, run, resume=True)
+    return run
+
+
+def scans() -> tuple[list[np.ndarray], str]:
+    """The real KITTI scans, else the synthetic world's (same (N, 4) float32 layout)."""
+    real = sorted(REAL.glob("*.bin")) if REAL.is_dir() else []
+    if real:
+        return [load_velodyne(p) for p in real], f"real KITTI HDL-64E, {len(real)} scans"
+    synthetic = sorted((ROOT / "world" / "sequences" / "00" / "velodyne").glob("*.bin"))[:6]
+    return [load_velodyne(p) for p in synthetic], f"synthetic, {len(synthetic)} scans"
+
+
+def _scorer(predictor: Predictor) -> Callable[[np.ndarray, None], object]:
+    return lambda scan, _: predictor.score(scan=scan)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rounds", type=int, default=300)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    run = trained_lidar_run()
+    points, source = scans()
+    params = RangeImageParams.from_config()
+    # time_round_robin calls ``call(left, right)``: a scan stands in as ``left``
+    calls = {f"{b}_{p}": _scorer(Predictor.load(run, b, p, threads=1)) for b, p in VARIANTS}
+    auto = Predictor.load(run, InferenceBackend.ONNXRUNTIME, Precision.AUTO, threads=1)
+    calls[f"onnxruntime_auto_{auto.info.precision}"] = _scorer(auto)
+    calls["projection_only"] = lambda scan, _: project(scan, params)
+    figures: dict = {
+        "scans": source,
+        "points_per_scan": [len(s) for s in points],
+        "range_image": [params.rows, params.cols],
+        "threads": 1,
+        "rounds": args.rounds,
+        "model": str(run),
+        "targets_ms": {"median": 15, "p99": 25},
+        "auto_choice": auto.info.precision,
+    }
+    figures["load_before"] = [round(v, 2) for v in os.getloadavg()]
+    figures["latency"] = time_round_robin(calls, [(scan, None) for scan in points], args.rounds)
+    figures["load_after"] = [round(v, 2) for v in os.getloadavg()]
+    write_result("latency_lidar", figures)
+
+
+if __name__ == "__main__":
+    main()
