@@ -26,7 +26,7 @@ from tqdm import tqdm
 import slamperf.tracking  # noqa: F401  (offline environment before mlflow is imported)
 from slamperf.errors import TrackingError
 from slamperf.tracking.runs import PARENT_TAG
-from slamperf.tracking.store import init_store, is_database_uri, sqlite_uri
+from slamperf.tracking.store import database_engine, init_store, sqlite_uri
 from slamperf.tracking.tags import PREFIX
 
 if TYPE_CHECKING:
@@ -133,15 +133,6 @@ class _Target:
         except MlflowException:
             return False
         return True
-
-
-def _database_engine(uri: str) -> sa.Engine | None:
-    """An engine on a database source store (read by :func:`_run_metrics`), else ``None``."""
-    if not is_database_uri(uri):
-        return None
-    import sqlalchemy as sa
-
-    return sa.create_engine(uri, poolclass=sa.pool.NullPool)
 
 
 def _run_metrics(src, run, engine: sa.Engine | None) -> list[Metric]:
@@ -251,7 +242,7 @@ def merge(sources: Sequence[str], into: str) -> MergeReport:
         if uri == target.uri:
             raise TrackingError(f"merge: source {source} is the target store")
         src = MlflowClient(tracking_uri=uri)
-        engine = _database_engine(uri)
+        engine = database_engine(uri)
         try:
             _merge_source(src, engine, target, report)
         finally:
@@ -261,7 +252,7 @@ def merge(sources: Sequence[str], into: str) -> MergeReport:
 
 
 def _merge_source(src, engine: sa.Engine | None, target: _Target, report: MergeReport) -> None:
-    """Copy the runs of one source store (``engine``: :func:`_database_engine` of it)."""
+    """Copy the runs of one source store (``engine``: :func:`~slamperf.tracking.store.database_engine` of it)."""
     for experiment in src.search_experiments():
         runs = _all_runs(src, experiment.experiment_id)
         if not runs:

@@ -30,7 +30,7 @@ import slamperf.tracking  # noqa: F401  (offline environment before mlflow is im
 from slamperf.errors import TrackingError
 from slamperf.tracking.observer import FINAL_MATRICES
 from slamperf.tracking.runs import KIND_TAG, RUN_NAME_TAG, RunKind
-from slamperf.tracking.store import is_database_uri
+from slamperf.tracking.store import database_engine, is_database_uri
 
 
 class Loss(StrEnum):
@@ -184,7 +184,8 @@ def _database_summaries(uri: str, experiment_id: str, tags: Mapping[str, str]) -
         ),
     )
     ids = sa.select(chosen.subquery().c.run_uuid)
-    engine = sa.create_engine(uri, poolclass=sa.pool.NullPool)
+    engine = database_engine(uri)
+    assert engine is not None  # finished_summaries checked the URI
     try:
         with engine.connect() as conn:
             names = dict(conn.execute(chosen).tuples().all())

@@ -12,11 +12,15 @@ import logging
 import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import slamperf.tracking  # noqa: F401  (offline environment before mlflow is imported)
 from slamperf.errors import TrackingError
 from slamperf.paths import MLFLOW_ARTIFACTS, MLFLOW_DB
 from slamperf.tracking.views import KIND_TAG, experiment_tags
+
+if TYPE_CHECKING:
+    import sqlalchemy as sa
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +46,19 @@ def sqlite_uri(path: Path) -> str:
 def is_database_uri(uri: str) -> bool:
     """True for stores that MLflow opens with SQLAlchemy (and therefore migrates)."""
     return uri.split(":", 1)[0].split("+", 1)[0] in {"sqlite", "postgresql", "mysql", "mssql"}
+
+
+def database_engine(uri: str) -> sa.Engine | None:
+    """An engine on a database store, for the readers that query MLflow's tables in bulk
+    (:mod:`slamperf.tracking.select`, :mod:`slamperf.tracking.merge`), else ``None``.
+
+    No connection pool: each reader opens it for one pass and disposes of it after.
+    """
+    if not is_database_uri(uri):
+        return None
+    import sqlalchemy as sa
+
+    return sa.create_engine(uri, poolclass=sa.pool.NullPool)
 
 
 def _sqlite_path(uri: str) -> Path | None:
