@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 from pathlib import Path
 
@@ -14,7 +15,7 @@ from train_tables import make_table, tiny_config
 from slamperf.cache.cache import LidarParams, build_cache
 from slamperf.cache.range_image import RangeImageParams
 from slamperf.errors import ConfigError, DatasetError, TrainingError
-from slamperf.train.baselines import scan_features
+from slamperf.train.baselines import lidar_features, pair_features, scan_features
 from slamperf.train.config import InputKind, parse_train_config
 from slamperf.train.data import LidarDataset, load_splits
 from slamperf.train.model import AzimuthConv, FusedNet, LidarNet, build_network
@@ -87,6 +88,28 @@ def test_scan_features_of_a_corridor_and_a_street() -> None:
     g = scan_features(image, p.fov_up, p.fov_down)
     assert g[4] > 0.01 and g[5] > 0.1  # ground and front wall constrain z and x
     assert g[1] == pytest.approx(street.mean(), rel=1e-5)
+
+
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+BARS = {
+    "lidar": lambda: lidar_features([(np.full((3, 8, 16), 5.0, np.float32),)] * 2, 3.0, -25.0),
+    "stereo": lambda: pair_features([(np.full((2, 32, 32), 128, np.uint8),)] * 2),
+}
+
+
+@pytest.mark.parametrize("kind", list(BARS))
+def test_features_progress_bar_follows_the_terminal_switch(
+    kind: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """As every other bar (tqdm's ``disable=None``): drawn on a terminal, silent in a log."""
+    for stream, drawn in ((_Terminal(), True), (io.StringIO(), False)):
+        monkeypatch.setattr("sys.stderr", stream)
+        assert BARS[kind]().shape == (2, 6)
+        assert ("features" in stream.getvalue()) is drawn, stream.getvalue()
 
 
 @pytest.mark.parametrize("kind", ["lidar", "stereo+lidar"])

@@ -100,7 +100,7 @@ def scan_features(image: np.ndarray, fov_up: float, fov_down: float) -> np.ndarr
 def lidar_features(scans: PairSource, fov_up: float, fov_down: float) -> np.ndarray:
     """:func:`scan_features` of each item's range image -> (N, 6) float64."""
     out = np.empty((len(scans), len(LIDAR_FEATURE_NAMES)))
-    for i in tqdm(range(len(scans)), desc="features"):
+    for i in tqdm(range(len(scans)), desc="features", disable=None):
         out[i] = scan_features(np.asarray(scans[i][0]), fov_up, fov_down)
     return out
 
@@ -145,7 +145,7 @@ def pair_features(pairs: PairSource) -> np.ndarray:
     """Features of each stereo pair, at the size the Dataset gives them -> (N, 6) float64."""
     orb = cv2.ORB.create(nfeatures=2000, edgeThreshold=15, patchSize=15)
     out = np.empty((len(pairs), len(FEATURE_NAMES)))
-    for i in tqdm(range(len(pairs)), desc="features"):
+    for i in tqdm(range(len(pairs)), desc="features", disable=None):
         pair = np.ascontiguousarray(np.asarray(pairs[i][0], dtype=np.uint8))
         out[i] = image_features(pair[0], orb) + image_features(pair[1], orb)
     return out
