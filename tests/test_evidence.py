@@ -154,8 +154,10 @@ def test_evidence_figure_and_table_from_mlflow(store, tmp_path, capsys) -> None:
                 assert row["high"] == pytest.approx(ref.high, abs=0.15 * sem)
     report = json.loads(noise.read_text())["all"]["pairwise"]
     data = json.loads((out / "figures.json").read_text())["evidence"]
-    assert data["ceiling"]["t.qwk"] == pytest.approx(report["rpe_t"]["qwk"]["mean"], abs=1e-12)
-    assert data["ceiling"]["r.spearman"] == pytest.approx(report["rpe_r"]["spearman"]["mean"])
+    (ceiling,) = data["ceiling"]  # one group: untagged runs are stereo, no backend named
+    assert (ceiling["input"], ceiling["backend"]) == ("stereo", "")
+    assert ceiling["t.qwk"] == pytest.approx(report["rpe_t"]["qwk"]["mean"], abs=1e-12)
+    assert ceiling["r.spearman"] == pytest.approx(report["rpe_r"]["spearman"]["mean"])
     table = (out / "evidence.md").read_text().splitlines()
     assert table[0] == "| model | head | n | QWK | Spearman ρ | macro-MAE | accuracy |"
     cnn_t = summary.loc[("cnn", "t", "kappa")]
@@ -185,3 +187,52 @@ def test_evidence_refuses_missing_runs_and_metrics(store, tmp_path, tmp_path_fac
         client.set_terminated(run.info.run_id, "FINISHED")
     with pytest.raises(TrackingError, match=r"has no metric val\.t\.spearman"):
         build_figures(other.tracking_uri, "o", tmp_path, kind="evidence")
+
+
+def test_evidence_keeps_inputs_apart(tmp_path, tmp_path_factory) -> None:
+    """Two stereo and three lidar runs (tag slamperf.input) in one experiment: each input's
+    models are summarised over its own runs, a baseline only the lidar runs have is no gap
+    in the stereo ones, and each input gets its own ceiling and rows in the table."""
+    from mlflow import MlflowClient
+    from mlflow.entities import Metric
+
+    info = init_store(store_copy(migrated_template(tmp_path_factory), tmp_path / "g.db"), "g")
+    client = MlflowClient(info.tracking_uri)
+    rng = np.random.default_rng(4)
+    known: dict[tuple[str, str], list[float]] = {}
+    noise = {"stereo": 0.61, "lidar": 0.83}
+    for input_, runs in (("stereo", 2), ("lidar", 3)):
+        for _ in range(runs):
+            tags = {"slamperf.kind": "config", "slamperf.input": input_}
+            run = client.create_run(info.experiment_id, tags=tags)
+            models = ("cnn", "features") if input_ == "lidar" else ("cnn",)
+            values = {
+                _key(f"{model}.{head}.{metric}"): float(rng.uniform(0.5, 1) if input_ == "lidar" else rng.uniform(0, 0.5))
+                for model in models
+                for head in ("t", "r")
+                for metric in METRICS
+            }  # fmt: skip
+            values["noise.t.qwk"] = noise[input_]
+            for model in models:
+                known.setdefault((input_, model), []).append(values[_key(f"{model}.t.kappa")])
+            client.log_batch(run.info.run_id, [Metric(k, v, 0, 0) for k, v in values.items()])
+            client.set_terminated(run.info.run_id, "FINISHED")
+    out = tmp_path / "fig"
+    build_figures(info.tracking_uri, "g", out, kind="evidence")
+    summary = pd.read_csv(out / "evidence.csv", keep_default_na=False)
+    kappa_t = summary[(summary["head"] == "t") & (summary["metric"] == "kappa")]
+    got = {(r.input, r.model): (r.n, r.mean) for r in kappa_t.itertuples()}
+    assert got.keys() == known.keys()
+    for key, values in known.items():
+        assert got[key][0] == len(values)
+        assert got[key][1] == pytest.approx(np.mean(values), abs=1e-9)
+    assert set(summary["backend"]) == {""}
+    data = json.loads((out / "figures.json").read_text())["evidence"]
+    ceilings = {c["input"]: c["t.qwk"] for c in data["ceiling"]}
+    assert ceilings == pytest.approx(noise)
+    table = (out / "evidence.md").read_text().splitlines()
+    assert table[0].startswith("| model | input | backend | head | n | QWK |")
+    lidar_cnn = next(line for line in table if line.startswith("| cnn | lidar |  | t | 3 |"))
+    assert f"{np.mean(known[('lidar', 'cnn')]):.3f} [" in lidar_cnn
+    assert any(line.startswith("| label-noise ceiling | stereo |  | t |") for line in table)
+    assert (out / "evidence.png").read_bytes()[:4] == b"\x89PNG"

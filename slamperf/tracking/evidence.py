@@ -20,6 +20,14 @@ frames) is the mean over the runs that have it; agreement bounds accuracy. Files
 ``evidence.png``/``.pdf`` (QWK and Spearman per head, one point with its interval per model, the
 ceiling as a dashed line), ``evidence.csv`` (every model × head × metric: n, mean, low, high)
 and ``evidence.md``.
+
+Runs of different inputs or SLAM backends (:class:`~slamperf.tracking.select.Group`: tags
+``slamperf.input``, untagged = stereo, and ``slamperf.slam_backend``) are never pooled: a lidar
+and a camera CNN are two models, and two backends' labels two label sets. Every row of the
+summary carries its group (``input``, ``backend``), each group's models are summarised over
+that group's runs and its ceiling over the same runs; the figure draws the groups side by
+side and the table gets ``input`` and ``backend`` columns, as the results table does, when
+the study has more than one group (a study of one keeps the table it had).
 """
 
 from __future__ import annotations
@@ -28,7 +36,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -38,7 +46,7 @@ from slamperf.errors import TrackingError
 from slamperf.tracking import select
 from slamperf.tracking.observer import EVAL_PREFIX, EVALUATED_SPLIT_TAG, NOISE_PREFIX
 from slamperf.tracking.plots import new_figure, save_figure
-from slamperf.tracking.select import HEAD_TITLES, Head
+from slamperf.tracking.select import HEAD_TITLES, Group, Head
 from slamperf.tracking.tables import BASELINES
 
 #: metric → (label, the noise figure that bounds it or None); QWK and Spearman are drawn
@@ -79,13 +87,34 @@ def bootstrap_mean(
 
 @dataclass(frozen=True)
 class Evidence:
-    """The per-run scores and their summary. ``scores``: one row per run × model × head ×
-    metric (run_id, model, head, metric, value); ``summary``: one row per model × head ×
-    metric (n, mean, low, high); ``ceiling``: ``{head}.{figure}`` → value."""
+    """The per-run scores and their summary, per :class:`Group` (``groups``, sorted).
+    ``scores``: one row per run × model × head × metric (run_id, input, backend, model, head,
+    metric, value); ``summary``: one row per group × model × head × metric (input, backend,
+    model, head, metric, n, mean, low, high); ``ceiling``: group → ``{head}.{figure}`` → value
+    (empty for a group whose runs have no label-noise figures)."""
 
+    groups: tuple[Group, ...]
     scores: pd.DataFrame
     summary: pd.DataFrame
-    ceiling: dict[str, float]
+    ceiling: dict[Group, dict[str, float]]
+
+    def models(self, group: Group) -> list[str]:
+        """The models ``group``'s runs have, in :data:`MODELS` order."""
+        mine = self.summary[_in(self.summary, group)]
+        return [m for m in MODELS if m in set(mine["model"])]
+
+    def cell(self, group: Group, model: str, head: str, metric: str) -> pd.Series:
+        """The summary row (n, mean, low, high, ...) of one group × model × head × metric."""
+        s = self.summary
+        row = s[
+            _in(s, group) & (s["model"] == model) & (s["head"] == head) & (s["metric"] == metric)
+        ]
+        return row.iloc[0]
+
+
+def _in(frame: pd.DataFrame, group: Group) -> pd.Series:
+    """Rows of ``frame`` (with ``input`` and ``backend`` columns) that belong to ``group``."""
+    return (frame["input"] == group.input) & (frame["backend"] == group.backend)
 
 
 def _key(metrics: Mapping[str, float], *names: str) -> float | None:
@@ -107,12 +136,16 @@ def collect(client, experiment_id: str, where: Mapping[str, str] | None = None) 
             "train and evaluate the study's grid first"
         )
     rows: list[dict[str, Any]] = []
-    ceilings: dict[str, list[float]] = {}
+    ceilings: dict[Group, dict[str, list[float]]] = {}
+    members: dict[Group, set[str]] = {}
     for run in runs:
         metrics, split = run.metrics, run.tags.get(EVALUATED_SPLIT_TAG, "val")
+        group = Group.of(run.tags)
+        members.setdefault(group, set()).add(run.run_id)
+        mine = ceilings.setdefault(group, {})
         for key, logged in metrics.items():
             if key.startswith(NOISE_PREFIX):
-                ceilings.setdefault(key.removeprefix(NOISE_PREFIX), []).append(float(logged))
+                mine.setdefault(key.removeprefix(NOISE_PREFIX), []).append(float(logged))
         for model in MODELS:
             stem = f"{split}." if model == CNN else f"baseline.{model}.{split}."
             for head in Head:
@@ -128,56 +161,81 @@ def collect(client, experiment_id: str, where: Mapping[str, str] | None = None) 
                         rows.append(
                             {
                                 "run_id": run.run_id,
+                                "input": group.input,
+                                "backend": group.backend,
                                 "model": model,
                                 "head": str(head),
                                 "metric": metric,
                                 "value": value,
                             }
                         )
-    scores = pd.DataFrame(rows, columns=["run_id", "model", "head", "metric", "value"])
+    keys = ["input", "backend", "model", "head", "metric"]
+    scores = pd.DataFrame(rows, columns=["run_id", *keys, "value"])
     summary = []
-    for (model_name, head_name, metric_name), group in scores.groupby(
-        ["model", "head", "metric"], sort=False
+    for (input_, backend, model_name, head_name, metric_name), part in scores.groupby(
+        keys, sort=False
     ):
-        if len(group) != len(runs):
-            missing = sorted({r.run_id for r in runs} - set(group["run_id"]))
+        group = Group(str(input_), str(backend))
+        if len(part) != len(members[group]):
+            missing = sorted(members[group] - set(part["run_id"]))
             raise TrackingError(
-                f"evidence: {model_name} {head_name}.{metric_name} is in {len(group)} of "
-                f"{len(runs)} runs (missing in {', '.join(missing)}); every model needs every run"
+                f"evidence: {model_name} {head_name}.{metric_name} is in {len(part)} of the "
+                f"{len(members[group])} runs of {group.label} (missing in {', '.join(missing)}); "
+                "every model needs every run of its input and backend"
             )
-        mean, low, high = bootstrap_mean(group["value"].tolist())
+        mean, low, high = bootstrap_mean(part["value"].tolist())
         summary.append(
             {
+                "input": input_,
+                "backend": backend,
                 "model": model_name,
                 "head": head_name,
                 "metric": metric_name,
-                "n": len(group),
+                "n": len(part),
                 "mean": mean,
                 "low": low,
                 "high": high,
             }
         )
-    ceiling = {k: float(np.mean(v)) for k, v in sorted(ceilings.items())}
-    return Evidence(scores, pd.DataFrame(summary), ceiling)
+    ceiling = {
+        group: {k: float(np.mean(v)) for k, v in sorted(figures.items())}
+        for group, figures in ceilings.items()
+    }
+    return Evidence(tuple(sorted(members)), scores, pd.DataFrame(summary), ceiling)
+
+
+def _slots(evidence: Evidence) -> list[tuple[Group, str, str]]:
+    """(group, model, label) of each x position / table block: the groups in order, each
+    group's models; labels name the group only when there are several."""
+    several = len(evidence.groups) > 1
+    return [
+        (group, model, f"{model}\n{group.label}" if several else model)
+        for group in evidence.groups
+        for model in evidence.models(group)
+    ]
 
 
 def evidence_figure(evidence: Evidence):
     """QWK and Spearman (rows) per head (columns): each model's mean with its interval, the
-    runs as small dots, the label-noise ceiling as a dashed line where the label set has one."""
-    summary = evidence.summary.set_index(["model", "head", "metric"])
-    models = [m for m in MODELS if m in set(evidence.summary["model"])]
-    fig = new_figure(7.0, 5.6)
+    runs as small dots, the label-noise ceiling as a dashed line where the label set has one
+    (with several groups: one segment over each group's models)."""
+    slots = _slots(evidence)
+    fig = new_figure(max(7.0, 0.9 * len(slots) + 2.0), 5.6)
     axes = fig.subplots(len(DRAWN), len(Head), squeeze=False, sharex=True)
+    scores = evidence.scores
     for row, metric in enumerate(DRAWN):
         label, bound = METRICS[metric]
         for col, head in enumerate(Head):
             ax = axes[row][col]
-            for x, model in enumerate(models):
-                cells = summary.loc[(model, str(head), metric), ["mean", "low", "high"]]
-                mean, low, high = cells.to_numpy(float)
-                runs = evidence.scores.query(
-                    "model == @model and head == @head.value and metric == @metric"
-                )["value"]
+            for x, (group, model, _) in enumerate(slots):
+                cell = evidence.cell(group, model, str(head), metric)
+                mean, low, high = (float(cell[k]) for k in ("mean", "low", "high"))
+                runs = scores[
+                    _in(scores, group)
+                    & (scores["model"] == model)
+                    & (scores["head"] == str(head))
+                    & (scores["metric"] == metric)
+                ]["value"]
                 ax.plot(np.full(len(runs), x + 0.18), runs, ".", color="0.6", ms=3)
                 ax.errorbar(
                     [x],
@@ -188,41 +246,57 @@ def evidence_figure(evidence: Evidence):
                     capsize=4,
                     ms=6,
                 )
-            ceiling = evidence.ceiling.get(f"{head}.{bound}")
-            if ceiling is not None:
-                ax.axhline(ceiling, color="C3", ls="--", lw=1.2, label="label-noise ceiling")
+            drawn_ceiling = False
+            for group in evidence.groups:
+                ceiling = evidence.ceiling.get(group, {}).get(f"{head}.{bound}")
+                xs = [x for x, (g, _, _) in enumerate(slots) if g == group]
+                if ceiling is None or not xs:
+                    continue
+                ax.hlines(ceiling, xs[0] - 0.4, xs[-1] + 0.4, color="C3", ls="--", lw=1.2,
+                          label=None if drawn_ceiling else "label-noise ceiling")  # fmt: skip
+                drawn_ceiling = True
+            if drawn_ceiling:
                 ax.legend(fontsize=7, loc="lower right")
             ax.axhline(0.0, color="0.3", lw=0.6)
-            ax.set_xticks(range(len(models)), models)
-            ax.set_xlim(-0.6, len(models) - 0.4)
+            ax.set_xticks(range(len(slots)), [tick for _, _, tick in slots], fontsize=7)
+            ax.set_xlim(-0.6, len(slots) - 0.4)
             ax.set_title(f"{HEAD_TITLES[head]}: {label}", fontsize=9)
             ax.grid(True, axis="y", alpha=0.3)
     n = int(evidence.summary["n"].max())
-    fig.suptitle(f"held-out scores: mean and 95 % bootstrap interval over {n} runs", fontsize=10)
+    over = f"{n} runs" + (" per input and backend" if len(evidence.groups) > 1 else "")
+    fig.suptitle(f"held-out scores: mean and 95 % bootstrap interval over {over}", fontsize=10)
     return fig
 
 
 def evidence_markdown(evidence: Evidence) -> str:
-    """The table: one row per model × head, ``mean [low, high]`` per metric; then the ceiling."""
-    by = evidence.summary.set_index(["model", "head", "metric"])
-    header = ["model", "head", "n", *(METRICS[m][0] for m in METRICS)]
-    lines = ["| " + " | ".join(header) + " |", "|---|---|---:|" + "---:|" * len(METRICS)]
-    models = [m for m in MODELS if m in set(evidence.summary["model"])]
-    for model in models:
+    """The table: one row per model × head, ``mean [low, high]`` per metric; then the ceiling.
+    With several groups: ``input`` and ``backend`` columns, one block of rows per group."""
+    several = len(evidence.groups) > 1
+    names = ["model", *(["input", "backend"] if several else []), "head", "n"]
+    header = [*names, *(METRICS[m][0] for m in METRICS)]
+    align = "|---" * (len(names) - 1) + "|---:|" + "---:|" * len(METRICS)
+    lines = ["| " + " | ".join(header) + " |", align]
+
+    def ids(model: str, group: Group, head: Head) -> list[str]:
+        return [model, *([group.input, group.backend] if several else []), str(head)]
+
+    for group in evidence.groups:
+        for model in evidence.models(group):
+            for head in Head:
+                cell = evidence.cell(group, model, str(head), "kappa")
+                cells = [*ids(model, group, head), str(int(cell["n"]))]
+                for metric in METRICS:
+                    row = evidence.cell(group, model, str(head), metric)
+                    cells.append(f"{row['mean']:.3f} [{row['low']:.3f}, {row['high']:.3f}]")
+                lines.append("| " + " | ".join(cells) + " |")
+    for group in evidence.groups:
         for head in Head:
-            n = cast(int, by.loc[(model, str(head), "kappa"), "n"])  # one cell: a run count
-            cells = [model, str(head), str(int(n))]
+            cells = [*ids("label-noise ceiling", group, head), ""]
             for metric in METRICS:
-                mean, low, high = by.loc[(model, str(head), metric), ["mean", "low", "high"]]
-                cells.append(f"{mean:.3f} [{low:.3f}, {high:.3f}]")
+                bound = METRICS[metric][1]
+                value = evidence.ceiling.get(group, {}).get(f"{head}.{bound}") if bound else None
+                cells.append("" if value is None or math.isnan(value) else f"{value:.3f}")
             lines.append("| " + " | ".join(cells) + " |")
-    for head in Head:
-        cells = ["label-noise ceiling", str(head), ""]
-        for metric in METRICS:
-            bound = METRICS[metric][1]
-            value = evidence.ceiling.get(f"{head}.{bound}") if bound else None
-            cells.append("" if value is None or math.isnan(value) else f"{value:.3f}")
-        lines.append("| " + " | ".join(cells) + " |")
     note = (
         "\nHeld-out split of each run (loso: the left-out sequence). Mean over folds × seeds, "
         f"[{LEVEL:.0%} percentile bootstrap interval of the mean, {RESAMPLES} resamples]. "
@@ -230,6 +304,11 @@ def evidence_markdown(evidence: Evidence) -> str:
         "translational/rotational RPE head. Ceiling: repeat-vs-repeat agreement of the SLAM "
         "labels (QWK, Spearman ρ; exact class agreement under accuracy).\n"
     )
+    if several:
+        note += (
+            "Each input × SLAM backend is summarised over its own runs (never pooled): a lidar "
+            "and a camera model are two models, two backends' labels two label sets.\n"
+        )
     return "\n".join(lines) + "\n" + note
 
 

@@ -242,7 +242,10 @@ def build_figures(
         result.files += evidence_.write_evidence(found, out)
         result.data["evidence"] = {
             "summary": found.summary.to_dict(orient="records"),
-            "ceiling": found.ceiling,
+            "ceiling": [
+                {"input": g.input, "backend": g.backend, **found.ceiling.get(g, {})}
+                for g in found.groups
+            ],
         }
     else:
         where = dict(where or {})
