@@ -607,3 +607,25 @@ def test_figures_kind_chooses_the_figures_and_keeps_point_ids() -> None:
     )
     with pytest.raises(ConfigError, match="figures.kind"):
         study_config({**raw, "figures": {"kind": "posters"}})
+
+
+def test_a_training_change_keeps_the_world_and_a_data_change_remakes_it(tmp_path: Path) -> None:
+    """Changing train.epochs must not re-synthesise (and so rerun every SLAM job); changing the
+    world's own settings must. The world was once an input's child of the whole study config."""
+    tiny = tmp_path / "tiny.yaml"
+    tiny.write_text('study: {name: rerun-test}\ndata: {sequences: ["00"], synth: {frames: 6}}\n')
+    work, layered = tmp_path / "work", ("--configfile", "configs/demo.yaml", str(tiny))
+    made = _snakemake("--cores", "1", "--until", "synth", *layered, workdir=work)
+    assert made.returncode == 0, made.stderr + made.stdout
+    world = work / "results/data/rerun-test/sequences/00"
+    assert len(list((world / "image_0").iterdir())) == 6
+    longer = tmp_path / "longer.yaml"
+    longer.write_text("train: {epochs: 3}\n")
+    epochs = _snakemake("-n", "--until", "synth", *layered, str(longer), workdir=work)
+    assert epochs.returncode == 0, epochs.stderr + epochs.stdout
+    assert "synth" not in _job_counts(epochs.stdout), epochs.stdout
+    more = tmp_path / "more.yaml"
+    more.write_text("data: {synth: {frames: 7}}\n")
+    frames = _snakemake("-n", "--until", "synth", *layered, str(more), workdir=work)
+    assert frames.returncode == 0, frames.stderr + frames.stdout
+    assert _job_counts(frames.stdout).get("synth") == 1, frames.stdout

@@ -3,8 +3,9 @@ if "synth" in CFG["data"]:
 
     rule synth:
         input:
-            # a trajectory to follow is an input: a changed file re-synthesises
-            STUDY_CONFIG,
+            # a trajectory to follow is an input: a changed file re-synthesises. The study
+            # config is not: synth reads only its flags (params, which Snakemake's params
+            # trigger compares), so changing train or labels keeps the world and every SLAM run
             CFG["data"]["synth"].get("trajectory", []),
         output:
             # the whole root: synth writes it atomically and refuses folders it did not make
