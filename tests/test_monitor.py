@@ -134,6 +134,7 @@ def test_monitor_streams_scores_and_logs(
     )
     out = tmp_path / "mon"
     argv = _argv(world, out, "--rate", "20", "--alarm-class", "3", "--alarm-prob", "0.3")
+    argv += ["--predictor-nice", "3"]
     argv += ["--tracking-uri", uri, "--experiment", "demo", "--run-id", run_id]
     assert main(argv) == 0, capsys.readouterr().err
     stream = pd.read_csv(out / "stream.csv", keep_default_na=False, na_values=[""])
@@ -159,6 +160,7 @@ def test_monitor_streams_scores_and_logs(
     record = json.loads((out / "monitor.json").read_text())
     assert record["status"] == "complete" and record["frames"] == N_FRAMES
     assert record["skipped"] == int((~kept).sum())
+    assert record["predictor_nice"] == min(19, os.nice(0) + 3)  # below SLAM's, as asked
     np.testing.assert_allclose(
         record["latency_ms_p99"], np.percentile(stream["latency_ms"][kept], 99), rtol=1e-3
     )

@@ -45,6 +45,7 @@ def _monitor(args: argparse.Namespace) -> int:
         table=Path(args.table) if args.table else None,
         options=backend_options(args),
         observers=observers,
+        **({} if args.predictor_nice is None else {"predictor_nice": args.predictor_nice}),
     )
     keys = ("status", "frames", "skipped", "latency_ms_p99", "slam_frames_per_s", "alarms")
     print(json.dumps({k: record.get(k) for k in keys} | {"out": args.out}, indent=1))
@@ -83,6 +84,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     m.add_argument(
         "--table", help="label table of the class edges (default: the run's train.table)"
+    )
+    m.add_argument(
+        "--predictor-nice",
+        type=int,
+        choices=range(20),
+        metavar="N",
+        help="the predictor's CPU priority below SLAM's, 0-19 (default: run_monitor's "
+        "PREDICTOR_NICE, 10, so SLAM gets the cores first; 0: equal)",
     )
     m.add_argument("--vocabulary", help="orbslam2, orbslam3: DBoW2 text vocabulary")
     m.add_argument(

@@ -1,7 +1,8 @@
 """The monitor's two sides, each in its own process: the SLAM system and the predictor.
 
-As on a robot, SLAM runs on its own cores and the introspection model on one thread, and
-neither can stall or crash the other or the replay that feeds them. The replay (the parent)
+As on a robot, SLAM runs on its own cores and the introspection model on one thread at a
+lower CPU priority (SLAM first when both want a core), and neither can stall or crash the
+other or the replay that feeds them. The replay (the parent)
 sends each side frame indices over a pipe as the frames fall due; each side reads the frame
 from the sequence itself (as from a camera driver) and answers:
 
@@ -177,12 +178,27 @@ def slam_side(
 
 
 def predictor_side(
-    conn: Connection, model: str, precision: str, table: str | None, seq_dir: str, log: str
+    conn: Connection,
+    model: str,
+    precision: str,
+    table: str | None,
+    seq_dir: str,
+    log: str,
+    nice: int,
 ) -> None:
     """Process target: the predictor on one thread, answering each frame the parent sends
     (read from the sensors the model reads: images, scans or both); what the libraries
-    print goes to ``log``."""
+    print goes to ``log``.
+
+    ``nice``: how much lower than the parent's the process's CPU priority is. Each frame
+    reaches both sides at once, so the predictor's one thread would take a core from the
+    tracker's parallel feature extraction exactly when it runs; a lower priority lets SLAM
+    have both cores first and the predictor the idle time between frames (its latency
+    includes that wait: it is measured around the scoring, waits and all). The ready info
+    carries the niceness the process got (capped at 19 by the kernel).
+    """
     _to_log(Path(log))
+    got = os.nice(nice)  # raising one's own niceness needs no privilege
     try:
         from slamperf.predict.predictor import InferenceBackend, Precision, Predictor
 
@@ -196,7 +212,8 @@ def predictor_side(
         from slamperf.predict.stream import frame_inputs
 
         seq = kitti.open_sequence(Path(seq_dir))
-        conn.send(("ready", {**predictor.info.as_dict(), "validation": predictor.validation}))
+        info = predictor.info.as_dict()
+        conn.send(("ready", {**info, "validation": predictor.validation, "nice": got}))
         while (i := conn.recv()) is not None:
             inputs = frame_inputs(seq, int(i), predictor.info.kind)
             start = time.perf_counter()

@@ -65,6 +65,9 @@ PREDICTOR_LOG = "predictor.log"
 READY_TIMEOUT_S = 600.0
 #: without a training table: how far the frames' aspect may be from the model input's
 ASPECT_TOLERANCE = 0.15
+#: the predictor's CPU priority below the monitor's (and SLAM's) by default: nice +10 weighs
+#: a tenth of a nice-0 thread, so SLAM keeps both cores when it wants them
+PREDICTOR_NICE = 10
 
 
 @dataclass(frozen=True)
@@ -235,11 +238,14 @@ def run_monitor(
     options: Mapping[str, Any] | None = None,
     observers: Sequence[Any] = (),
     seed: int = 0,
+    predictor_nice: int = PREDICTOR_NICE,
 ) -> dict[str, Any]:
     """Monitor ``backend`` on ``sequence`` with ``model``; write ``out`` (see the module).
 
     ``table``: the label table whose edges define the true classes (default: the run's
-    ``train.table``; an exported model needs it for scoring and the size check). Returns the
+    ``train.table``; an exported model needs it for scoring and the size check).
+    ``predictor_nice``: the predictor process's CPU priority below this one's (0: equal to
+    SLAM's; :func:`feed.predictor_side` says why it is lower). Returns the
     ``monitor.json`` record. A backend that fails mid-run leaves the stream and a score
     recording the failure, then raises :class:`SlamError`.
     """
@@ -263,11 +269,13 @@ def run_monitor(
         pred = _start(
             ctx, "predictor", str(model), feed.predictor_side, str(model), precision,
             str(table) if table else None, str(seq.path), str(out / PREDICTOR_LOG),
+            predictor_nice,
         )  # fmt: skip
     sides = (slam, pred)
     started = time.time()
     try:
         info = _await_ready(pred)
+        nice = info.pop("nice")
         _await_ready(slam, f"{backend} on {seq.path}: ")
         K = int(info["K"])
         if truth is not None and truth.K != K:
@@ -298,6 +306,7 @@ def run_monitor(
         "backend": backend,
         "model": str(model),
         "precision": info.get("precision"),
+        "predictor_nice": nice,
         "model_info": {k: v for k, v in info.items() if k != "validation"},
         "rate": rate.describe(),
         "alarm": {"head": HEADS[rule.head], "class": rule.alarm_class, "prob": rule.prob},
