@@ -26,12 +26,15 @@ labels:
   aggregate: first
   split: {kind: loso}
 train:
-  # The recipe (Adam 1e-4 for every layer, 12 epochs, cosine, 64x208) is the one that learned
-  # on an independent world (benchmarks/_trained_model.py: synth seed 0, 4 x 240 frames, held-out
-  # kappa 0.27 / 0.34), not chosen on this study's sequences. An earlier draft of this file had
-  # 6 epochs; its one partial run was stopped after 2 epochs because it would not fit in 90
-  # minutes at that machine's load (val QWK 0.000 then). The worlds and seeds are unchanged.
-  epochs: 12
+  # The recipe (Adam 1e-4 for every layer, cosine, 64x208) is the one that learned on an
+  # independent world (benchmarks/_trained_model.py: synth seed 0, 4 x 240 frames, 12 epochs,
+  # held-out kappa 0.27 / 0.34), not chosen on this study's sequences. Epochs are set by the
+  # 90-minute budget: an epoch of ~1,000 frames takes ~40 s with two trainings side by side
+  # here, so 12 epochs would take ~115 min for the study; 8 fit. History, stated because the
+  # results were seen: a 6-epoch draft was stopped after 2 epochs for time (val QWK 0.000
+  # then), and a 12-epoch run was stopped after 5 epochs of its first two trainings for time
+  # (val t QWK 0.16 and 0.03 then). The worlds, folds and seeds never changed.
+  epochs: 8
   batch_size: 32
   device: cpu
   workers: 0
