@@ -4,8 +4,10 @@ if "synth" in CFG["data"]:
     rule synth:
         input:
             # a trajectory to follow is an input: a changed file re-synthesises. The study
-            # config is not: synth reads only its flags (params, which Snakemake's params
-            # trigger compares), so changing train or labels keeps the world and every SLAM run
+            # config's time is not: synth reads only its flags (params, which Snakemake's
+            # params trigger compares), so changing train or labels keeps the world and every
+            # SLAM run. ancient() keeps the input set of finished studies (no one-off rerun).
+            ancient(STUDY_CONFIG),
             CFG["data"]["synth"].get("trajectory", []),
         output:
             # the whole root: synth writes it atomically and refuses folders it did not make
