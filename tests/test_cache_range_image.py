@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -54,10 +55,13 @@ def test_hand_placed_points_land_in_the_computed_pixels() -> None:
             _point(10.0, 10.0, 0.0, 1.0),
             _point(0.5, 0.0, 30.0, 1.0),
             _point(200.0, 0.0, 30.0, 1.0),
+            [0.0, 0.0, 0.0, 1.0],  # at the sensor itself: no elevation, dropped without a warning
         ],
         np.float32,
     )
-    image = project(points, params)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        image = project(points, params)
     assert image.shape == (3, 64, 256) and image.dtype == np.float32
     expected = {
         (6, 128): (10.0, 0.25),
@@ -70,6 +74,12 @@ def test_hand_placed_points_land_in_the_computed_pixels() -> None:
         assert image[0, row, col] == pytest.approx(rng, rel=1e-6)
         assert image[1, row, col] == refl
     assert image[:, image[2] == 0].max() == 0  # empty pixels are 0 in every channel
+    # into a caller's buffer (the predictor's input), every pixel overwritten
+    buffer = np.full((3, 64, 256), 9.0, np.float32)
+    assert project(points, params, out=buffer) is buffer
+    assert np.array_equal(buffer, image)
+    with pytest.raises(ValueError, match="C-contiguous"):
+        project(points, params, out=np.zeros((3, 256, 64), np.float32).transpose(0, 2, 1))
 
 
 def _reference(points: np.ndarray, rows: int, cols: int) -> pd.Series:

@@ -95,11 +95,21 @@ class RangeImageParams:
         return {**asdict(self), "channels": list(CHANNELS)}
 
 
-def project(points: np.ndarray, params: RangeImageParams, where: str = "scan") -> np.ndarray:
+def project(
+    points: np.ndarray,
+    params: RangeImageParams,
+    where: str = "scan",
+    out: np.ndarray | None = None,
+) -> np.ndarray:
     """(N, 4) x, y, z, reflectance -> (3, rows, cols) float32 range image (see module doc).
 
-    ``where`` names the scan in errors (a file path). Vectorised: a 120k-point scan takes a
-    few milliseconds on one thread (``benchmarks/bench_range_image.py``).
+    ``where`` names the scan in errors (a file path); ``out``: a C-contiguous (3, rows, cols)
+    float32 array to write the image into (the predictor's input buffer), else a new one.
+    Vectorised: a 120k-point scan takes about 2 ms on one thread
+    (``benchmarks/bench_range_image.py``). Its cost is memory traffic more than arithmetic,
+    hence the 32-bit pixel indices, the in-place steps and the final gather: every pixel
+    reads its nearest point's values through one index array (an empty pixel the extra
+    all-zero point ``N``) instead of three scatters into a zeroed image.
     """
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] != 4 or len(points) == 0:
@@ -107,33 +117,59 @@ def project(points: np.ndarray, params: RangeImageParams, where: str = "scan") -
     if not np.isfinite(points).all():
         row = int(np.flatnonzero(~np.isfinite(points).all(axis=1))[0])
         raise DatasetError(f"{where}: point {row} is not finite (NaN or inf coordinates)")
-    # contiguous float32 columns: strided views of the (N, 4) rows cost several times more
-    x, y, z, reflectance = np.ascontiguousarray(points.T, dtype=np.float32)
-    rng = np.sqrt(x * x + y * y + z * z)
-    rows, cols = params.rows, params.cols
+    n, rows, cols = len(points), params.rows, params.cols
+    # contiguous float32 columns (strided views of the (N, 4) rows cost several times
+    # more), and point n: range and reflectance 0, what an empty pixel gathers
+    table = np.empty((4, n + 1), np.float32)
+    table[:, :n] = points.T
+    x, y, z = table[:3, :n]
+    rng = np.empty(n + 1, np.float32)
+    np.sqrt(x * x + y * y + z * z, out=rng[:n])
+    rng[n] = table[3, n] = 0.0
+    point_range = rng[:n]
     scale = rows / np.radians(params.fov_up - params.fov_down)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        sin_elev = np.clip(z / rng, -1.0, 1.0)
-    row = (np.radians(params.fov_up) - np.arcsin(sin_elev)) * scale
-    keep = (rng >= params.min_range) & (rng <= params.max_range) & (row >= 0) & (row < rows)
-    # both are >= 0 where kept, so truncation is floor; azimuth -pi wraps to column 0
-    col = ((1.0 - np.arctan2(y, x) * (1.0 / np.pi)) * (cols / 2.0)).astype(np.int64) % cols
+    with np.errstate(invalid="ignore", divide="ignore"):  # a point at the origin: NaN, dropped
+        sin_elev = np.clip(z / point_range, -1.0, 1.0)
+        row = (np.radians(params.fov_up) - np.arcsin(sin_elev)) * scale
+        keep = (
+            (point_range >= params.min_range)
+            & (point_range <= params.max_range)
+            & (row >= 0)
+            & (row < rows)
+        )
+        pixel = row.astype(np.int32)  # >= 0 where kept, so truncation is floor
+    azimuth = np.arctan2(y, x)
+    azimuth *= 1.0 / np.pi
+    np.subtract(1.0, azimuth, out=azimuth)
+    azimuth *= cols / 2.0
+    col = azimuth.astype(np.int32)  # in [0, cols]: azimuth -pi wraps to column 0
+    np.subtract(col, cols, out=col, where=col >= cols)
     empty = rows * cols  # one extra slot collects the dropped points
-    pixel = np.where(keep, row.astype(np.int64) * cols + col, empty)
+    pixel *= cols
+    pixel += col
+    pixel[~keep] = empty
     # nearest point per pixel: one minimum over (range bits << 32 | point index); positive
-    # float32 bit patterns order as the floats do, so the minimum key is the nearest point
-    key = (rng.view(np.int32).astype(np.int64) << 32) | np.arange(len(rng), dtype=np.int64)
-    none = np.iinfo(np.int64).max
+    # float32 bit patterns order as the floats do, so the minimum key is the nearest point.
+    # An empty pixel keeps ``none``, above every key (finite ranges are below 0x7F800000),
+    # whose index is the zero point n.
+    key = point_range.view(np.int32).astype(np.int64)
+    key <<= 32
+    key |= np.arange(n, dtype=np.int64)
+    none = (0x7FFFFFFF << 32) | n
     best = np.full(empty + 1, none, np.int64)
     np.minimum.at(best, pixel, key)
-    best = best[:empty]
-    hit = np.flatnonzero(best != none)
-    winner = best[hit] & 0xFFFFFFFF
-    out = np.zeros((len(CHANNELS), empty), np.float32)
-    out[0, hit] = rng[winner]
-    out[1, hit] = reflectance[winner]
-    out[2, hit] = 1.0
-    return out.reshape(len(CHANNELS), rows, cols)
+    nearest = best[:empty]
+    nearest &= 0xFFFFFFFF
+    shape = (len(CHANNELS), rows, cols)
+    if out is None:
+        out = np.empty(shape, np.float32)
+    elif out.shape != shape or out.dtype != np.float32 or not out.flags.c_contiguous:
+        raise ValueError(f"out: expected a C-contiguous {shape} float32 array")
+    flat = out.reshape(len(CHANNELS), empty)
+    np.take(rng, nearest, out=flat[0])
+    np.take(table[3], nearest, out=flat[1])
+    np.not_equal(nearest, n, out=flat[2])
+    return out
 
 
 def project_scan(path: str | Path, params: RangeImageParams) -> np.ndarray:

@@ -300,7 +300,7 @@ class Predictor:
             if spec.name == "pair":
                 self._put_pair(buffer, left, right)
             else:
-                buffer[0] = project(np.asarray(scan), self.info.projection, "scan")
+                project(np.asarray(scan), self.info.projection, "scan", out=buffer[0])
         probs, ood = self.runner(*self._batch)
         return Prediction(probs[0].copy(), float(ood[0]), bool(self.flags(ood)[0]))
 
