@@ -62,6 +62,15 @@ class ServerSpec:
         return f"http://{self.host}:{self.port}"
 
 
+#: Seconds uvicorn's supervisor waits for a worker to answer its healthcheck before it kills
+#: and replaces it. Its default, 5 s, is shorter than a worker takes to start on a loaded node
+#: or to answer one search of a thousand runs: on the 2-core VM at load 10-20 the supervisor
+#: killed a worker every 6 s for minutes (each replacement killed before it finished
+#: starting), and a search of 108 runs took 486 s instead of ~10 s (benchmarks/bench_scale.py
+#: ``--only large``). A worker that is really hung is still replaced, after this long.
+WORKER_HEALTHCHECK_S = 120
+
+
 def command(spec: ServerSpec) -> list[str]:
     """The ``mlflow server``/``mlflow ui`` command line for ``spec``."""
     backend_of(spec.backend_uri)
@@ -81,6 +90,7 @@ def command(spec: ServerSpec) -> list[str]:
     ]
     if not spec.ui_only:
         cmd += ["--workers", str(spec.workers)]
+        cmd += ["--uvicorn-opts", f"--timeout-worker-healthcheck {WORKER_HEALTHCHECK_S}"]
     return cmd
 
 
