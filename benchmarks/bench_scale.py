@@ -29,12 +29,23 @@ For each stage, the cost at three sizes and the fitted exponent b of cost = a * 
   through ``search_runs`` as before (``*_before_s``, same process). Metrics go
   in batches of 1,000 (the observer logs one batch per epoch; the store's content is the
   same).
+- ``large``: the reading side at 10,000 runs: one store per backend (SQLite, PostgreSQL)
+  grown through 108 / 1,008 / 10,080 runs (``--large-replicates``), the first two logged
+  through ``MlflowClient`` as ``mlflow`` does (the write time cumulative), the last by
+  copying the 1,008 runs 9 times in SQL (``_replicate_runs``: new run ids, MLflow's own
+  tables and schema; ``_check_replicas`` reads copies and sources back through
+  ``MlflowClient`` and stops the benchmark on any difference), since logging 10,000 runs
+  through the client is ~1 h here; at each size the results table and the figures (and, at
+  logged sizes, as before through ``search_runs``), and up to 1,008 runs through an
+  ``http://`` MLflow server on the same store (``--http-upto``).
 - ``merge``: ``slamperf mlflow merge`` of per-task SQLite stores as an array of a grid
   leaves them (``--merge-sizes``, default 18 / 100 / 300: one store and artifact folder per
   task, one run each with all 30 epochs of the project's metrics, its params and tags, a
   parent link to the launch's run in the target) into a copy of the target; also as before
   its one-query-per-run metric read (``*_before_s``: ``get_metric_history`` per metric),
   in the same process.
+- ``merge_ways``: the same stores merged into SQLite, into PostgreSQL, and from an
+  ``http://`` server of the merged SQLite store (``--http-merge-upto``), no before.
 - ``table``: the results table's own work (compact table, markdown, HTML) on synthetic full
   tables of 300 / 1,000 / 3,000 runs, no store.
 - ``labels``: RPE + classes + split per frame on a quarter, half and all of KITTI 00-10.
@@ -449,7 +460,7 @@ def _fill_store(uri: str, experiment: str, replicates: int, tmp: Path) -> dict[s
     }
 
 
-def _read_side(uri: str, experiment: str, tmp: Path) -> dict[str, float]:
+def _read_side(uri: str, experiment: str, tmp: Path, before: bool = True) -> dict[str, float]:
     from mlflow import MlflowClient
 
     from slamperf.tracking.figures import build_figures
@@ -460,10 +471,12 @@ def _read_side(uri: str, experiment: str, tmp: Path) -> dict[str, float]:
     client = MlflowClient(tracking_uri=uri)
     exp_id = experiment_id(uri, experiment)
     where = {"slamperf.replicate": "0", "slamperf.split": "random"}
-    for when, patch in (("_before", _search_runs_only), ("", contextlib.nullcontext)):
+    ways = [("_before", _search_runs_only)] if before else []
+    for when, patch in [*ways, ("", contextlib.nullcontext)]:
         with patch():
             start = time.perf_counter()
             table = results_table(client, exp_id)
+            out[f"table_rows{when}"] = len(table)
             write_results_table(table, tmp / f"results{when}")
             out[f"results_table{when}_s"] = round(time.perf_counter() - start, 3)
             start = time.perf_counter()
@@ -546,8 +559,20 @@ def postgres_schema() -> Iterator[str | None]:
             conn.execute(f"DROP SCHEMA {schema} CASCADE")
 
 
-def bench_mlflow(tmp: Path, replicates: tuple[int, ...], backends: tuple[str, ...]) -> dict:
+def _store_uri(stack: contextlib.ExitStack, backend: str, folder: Path) -> str | None:
+    """A fresh store of ``backend``: a SQLite file in ``folder``, or a PostgreSQL schema
+    dropped when ``stack`` closes (``None``, said once, without the services' database)."""
     from slamperf.tracking.store import sqlite_uri
+
+    if backend == "sqlite":
+        return sqlite_uri(folder / "mlflow.db")
+    uri = stack.enter_context(postgres_schema())
+    if uri is None:
+        print("no SLAMPERF_TEST_POSTGRES_URI: PostgreSQL skipped", flush=True)
+    return uri
+
+
+def bench_mlflow(tmp: Path, replicates: tuple[int, ...], backends: tuple[str, ...]) -> dict:
 
     result: dict[str, Any] = {}
     for backend in backends:
@@ -556,13 +581,9 @@ def bench_mlflow(tmp: Path, replicates: tuple[int, ...], backends: tuple[str, ..
             folder = tmp / f"{backend}-{reps}"
             folder.mkdir()
             with contextlib.ExitStack() as stack:
-                if backend == "sqlite":
-                    uri = sqlite_uri(folder / "mlflow.db")
-                else:
-                    uri = stack.enter_context(postgres_schema())
-                    if uri is None:
-                        print("no SLAMPERF_TEST_POSTGRES_URI: PostgreSQL skipped", flush=True)
-                        break
+                uri = _store_uri(stack, backend, folder)
+                if uri is None:
+                    break
                 out = {"runs": 18 * reps, **_fill_store(uri, "scale", reps, folder)}
                 out.update(_read_side(uri, "scale", folder))
             runs.append(out)
@@ -583,6 +604,247 @@ def bench_mlflow(tmp: Path, replicates: tuple[int, ...], backends: tuple[str, ..
                 )  # fmt: skip
             },  # fmt: skip
         }
+    return result
+
+
+# ---------------------------------------------------------------- large (10,000 runs)
+
+
+def _replicate_runs(uri: str, experiment_id: str, copies: int) -> list[tuple[str, str]]:
+    """``copies`` more copies of every run of the experiment, by SQL ``INSERT ... SELECT``.
+
+    Each copy is a new run (a new uuid) with every row of the source in MLflow's ``runs``,
+    ``tags``, ``params``, ``metrics`` and ``latest_metrics`` tables (named by MLflow's own
+    models, ``mlflow.store.tracking.dbmodels``), except its ``slamperf.replicate`` tag
+    (source's + k x the replicates already there, so that the figures' selection, replicate
+    0, still finds one run a slot) and its name (``mlflow.runName`` too) ending in that
+    replicate. Its artifact URI is the source's (the results table reads none; the figures
+    read replicate 0's, which are MLflow-written). Why: logging 10,000 runs through the
+    client is ~1 h on this VM, and the reading side is what the 10,000-run sizes measure.
+    Returns (source, copy) run ids.
+    """
+    import sqlalchemy as sa
+    from mlflow.store.tracking.dbmodels.models import (
+        SqlLatestMetric,
+        SqlMetric,
+        SqlParam,
+        SqlRun,
+        SqlTag,
+    )
+
+    from slamperf.tracking.runs import RUN_NAME_TAG
+    from slamperf.tracking.store import database_engine
+
+    engine = database_engine(uri)
+    assert engine is not None, uri
+    meta = sa.MetaData()
+    mapping = sa.Table(
+        "bench_replica_map", meta,
+        sa.Column("old", sa.String(32)), sa.Column("new", sa.String(32), primary_key=True),
+        sa.Column("rep", sa.String(32)), sa.Column("name", sa.String(250)),
+        prefixes=["TEMPORARY"],
+    )  # fmt: skip
+    pairs: list[tuple[str, str]] = []
+    try:
+        with engine.begin() as conn:
+            sources = conn.execute(
+                sa.select(SqlRun.run_uuid, SqlRun.name, SqlTag.value)
+                .join(SqlTag, SqlTag.run_uuid == SqlRun.run_uuid)
+                .where(SqlRun.experiment_id == int(experiment_id),
+                       SqlTag.key == "slamperf.replicate")
+            ).all()  # fmt: skip
+            have = 1 + max(int(rep) for _, _, rep in sources)
+            rows = []
+            for k in range(1, copies + 1):
+                for run, name, rep in sources:
+                    new_rep = str(int(rep) + k * have)
+                    new = uuid.uuid4().hex
+                    rows.append({"old": run, "new": new, "rep": new_rep,
+                                 "name": f"{name.rsplit('-', 1)[0]}-{new_rep}"})  # fmt: skip
+                    pairs.append((run, new))
+            mapping.create(conn)
+            conn.execute(mapping.insert(), rows)
+            joined = mapping.c.old == SqlRun.run_uuid
+            runs = SqlRun.__table__
+            columns = [c.name for c in runs.columns]
+            picked = [mapping.c.new if c == "run_uuid" else mapping.c.name if c == "name"
+                      else runs.c[c] for c in columns]  # fmt: skip
+            conn.execute(
+                runs.insert().from_select(columns, sa.select(*picked).join(mapping, joined))
+            )
+            for model in (SqlTag, SqlParam, SqlMetric, SqlLatestMetric):
+                table = model.__table__
+                columns = [c.name for c in table.columns]
+                value = table.c.value
+                if model is SqlTag:
+                    value = sa.case((table.c.key == RUN_NAME_TAG, mapping.c.name),
+                                    (table.c.key == "slamperf.replicate", mapping.c.rep),
+                                    else_=table.c.value)  # fmt: skip
+                picked = [mapping.c.new if c == "run_uuid" else value if c == "value"
+                          else table.c[c] for c in columns]  # fmt: skip
+                query = sa.select(*picked).join(mapping, mapping.c.old == table.c.run_uuid)
+                conn.execute(table.insert().from_select(columns, query))
+            mapping.drop(conn)
+    finally:
+        engine.dispose()
+    return pairs
+
+
+def _check_replicas(uri: str, experiment_id: str, pairs: list[tuple[str, str]]) -> int:
+    """The copies read through ``MlflowClient`` as their MLflow-written sources do.
+
+    A few copies (one of a run with every epoch among them): ``get_run`` gives the same
+    info (status, times, lifecycle, experiment, artifact URI), params, latest metrics and
+    tags but for the replicate and the name, ``get_metric_history`` the same points; and
+    ``search_runs`` by the replicate tag finds each copy's replicate as 18 runs. Raises
+    ``SystemExit`` on the first difference. Returns how many copies were compared.
+    """
+    from mlflow import MlflowClient
+
+    from slamperf.tracking.runs import RUN_NAME_TAG
+
+    client = MlflowClient(tracking_uri=uri)
+    picks = [pairs[i] for i in sorted({0, len(pairs) // 3, len(pairs) - 1})]
+    first = client.search_runs([experiment_id], "tags.`slamperf.replicate` = '0'")
+    full = {r.info.run_id for r in first}  # the runs with every epoch
+    copies = [p for p in pairs if p[0] in full]
+    picks.append(copies[len(copies) // 2])
+
+    def same(what: str, a, b) -> None:
+        if a != b:
+            raise SystemExit(f"replicated run differs from its source in {what}: {a} != {b}")
+
+    for old, new in picks:
+        a, b = client.get_run(old), client.get_run(new)
+        for field in ("status", "start_time", "end_time", "lifecycle_stage", "experiment_id",
+                      "artifact_uri", "user_id"):  # fmt: skip
+            same(field, getattr(a.info, field), getattr(b.info, field))
+        same("params", a.data.params, b.data.params)
+        same("metrics", a.data.metrics, b.data.metrics)
+        rep = b.data.tags["slamperf.replicate"]
+        same("name", b.info.run_name, f"{a.info.run_name.rsplit('-', 1)[0]}-{rep}")
+        same("name tag", b.data.tags[RUN_NAME_TAG], b.info.run_name)
+        skip = {RUN_NAME_TAG, "slamperf.replicate"}
+        same("tags", {k: v for k, v in a.data.tags.items() if k not in skip},
+             {k: v for k, v in b.data.tags.items() if k not in skip})  # fmt: skip
+        key = "val.t.kappa"
+        history = [(m.step, m.value, m.timestamp) for m in client.get_metric_history(old, key)]
+        same(f"history of {key}", history,
+             [(m.step, m.value, m.timestamp) for m in client.get_metric_history(new, key)])  # fmt: skip
+        found = client.search_runs([experiment_id], f"tags.`slamperf.replicate` = '{rep}'")
+        same(f"runs of replicate {rep}", len(found), 18)
+    return len(picks)
+
+
+def _served_read(uri: str, experiment: str, tmp: Path) -> dict[str, float]:
+    """The results table and the figures through an ``http://`` MLflow server on ``uri``
+    (``slamperf mlflow serve``'s server, 2 workers, on this machine): ``search_runs`` over
+    REST, as every store that is not a database is read. Timed on a warm server: a
+    worker's first request opens its store (10-50 s on this VM under load, seen in the
+    server's log), which a long-lived server pays once."""
+    from mlflow import MlflowClient
+
+    from slamperf.tracking.figures import build_figures
+    from slamperf.tracking.serve import ServerSpec, running
+    from slamperf.tracking.store import experiment_id
+    from slamperf.tracking.tables import results_table, write_results_table
+
+    out: dict[str, float] = {}
+    spec = ServerSpec(backend_uri=uri, artifacts=tmp / "served", port=0)
+    with running(spec, timeout=300, log=tmp / "server.log") as url:
+        client = MlflowClient(tracking_uri=url)
+        exp_id = experiment_id(url, experiment)
+        start = time.perf_counter()
+        for _ in range(6):  # each worker's first request, most likely all of them
+            client.search_runs([exp_id], max_results=1)
+        out["http_warm_up_s"] = round(time.perf_counter() - start, 3)
+        start = time.perf_counter()
+        table = results_table(client, exp_id)
+        write_results_table(table, tmp / "results-http")
+        out["http_results_table_s"] = round(time.perf_counter() - start, 3)
+        out["http_table_rows"] = len(table)
+        start = time.perf_counter()
+        where = {"slamperf.replicate": "0", "slamperf.split": "random"}
+        build_figures(url, experiment, tmp / "figures-http", where=where)
+        out["http_figures_s"] = round(time.perf_counter() - start, 3)
+    return out
+
+
+def _grow_store(client, exp_id: str, reps: range, tmp: Path) -> float:
+    """Seconds to log 18 runs for each replicate in ``reps`` (as :func:`_fill_store`)."""
+    rng = np.random.default_rng(reps.start)
+    start = time.perf_counter()
+    for rep in reps:
+        epochs = range(EPOCHS) if rep == 0 else [EPOCHS - 1]
+        for point in _paper_points():
+            _log_run(client, exp_id, point, rep, epochs, rng, tmp)
+    return time.perf_counter() - start
+
+
+def bench_large(
+    tmp: Path, replicates: tuple[int, ...], backends: tuple[str, ...], logged: int, http_upto: int
+) -> dict:
+    """One store per backend grown through the sizes 18 x ``replicates`` (108 / 1,008 /
+    10,080 by default): logged through ``MlflowClient`` up to ``logged`` replicates (write
+    time cumulative, the same rows as a fresh store of that size), then by
+    :func:`_replicate_runs` (checked by :func:`_check_replicas`); at each size the results
+    table and the figures as now, as before (``search_runs``) at logged sizes, and through
+    an ``http://`` server up to ``http_upto`` replicates."""
+    from mlflow import MlflowClient
+
+    from slamperf.tracking.store import init_store
+
+    result: dict[str, Any] = {}
+    for backend in backends:
+        folder = tmp / f"large-{backend}"
+        folder.mkdir()
+        runs = []
+        with contextlib.ExitStack() as stack:
+            uri = _store_uri(stack, backend, folder)
+            if uri is None:
+                continue
+            info = init_store(uri, "scale", folder / "artifacts")
+            client = MlflowClient(tracking_uri=info.tracking_uri)
+            have, written = 0, 0.0
+            for reps in replicates:
+                out: dict[str, Any] = {"runs": 18 * reps}
+                size = folder / str(reps)
+                size.mkdir()
+                if reps <= logged:
+                    written += _grow_store(client, info.experiment_id, range(have, reps), size)
+                    out["write_s"] = round(written, 2)
+                    out["write_per_run_ms"] = round(1000 * written / (18 * reps), 1)
+                else:
+                    if reps % have:
+                        raise SystemExit(f"--large-replicates: {reps} is not a multiple of {have}")
+                    start = time.perf_counter()
+                    pairs = _replicate_runs(uri, info.experiment_id, reps // have - 1)
+                    out["replicate_s"] = round(time.perf_counter() - start, 2)
+                    out["replicas_checked"] = _check_replicas(uri, info.experiment_id, pairs)
+                have = reps
+                read = _read_side(uri, "scale", size, before=reps <= logged)
+                out.update(read)
+                if reps <= http_upto:
+                    out.update(_served_read(uri, "scale", size))
+                out["load"] = round(os.getloadavg()[0], 2)
+                runs.append(out)
+                print(f"large {backend} {out}", flush=True)
+        n = [r["runs"] for r in runs]
+        keys = sorted(
+            {
+                k
+                for r in runs
+                for k in r
+                if k.endswith("_s") and k not in ("replicate_s", "http_warm_up_s")
+            }
+        )
+        fits = {}
+        for key in keys:
+            have_key = [r for r in runs if key in r]
+            if len(have_key) > 1:
+                fits[f"exponent_{key}"] = exponent([r["runs"] for r in have_key],
+                                                   [r[key] for r in have_key])  # fmt: skip
+        result[backend] = {"runs": runs, "sizes": n, **fits}
     return result
 
 
@@ -675,6 +937,68 @@ def bench_merge(tmp: Path, sizes: tuple[int, ...]) -> dict[str, Any]:
             **{f"exponent_{k}": exponent(n, [r[k] for r in runs]) for k in keys}}  # fmt: skip
 
 
+def _timed_merge(what: str, sources: list[str], into: str, n: int, extra: int = 0) -> dict:
+    """Seconds of one merge of ``n`` task runs (+ ``extra`` other runs) into ``into``."""
+    from slamperf.tracking.merge import merge
+
+    start = time.perf_counter()
+    report = merge(sources, into)
+    spent = time.perf_counter() - start
+    if report.copied != n + extra:
+        raise SystemExit(f"merge {what} of {n} runs copied {report.copied}")
+    return {f"merge_{what}_s": round(spent, 2),
+            f"merge_{what}_per_run_ms": round(1000 * spent / n, 1)}  # fmt: skip
+
+
+def bench_merge_ways(tmp: Path, sizes: tuple[int, ...], http_upto: int) -> dict[str, Any]:
+    """``slamperf mlflow merge`` of n per-task SQLite stores (as ``merge``) into a copy of the
+    SQLite target, into PostgreSQL (a fresh schema a size, the launch's run copied there
+    first), and from an ``http://`` server serving the SQLite target the first merge made
+    (its n runs) into another copy of the target (up to ``http_upto`` runs).
+
+    In PostgreSQL the tasks' parent link names the SQLite target's launch run, which is not
+    there: each copy keeps it (the merge warns) after one ``get_run`` looking for it.
+    """
+    import logging
+    import shutil
+
+    from slamperf.tracking.merge import merge
+    from slamperf.tracking.serve import ServerSpec, running
+    from slamperf.tracking.store import sqlite_uri
+
+    logging.getLogger("slamperf.tracking.merge").setLevel(logging.ERROR)  # the kept links
+    sources, target, build = _task_stores(tmp / "merge", max(sizes))
+    print(f"merge: stores built {build}", flush=True)
+    runs = []
+    for n in sizes:
+        out: dict[str, Any] = {"runs": n}
+        into = target.with_name(f"into-{n}.db")
+        shutil.copyfile(target, into)
+        out.update(_timed_merge("sqlite", sources[:n], str(into), n))
+        with postgres_schema() as uri:
+            if uri is not None:
+                merge([str(target)], uri)  # the launch's run
+                out.update(_timed_merge("postgres", sources[:n], uri, n))
+        if n <= http_upto:
+            again = target.with_name(f"again-{n}.db")
+            shutil.copyfile(target, again)
+            spec = ServerSpec(backend_uri=sqlite_uri(into), artifacts=tmp / f"served-{n}", port=0)
+            with running(spec, timeout=300, log=tmp / f"server-{n}.log") as url:
+                # the served store also holds the launch's run, which the copy keeps
+                out.update(_timed_merge("http", [url], str(again), n, extra=1))
+            again.unlink()
+        into.unlink()  # the VM's disk is small
+        out["load"] = round(os.getloadavg()[0], 2)
+        runs.append(out)
+        print(f"merge ways {out}", flush=True)
+    fits = {}
+    for key in sorted({k for r in runs for k in r if k.endswith("_s")}):
+        have = [r for r in runs if key in r]
+        if len(have) > 1:
+            fits[f"exponent_{key}"] = exponent([r["runs"] for r in have], [r[key] for r in have])
+    return {"stores": build, "runs": runs, **fits}
+
+
 # ---------------------------------------------------------------- labels
 
 
@@ -706,7 +1030,15 @@ def main() -> None:
     parser.add_argument("--max-array-size", type=int, help="instead of the cluster's")
     parser.add_argument("--replicates", default="2,17,56", help="x 18 runs per store")
     parser.add_argument("--stores", default="sqlite,postgres")
+    parser.add_argument("--large-replicates", default="6,56,560",
+                        help="x 18 runs: the large section's store sizes")  # fmt: skip
+    parser.add_argument("--large-logged", type=int, default=56,
+                        help="replicates logged through MLflow; the rest copied by SQL")  # fmt: skip
+    parser.add_argument("--http-upto", type=int, default=56,
+                        help="replicates up to which the large section reads over http://")  # fmt: skip
     parser.add_argument("--merge-sizes", default="18,100,300", help="per-task stores merged")
+    parser.add_argument("--http-merge-upto", type=int, default=100,
+                        help="merge_ways: sizes up to which a merge from http:// runs")  # fmt: skip
     parser.add_argument("--merge", type=Path, help="add to this earlier scale.json's figures")
     args = parser.parse_args()
     only = args.only.split(",")
@@ -737,9 +1069,16 @@ def main() -> None:
         if "mlflow" in only:
             reps = tuple(int(s) for s in args.replicates.split(","))
             figures["mlflow"] = bench_mlflow(tmp, reps, tuple(args.stores.split(",")))
+        if "large" in only:
+            reps = tuple(int(s) for s in args.large_replicates.split(","))
+            figures["large"] = bench_large(tmp, reps, tuple(args.stores.split(",")),
+                                           args.large_logged, args.http_upto)  # fmt: skip
         if "merge" in only:
             sizes = tuple(int(s) for s in args.merge_sizes.split(","))
             figures["merge"] = bench_merge(tmp, sizes)
+        if "merge_ways" in only:
+            sizes = tuple(int(s) for s in args.merge_sizes.split(","))
+            figures["merge_ways"] = bench_merge_ways(tmp, sizes, args.http_merge_upto)
     figures["load_at_end"] = os.getloadavg()[0]
     for section in only:  # a --merge keeps each section's own date and load
         if isinstance(figures.get(section), dict):
