@@ -7,9 +7,13 @@ real KITTI HDL-64E scans, ~120k points each, or synthetic ones when ../shared is
 projected by the predictor (:func:`slamperf.cache.range_image.project`), then the network
 (:meth:`slamperf.predict.predictor.Predictor.score`). Variants are timed round-robin, one
 scan each per round, so load on this shared machine hits them alike; ``projection_only``
-times the projection alone. ``auto_choice`` is the precision ``Precision.AUTO`` (what
-``slamperf export --precision auto`` writes) picks on the run's val split by
-:data:`slamperf.predict.quantize.RULE`.
+times the projection alone (into a reused buffer, as the predictor does). ``auto_choice`` is
+the precision ``Precision.AUTO`` (what ``slamperf export --precision auto`` writes) picks on
+the run's val split by :data:`slamperf.predict.quantize.RULE`, ``auto_measured`` what it
+measured for each variant it tried (static int8 first, then dynamic), and
+``fp32_val_margins`` how close fp32's own decisions on those frames are (the top two
+probabilities of each head): a decision with a margin of 1e-4 flips under any quantisation,
+so their number says how much the rule can tell on this model.
 
 The model: the default lidar model trained here once (AlexNet at the default range-image
 size, from scratch) on the scans of the same synthetic world as the camera model
@@ -33,11 +37,13 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import write_result  # noqa: E402
 from _trained_model import ROOT, labelled_world, train_config  # noqa: E402
-from bench_latency import time_round_robin  # noqa: E402
+from bench_latency import REPORTED, time_round_robin  # noqa: E402
 
 from slamperf.cache.range_image import RangeImageParams, project  # noqa: E402
 from slamperf.kitti import load_velodyne  # noqa: E402
+from slamperf.predict import quantize  # noqa: E402
 from slamperf.predict.predictor import InferenceBackend, Precision, Predictor  # noqa: E402
+from slamperf.predict.release import labelled_splits, run_table  # noqa: E402
 from slamperf.train.train import train  # noqa: E402
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti" / "velodyne_unposed"
@@ -46,7 +52,9 @@ VARIANTS = (
     (InferenceBackend.TORCHSCRIPT, Precision.FP32),
     (InferenceBackend.ONNXRUNTIME, Precision.FP32),
     (InferenceBackend.ONNXRUNTIME, Precision.INT8),
+    (InferenceBackend.ONNXRUNTIME, Precision.INT8_STATIC),
 )
+MARGINS = (1e-4, 1e-3, 1e-2)
 
 
 def trained_lidar_run(epochs: int = 3) -> Path:
@@ -73,6 +81,22 @@ def _scorer(predictor: Predictor) -> Callable[[np.ndarray, None], object]:
     return lambda scan, _: predictor.score(scan=scan)
 
 
+def fp32_margins(predictor: Predictor, val) -> dict:
+    """Per head: the median top-two probability gap of fp32 on the val frames and how many
+    frames have a gap below each of :data:`MARGINS`."""
+    _, probs = quantize.split_probabilities(predictor.runner, val)
+    top2 = np.sort(probs, axis=2)[:, :, -2:]
+    gap = top2[:, :, 1] - top2[:, :, 0]  # (N, 2)
+    return {
+        head: {
+            "top_prob_median": round(float(np.median(top2[:, h, 1])), 4),
+            "gap_median": round(float(np.median(gap[:, h])), 5),
+            **{f"frames_below_{m:g}": int((gap[:, h] < m).sum()) for m in MARGINS},
+        }
+        for h, head in enumerate(quantize.HEADS)
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=300)
@@ -82,11 +106,18 @@ def main() -> None:
     run = trained_lidar_run()
     points, source = scans()
     params = RangeImageParams.from_config()
+    fp32 = Predictor.load(run, InferenceBackend.ONNXRUNTIME, Precision.FP32, threads=1)
+    train_split, val = labelled_splits(run_table(run), fp32.info, None)
+    calibration = quantize.calibration_inputs(train_split)
     # time_round_robin calls ``call(left, right)``: a scan stands in as ``left``
-    calls = {f"{b}_{p}": _scorer(Predictor.load(run, b, p, threads=1)) for b, p in VARIANTS}
+    calls = {
+        f"{b}_{p}": _scorer(Predictor.load(run, b, p, threads=1, calibration=calibration))
+        for b, p in VARIANTS
+    }
     auto = Predictor.load(run, InferenceBackend.ONNXRUNTIME, Precision.AUTO, threads=1)
     calls[f"onnxruntime_auto_{auto.info.precision}"] = _scorer(auto)
-    calls["projection_only"] = lambda scan, _: project(scan, params)
+    image = np.empty((3, *params.size), np.float32)
+    calls["projection_only"] = lambda scan, _: project(scan, params, out=image)
     figures: dict = {
         "scans": source,
         "points_per_scan": [len(s) for s in points],
@@ -96,6 +127,12 @@ def main() -> None:
         "model": str(run),
         "targets_ms": {"median": 15, "p99": 25},
         "auto_choice": auto.info.precision,
+        "auto_measured": {
+            precision: {k: report.get(k) for k in REPORTED}
+            for precision, report in (auto.validation or {}).get("quantization", {}).items()
+        },
+        "fp32_val_margins": fp32_margins(fp32, val),
+        "rule": quantize.RULE.as_dict(),
     }
     figures["load_before"] = [round(v, 2) for v in os.getloadavg()]
     figures["latency"] = time_round_robin(calls, [(scan, None) for scan in points], args.rounds)
