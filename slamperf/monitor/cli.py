@@ -91,7 +91,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         choices=range(20),
         metavar="N",
         help="the predictor's CPU priority below SLAM's, 0-19 (default: run_monitor's "
-        "PREDICTOR_NICE, 10, so SLAM gets the cores first; 0: equal)",
+        "PREDICTOR_NICE, 0: equal; higher gives SLAM the cores first but can skip frames)",
     )
     m.add_argument("--vocabulary", help="orbslam2, orbslam3: DBoW2 text vocabulary")
     m.add_argument(

@@ -65,9 +65,10 @@ PREDICTOR_LOG = "predictor.log"
 READY_TIMEOUT_S = 600.0
 #: without a training table: how far the frames' aspect may be from the model input's
 ASPECT_TOLERANCE = 0.15
-#: the predictor's CPU priority below the monitor's (and SLAM's) by default: nice +10 weighs
-#: a tenth of a nice-0 thread, so SLAM keeps both cores when it wants them
-PREDICTOR_NICE = 10
+#: the predictor's CPU priority below the monitor's (and SLAM's) by default: equal. A lower
+#: priority (nice +10) starved the predictor of the core it needs within its frame, so it
+#: skipped frames (docs/benchmarks.md, "Monitor beside SLAM")
+PREDICTOR_NICE = 0
 
 
 @dataclass(frozen=True)
