@@ -88,7 +88,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     m.add_argument(
         "--predictor-nice",
         type=int,
-        choices=range(20),
         metavar="N",
         help="the predictor's CPU priority below SLAM's, 0-19 (default: run_monitor's "
         "PREDICTOR_NICE, 0: equal; higher gives SLAM the cores first but can skip frames)",
