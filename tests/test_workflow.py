@@ -7,6 +7,7 @@ that planning reads no image.
 
 from __future__ import annotations
 
+import os
 import re
 import shlex
 import shutil
@@ -609,9 +610,13 @@ def test_figures_kind_chooses_the_figures_and_keeps_point_ids() -> None:
         study_config({**raw, "figures": {"kind": "posters"}})
 
 
-def test_a_training_change_keeps_the_world_and_a_data_change_remakes_it(tmp_path: Path) -> None:
+def test_a_training_change_keeps_the_world_and_a_data_change_remakes_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """Changing train.epochs must not re-synthesise (and so rerun every SLAM job); changing the
     world's own settings must. The world was once an input's child of the whole study config."""
+    # the synth job runs `slamperf`: this interpreter's, whether or not its bin is on PATH
+    monkeypatch.setenv("PATH", f"{SNAKEMAKE.parent}{os.pathsep}{os.environ.get('PATH', '')}")
     tiny = tmp_path / "tiny.yaml"
     tiny.write_text('study: {name: rerun-test}\ndata: {sequences: ["00"], synth: {frames: 6}}\n')
     work, layered = tmp_path / "work", ("--configfile", "configs/demo.yaml", str(tiny))
