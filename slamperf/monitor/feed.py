@@ -1,8 +1,8 @@
 """The monitor's two sides, each in its own process: the SLAM system and the predictor.
 
-As on a robot, SLAM runs on its own cores and the introspection model on one thread at a
-lower CPU priority (SLAM first when both want a core), and neither can stall or crash the
-other or the replay that feeds them. The replay (the parent)
+As on a robot, SLAM runs on its own cores and the introspection model on one thread (at
+SLAM's CPU priority unless asked lower), and neither can stall or crash the other or the
+replay that feeds them. The replay (the parent)
 sends each side frame indices over a pipe as the frames fall due; each side reads the frame
 from the sequence itself (as from a camera driver) and answers:
 
@@ -191,10 +191,11 @@ def predictor_side(
     print goes to ``log``.
 
     ``nice``: how much lower than the parent's the process's CPU priority is. Each frame
-    reaches both sides at once, so the predictor's one thread would take a core from the
+    reaches both sides at once, so the predictor's one thread takes a core from the
     tracker's parallel feature extraction exactly when it runs; a lower priority lets SLAM
-    have both cores first and the predictor the idle time between frames (its latency
-    includes that wait: it is measured around the scoring, waits and all). The ready info
+    have both cores first and the predictor the idle time between frames, at the price of
+    skipped frames when that idle time is short (its latency includes the wait: it is
+    measured around the scoring, waits and all). The ready info
     carries the niceness the process got (capped at 19 by the kernel).
     """
     _to_log(Path(log))
