@@ -15,7 +15,8 @@ VM: the processing rate of a tracker that extracts features on 2 threads on 2 co
 by whatever else runs (each run records the CPU the rest of the machine took meanwhile,
 ``others_cores``, and an alone run's CPU seconds, which stay put when only the waiting
 changes). So the kinds are interleaved, ``--rounds`` times in one process, each round one
-alone run and one beside run per ``--nice`` (the predictor's priority below SLAM's), the
+alone run and one beside run per ``--priorities`` entry (a niceness below SLAM's, or
+``realtime``: the predictor under the FIFO real-time policy, ``--predictor-realtime``), the
 order rotated and reversed from round to round so that a drift in the machine's load
 favours no kind; the result per kind is the median of the rounds' ratios (beside / the
 same round's alone) with every ratio, and the latency pooled over its runs.
@@ -27,7 +28,7 @@ monitor`` exports it by default (ONNX, precision ``auto``: int8 where its valida
 is negligible) so that every beside run loads the same file.
 
     .venv/bin/python benchmarks/bench_monitor.py [--model RUN --table TABLE --sequence DIR
-        --vocabulary VOC] [--frames 150] [--rounds 4] [--nice 0,10]
+        --vocabulary VOC] [--frames 150] [--rounds 4] [--priorities 0,realtime]
 """
 
 from __future__ import annotations
@@ -148,10 +149,10 @@ def _alone(seq: Path, vocabulary: Path, out: Path) -> tuple[np.ndarray, float]:
 
 
 def _beside(
-    seq: Path, model: Path, vocabulary: Path, out: Path, nice: int
+    seq: Path, model: Path, vocabulary: Path, out: Path, kind: str
 ) -> tuple[np.ndarray, Any, int]:
-    """``run_monitor`` of ORB-SLAM3 and the int8 export, the predictor ``nice`` below SLAM
-    → (SLAM ms per frame, its stream, the predictor's niceness)."""
+    """``run_monitor`` of ORB-SLAM3 and the int8 export, the predictor at priority ``kind``
+    (``nice=N``: N below SLAM; ``realtime``) → (SLAM ms per frame, its stream, its niceness)."""
     record = run_monitor(
         seq,
         "orbslam3",
@@ -159,7 +160,11 @@ def _beside(
         out,
         rate=Rate(hz=RATE_HZ),
         options={"vocabulary": str(vocabulary)},
-        predictor_nice=nice,
+        **(
+            {"predictor_realtime": True}
+            if kind == "realtime"
+            else {"predictor_nice": int(kind.removeprefix("nice="))}
+        ),
     )
     stream = read_stream(out / STREAM)
     return stream["slam_ms"].to_numpy(np.float64), stream, record["predictor_nice"]
@@ -171,14 +176,15 @@ def _rate(ms: np.ndarray) -> float:
 
 
 def _run(kind: str, seq: Path, model: Path, vocabulary: Path, out: Path) -> dict[str, Any]:
-    """One run, ``alone`` or ``nice=N`` (beside the predictor at that priority) → its figures."""
+    """One run, ``alone``, ``nice=N`` or ``realtime`` (beside the predictor at that priority)
+    → its figures."""
     machine, wall = _Machine(), time.perf_counter()
     if kind == "alone":
         ms, cpu = _alone(seq, vocabulary, out)
         # equal work takes equal CPU time, however long it waited for a core
         extra: dict[str, Any] = {"slam_cpu_s": round(cpu, 2)}
     else:
-        ms, stream, got = _beside(seq, model, vocabulary, out, int(kind.removeprefix("nice=")))
+        ms, stream, got = _beside(seq, model, vocabulary, out, kind)
         latency = stream["latency_ms"].dropna().to_numpy()
         extra = {
             "predictor_niceness": got,
@@ -221,17 +227,20 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=150, help="frames of the sequence used")
     parser.add_argument("--rounds", type=int, default=4, help="interleaved rounds")
     parser.add_argument(
-        "--nice",
-        default=f"0,{PREDICTOR_NICE}",
-        help="comma-separated predictor priorities below SLAM's, each run beside SLAM in "
-        "every round (default: equal, and the monitor's default)",
+        "--priorities",
+        default=f"{PREDICTOR_NICE},realtime",
+        help="comma-separated predictor priorities, each run beside SLAM in every round: a "
+        "niceness below SLAM's, or realtime (default: the monitor's default niceness, and "
+        "realtime)",
     )
     args = parser.parse_args()
     if args.model is None:
         args.model, args.table = trained_run()
     sequence = args.sequence or ROOT / "world" / "sequences" / VAL_SEQUENCE
     vocabulary = args.vocabulary or ROOT / "voc.txt"
-    kinds = ["alone"] + [f"nice={int(n)}" for n in args.nice.split(",")]
+    kinds = ["alone"] + [
+        n if n == "realtime" else f"nice={int(n)}" for n in args.priorities.split(",")
+    ]
     load_before = os.getloadavg()
     runs: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp_name:

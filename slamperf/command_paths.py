@@ -303,7 +303,7 @@ COMMAND_PATHS: dict[str, Paths] = {
         stores={"tracking_uri": Store(creates=False)},
         values=_v(
             "backend rate head alarm_class alarm_prob precision option experiment config_hash"
-            " run_id predictor_nice"
+            " run_id predictor_nice predictor_realtime"
         ),
         bounds={"alarm_class": COUNT, "alarm_prob": Bound(0, 1), "predictor_nice": Bound(0, 19)},
     ),

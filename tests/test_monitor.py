@@ -134,7 +134,7 @@ def test_monitor_streams_scores_and_logs(
     )
     out = tmp_path / "mon"
     argv = _argv(world, out, "--rate", "20", "--alarm-class", "3", "--alarm-prob", "0.3")
-    argv += ["--predictor-nice", "3"]
+    argv += ["--predictor-nice", "3", "--predictor-realtime"]  # CI runs as root
     argv += ["--tracking-uri", uri, "--experiment", "demo", "--run-id", run_id]
     assert main(argv) == 0, capsys.readouterr().err
     stream = pd.read_csv(out / "stream.csv", keep_default_na=False, na_values=[""])
@@ -161,6 +161,7 @@ def test_monitor_streams_scores_and_logs(
     assert record["status"] == "complete" and record["frames"] == N_FRAMES
     assert record["skipped"] == int((~kept).sum())
     assert record["predictor_nice"] == min(19, os.nice(0) + 3)  # below SLAM's, as asked
+    assert record["predictor_realtime"] is True
     np.testing.assert_allclose(
         record["latency_ms_p99"], np.percentile(stream["latency_ms"][kept], 99), rtol=1e-3
     )
@@ -424,6 +425,24 @@ def test_a_failing_predictor_is_one_line(
     assert main(_argv(world, out, "--rate", "max", model=bad)) == 2
     err = _one_line(capsys, f"error: {bad}: not a readable ONNX model")
     assert "predictor:" not in err and "InferenceError" not in err
+    assert not (out / "monitor.json").exists() and not (out / "slam").exists()
+
+
+def test_a_refused_realtime_predictor_is_one_line(world: dict[str, Path], tmp_path: Path) -> None:
+    """Without the privilege (root with every capability dropped, as ``setpriv`` leaves it,
+    and the default real-time priority limit 0) the kernel refuses the FIFO policy: one
+    line naming the flag and what would grant it, exit 2, nothing that looks finished."""
+    out = tmp_path / "mon"
+    argv = [sys.executable, "-m", "slamperf.cli", *_argv(world, out, "--predictor-realtime")]
+    done = subprocess.run(
+        ["setpriv", "--inh-caps=-all", "--bounding-set=-all", *argv],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert done.returncode == 2, done.stderr
+    err = done.stderr.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    assert err.startswith("slamperf monitor: error: --predictor-realtime: the kernel refused")
+    assert "CAP_SYS_NICE" in err and "ulimit -r" in err
     assert not (out / "monitor.json").exists() and not (out / "slam").exists()
 
 

@@ -46,6 +46,7 @@ def _monitor(args: argparse.Namespace) -> int:
         options=backend_options(args),
         observers=observers,
         **({} if args.predictor_nice is None else {"predictor_nice": args.predictor_nice}),
+        predictor_realtime=args.predictor_realtime,
     )
     keys = ("status", "frames", "skipped", "latency_ms_p99", "slam_frames_per_s", "alarms")
     print(json.dumps({k: record.get(k) for k in keys} | {"out": args.out}, indent=1))
@@ -91,6 +92,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="N",
         help="the predictor's CPU priority below SLAM's, 0-19 (default: run_monitor's "
         "PREDICTOR_NICE, 0: equal; higher gives SLAM the cores first but can skip frames)",
+    )
+    m.add_argument(
+        "--predictor-realtime",
+        action="store_true",
+        help="run the predictor under the FIFO real-time policy (needs root, CAP_SYS_NICE or "
+        "ulimit -r >= 1): it scores each frame as it arrives instead of sharing a core with "
+        "SLAM's threads",
     )
     m.add_argument("--vocabulary", help="orbslam2, orbslam3: DBoW2 text vocabulary")
     m.add_argument(

@@ -35,7 +35,7 @@ from typing import Any, Protocol
 
 from slamperf import kitti
 from slamperf.atomic import atomic_dir
-from slamperf.errors import SlamperfError
+from slamperf.errors import MonitorError, SlamperfError
 from slamperf.kitti import KittiSequence
 from slamperf.slam.backends import make_backend
 from slamperf.slam.backends.base import Backend, JobPaths
@@ -177,6 +177,21 @@ def slam_side(
         conn.send(("error", _message(err)))
 
 
+def _realtime() -> None:
+    """Put this process under the kernel's FIFO real-time policy at its lowest priority: it
+    runs the moment a frame arrives and keeps the core until it answers (or blocks), ahead
+    of every ordinary thread, SLAM's included; the kernel's real-time throttling
+    (``sched_rt_runtime_us``) still leaves ordinary threads 5 % of each second."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+    except PermissionError as err:
+        raise MonitorError(
+            "--predictor-realtime: the kernel refused the FIFO real-time policy; run as root, "
+            "with CAP_SYS_NICE, or with a real-time priority limit (ulimit -r >= 1, rtprio in "
+            "/etc/security/limits.conf)"
+        ) from err
+
+
 def predictor_side(
     conn: Connection,
     model: str,
@@ -185,6 +200,7 @@ def predictor_side(
     seq_dir: str,
     log: str,
     nice: int,
+    realtime: bool = False,
 ) -> None:
     """Process target: the predictor on one thread, answering each frame the parent sends
     (read from the sensors the model reads: images, scans or both); what the libraries
@@ -196,11 +212,15 @@ def predictor_side(
     have both cores first and the predictor the idle time between frames, at the price of
     skipped frames when that idle time is short (its latency includes the wait: it is
     measured around the scoring, waits and all). The ready info
-    carries the niceness the process got (capped at 19 by the kernel).
+    carries the niceness the process got (capped at 19 by the kernel). ``realtime``: the
+    process runs under the FIFO real-time policy instead (:func:`_realtime`), so a frame
+    never waits for a core: the one thread takes it from SLAM for exactly its scoring time.
     """
     _to_log(Path(log))
     got = os.nice(nice)  # raising one's own niceness needs no privilege
     try:
+        if realtime:
+            _realtime()
         from slamperf.predict.predictor import InferenceBackend, Precision, Predictor
 
         predictor = Predictor.load(
@@ -214,7 +234,9 @@ def predictor_side(
 
         seq = kitti.open_sequence(Path(seq_dir))
         info = predictor.info.as_dict()
-        conn.send(("ready", {**info, "validation": predictor.validation, "nice": got}))
+        realtime = os.sched_getscheduler(0) == os.SCHED_FIFO  # what the kernel granted
+        ready = {**info, "validation": predictor.validation, "nice": got, "realtime": realtime}
+        conn.send(("ready", ready))
         while (i := conn.recv()) is not None:
             inputs = frame_inputs(seq, int(i), predictor.info.kind)
             start = time.perf_counter()

@@ -240,13 +240,17 @@ def run_monitor(
     observers: Sequence[Any] = (),
     seed: int = 0,
     predictor_nice: int = PREDICTOR_NICE,
+    predictor_realtime: bool = False,
 ) -> dict[str, Any]:
     """Monitor ``backend`` on ``sequence`` with ``model``; write ``out`` (see the module).
 
     ``table``: the label table whose edges define the true classes (default: the run's
     ``train.table``; an exported model needs it for scoring and the size check).
     ``predictor_nice``: the predictor process's CPU priority below this one's (0: equal to
-    SLAM's; :func:`feed.predictor_side` says why it is lower). Returns the
+    SLAM's; :func:`feed.predictor_side` says why it is lower). ``predictor_realtime``: the
+    predictor under the kernel's FIFO real-time policy (needs CAP_SYS_NICE or ``ulimit -r``),
+    which keeps its latency at its own compute time beside a SLAM system that wants every
+    core (docs/benchmarks.md, "Monitor beside SLAM"). Returns the
     ``monitor.json`` record. A backend that fails mid-run leaves the stream and a score
     recording the failure, then raises :class:`SlamError`.
     """
@@ -270,13 +274,13 @@ def run_monitor(
         pred = _start(
             ctx, "predictor", str(model), feed.predictor_side, str(model), precision,
             str(table) if table else None, str(seq.path), str(out / PREDICTOR_LOG),
-            predictor_nice,
+            predictor_nice, predictor_realtime,
         )  # fmt: skip
     sides = (slam, pred)
     started = time.time()
     try:
         info = _await_ready(pred)
-        nice = info.pop("nice")
+        nice, realtime = info.pop("nice"), info.pop("realtime")
         _await_ready(slam, f"{backend} on {seq.path}: ")
         K = int(info["K"])
         if truth is not None and truth.K != K:
@@ -308,6 +312,7 @@ def run_monitor(
         "model": str(model),
         "precision": info.get("precision"),
         "predictor_nice": nice,
+        "predictor_realtime": realtime,
         "model_info": {k: v for k, v in info.items() if k != "validation"},
         "rate": rate.describe(),
         "alarm": {"head": HEADS[rule.head], "class": rule.alarm_class, "prob": rule.prob},
