@@ -1,12 +1,16 @@
 # The evidence study (issue 14): the stereo CNN against the majority, class-prior and
 # hand-engineered-feature baselines on every fold of a leave-one-sequence-out split, three
-# training seeds per fold, beside the label-noise ceiling of three ORB-SLAM3 repeats.
+# training seeds per fold, beside the label-noise ceiling of three ORB-SLAM3 repeats; and
+# the ceilings of KISS-ICP's and ORB-SLAM2's (the paper's system, in its image) three
+# repeats beside it, for the labels of other SLAM systems.
 #   snakemake --configfile configs/evidence.yaml --cores 2      (or --profile slurm)
 #   CI size: snakemake --configfile configs/evidence.yaml configs/evidence-ci.yaml
 # Fixed before any training and never changed after looking at results: the world seed
 # (study.seed 1219: synth draws the six worlds of sequences 00..05 from it; the SLAM repeats
 # use seeds 1219..1221), the sequences, the folds, the training seeds 0..2.
-# Plans (tests/test_workflow.py::test_evidence_study_plans): 36 SLAM runs, 18 trainings.
+# Plans (tests/test_workflow.py::test_evidence_study_plans): 54 SLAM runs (6 sequences x 3
+# backends x 3 repeats), 3 label-noise reports, 18 trainings. ORB-SLAM2 runs in podman
+# (localhost/slamperf-orbslam2:latest, `make images`); the other two natively.
 study:
   name: evidence
   seed: 1219
@@ -14,10 +18,16 @@ data:
   sequences: ["00", "01", "02", "03", "04", "05"]
   synth: {frames: 200}
 slam:
-  # the first backend's labels train the grid; kiss-icp's are built (and their noise) beside
-  backends: [orbslam3, kiss-icp]
-  runtime: native
+  # the first backend's labels train the grid; kiss-icp's and orbslam2's are built (and
+  # their noise) beside
+  backends: [orbslam3, kiss-icp, orbslam2]
+  runtime: {orbslam3: native, kiss-icp: native, orbslam2: podman}
   timeout_s: 900
+  # container limits (orbslam2's only): 2 CPUs, 8g, the defaults
+  # ORB-SLAM2 loses track for good in a hard stretch (it starts no new map once its map has
+  # > 5 keyframes; docker/README.md): keep such runs, their lost frames get no label, as
+  # configs/demo-paper-systems.yaml does; the native systems keep the default 0.5
+  min_coverage: {orbslam3: 0.5, kiss-icp: 0.5, orbslam2: 0.1}
   repeats: 3
 labels:
   delta: 1

@@ -211,12 +211,54 @@ def _describe(error: jsonschema.ValidationError, prefix: tuple[Any, ...]) -> lis
         missing = [k for k in required if k not in error.instance]
         return [((*path, key), "required key is missing") for key in missing]
     if error.context:  # anyOf/oneOf: name every branch, or the nested one that came closest
+        branches = _branches(error.context)
+        fits = _fitting_branch(branches)
+        if fits:  # one branch has the value's type (a mapping's, say): only its errors count
+            return [p for e in fits for p in _describe(e, prefix)]
         if all(not e.relative_path for e in error.context):
-            branches = dict.fromkeys(e.message for e in error.context)
-            return [(path, _short("; or ".join(branches)))]
+            messages = dict.fromkeys(e.message for errs in branches for e in errs)
+            return [(path, _short("; or ".join(messages)))]
         best = jsonschema.exceptions.best_match(error.context)
         return [(path + tuple(best.relative_path), _short(best.message))]
     return [(path, _short(error.message))]
+
+
+def _branches(
+    context: Iterable[jsonschema.ValidationError],
+) -> list[list[jsonschema.ValidationError]]:
+    """An anyOf/oneOf's errors per branch, without a ``type`` error where the same place has
+    an ``enum`` one: the enum names the values expected there, which says their type too."""
+    branches: dict[Any, list[jsonschema.ValidationError]] = {}
+    for err in context:
+        branches.setdefault(err.relative_schema_path[0], []).append(err)
+    out = []
+    for errs in branches.values():
+        listed = {tuple(e.relative_path) for e in errs if e.validator == "enum"}
+        out.append(
+            [e for e in errs if e.validator != "type" or tuple(e.relative_path) not in listed]
+        )
+    return out
+
+
+def _fitting_branch(
+    branches: list[list[jsonschema.ValidationError]],
+) -> list[jsonschema.ValidationError]:
+    """The errors of the one branch whose type the value has, when they lie inside the value,
+    else ``[]``.
+
+    ``slam.runtime: {orbslam2: podmn}`` fails the string branch by its type and the mapping
+    branch at ``slam.runtime.orbslam2``; only the second says what is wrong.
+    """
+    # a branch for another type fails at the value itself: by its type, or by an enum (of
+    # scalars, which a mapping or list never is: only those can have errors inside)
+    fitting = [
+        errs
+        for errs in branches
+        if not any(e.validator in ("type", "enum") and not e.relative_path for e in errs)
+    ]
+    if len(fitting) != 1 or len(branches) == 1 or all(not e.relative_path for e in fitting[0]):
+        return []  # a scalar wrong in every branch: name them all ("an integer; or 'auto'")
+    return fitting[0]
 
 
 def _short(message: str) -> str:

@@ -33,7 +33,7 @@ class StudyPaths:
 
     @property
     def slam(self) -> str:
-        """SLAM runs: ``<backend>/<seq>/``, plus ``images.json`` and ``vocabulary.txt``."""
+        """SLAM runs: ``<backend>/<seq>/``, plus ``images*.json`` and ``vocabulary.txt``."""
         return self._under("slam")
 
     def slam_run(self, backend: str, seq: str, repeat: int | str | None = None) -> str:
@@ -44,6 +44,14 @@ class StudyPaths:
         """
         run = f"{self.slam}/{backend}/{seq}"
         return run if repeat is None else f"{run}/r{repeat}"
+
+    def slam_images(self, runtime: str | None = None) -> str:
+        """The image check of the SLAM jobs (``slamperf slam images``): ``images.json`` for the
+        primary backend's runtime (every backend's, in a study with one runtime), and
+        ``images-<runtime>.json`` for each other runtime of a study that maps backends to
+        runtimes (so adding a backend with its own runtime leaves the finished runs, which
+        wait on ``images.json``, as they are)."""
+        return f"{self.slam}/images{'' if runtime is None else f'-{runtime}'}.json"
 
     @property
     def labels(self) -> str:

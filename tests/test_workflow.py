@@ -564,15 +564,37 @@ def test_repeats_and_aggregate_defaults_keep_point_ids() -> None:
 
 
 def test_evidence_study_plans(tmp_path: Path) -> None:
-    """configs/evidence.yaml: 6 sequences x {orbslam3, kiss-icp} x 3 repeats, each backend's
-    label noise, 6 loso folds x 3 seeds with baselines, evaluated, and the evidence figures
-    (not the paper's, which its one freezing schedule could not feed); the CI override
-    plans the same DAG at 3 sequences x 2 seeds with a smaller input."""
+    """configs/evidence.yaml: 6 sequences x {orbslam3, kiss-icp, orbslam2} x 3 repeats, each
+    backend's label noise, 6 loso folds x 3 seeds with baselines on orbslam3's labels,
+    evaluated, and the evidence figures (not the paper's, which its one freezing schedule
+    could not feed); ORB-SLAM2 in podman beside the two native systems, its image checked
+    on its own; the CI override plans the same DAG at 3 sequences x 2 seeds with a smaller
+    input."""
     done = _snakemake("-n", "-p", "--configfile", "configs/evidence.yaml")
     assert done.returncode == 0, done.stderr + done.stdout
     counts = _job_counts(done.stdout)
     assert {k: counts[k] for k in ("slam", "label_noise", "train", "evaluate", "figures")} == {
-        "slam": 36, "label_noise": 2, "train": 18, "evaluate": 18, "figures": 1}  # fmt: skip
+        "slam": 54, "label_noise": 3, "train": 18, "evaluate": 18, "figures": 1}  # fmt: skip
+    runs = [shlex.split(line.split("slamperf slam run ", 1)[1].split(">")[0])
+            for line in done.stdout.splitlines() if "slamperf slam run " in line]  # fmt: skip
+    flags = {}
+    for argv in runs:
+        pairs = dict(zip(argv[::2], argv[1::2], strict=False))
+        flags.setdefault(pairs["--backend"], set()).add(
+            (pairs["--runtime"], pairs["--min-coverage"])
+        )
+    assert flags == {"orbslam3": {("native", "0.5")}, "kiss-icp": {("native", "0.5")},
+                     "orbslam2": {("podman", "0.1")}}  # fmt: skip
+    assert len(runs) == 54
+    checks = sorted(
+        " ".join(shlex.split(line.split("slamperf slam images", 1)[1].split(">")[0]))
+        for line in done.stdout.splitlines()
+        if "slamperf slam images" in line
+    )
+    assert checks == [
+        "--runtime native --out results/slam/evidence/images.json",
+        "--runtime podman --out results/slam/evidence/images-podman.json",
+    ]
     figures = [line for line in done.stdout.splitlines() if "slamperf figures" in line]
     assert len(figures) == 1 and figures[0].rstrip().endswith(
         "--kind evidence > results/logs/evidence/figures.log 2>&1"
@@ -589,9 +611,68 @@ def test_evidence_study_plans(tmp_path: Path) -> None:
     assert ci.returncode == 0, ci.stderr + ci.stdout
     counts = _job_counts(ci.stdout)
     assert {k: counts[k] for k in ("slam", "label_noise", "train", "evaluate", "figures")} == {
-        "slam": 18, "label_noise": 2, "train": 6, "evaluate": 6, "figures": 1}  # fmt: skip
+        "slam": 27, "label_noise": 3, "train": 6, "evaluate": 6, "figures": 1}  # fmt: skip
     assert "--frames 30" in ci.stdout and "--size 64x128" in ci.stdout
     assert "--kind evidence" in ci.stdout
+
+
+def test_slam_runtime_one_for_all_or_one_per_backend() -> None:
+    """slam.runtime (and timeout_s, cpus, memory, min_coverage) is one value for every backend
+    or a mapping backend -> value that gives each of slam.backends one: ORB-SLAM3 native beside
+    ORB-SLAM2 in podman. The one-value form keeps the config and every point id it had."""
+    from slamperf.errors import SlamError
+
+    raw = read_yaml(REPO / "configs/evidence.yaml")
+
+    def slam(**change: object) -> dict:
+        return {**raw, "slam": {**raw["slam"], **change}}
+
+    # evidence.yaml as it was before ORB-SLAM2 joined it: its point ids, as main computed them
+    before = study_config(slam(backends=["orbslam3", "kiss-icp"], runtime="native",
+                               min_coverage=0.5))  # fmt: skip
+    assert before["slam"]["runtime"] == "native"  # kept as spelled: hashed as before
+    assert [p.id for p in wf.plan_study(before).points][:3] == [
+        "74fa9db346c00c19", "a9f4d74c0fdcf36c", "440bf80587997bad"]  # fmt: skip
+    plan = wf.plan_study(study_config(raw))
+    assert plan.runtimes == {"orbslam3": "native", "kiss-icp": "native", "orbslam2": "podman"}
+    assert plan.image_checks == {
+        "results/slam/evidence/images.json": ("native", ["orbslam3", "kiss-icp"]),
+        "results/slam/evidence/images-podman.json": ("podman", ["orbslam2"]),
+    }
+    assert wf.plan_study(before).image_checks == {
+        "results/slam/evidence/images.json": ("native", ["orbslam3", "kiss-icp"])
+    }
+    mixed = study_config(slam(timeout_s={"orbslam3": 60, "kiss-icp": 70, "orbslam2": 80},
+                              image={"orbslam2": "my/orbslam2:1"}))  # fmt: skip
+    o2, o3 = (shlex.split(wargs.slam_args(mixed, b)) for b in ("orbslam2", "orbslam3"))
+    assert o2[o2.index("--runtime") + 1] == "podman" and o2[o2.index("--timeout") + 1] == "80"
+    assert o2[o2.index("--image") + 1] == "my/orbslam2:1"
+    assert o3[o3.index("--runtime") + 1] == "native" and o3[o3.index("--timeout") + 1] == "60"
+    assert wargs.images_args(mixed, ["orbslam2"]) == "--image orbslam2=my/orbslam2:1"
+    assert wargs.images_args(mixed, ["orbslam3", "kiss-icp"]) == ""
+    refused = {
+        "runtime": {"orbslam3": "native", "kiss-icp": "native"},  # orbslam2 has none
+        "min_coverage": {"orbslam3": 0.5, "orbslam2": 0.1},
+    }
+    for key, value in refused.items():
+        missing = rf"config: slam\.{key}\.\w[\w-]*: missing; a mapping gives every backend"
+        with pytest.raises(SlamError, match=missing):
+            wf.plan_study(study_config(slam(**{key: value})))
+    unknown = {**raw["slam"]["runtime"], "orbslam4": "native"}
+    with pytest.raises(SlamError, match=r"slam\.runtime\.orbslam4: not a SLAM backend; known: "):
+        wf.plan_study(study_config(slam(runtime=unknown)))
+    typo = {**raw["slam"]["runtime"], "orbslam2": "podmn"}
+    with pytest.raises(ConfigError, match=r"slam\.runtime\.orbslam2: 'podmn' is not one of "
+                       r"\['native', 'docker', 'podman', 'apptainer'\]$"):  # fmt: skip
+        study_config(slam(runtime=typo))
+    with pytest.raises(ConfigError, match=r"slam\.runtime: 'nativ' is not one of \['native'"):
+        study_config(slam(runtime="nativ"))
+    native = {**raw["slam"]["runtime"], "orbslam2": "native"}
+    with pytest.raises(SlamError, match=r"slam\.runtime\.orbslam2: native, but orbslam2 runs "
+                       "only in a container; expected one of docker, podman, apptainer"):  # fmt: skip
+        wf.plan_study(study_config(slam(runtime=native)))
+    with pytest.raises(SlamError, match=r"slam\.runtime: native, but orbslam2 runs only"):
+        wf.plan_study(study_config(slam(runtime="native")))
 
 
 def test_figures_kind_chooses_the_figures_and_keeps_point_ids() -> None:

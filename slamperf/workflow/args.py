@@ -14,6 +14,7 @@ from typing import Any
 
 from slamperf.errors import WorkflowError
 from slamperf.grid.expand import GridPoint
+from slamperf.slam.backends import PER_BACKEND, setting
 from slamperf.tracking.needs import FIGURE_NEEDS, FINAL, FREEZE_TAG, FigureKind, figure_needs
 
 
@@ -29,19 +30,23 @@ def synth_args(config: Mapping[str, Any]) -> str:
 def slam_args(config: Mapping[str, Any], backend: str, repeat: int | None = None) -> str:
     """``slamperf slam run`` flags from the slam section (runtime, image, limits, options).
 
+    Runtime, timeout, CPU and memory limits and minimum coverage are the backend's own where
+    the section maps backends to them (:data:`~slamperf.slam.backends.PER_BACKEND`).
+
     ``repeat`` k (1-based, ``slam.repeats`` > 1) runs with seed ``study.seed + k - 1`` and says
     which repeat it is; None (one run per sequence) gives the flags of before repeats existed,
     so Snakemake sees unchanged params and does not rerun finished runs.
     """
     slam = config["slam"]
     seed = config["study"]["seed"] + (repeat or 1) - 1
+    mine = {key: setting(slam, key, backend) for key in PER_BACKEND}
     args = [
-        f"--runtime {slam['runtime']}",
-        f"--timeout {slam['timeout_s']}",
-        f"--cpus {slam['cpus']}",
-        f"--memory {slam['memory']}" if slam["memory"] else "--memory ''",
+        f"--runtime {mine['runtime']}",
+        f"--timeout {mine['timeout_s']}",
+        f"--cpus {mine['cpus']}",
+        f"--memory {mine['memory']}" if mine["memory"] else "--memory ''",
         f"--user {slam['user']}",
-        f"--min-coverage {slam['min_coverage']}",
+        f"--min-coverage {mine['min_coverage']}",
         f"--seed {seed}",
     ]
     if repeat is not None:
@@ -49,6 +54,13 @@ def slam_args(config: Mapping[str, Any], backend: str, repeat: int | None = None
     if backend in (slam.get("image") or {}):
         args.append(f"--image {slam['image'][backend]}")
     return " ".join(args + backend_flags(config, backend))
+
+
+def images_args(config: Mapping[str, Any], backends: list[str]) -> str:
+    """``slamperf slam images`` flags of ``slam.image`` for ``backends`` (those of one runtime):
+    the images the study names; a backend's default image is found when its first job runs."""
+    images = config["slam"].get("image") or {}
+    return " ".join(f"--image {b}={i}" for b, i in images.items() if b in backends)
 
 
 def backend_flags(config: Mapping[str, Any], backend: str) -> list[str]:

@@ -47,7 +47,7 @@ from slamperf.grid.expand import (
     touched_copy,
 )
 from slamperf.paths import StudyPaths
-from slamperf.slam.backends import check_names
+from slamperf.slam.backends import check_names, setting
 from slamperf.train.config import InputKind
 
 #: Sections the whole DAG needs.
@@ -109,6 +109,27 @@ class Plan:
     repeats: int = 1
     #: ``labels.aggregate``: the label table from the first repeat or the per-frame median
     aggregate: str = "first"
+    #: backend → ``slam.runtime`` (its entry where the section maps backends to runtimes)
+    runtimes: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def image_checks(self) -> dict[str, tuple[str, list[str]]]:
+        """Image check file (:meth:`StudyPaths.slam_images`) → (runtime, backends it checks).
+
+        The primary backend's runtime keeps ``images.json``; another runtime of a study that
+        maps backends to runtimes gets its own file, checked with that runtime.
+        """
+        out: dict[str, tuple[str, list[str]]] = {}
+        for backend in self.backends:
+            runtime = self.runtimes[backend]
+            out.setdefault(self.images_file(backend), (runtime, []))[1].append(backend)
+        return out
+
+    def images_file(self, backend: str) -> str:
+        """The image check ``backend``'s SLAM jobs wait on."""
+        runtime = self.runtimes[backend]
+        primary = runtime == self.runtimes[self.backends[0]]
+        return StudyPaths(self.study).slam_images(None if primary else runtime)
 
     def slam_runs(self, backend: str, seq: str) -> list[str]:
         """The run directories of one sequence x backend: one, or one per repeat (``r1``…)."""
@@ -207,6 +228,7 @@ def plan_study(config: Mapping[str, Any], source: str = "config") -> Plan:
         caches,
         repeats=int(config["slam"]["repeats"]),
         aggregate=str(config["labels"]["aggregate"]),
+        runtimes={b: str(setting(config["slam"], "runtime", b)) for b in backends},
     )
 
 

@@ -79,7 +79,7 @@ BUILD_VOCAB = bool(VOCAB_BACKENDS)
 def slam_inputs(wildcards):
     inputs = {
         "data": data_files(f"sequences/{wildcards.seq}/times.txt"),
-        "images": f"{OUT.slam}/images.json",
+        "images": PLAN.images_file(wildcards.backend),
     }
     if wildcards.backend in VOCAB_BACKENDS:
         inputs["vocabulary"] = f"{OUT.slam}/vocabulary.txt"

@@ -1,5 +1,5 @@
-# One SLAM run per backend x sequence x repeat (in the backend's container when slam.runtime
-# says so); SLAM_RUN (common.smk) is the run directory's pattern.
+# One SLAM run per backend x sequence x repeat (in the backend's container when slam.runtime,
+# one runtime or one per backend, says so); SLAM_RUN (common.smk) is the run directory's pattern.
 if BUILD_VOCAB:
 
     rule vocabulary:
@@ -24,21 +24,44 @@ if BUILD_VOCAB:
             " --seed {params.seed} > {log} 2>&1"
 
 
+# The container images every SLAM job waits on, checked once per runtime (slam.runtime may
+# map backends to runtimes): images.json for the primary backend's runtime, as before a
+# study could have two; images-<runtime>.json for each other (wf.Plan.image_checks).
+IMAGE_CHECKS = PLAN.image_checks
+
+
 rule slam_images:
     localrule: True
     output:
-        f"{OUT.slam}/images.json",
+        OUT.slam_images(),
     log:
         f"{LOGS}/slam/images.log",
     benchmark:
         f"{BENCH}/slam/images.tsv"
     params:
-        runtime=CFG["slam"]["runtime"],
-        images=" ".join(
-            f"--image {b}={i}" for b, i in (CFG["slam"].get("image") or {}).items() if b in PLAN.backends
-        ),
+        runtime=IMAGE_CHECKS[OUT.slam_images()][0],
+        images=wargs.images_args(CFG, IMAGE_CHECKS[OUT.slam_images()][1]),
     shell:
         "slamperf slam images --runtime {params.runtime} {params.images} --out {output} > {log} 2>&1"
+
+
+rule slam_images_runtime:
+    localrule: True
+    output:
+        OUT.slam_images("{engine}"),
+    log:
+        f"{LOGS}/slam/images-{{engine}}.log",
+    benchmark:
+        f"{BENCH}/slam/images-{{engine}}.tsv"
+    wildcard_constraints:
+        engine="native|docker|podman|apptainer",
+    params:
+        images=lambda wildcards: wargs.images_args(
+            CFG, IMAGE_CHECKS[OUT.slam_images(wildcards.engine)][1]
+        ),
+    shell:
+        "slamperf slam images --runtime {wildcards.engine} {params.images} --out {output}"
+        " > {log} 2>&1"
 
 
 rule slam:
