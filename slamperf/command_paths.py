@@ -37,8 +37,9 @@ def _paths(value: Any) -> list[Path]:
     return out
 
 
-def _run_dirs(value: Any) -> list[Path]:
-    """``label build --run [SEQ=]DIR`` (repeated) → the run directories."""
+def _keyed_paths(value: Any) -> list[Path]:
+    """``[KEY=]PATH`` (repeated: ``label build --run [SEQ=]DIR``, ``figures --noise
+    BACKEND=FILE``) → the paths."""
     return [Path(str(item).partition("=")[2] or str(item)) for item in value or []]
 
 
@@ -192,12 +193,12 @@ COMMAND_PATHS: dict[str, Paths] = {
         bounds={"delta": COUNT},
     ),
     "label build": Paths(
-        {"root": _paths, "run": _run_dirs, "config": _paths},
+        {"root": _paths, "run": _keyed_paths, "config": _paths},
         {"out": "label table", "plots": "label plots"},
         beside=_SIDE,
     ),
     "label noise": Paths(
-        {"root": _paths, "run": _run_dirs, "config": _paths},
+        {"root": _paths, "run": _keyed_paths, "config": _paths},
         {"out": "label noise report", "plots": "label plots"},
         beside={"out": (_noise_table, "label noise table")},
     ),
@@ -281,6 +282,7 @@ COMMAND_PATHS: dict[str, Paths] = {
         values=_v("experiment_id name tag"),
     ),
     "figures": Paths(
+        {"noise": _keyed_paths},
         outputs={"out": "figures"},
         stores={"tracking_uri": Store(creates=False, default=True)},
         values=_v("experiment split only where final_freeze kind"),

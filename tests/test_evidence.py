@@ -50,14 +50,15 @@ def test_bootstrap_interval_is_scipys_percentile_interval() -> None:
         bootstrap_mean([0.1, float("nan")])
 
 
-def _noise_report(tmp: Path) -> Path:
-    """A real noise.json: two sequences, three repeats (1 and 2 identical, 3 noisier)."""
+def _noise_report(tmp: Path, seeds: tuple[int, int, int] = (10, 10, 20)) -> Path:
+    """A real noise.json: two sequences, three repeats (by default 1 and 2 identical, 3
+    noisier; each repeat's noise drawn from its seed)."""
     root, given = tmp / "root", []
     for k, (seq, n) in enumerate((("00", 30), ("01", 30))):
         gt = drive(n, k)
         write_sequence(root, seq, gt, velodyne=False)
         for r in (1, 2, 3):
-            est = noisy(gt, 10 + k if r < 3 else 20 + k)
+            est = noisy(gt, seeds[r - 1] + k)
             has = np.ones(n, dtype=bool)
             given.append(write_replay(tmp / "runs" / seq / f"r{r}", est, has, sequence=seq))
     out = tmp / "labels" / "noise.json"
@@ -167,6 +168,58 @@ def test_evidence_figure_and_table_from_mlflow(store, tmp_path, capsys) -> None:
     ceiling_t = next(line for line in table if line.startswith("| label-noise ceiling | t |"))
     assert f"{report['rpe_t']['qwk']['mean']:.3f}" in ceiling_t
     assert (out / "results.csv").is_file()  # the full dump comes too
+
+
+def test_other_label_sets_ceilings_join_the_table(store, tmp_path, capsys) -> None:
+    """The study's other SLAM backends train no model, so no run logs their label noise:
+    ``--noise BACKEND=noise.json`` adds each one's repeat-vs-repeat ceiling to the table (the
+    report's own pairwise means), while the figure's ceiling stays the runs' labels'."""
+    info, noise, _ = store
+    others = {
+        "kiss-icp": _noise_report(tmp_path / "k", seeds=(30, 31, 32)),
+        "orbslam2": _noise_report(tmp_path / "o", seeds=(40, 40, 40)),
+    }
+    out = tmp_path / "fig"
+    flags = [f"--noise={backend}={path}" for backend, path in others.items()]
+    code = main(["figures", "--kind", "evidence", "--experiment", "evidence", "--out", str(out),
+                 "--tracking-uri", info.tracking_uri, *flags])  # fmt: skip
+    assert code == 0, capsys.readouterr().err
+    data = json.loads((out / "figures.json").read_text())["evidence"]
+    mine = json.loads(noise.read_text())["all"]["pairwise"]
+    (ceiling,) = data["ceiling"]  # the runs' own: the line the figure draws
+    assert ceiling["t.qwk"] == pytest.approx(mine["rpe_t"]["qwk"]["mean"], abs=1e-12)
+    table = (out / "evidence.md").read_text().splitlines()
+    header = [c.strip() for c in table[0].strip("|").split("|")]
+    column = {name: header.index(name) for name in ("QWK", "Spearman ρ", "accuracy")}
+    for backend, path in others.items():
+        report = json.loads(path.read_text())["all"]["pairwise"]
+        for head in ("t", "r"):
+            figures = report[f"rpe_{head}"]
+            assert data["label_sets"][backend][f"{head}.qwk"] == pytest.approx(
+                figures["qwk"]["mean"], abs=1e-12
+            )
+            (row,) = [line for line in table
+                      if line.startswith(f"| label-noise ceiling, {backend} labels | {head} |")]  # fmt: skip
+            cells = [c.strip() for c in row.strip("|").split("|")]
+            for name, figure in (("QWK", "qwk"), ("Spearman ρ", "spearman"),
+                                 ("accuracy", "agreement")):  # fmt: skip
+                assert cells[column[name]] == f"{figures[figure]['mean']:.3f}"
+    # identical repeats agree exactly; three different draws do not
+    assert data["label_sets"]["orbslam2"]["t.agreement"] == pytest.approx(1.0)
+    assert data["label_sets"]["kiss-icp"]["t.agreement"] < 1.0
+    assert "kiss-icp, orbslam2 labels: the ceilings of the study's other SLAM" in "\n".join(table)
+    capsys.readouterr()
+    paper = ["figures", "--experiment", "evidence", "--out", str(tmp_path / "p"),
+             "--tracking-uri", info.tracking_uri, flags[0]]  # fmt: skip
+    assert main(paper) == 2
+    assert "--noise adds label sets' ceilings to --kind evidence only" in capsys.readouterr().err
+    bad = tmp_path / "bad.json"
+    bad.write_text("{}")
+    wrong = ["figures", "--kind", "evidence", "--experiment", "evidence", "--out",
+             str(tmp_path / "w"), "--tracking-uri", info.tracking_uri, f"--noise=orbslam2={bad}"]  # fmt: skip
+    assert main(wrong) == 2
+    err = capsys.readouterr().err.strip()
+    assert f"{bad}: not a label noise report" in err and len(err.splitlines()) == 1
 
 
 def test_evidence_refuses_missing_runs_and_metrics(store, tmp_path, tmp_path_factory) -> None:

@@ -79,6 +79,10 @@ def _action(name: str, dest: str) -> argparse.Action:
     return next(a for a in LEAVES[name]._actions if a.dest == dest)
 
 
+#: path flags whose value is ``KEY=PATH``, with a key
+KEYED = {"run": "00", "noise": "kiss-icp"}
+
+
 def _argv(
     name: str, tmp: Path, given: dict[str, str], stores: dict[str, str] | None = None
 ) -> list[str]:
@@ -102,8 +106,8 @@ def _argv(
             value = stores.get(dest, f"sqlite:///{tmp / f'store_{dest}.db'}")
         else:
             value = str(tmp / f"path_{dest}")
-        if dest == "run":
-            value = f"00={value}"
+        if dest in KEYED:  # label build --run SEQ=DIR, figures --noise BACKEND=FILE
+            value = f"{KEYED[dest]}={value}"
         if action.option_strings:
             argv += [action.option_strings[0], value]
         else:

@@ -596,8 +596,11 @@ def test_evidence_study_plans(tmp_path: Path) -> None:
         "--runtime podman --out results/slam/evidence/images-podman.json",
     ]
     figures = [line for line in done.stdout.splitlines() if "slamperf figures" in line]
+    # the ceilings of the label sets no point trains on join the evidence table
     assert len(figures) == 1 and figures[0].rstrip().endswith(
-        "--kind evidence > results/logs/evidence/figures.log 2>&1"
+        "--kind evidence --noise kiss-icp=results/labels/evidence/kiss-icp/noise.json"
+        " --noise orbslam2=results/labels/evidence/orbslam2/noise.json"
+        " > results/logs/evidence/figures.log 2>&1"
     )
     config = study_config(read_yaml(REPO / "configs/evidence.yaml"))
     points = wf.plan_study(config).points

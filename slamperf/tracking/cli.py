@@ -96,6 +96,7 @@ def _figures(args: argparse.Namespace) -> int:
         where=dict(tag.split("=", 1) for tag in args.where),
         final=args.final_freeze,
         kind=FigureKind(args.kind),
+        noise={b: Path(f) for b, f in (item.split("=", 1) for item in args.noise)},
     )
     for path in result.files:
         print(path)
@@ -178,5 +179,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         choices=[k.value for k in FigureKind],
         help="paper: Figures 2-6; evidence: every model with bootstrap intervals over the runs "
         "and the label-noise ceiling (default %(default)s)",
+    )
+    p.add_argument(
+        "--noise",
+        action="append",
+        default=[],
+        type=_tag,
+        metavar="BACKEND=FILE",
+        help="with --kind evidence: the label noise report (noise.json) of a SLAM backend no "
+        "run trained on; its repeat-vs-repeat ceiling joins the table (repeatable)",
     )
     p.set_defaults(func=_figures)

@@ -1,6 +1,6 @@
 """The evidence figure and table: every model on the held-out data, with intervals and a ceiling.
 
-Built from MLflow alone (``slamperf figures --kind evidence``, ``figures.kind: evidence`` in a
+Built from MLflow (``slamperf figures --kind evidence``, ``figures.kind: evidence`` in a
 study config). Runs: every FINISHED configuration run of the experiment with the ``where``
 tags, one per fold × training seed of a leave-one-sequence-out grid. Per run and head, each
 model's score on the split the run was evaluated on (tag ``slamperf.evaluated_split``, ``val``
@@ -21,6 +21,14 @@ frames) is the mean over the runs that have it; agreement bounds accuracy. Files
 ceiling as a dashed line), ``evidence.csv`` (every model × head × metric: n, mean, low, high)
 and ``evidence.md``.
 
+The other label sets of the study (``slam.backends`` beyond the one the grid trains on, each
+run ``slam.repeats`` times: KISS-ICP's and ORB-SLAM2's beside ORB-SLAM3's) train no model, so
+no run logs their ceiling; given their ``noise.json`` (``--noise BACKEND=FILE``, the
+workflow passes every such backend's), :func:`with_label_sets` adds their repeat-vs-repeat
+ceilings, which the table lists after the runs' own (``label-noise ceiling, BACKEND labels``)
+and ``figures.json`` holds under ``label_sets``; the figure's dashed line stays the ceiling of
+the labels its models learned.
+
 Runs of different inputs or SLAM backends (:class:`~slamperf.tracking.select.Group`: tags
 ``slamperf.input``, untagged = stereo, and ``slamperf.slam_backend``) are never pooled: a lidar
 and a camera CNN are two models, and two backends' labels two label sets. Every row of the
@@ -34,7 +42,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -43,6 +51,7 @@ import pandas as pd
 
 from slamperf.atomic import atomic_path, write_text
 from slamperf.errors import TrackingError
+from slamperf.label.noise import noise_ceiling, read_noise
 from slamperf.tracking import select
 from slamperf.tracking.observer import EVAL_PREFIX, EVALUATED_SPLIT_TAG, NOISE_PREFIX
 from slamperf.tracking.plots import new_figure, save_figure
@@ -91,12 +100,15 @@ class Evidence:
     ``scores``: one row per run × model × head × metric (run_id, input, backend, model, head,
     metric, value); ``summary``: one row per group × model × head × metric (input, backend,
     model, head, metric, n, mean, low, high); ``ceiling``: group → ``{head}.{figure}`` → value
-    (empty for a group whose runs have no label-noise figures)."""
+    (empty for a group whose runs have no label-noise figures); ``label_sets``: the ceilings of
+    the study's other label sets."""
 
     groups: tuple[Group, ...]
     scores: pd.DataFrame
     summary: pd.DataFrame
     ceiling: dict[Group, dict[str, float]]
+    #: backend → ``{head}.{figure}`` of a label set no run trained on (:func:`with_label_sets`)
+    label_sets: dict[str, dict[str, float]] = field(default_factory=dict)
 
     def models(self, group: Group) -> list[str]:
         """The models ``group``'s runs have, in :data:`MODELS` order."""
@@ -204,6 +216,13 @@ def collect(client, experiment_id: str, where: Mapping[str, str] | None = None) 
     return Evidence(tuple(sorted(members)), scores, pd.DataFrame(summary), ceiling)
 
 
+def with_label_sets(evidence: Evidence, reports: Mapping[str, Path]) -> Evidence:
+    """``evidence`` with the ceilings of other label sets: backend → its ``noise.json``
+    (:func:`slamperf.label.noise.read_noise`; a file that is not one is refused, naming it)."""
+    ceilings = {backend: noise_ceiling(read_noise(path)) for backend, path in reports.items()}
+    return replace(evidence, label_sets={**evidence.label_sets, **ceilings})
+
+
 def _slots(evidence: Evidence) -> list[tuple[Group, str, str]]:
     """(group, model, label) of each x position / table block: the groups in order, each
     group's models; labels name the group only when there are several."""
@@ -289,14 +308,31 @@ def evidence_markdown(evidence: Evidence) -> str:
                     row = evidence.cell(group, model, str(head), metric)
                     cells.append(f"{row['mean']:.3f} [{row['low']:.3f}, {row['high']:.3f}]")
                 lines.append("| " + " | ".join(cells) + " |")
-    for group in evidence.groups:
-        for head in Head:
-            cells = [*ids("label-noise ceiling", group, head), ""]
-            for metric in METRICS:
-                bound = METRICS[metric][1]
-                value = evidence.ceiling.get(group, {}).get(f"{head}.{bound}") if bound else None
-                cells.append("" if value is None or math.isnan(value) else f"{value:.3f}")
-            lines.append("| " + " | ".join(cells) + " |")
+    ceilings = [
+        (ids("label-noise ceiling", group, head), evidence.ceiling.get(group, {}), head)
+        for group in evidence.groups
+        for head in Head
+    ]
+    ceilings += [
+        (
+            [
+                f"label-noise ceiling, {backend} labels",
+                *(["", backend] if several else []),
+                str(head),
+            ],
+            ceiling,
+            head,
+        )  # fmt: skip
+        for backend, ceiling in evidence.label_sets.items()
+        for head in Head
+    ]
+    for row_ids, ceiling, head in ceilings:
+        cells = [*row_ids, ""]
+        for metric in METRICS:
+            bound = METRICS[metric][1]
+            value = ceiling.get(f"{head}.{bound}") if bound else None
+            cells.append("" if value is None or math.isnan(value) else f"{value:.3f}")
+        lines.append("| " + " | ".join(cells) + " |")
     note = (
         "\nHeld-out split of each run (loso: the left-out sequence). Mean over folds × seeds, "
         f"[{LEVEL:.0%} percentile bootstrap interval of the mean, {RESAMPLES} resamples]. "
@@ -304,6 +340,11 @@ def evidence_markdown(evidence: Evidence) -> str:
         "translational/rotational RPE head. Ceiling: repeat-vs-repeat agreement of the SLAM "
         "labels (QWK, Spearman ρ; exact class agreement under accuracy).\n"
     )
+    if evidence.label_sets:
+        note += (
+            f"{', '.join(evidence.label_sets)} labels: the ceilings of the study's other SLAM "
+            "backends' repeats (their label noise reports); no model here trained on them.\n"
+        )
     if several:
         note += (
             "Each input × SLAM backend is summarised over its own runs (never pooled): a lidar "

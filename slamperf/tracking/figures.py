@@ -210,6 +210,7 @@ def build_figures(
     where: Mapping[str, str] | None = None,
     final: str = FINAL,
     kind: FigureKind = FigureKind.PAPER,
+    noise: Mapping[str, Path] | None = None,
 ) -> FigureSet:
     """Write the figures (``only`` a subset of :data:`FIGURES`) and the results table to ``out``.
 
@@ -219,7 +220,8 @@ def build_figures(
     needs its runs: a missing or ambiguous run raises :class:`TrackingError` before anything
     of that figure is written; with several input × backend groups each figure is drawn per
     group (see the module docstring). ``kind=evidence``: the evidence figure and table of the runs
-    with the ``where`` tags instead (``only``, ``split`` and ``final`` are the paper's).
+    with the ``where`` tags instead (``only``, ``split`` and ``final`` are the paper's), and
+    with ``noise`` (backend → ``noise.json``) the ceilings of label sets no run trained on.
     """
     from mlflow import MlflowClient
 
@@ -228,6 +230,8 @@ def build_figures(
         raise TrackingError(
             "figures: --only chooses among the paper's figures, not --kind evidence"
         )
+    if kind is not FigureKind.EVIDENCE and noise:
+        raise TrackingError("figures: --noise adds label sets' ceilings to --kind evidence only")
     names = only or list(FIGURES)
     unknown = sorted(set(names) - set(FIGURES))
     if unknown:
@@ -239,6 +243,7 @@ def build_figures(
     result = FigureSet()
     if kind is FigureKind.EVIDENCE:
         found = evidence_.collect(client, exp_id, dict(where or {}))
+        found = evidence_.with_label_sets(found, dict(noise or {}))
         result.files += evidence_.write_evidence(found, out)
         result.data["evidence"] = {
             "summary": found.summary.to_dict(orient="records"),
@@ -246,6 +251,7 @@ def build_figures(
                 {"input": g.input, "backend": g.backend, **found.ceiling.get(g, {})}
                 for g in found.groups
             ],
+            "label_sets": found.label_sets,
         }
     else:
         where = dict(where or {})

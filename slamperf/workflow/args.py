@@ -14,6 +14,7 @@ from typing import Any
 
 from slamperf.errors import WorkflowError
 from slamperf.grid.expand import GridPoint
+from slamperf.paths import StudyPaths
 from slamperf.slam.backends import PER_BACKEND, setting
 from slamperf.tracking.needs import FIGURE_NEEDS, FINAL, FREEZE_TAG, FigureKind, figure_needs
 
@@ -139,6 +140,17 @@ def figures_for(
     return names
 
 
+def evidence_noise(config: Mapping[str, Any], points: list[GridPoint]) -> dict[str, str]:
+    """Backend → label noise report of each of ``slam.backends`` no point trains on, for the
+    evidence table (``figures.kind: evidence``, ``slam.repeats`` > 1): no run logs their
+    ceiling, so ``slamperf figures --noise`` reads it from the report; else empty."""
+    if figure_kind(config) is not FigureKind.EVIDENCE or config["slam"]["repeats"] < 2:
+        return {}
+    trained = {p.config["slam"]["backends"][0] for p in points}
+    out = StudyPaths(config["study"]["name"])
+    return {b: out.label_noise(b) for b in config["slam"]["backends"] if b not in trained}
+
+
 def figure_kind(config: Mapping[str, Any]) -> FigureKind:
     """``figures.kind`` of the study (the schema's default, the paper's, when absent)."""
     return FigureKind((config.get("figures") or {}).get("kind", FigureKind.PAPER.value))
@@ -178,11 +190,15 @@ def figures_args(config: Mapping[str, Any], points: list[GridPoint]) -> str:
     When the grid trains on several splits (random 80/20 and sequence-held-out), the figures
     show the runs of the study's own ``labels.split.kind``; the results table has them all.
     ``figures.kind: evidence``: the evidence figure and table over every point's run, which
-    any grid feeds (no run per freezing schedule needed).
+    any grid feeds (no run per freezing schedule needed), with the ceilings of the label sets
+    no point trains on (:func:`evidence_noise`).
     """
     where = figure_where(config, points)
     if figure_kind(config) is FigureKind.EVIDENCE:
-        return " ".join(["--kind evidence", *(f"--where {k}={v}" for k, v in where.items())])
+        noise = [f"--noise {b}={path}" for b, path in evidence_noise(config, points).items()]
+        return " ".join(
+            ["--kind evidence", *(f"--where {k}={v}" for k, v in where.items()), *noise]
+        )
     final = final_freeze(points)
     hint = "; a grid of folds x seeds wants figures.kind: evidence"
     try:

@@ -1,9 +1,12 @@
-# The paper's figures and results table, rebuilt from MLflow alone.
+# The paper's figures and results table, rebuilt from MLflow alone (the evidence table also
+# reads the label noise of the backends no point trains on).
 rule figures:
     input:
         GRID_DONE,
         # the evaluations log into the same runs; the results table is built after them
         expand(f"{EVAL}/{{id}}/evaluation.json", id=[p.id for p in PLAN.points]),
+        # figures.kind evidence: the label noise of the backends no point trains on
+        list(wargs.evidence_noise(CFG, PLAN.points).values()),
     output:
         report(
             directory(FIGURES),
