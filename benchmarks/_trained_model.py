@@ -20,11 +20,25 @@ Adam at 1e-4 for every group, 12 epochs, cosine. SGD at 1e-2 (the evidence run's
 stayed at the uniform loss on these 4 x 240 frames (2 ln 5 = 3.219; after 10 epochs
 train/val loss 3.167 / 3.217, val kappa 0.11 / 0.09, accuracy below chance); Adam reached
 val loss 3.16 and kappa 0.27 / 0.34 (t / r).
+
+The lidar model (``--lidar``, ``trained_lidar_run``) needs labels a range image can
+explain: trained on ORB-SLAM3's labels of the camera world above it learned next to nothing
+(val kappa 0.04 / 0.11, near-uniform outputs), because that world has no lidar conditions
+and ORB-SLAM3 fails on what cameras see. So it gets its own world, the size of
+``configs/evidence-lidar.yaml`` (3 x 400 frames, room for a lidar corridor in each
+sequence; seed 1, so not that study's world), KISS-ICP labels, sequence 02 held out, and
+the camera recipe less the photometric augmentation at the default 64x1024 range image, in
+``results/bench/latency_model/kiss-icp/`` (``world/``, ``runs/``, ``labels.parquet``,
+``train/``):
+
+    slamperf synth (3 x 400, seed 1) -> slamperf slam run --backend kiss-icp (each)
+    -> slamperf label build (02 held out) -> train (input lidar, 4 epochs)
 """
 
 from __future__ import annotations
 
 import logging
+import sys
 from pathlib import Path
 
 import yaml
@@ -37,6 +51,15 @@ ROOT = Path(__file__).resolve().parents[1] / "results" / "bench" / "latency_mode
 SEQUENCES = ("00", "01", "02", "03")
 FRAMES = 240
 VAL_SEQUENCE = "03"
+#: The lidar model's world: its own seed, and sequences long enough for a lidar corridor
+#: each (configs/evidence-lidar.yaml's size), labelled by KISS-ICP, whose error the
+#: corridors cause and a range image shows.
+LIDAR_ROOT = ROOT / "kiss-icp"
+LIDAR_SEQUENCES = ("00", "01", "02")
+LIDAR_FRAMES = 400
+LIDAR_SEED = 1
+LIDAR_VAL_SEQUENCE = "02"
+LIDAR_EPOCHS = 4
 log = logging.getLogger(__name__)
 
 
@@ -46,12 +69,28 @@ def _cli(*argv: str) -> None:
         raise RuntimeError(f"slamperf {' '.join(argv)} exited {code}")
 
 
+def _synth(world: Path, sequences: int, frames: int, seed: int) -> None:
+    if not world.is_dir():
+        _cli("synth", "--out", str(world), "--sequences", str(sequences),
+             "--frames", str(frames), "--seed", str(seed), "--workers", "2")  # fmt: skip
+
+
+def _label_table(root: Path, world: Path, runs: list[str], val_sequence: str) -> Path:
+    """``label build`` of ``runs`` (``--run SEQ=DIR`` flags), ``val_sequence`` held out."""
+    table = root / "labels.parquet"
+    if not table.is_file():
+        labels = root / "labels.yaml"
+        split = {"kind": "sequence", "val_sequences": [val_sequence]}
+        write_text(labels, yaml.safe_dump({"labels": {"classes": 5, "split": split}}))
+        _cli("label", "build", "--root", str(world), *runs, "--config", str(labels),
+             "--out", str(table))  # fmt: skip
+    return table
+
+
 def labelled_world(root: Path = ROOT) -> Path:
     """Synthetic sequences with ORB-SLAM3 labels -> the label table (built once)."""
-    world, voc, table = root / "world", root / "voc.txt", root / "labels.parquet"
-    if not world.is_dir():
-        _cli("synth", "--out", str(world), "--sequences", str(len(SEQUENCES)),
-             "--frames", str(FRAMES), "--seed", "0", "--workers", "2")  # fmt: skip
+    world, voc = root / "world", root / "voc.txt"
+    _synth(world, len(SEQUENCES), FRAMES, seed=0)
     if not voc.is_file():
         _cli("slam", "vocabulary", "--out", str(voc), "--k", "8", "--levels", "3",
              "--max-images", "120", "--images", str(world / "sequences/00/image_0"),
@@ -63,13 +102,7 @@ def labelled_world(root: Path = ROOT) -> Path:
             _cli("slam", "run", "--backend", "orbslam3", "--sequence",
                  str(world / "sequences" / seq), "--vocabulary", str(voc), "--out", str(run))  # fmt: skip
         runs += ["--run", f"{seq}={run}"]
-    if not table.is_file():
-        labels = root / "labels.yaml"
-        split = {"kind": "sequence", "val_sequences": [VAL_SEQUENCE]}
-        write_text(labels, yaml.safe_dump({"labels": {"classes": 5, "split": split}}))
-        _cli("label", "build", "--root", str(world), *runs, "--config", str(labels),
-             "--out", str(table))  # fmt: skip
-    return table
+    return _label_table(root, world, runs, VAL_SEQUENCE)
 
 
 def train_config(table: Path, epochs: int = 12) -> dict:
@@ -100,6 +133,37 @@ def trained_run(root: Path = ROOT) -> tuple[Path, Path]:
     return run, table
 
 
+def lidar_labelled_world(root: Path = LIDAR_ROOT) -> Path:
+    """Synthetic sequences with lidar corridors and KISS-ICP labels -> the label table."""
+    world = root / "world"
+    _synth(world, len(LIDAR_SEQUENCES), LIDAR_FRAMES, seed=LIDAR_SEED)
+    runs = []
+    for seq in LIDAR_SEQUENCES:
+        run = root / "runs" / f"kiss-icp-{seq}"
+        if not run.is_dir():
+            _cli("slam", "run", "--backend", "kiss-icp", "--runtime", "native", "--sequence",
+                 str(world / "sequences" / seq), "--out", str(run))  # fmt: skip
+        runs += ["--run", f"{seq}={run}"]
+    return _label_table(root, world, runs, LIDAR_VAL_SEQUENCE)
+
+
+def lidar_train_config(table: Path, epochs: int = LIDAR_EPOCHS) -> dict:
+    """The default lidar model (AlexNet on the default 64x1024 range image) on CPU, with the
+    camera model's recipe less its photometric augmentation."""
+    config = train_config(table, epochs=epochs)
+    config["train"]["model"]["input"] = "lidar"
+    del config["train"]["augment"]  # brightness/contrast: camera images only
+    return config
+
+
+def trained_lidar_run(root: Path = LIDAR_ROOT) -> tuple[Path, Path]:
+    """(lidar training run directory, label table), trained once; resumes an interrupted run."""
+    table = lidar_labelled_world(root)
+    run = root / "train"
+    train(lidar_train_config(table), run, resume=True)
+    return run, table
+
+
 if __name__ == "__main__":
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    print(trained_run())
+    print(trained_lidar_run() if sys.argv[1:] == ["--lidar"] else trained_run())

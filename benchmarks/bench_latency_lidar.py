@@ -15,11 +15,15 @@ measured for each variant it tried (static int8 first, then dynamic), and
 probabilities of each head): a decision with a margin of 1e-4 flips under any quantisation,
 so their number says how much the rule can tell on this model.
 
-The model: the default lidar model trained here once (AlexNet at the default range-image
-size, from scratch) on the scans of the same synthetic world as the camera model
-(``_trained_model.py``), cached in ``results/bench/latency_model/lidar``.
+The model: ``--model RUN --table TABLE`` (a lidar run and the table whose val split judges
+quantisation), else the default lidar model trained here once (AlexNet at the default
+range-image size, from scratch) on KISS-ICP labels of a synthetic world with a lidar
+corridor in each sequence (``_trained_model.trained_lidar_run``), cached in
+``results/bench/latency_model/kiss-icp/``. The earlier model, trained on the camera world's
+ORB-SLAM3 labels, learned next to nothing (val kappa 0.04): its near-uniform outputs made
+every quantised variant's verdict a matter of near-ties.
 
-    .venv/bin/python benchmarks/bench_latency_lidar.py [--rounds 300]
+    .venv/bin/python benchmarks/bench_latency_lidar.py [--rounds 300] [--model RUN --table TABLE]
 """
 
 from __future__ import annotations
@@ -36,15 +40,14 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import write_result  # noqa: E402
-from _trained_model import ROOT, labelled_world, train_config  # noqa: E402
+from _trained_model import LIDAR_ROOT, trained_lidar_run  # noqa: E402
 from bench_latency import REPORTED, time_round_robin  # noqa: E402
 
 from slamperf.cache.range_image import RangeImageParams, project  # noqa: E402
 from slamperf.kitti import load_velodyne  # noqa: E402
 from slamperf.predict import quantize  # noqa: E402
 from slamperf.predict.predictor import InferenceBackend, Precision, Predictor  # noqa: E402
-from slamperf.predict.release import labelled_splits, run_table  # noqa: E402
-from slamperf.train.train import train  # noqa: E402
+from slamperf.predict.release import labelled_splits  # noqa: E402
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti" / "velodyne_unposed"
 VARIANTS = (
@@ -57,23 +60,12 @@ VARIANTS = (
 MARGINS = (1e-4, 1e-3, 1e-2)
 
 
-def trained_lidar_run(epochs: int = 3) -> Path:
-    """The default lidar model on the camera model's world (trained once, resumable)."""
-    table = labelled_world()
-    config = train_config(table, epochs=epochs)
-    config["train"]["model"]["input"] = "lidar"
-    del config["train"]["augment"]  # photometric, for camera images only
-    run = ROOT / "lidar"
-    train(config, run, resume=True)
-    return run
-
-
 def scans() -> tuple[list[np.ndarray], str]:
     """The real KITTI scans, else the synthetic world's (same (N, 4) float32 layout)."""
     real = sorted(REAL.glob("*.bin")) if REAL.is_dir() else []
     if real:
         return [load_velodyne(p) for p in real], f"real KITTI HDL-64E, {len(real)} scans"
-    synthetic = sorted((ROOT / "world" / "sequences" / "00" / "velodyne").glob("*.bin"))[:6]
+    synthetic = sorted((LIDAR_ROOT / "world" / "sequences" / "00" / "velodyne").glob("*.bin"))[:6]
     return [load_velodyne(p) for p in synthetic], f"synthetic, {len(synthetic)} scans"
 
 
@@ -100,21 +92,25 @@ def fp32_margins(predictor: Predictor, val) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=300)
+    parser.add_argument("--model", help="lidar training run directory (else the cached one)")
+    parser.add_argument("--table", help="label table whose val split judges int8 (with --model)")
     args = parser.parse_args()
+    if bool(args.model) != bool(args.table):
+        parser.error("--model and --table go together")
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
-    run = trained_lidar_run()
+    run, table = (Path(args.model), Path(args.table)) if args.model else trained_lidar_run()
     points, source = scans()
     params = RangeImageParams.from_config()
     fp32 = Predictor.load(run, InferenceBackend.ONNXRUNTIME, Precision.FP32, threads=1)
-    train_split, val = labelled_splits(run_table(run), fp32.info, None)
+    train_split, val = labelled_splits(table, fp32.info, None)
     calibration = quantize.calibration_inputs(train_split)
     # time_round_robin calls ``call(left, right)``: a scan stands in as ``left``
     calls = {
         f"{b}_{p}": _scorer(Predictor.load(run, b, p, threads=1, calibration=calibration))
         for b, p in VARIANTS
     }
-    auto = Predictor.load(run, InferenceBackend.ONNXRUNTIME, Precision.AUTO, threads=1)
+    auto = Predictor.load(run, InferenceBackend.ONNXRUNTIME, Precision.AUTO, threads=1, table=table)
     calls[f"onnxruntime_auto_{auto.info.precision}"] = _scorer(auto)
     image = np.empty((3, *params.size), np.float32)
     calls["projection_only"] = lambda scan, _: project(scan, params, out=image)
