@@ -1,9 +1,11 @@
-# Issue 16's evidence, smallest honest size: does the lidar model predict KISS-ICP's per-frame
-# error better than the camera model? Three synthetic sequences of 400 frames (room for a
-# lidar corridor each), KISS-ICP labels, sequence 02 held out, stereo vs lidar input, 4 epochs.
+# Issue 16's evidence, smallest honest size: does the lidar model predict a lidar SLAM
+# system's per-frame error better than the camera model? Three synthetic sequences of 400
+# frames (room for a lidar corridor each), labels of KISS-ICP (native) and of the paper's
+# A-LOAM (in its image, localhost/slamperf-loam), sequence 02 held out, stereo vs lidar input
+# crossed with the labelling system, 4 epochs.
 #   snakemake --configfile configs/evidence-lidar.yaml --cores 2
-# Run once (docs/benchmarks.md, "Does the right sensor predict its own system better?"):
-# 12 min 57 s wall on the shared 2-core VM at load 4.5-5.7.
+# Run (docs/benchmarks.md, "Does the right sensor predict its own system better?"): the
+# KISS-ICP half alone once, 12 min 57 s wall on the shared 2-core VM at load 4.5-5.7.
 study:
   name: evidence-lidar
   seed: 0
@@ -11,9 +13,12 @@ data:
   sequences: ["00", "01", "02"]
   synth: {frames: 400}
 slam:
-  backends: [kiss-icp]
-  runtime: native
-  timeout_s: 600
+  # the first backend's labels train a point; the grid below swaps the order
+  backends: [kiss-icp, loam]
+  runtime: {kiss-icp: native, loam: podman}
+  timeout_s: {kiss-icp: 600, loam: 1800}  # A-LOAM in lock step: ~3 scans/s here
+  cpus: 2
+  memory: 4g
 labels:
   delta: 1
   classes: 5
@@ -36,6 +41,7 @@ grid:
   hypotheses:
     - name: final
       product:
+        slam.backends: [[kiss-icp, loam], [loam, kiss-icp]]
         train.model.input: [stereo, lidar]
       tags: {experiment_group: lidar-evidence}
 figures: {kind: evidence}
