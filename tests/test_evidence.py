@@ -289,3 +289,25 @@ def test_evidence_keeps_inputs_apart(tmp_path, tmp_path_factory) -> None:
     assert f"{np.mean(known[('lidar', 'cnn')]):.3f} [" in lidar_cnn
     assert any(line.startswith("| label-noise ceiling | stereo |  | t |") for line in table)
     assert (out / "evidence.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_no_ceiling_rows_without_repeats(tmp_path, tmp_path_factory) -> None:
+    """Runs whose label set had one SLAM run each (no ``noise.*`` metrics): the table has no
+    ceiling rows (a row of blanks reads as a ceiling of nothing) and says why."""
+    from mlflow import MlflowClient
+    from mlflow.entities import Metric
+
+    info = init_store(store_copy(migrated_template(tmp_path_factory), tmp_path / "n.db"), "n")
+    client = MlflowClient(info.tracking_uri)
+    for fold in range(2):
+        run = client.create_run(info.experiment_id, tags={"slamperf.kind": "config"})
+        values = {_key(k): v for k, v in _values(fold, 0).items() if not k.startswith("noise.")}
+        client.log_batch(run.info.run_id, [Metric(k, v, 0, 0) for k, v in values.items()])
+        client.set_terminated(run.info.run_id, "FINISHED")
+    out = tmp_path / "fig"
+    build_figures(info.tracking_uri, "n", out, kind="evidence")
+    table = (out / "evidence.md").read_text()
+    assert "| cnn | t | 2 |" in table
+    assert "label-noise ceiling" not in table and "repeat-vs-repeat" not in table
+    assert "No ceiling: no label set here has repeated SLAM runs" in table
+    assert json.loads((out / "figures.json").read_text())["evidence"]["ceiling"] == []

@@ -225,10 +225,11 @@ def with_label_sets(evidence: Evidence, reports: Mapping[str, Path]) -> Evidence
 
 def _slots(evidence: Evidence) -> list[tuple[Group, str, str]]:
     """(group, model, label) of each x position / table block: the groups in order, each
-    group's models; labels name the group only when there are several."""
+    group's models; labels name the group only when there are several, one part a line (a
+    slot is ~0.9 inch wide: ``lidar, kiss-icp`` on one line runs into its neighbours)."""
     several = len(evidence.groups) > 1
     return [
-        (group, model, f"{model}\n{group.label}" if several else model)
+        (group, model, "\n".join((model, *group.label.split(", "))) if several else model)
         for group in evidence.groups
         for model in evidence.models(group)
     ]
@@ -308,9 +309,10 @@ def evidence_markdown(evidence: Evidence) -> str:
                     row = evidence.cell(group, model, str(head), metric)
                     cells.append(f"{row['mean']:.3f} [{row['low']:.3f}, {row['high']:.3f}]")
                 lines.append("| " + " | ".join(cells) + " |")
-    ceilings = [
-        (ids("label-noise ceiling", group, head), evidence.ceiling.get(group, {}), head)
+    ceilings = [  # a group without repeats has no ceiling: no row of blanks
+        (ids("label-noise ceiling", group, head), evidence.ceiling[group], head)
         for group in evidence.groups
+        if evidence.ceiling.get(group)
         for head in Head
     ]
     ceilings += [
@@ -337,8 +339,13 @@ def evidence_markdown(evidence: Evidence) -> str:
         "\nHeld-out split of each run (loso: the left-out sequence). Mean over folds × seeds, "
         f"[{LEVEL:.0%} percentile bootstrap interval of the mean, {RESAMPLES} resamples]. "
         "QWK: quadratic weighted kappa; macro-MAE in classes (lower is better); t/r: "
-        "translational/rotational RPE head. Ceiling: repeat-vs-repeat agreement of the SLAM "
-        "labels (QWK, Spearman ρ; exact class agreement under accuracy).\n"
+        "translational/rotational RPE head."
+    )
+    note += (
+        " Ceiling: repeat-vs-repeat agreement of the SLAM labels (QWK, Spearman ρ; exact class "
+        "agreement under accuracy).\n"
+        if ceilings
+        else " No ceiling: no label set here has repeated SLAM runs (slam.repeats > 1).\n"
     )
     if evidence.label_sets:
         note += (

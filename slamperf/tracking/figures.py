@@ -248,8 +248,9 @@ def build_figures(
         result.data["evidence"] = {
             "summary": found.summary.to_dict(orient="records"),
             "ceiling": [
-                {"input": g.input, "backend": g.backend, **found.ceiling.get(g, {})}
+                {"input": g.input, "backend": g.backend, **found.ceiling[g]}
                 for g in found.groups
+                if found.ceiling.get(g)  # label sets with repeats only
             ],
             "label_sets": found.label_sets,
         }
