@@ -568,8 +568,8 @@ def test_evidence_study_plans(tmp_path: Path) -> None:
     backend's label noise, 6 loso folds x 3 seeds with baselines on orbslam3's labels,
     evaluated, and the evidence figures (not the paper's, which its one freezing schedule
     could not feed); ORB-SLAM2 in podman beside the two native systems, its image checked
-    on its own; the CI override plans the same DAG at 3 sequences x 2 seeds with a smaller
-    input."""
+    on its own; the CI override (run end to end by tests/test_evidence_study.py) plans it at
+    2 sequences x the two native backends x 2 repeats, one seed per fold, a smaller input."""
     done = _snakemake("-n", "-p", "--configfile", "configs/evidence.yaml")
     assert done.returncode == 0, done.stderr + done.stdout
     counts = _job_counts(done.stdout)
@@ -614,8 +614,8 @@ def test_evidence_study_plans(tmp_path: Path) -> None:
     assert ci.returncode == 0, ci.stderr + ci.stdout
     counts = _job_counts(ci.stdout)
     assert {k: counts[k] for k in ("slam", "label_noise", "train", "evaluate", "figures")} == {
-        "slam": 27, "label_noise": 3, "train": 6, "evaluate": 6, "figures": 1}  # fmt: skip
-    assert "--frames 30" in ci.stdout and "--size 64x128" in ci.stdout
+        "slam": 8, "label_noise": 2, "train": 2, "evaluate": 2, "figures": 1}  # fmt: skip
+    assert "--frames 30" in ci.stdout and "--size 64x64" in ci.stdout
     assert "--kind evidence" in ci.stdout
 
 
