@@ -33,6 +33,10 @@ the camera recipe less the photometric augmentation at the default 64x1024 range
 
     slamperf synth (3 x 400, seed 1) -> slamperf slam run --backend kiss-icp (each)
     -> slamperf label build (02 held out) -> train (input lidar, 4 epochs)
+
+Built once on 2026-12-20 in 41 min on the 2 shared cores under nice 19 at load 5-18 (synth
+6 min, KISS-ICP ~1 min a sequence, epochs 4-21 min): val kappa 0.25 / 0.08 (t / r; hand
+features 0.27 / 0.14), its translation outputs still near-ties (docs/benchmarks.md).
 """
 
 from __future__ import annotations
