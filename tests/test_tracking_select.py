@@ -20,6 +20,7 @@ from test_tracking_support import migrated_template, store_copy
 
 from slamperf.tracking import select
 from slamperf.tracking.runs import PARENT_TAG
+from slamperf.tracking.serve import ServerSpec, running
 from slamperf.tracking.store import init_store
 from slamperf.tracking.summary import _grid_runs
 from slamperf.tracking.tables import results_table
@@ -153,3 +154,34 @@ def test_summaries_and_results_table_match_search_runs_on_postgresql(
     uri, _, _ = postgres_schema_uri
     client, exp, ids = _fill(uri)
     _check_store(client, exp, ids, monkeypatch)
+
+
+def test_runs_through_a_server_in_start_time_slices_match_search_runs(
+    tmp_path, tmp_path_factory, monkeypatch
+):
+    """From an ``http://`` server the runs come in start-time slices asked at once; runs on
+    a slice's edge, two with one start time, the first and the last all come back once."""
+    uri = store_copy(migrated_template(tmp_path_factory), tmp_path / "mlflow.db")
+    client, exp, ids = _fill(uri)
+    slices = init_store(uri, "slices").experiment_id
+    base = 10**12  # ms; 8 slices of 100 ms between the first and the last run below
+    for i, offset in enumerate([0, 99, 100, 100, 101, 450, 699, 700, 800]):
+        run = client.create_run(
+            slices, start_time=base + offset, run_name=f"s{i}", tags={"slamperf.kind": "config"}
+        )
+        client.set_terminated(run.info.run_id, "FINISHED")
+    running_run = client.create_run(slices, start_time=base + 50, tags={"slamperf.kind": "config"})
+    client.log_metric(running_run.info.run_id, "val.t.kappa", 0.5)
+    monkeypatch.setattr(select, "SERVED_SLICES", 8)
+    spec = ServerSpec(uri, tmp_path / "artifacts", port=0)
+    with running(spec, timeout=300, log=tmp_path / "server.log") as url:
+        served = MlflowClient(url)
+        for experiment in (exp, slices):
+            assert _comparable(select.finished_summaries(served, experiment)) == _reference(
+                client, experiment
+            )
+        assert len(select.finished_summaries(served, slices)) == 9
+        assert _comparable(select.finished_summaries(served, exp, {"slamperf.loss": "ce"})) == (
+            _reference(client, exp, **{"slamperf.loss": "ce"})
+        )
+        pd.testing.assert_frame_equal(results_table(served, exp), results_table(client, exp))

@@ -16,6 +16,7 @@ Only FINISHED runs of kind ``config`` count. :class:`Group` (``slamperf.input`` 
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import tempfile
@@ -95,19 +96,33 @@ def finished_runs(
     no tag filter of MLflow can say).
 
     MLflow ``Run`` objects, params included; pages of the store's largest size (50,000
-    runs), not MLflow's default 1,000. A table over many runs wants :func:`finished_summaries`.
+    runs), not MLflow's default 1,000; from an ``http(s)://`` server in
+    :data:`SERVED_SLICES` concurrent searches (:func:`_served_search`). A table over many
+    runs wants :func:`finished_summaries`.
     """
-    from mlflow.entities import ViewType
-    from mlflow.store.tracking import SEARCH_MAX_RESULTS_THRESHOLD
-
     wanted = {KIND_TAG: RunKind.CONFIG.value, **(tags or {})}
     clauses = [f"tags.`{k}` = '{v}'" for k, v in wanted.items()]
     clauses.append("attributes.status = 'FINISHED'")
+    where = " and ".join(clauses)
+    if str(client.tracking_uri).startswith(("http://", "https://")):
+        runs = _served_search(client, experiment_id, where)
+    else:
+        runs = _all_pages(client, experiment_id, where)
+    if group is not None:
+        runs = [r for r in runs if Group.of(r.data.tags) == group]
+    return sorted(runs, key=lambda r: (r.info.run_name or "", r.info.run_id))
+
+
+def _all_pages(client, experiment_id: str, where: str) -> list:
+    """Every active run of ``search_runs(where)``, page after page of the largest size."""
+    from mlflow.entities import ViewType
+    from mlflow.store.tracking import SEARCH_MAX_RESULTS_THRESHOLD
+
     runs, token = [], None
     while True:
         page = client.search_runs(
             [experiment_id],
-            filter_string=" and ".join(clauses),
+            filter_string=where,
             run_view_type=ViewType.ACTIVE_ONLY,
             max_results=SEARCH_MAX_RESULTS_THRESHOLD,
             page_token=token,
@@ -115,10 +130,58 @@ def finished_runs(
         runs.extend(page)
         token = page.token
         if not token:
-            break
-    if group is not None:
-        runs = [r for r in runs if Group.of(r.data.tags) == group]
-    return sorted(runs, key=lambda r: (r.info.run_name or "", r.info.run_id))
+            return runs
+
+
+#: Start-time slices an ``http://`` server's search is cut into, and how many of them are
+#: asked at once. The server builds and serialises every run's ~90 params, tags and metrics
+#: in one worker per request: one search of 1,008 runs took ~60 s at load 8 on the 2-core VM
+#: while the client parsed its answer in ~4 s of CPU. Slices in flight at once keep both of
+#: ``slamperf mlflow serve``'s workers busy and overlap the client's parsing with them.
+SERVED_SLICES = 8
+SERVED_CONCURRENT = 4
+
+
+def _served_search(client, experiment_id: str, where: str) -> list:
+    """:func:`_all_pages` of ``where`` through the MLflow REST API in start-time slices.
+
+    The first and latest ``attributes.start_time`` of the matching runs (two searches of one
+    run each, sorted by the server) bound :data:`SERVED_SLICES` equal intervals; the first
+    is open below and the last open above, so every run (one started since included) is in
+    exactly one slice whatever the spread of start times. A run found twice (not seen;
+    guarded all the same) counts once.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    from mlflow.entities import ViewType
+
+    def bound(order: str) -> int | None:
+        found = client.search_runs(
+            [experiment_id],
+            filter_string=where,
+            run_view_type=ViewType.ACTIVE_ONLY,
+            max_results=1,
+            order_by=[f"attributes.start_time {order}"],
+        )
+        return found[0].info.start_time if found else None
+
+    with ThreadPoolExecutor(SERVED_CONCURRENT) as pool:
+        first, last = pool.map(bound, ["ASC", "DESC"])
+        if first is None or last is None:
+            return []
+        # SERVED_SLICES - 1 edges (fewer when start times are that close): slices below the
+        # first, between each two, from the last on
+        edges = sorted(
+            {first + (last - first) * k // SERVED_SLICES for k in range(1, SERVED_SLICES)}
+        )
+        slices = [f"{where} and attributes.start_time < {edges[0]}"]
+        slices += [
+            f"{where} and attributes.start_time >= {lo} and attributes.start_time < {hi}"
+            for lo, hi in itertools.pairwise(edges)
+        ]
+        slices.append(f"{where} and attributes.start_time >= {edges[-1]}")
+        parts = list(pool.map(lambda part: _all_pages(client, experiment_id, part), slices))
+    return list({run.info.run_id: run for part in parts for run in part}.values())
 
 
 @dataclass(frozen=True)
