@@ -474,11 +474,14 @@ def _read_side(uri: str, experiment: str, tmp: Path, before: bool = True) -> dic
     ways = [("_before", _search_runs_only)] if before else []
     for when, patch in [*ways, ("", contextlib.nullcontext)]:
         with patch():
-            start = time.perf_counter()
+            start, cpu = time.perf_counter(), time.process_time()
             table = results_table(client, exp_id)
             out[f"table_rows{when}"] = len(table)
             write_results_table(table, tmp / f"results{when}")
             out[f"results_table{when}_s"] = round(time.perf_counter() - start, 3)
+            # this process's CPU: the wall time of a nice -n 19 run at load 10 follows the
+            # load as much as the store (an exponent 1.26 in wall, 0.92 in CPU, 20 Dec)
+            out[f"results_table{when}_cpu_s"] = round(time.process_time() - cpu, 3)
             start = time.perf_counter()
             build_figures(uri, experiment, tmp / f"figures{when}", where=where)
             out[f"figures{when}_s"] = round(time.perf_counter() - start, 3)
@@ -739,9 +742,11 @@ def _check_replicas(uri: str, experiment_id: str, pairs: list[tuple[str, str]]) 
 def _served_read(uri: str, experiment: str, tmp: Path) -> dict[str, float]:
     """The results table and the figures through an ``http://`` MLflow server on ``uri``
     (``slamperf mlflow serve``'s server, 2 workers, on this machine): ``search_runs`` over
-    REST, as every store that is not a database is read. Timed on a warm server: a
-    worker's first request opens its store (10-50 s on this VM under load, seen in the
-    server's log), which a long-lived server pays once."""
+    REST, as every store that is not a database is read, in start-time slices asked at once
+    (``select._served_search``), and as before in one search (``*_before_s``), in the same
+    process on the same server. Timed on a warm server: a worker's first request opens its
+    store (10-50 s on this VM under load, seen in the server's log), which a long-lived
+    server pays once."""
     from mlflow import MlflowClient
 
     from slamperf.tracking.figures import build_figures
@@ -758,16 +763,31 @@ def _served_read(uri: str, experiment: str, tmp: Path) -> dict[str, float]:
         for _ in range(6):  # each worker's first request, most likely all of them
             client.search_runs([exp_id], max_results=1)
         out["http_warm_up_s"] = round(time.perf_counter() - start, 3)
-        start = time.perf_counter()
-        table = results_table(client, exp_id)
-        write_results_table(table, tmp / "results-http")
-        out["http_results_table_s"] = round(time.perf_counter() - start, 3)
-        out["http_table_rows"] = len(table)
-        start = time.perf_counter()
-        where = {"slamperf.replicate": "0", "slamperf.split": "random"}
-        build_figures(url, experiment, tmp / "figures-http", where=where)
-        out["http_figures_s"] = round(time.perf_counter() - start, 3)
+        for when, patch in [("_before", _one_served_search), ("", contextlib.nullcontext)]:
+            with patch():
+                start = time.perf_counter()
+                table = results_table(client, exp_id)
+                write_results_table(table, tmp / f"results-http{when}")
+                out[f"http_results_table{when}_s"] = round(time.perf_counter() - start, 3)
+                out[f"http_table_rows{when}"] = len(table)
+                start = time.perf_counter()
+                where = {"slamperf.replicate": "0", "slamperf.split": "random"}
+                build_figures(url, experiment, tmp / f"figures-http{when}", where=where)
+                out[f"http_figures{when}_s"] = round(time.perf_counter() - start, 3)
     return out
+
+
+@contextlib.contextmanager
+def _one_served_search() -> Iterator[None]:
+    """An ``http://`` server's runs in one search, page after page, as before 20 Dec."""
+    from slamperf.tracking import select
+
+    saved = select._served_search
+    select._served_search = select._all_pages
+    try:
+        yield
+    finally:
+        select._served_search = saved
 
 
 def _grow_store(client, exp_id: str, reps: range, tmp: Path) -> float:
