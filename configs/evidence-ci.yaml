@@ -8,14 +8,13 @@
 # test's time (its image and runs have tests of their own); 64x64 is about the smallest
 # input AlexNet's three max-pools leave a feature map for (63; 32 fails). The batch (32) is
 # evidence.yaml's: one step per epoch.
-# Measured (2026-12-20, the shared 2-core AMD EPYC VM, the test at nice 19 beside other work;
-# no quiet window yet): 30 jobs, the test 5 min 42 s at load 5.2-9.2. Per job (wall / CPU
-# from the benchmark TSVs): training 58 / 17 s, evaluation 42 / 6 s, a SLAM run 8-19 / 3 s,
-# label 17 / 5 s, label noise 13-32 / 2-5 s, synth 39 / 4 s, mlflow init 33 / 4 s, grid
-# launch 25 / 3 s, figures 16 / 7 s, summary 7 / 5 s; ~120 s of CPU over all jobs, about
-# 65 s of it on the critical path, so ~1.5-2 min quiet (an estimate). Nearly all of it is
-# process start-up (importing torch, MLflow) and, in training, saving and logging AlexNet's
-# 57 M parameters (its 4096-wide classifier, whatever the input size). Under nice-0 work an
+# Measured (2026-12-20, the shared 2-core AMD EPYC VM, the test at nice 19): 30 jobs, the
+# test 1 min 49 s quiet (load 0.9-2.7), 5 min 42 s beside other work (load 5.2-9.2). Per job
+# quiet (wall s, from the benchmark TSVs): training 25, evaluation 19-21, synth 7, label
+# noise 6-7, a SLAM run 6 (ORB-SLAM3) / 3 (KISS-ICP), mlflow init 5, grid launch 6, grid
+# submit 5, label 4-5, vocabulary 5, figures 6, summary 4.5. Nearly all of it is process
+# start-up (importing torch, MLflow) and, in training, saving and logging AlexNet's 57 M
+# parameters (its 4096-wide classifier, whatever the input size). Under nice-0 work an
 # ORB-SLAM3-only draft took 20 min 34 s (figures and summary got 1.5-3 % of a core).
 data:
   sequences: ["00", "01"]

@@ -23,7 +23,7 @@ from scipy import stats
 from test_workflow import REPO, SNAKEMAKE, _job_counts
 
 STUDY = ("--configfile", "configs/evidence.yaml", "configs/evidence-ci.yaml")
-# Generous: ~2.5 min on the quiet 2-core machine, several times that under load (see
+# Generous: ~2 min on the quiet 2-core machine, 5-20 min under load (see
 # configs/evidence-ci.yaml); a deadline, never an expectation.
 DEADLINE_S = 2400
 HEADS = {"t": "rpe_t", "r": "rpe_r"}
