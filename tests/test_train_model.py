@@ -161,3 +161,32 @@ def test_frozen_layers_do_not_move_and_lrs_follow_groups(tmp_path) -> None:
     for name, param in model.named_parameters():
         moved = not torch.equal(param, before[name])
         assert moved == (model.group_of(name) == Group.NEW), name
+
+
+@pytest.mark.parametrize("arch", ["alexnet"])
+def test_too_small_an_input_is_refused_naming_the_key(arch: str) -> None:
+    """torchvision's own AlexNet features fail below 63 pixels a side and work at 63 (the
+    reference); the train config refuses 62 at plan time, naming the key, instead of a
+    traceback in the first training step."""
+    from torchvision.models import alexnet
+
+    from slamperf.errors import ConfigError
+    from slamperf.train.config import resolve_section
+
+    features = alexnet(weights=None).features
+    with torch.no_grad():
+        assert features(torch.zeros(1, 3, 63, 63)).shape[-1] == 1
+        with pytest.raises(RuntimeError):
+            features(torch.zeros(1, 3, 62, 208))
+    base = {"table": "t.parquet", "model": {"arch": arch, "input_size": [63, 63]}}
+    resolve_section({"train": base})
+    small = {**base, "model": {"arch": arch, "input_size": [62, 208]}}
+    with pytest.raises(ConfigError, match=r"^train\.model\.input_size: \[62, 208\] is too small"):
+        resolve_section({"train": small})
+    lidar = {
+        **base,
+        "augment": {"brightness": 0.0, "contrast": 0.0},
+        "model": {"arch": arch, "input": "lidar", "range_image": {"rows": 32, "cols": 512}},
+    }
+    with pytest.raises(ConfigError, match=r"^train\.model\.range_image: \[32, 512\] is too small"):
+        resolve_section({"train": lidar})

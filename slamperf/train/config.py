@@ -25,6 +25,13 @@ class Arch(enum.StrEnum):
     RESNET18 = "resnet18"
 
 
+#: the smallest image side each backbone's features take: AlexNet's conv1 (11, stride 4,
+#: pad 2) and three 3x3 stride-2 max-pools leave a cell only from 63 pixels (below, a
+#: traceback deep in training, after the grid launched); ResNet-18's padded layers take any
+#: size the schema allows
+MIN_SIDE = {Arch.ALEXNET: 63}
+
+
 class InputKind(enum.StrEnum):
     """What the network sees (``train.model.input``; MLflow tag ``slamperf.input``)."""
 
@@ -190,6 +197,7 @@ def resolve_section(config: Mapping[str, Any]) -> dict[str, Any]:
             "train.model.conv1_init: 'pretrained' needs model.pretrained: true "
             "(conv1 is built from the pretrained RGB filters)"
         )
+    _check_sizes(resolved["model"])
     aug = resolved["augment"]
     if resolved["model"]["input"] == InputKind.LIDAR and any(aug.values()):
         raise ConfigError(
@@ -197,6 +205,24 @@ def resolve_section(config: Mapping[str, Any]) -> dict[str, Any]:
             "has none (set every augment key to 0 / false)"
         )
     return resolved
+
+
+def _check_sizes(model: Mapping[str, Any]) -> None:
+    """Refuse an input the backbone cannot take (:data:`MIN_SIDE`), naming the key."""
+    minimum = MIN_SIDE.get(Arch(model["arch"]))
+    if minimum is None:
+        return
+    kind = InputKind(model["input"])
+    sizes = [("train.model.input_size", list(model["input_size"]))] if kind.stereo else []
+    image = model.get("range_image") or {}
+    if kind.lidar and image:
+        sizes.append(("train.model.range_image", [image["rows"], image["cols"]]))
+    for key, size in sizes:
+        if min(size) < minimum:
+            raise ConfigError(
+                f"{key}: {size} is too small for {model['arch']}; each side needs at least "
+                f"{minimum} pixels"
+            )
 
 
 def class_count(config: Mapping[str, Any]) -> int:
