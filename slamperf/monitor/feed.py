@@ -234,8 +234,8 @@ def predictor_side(
 
         seq = kitti.open_sequence(Path(seq_dir))
         info = predictor.info.as_dict()
-        realtime = os.sched_getscheduler(0) == os.SCHED_FIFO  # what the kernel granted
-        ready = {**info, "validation": predictor.validation, "nice": got, "realtime": realtime}
+        granted = os.sched_getscheduler(0) == os.SCHED_FIFO  # what the kernel gave
+        ready = {**info, "validation": predictor.validation, "nice": got, "realtime": granted}
         conn.send(("ready", ready))
         while (i := conn.recv()) is not None:
             inputs = frame_inputs(seq, int(i), predictor.info.kind)
