@@ -105,8 +105,9 @@ def test_val_evaluation_reproduces_training_and_scores_baselines(logged_run, tmp
         assert record[f"val.{head}.nll"] == pytest.approx(
             result["calibration"][f"val.{head}.nll"], abs=1e-9
         )
-        for key in ("ece", "ece_uncalibrated"):
+        for key in ("ece", "ece_uncalibrated", "ece_crossfit"):
             assert 0.0 <= record[f"val.{head}.{key}"] <= 1.0
+        assert 0.0 < record[f"val.{head}.ece_floor"] < 1.0  # a few frames: never exactly 0
     # the run directory is read, never changed
     assert sorted(p.name for p in logged_run["run"].iterdir()) == [
         "checkpoint.pt", "config.resolved.yaml", "history.jsonl", "result.json"]  # fmt: skip

@@ -9,9 +9,18 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.stats import binom
 from sklearn.metrics import log_loss
 
-from slamperf.train.calibration import ece, fit_temperature, fit_temperatures, nll, reliability
+from slamperf.train.calibration import (
+    crossfit_probabilities,
+    ece,
+    ece_floor,
+    fit_temperature,
+    fit_temperatures,
+    nll,
+    reliability,
+)
 
 
 def _draw(rng: np.random.Generator, n: int, K: int) -> tuple[np.ndarray, np.ndarray]:
@@ -99,3 +108,48 @@ def test_ece_matches_a_loop_over_bins_on_random_probabilities() -> None:
         if (m := (conf > lo) & (conf <= hi)).any()
     )
     assert ece(probs, classes, bins=10) == pytest.approx(want, abs=1e-12)
+
+
+def _binomial_gap(n: int, q: float) -> float:
+    """E|X / n - q| for X ~ Binomial(n, q), exactly (scipy's pmf)."""
+    k = np.arange(n + 1)
+    return float((binom.pmf(k, n, q) * np.abs(k / n - q)).sum())
+
+
+def test_ece_floor_equals_the_binomial_expectation_per_bin() -> None:
+    # 60 frames at top probability 0.3 (bin 5 of 15) and 40 at 0.7 (bin 11): a perfectly
+    # calibrated predictor's ECE is each bin's expected |acc - conf|, weighted by its share
+    probs = np.array([[0.3, 0.25, 0.2, 0.15, 0.1]] * 60 + [[0.1, 0.7, 0.1, 0.05, 0.05]] * 40)
+    want = 0.6 * _binomial_gap(60, 0.3) + 0.4 * _binomial_gap(40, 0.7)
+    assert ece_floor(probs, draws=20000) == pytest.approx(want, rel=0.02)
+    # the same frames in one bin (M = 1) pool the gaps before the absolute value: less
+    pooled = sum(
+        binom.pmf(a, 60, 0.3) * binom.pmf(b, 40, 0.7) * abs(a + b - 18 - 28) / 100
+        for a in range(61)
+        for b in range(41)
+    )
+    assert ece_floor(probs, bins=1, draws=20000) == pytest.approx(pooled, rel=0.02)
+    assert ece_floor(np.empty((0, 5))) == 0.0
+
+
+def test_ece_floor_is_the_mean_ece_of_labels_drawn_from_the_probabilities() -> None:
+    # an independent route: draw whole labels from each frame's distribution, score with ece
+    rng = np.random.default_rng(3)
+    probs = _softmax(rng.normal(0.0, 1.0, (150, 5)))
+    draws = [ece(probs, np.array([rng.choice(5, p=row) for row in probs])) for _ in range(400)]
+    assert ece_floor(probs) == pytest.approx(np.mean(draws), abs=3 * np.std(draws) / 20)
+    # more frames, lower floor (about 1 / sqrt(N))
+    assert ece_floor(np.tile(probs, (16, 1))) < ece_floor(probs) / 3
+
+
+def test_crossfit_scales_each_half_by_the_temperature_of_the_other() -> None:
+    rng = np.random.default_rng(4)
+    z, y = _draw(rng, 2000, 5)
+    sharp = 3.0 * z  # over-confident
+    out = crossfit_probabilities(sharp, y)
+    grid = np.exp(np.linspace(np.log(2.0), np.log(4.5), 301))  # the truth: 3
+    for part, rest in ((slice(0, 1000), slice(1000, None)), (slice(1000, None), slice(0, 1000))):
+        losses = [log_loss(y[rest], _softmax(sharp[rest] / t), labels=range(5)) for t in grid]
+        t_rest = grid[int(np.argmin(losses))]  # brute force over T with sklearn's log loss
+        np.testing.assert_allclose(out[part], _softmax(sharp[part] / t_rest), atol=2e-3)
+    assert ece(out, y) < ece(_softmax(sharp), y) / 2

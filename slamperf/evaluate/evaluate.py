@@ -23,7 +23,10 @@ A classification run also gets its calibration on the same split
 ``{split}.{head}.nll`` with the temperature training fitted on val
 (``{split}.{head}.temperature``; 1.0 for a run without one), ``*.ece_uncalibrated`` and
 ``*.nll_uncalibrated`` of the raw softmax, ECE with :data:`~slamperf.train.calibration.ECE_BINS`
-equal-width bins; and ``reliability.png``/``.pdf`` (rows: heads, columns: before and after
+equal-width bins, ``*.ece_floor`` (the ECE that perfectly calibrated probabilities would show
+on this many frames: the noise an ECE is read against) and ``*.ece_crossfit`` (each half of
+the split scaled by the temperature fitted on the other half: out of sample even where the
+held-out split is the validation split the run's temperature was fitted on); and ``reliability.png``/``.pdf`` (rows: heads, columns: before and after
 temperature scaling; bars: accuracy per confidence bin, the diagonal: perfect calibration).
 The other metrics are those of the raw softmax (a temperature moves no argmax).
 With the run's out-of-distribution reference (the checkpoint's ``calibration.ood``):
@@ -64,6 +67,9 @@ from slamperf.train.calibration import (
     ECE_BINS,
     FeatureStats,
     Reliability,
+    crossfit_probabilities,
+    ece,
+    ece_floor,
     nll,
     reliability,
     softmax,
@@ -218,13 +224,16 @@ def _calibration(
     bins: dict[str, tuple[Reliability, Reliability]] = {}
     for h, head in enumerate(HEADS):
         z, y, t = logits[:, h], classes[:, h], temperature[head]
-        before, after = reliability(softmax(z), y), reliability(softmax(z, t), y)
+        scaled = softmax(z, t)
+        before, after = reliability(softmax(z), y), reliability(scaled, y)
         bins[head] = (before, after)
         metrics.update(
             {
                 f"{split}.{head}.temperature": t,
                 f"{split}.{head}.ece_uncalibrated": before.ece,
                 f"{split}.{head}.ece": after.ece,
+                f"{split}.{head}.ece_floor": ece_floor(scaled),
+                f"{split}.{head}.ece_crossfit": ece(crossfit_probabilities(z, y), y),
                 f"{split}.{head}.nll_uncalibrated": nll(z, y),
                 f"{split}.{head}.nll": nll(z, y, t),
             }

@@ -22,6 +22,17 @@ ECE (Naeini et al., 2015; Guo et al., 2017), with ``M`` equal-width confidence b
 with ``conf`` the mean top probability of the bin's frames and ``acc`` the share of them
 whose argmax is the true class. Default ``M`` = :data:`ECE_BINS` = 15 (Guo et al.).
 
+ECE is biased upwards on few frames: even a predictor whose probabilities are exactly right
+shows ``|acc - conf| > 0`` in every bin, by sampling alone (``acc`` of ``n`` frames is a
+binomial share). :func:`ece_floor` is that floor for given probabilities: the expected ECE
+when each frame's argmax is right with probability equal to its top probability (Monte Carlo
+over :data:`FLOOR_DRAWS` draws, seeded), so an ECE near it says the calibration error cannot
+be told from noise on that many frames, and no recalibration can be expected to lower it.
+On a held-out split that is also the split the temperature was fitted on (the validation
+sequence of a leave-one-sequence-out fold), :func:`crossfit_probabilities` gives the
+out-of-sample view: each contiguous part of the split scaled by the temperature fitted on
+the other parts.
+
 Out of distribution: a frame unlike the training data (fog the model never saw, a blank or
 broken camera) gets probabilities that mean nothing, however calibrated. The score of a frame
 is the squared distance of its penultimate features ``f`` (the backbone's output, (D,)) to
@@ -54,6 +65,8 @@ ECE_BINS = 15
 T_MIN, T_MAX = 0.05, 20.0  # bounds of the fit; a T at a bound means the data pushed it there
 OOD_QUANTILE = 0.95  # of the val scores: the flag threshold (~5 % false alarms on val)
 FLOOR = 1e-2  # variance floor, relative to the mean feature variance
+FLOOR_DRAWS = 2000  # Monte Carlo draws of ece_floor
+CROSSFIT_PARTS = 2  # contiguous parts of crossfit_probabilities
 
 
 def nll(logits: np.ndarray, classes: np.ndarray, temperature: float = 1.0) -> float:
@@ -110,12 +123,17 @@ class Reliability:
         return float((self.counts[full] * gaps).sum() / n)
 
 
+def _bin_index(confidence: np.ndarray, bins: int) -> np.ndarray:
+    """Each frame's confidence bin ``m - 1`` (right-closed bins, module docstring)."""
+    return np.clip(np.ceil(confidence * bins).astype(int) - 1, 0, bins - 1)
+
+
 def reliability(probs: np.ndarray, classes: np.ndarray, bins: int = ECE_BINS) -> Reliability:
     """Bin frames by top probability: probs (N, K), classes (N,) -> :class:`Reliability`."""
     probs = np.asarray(probs, np.float64)
     confidence = probs.max(axis=1)
     right = probs.argmax(axis=1) == classes
-    index = np.clip(np.ceil(confidence * bins).astype(int) - 1, 0, bins - 1)  # right-closed
+    index = _bin_index(confidence, bins)
     counts = np.bincount(index, minlength=bins)
     with np.errstate(invalid="ignore", divide="ignore"):
         accuracy = np.bincount(index, right.astype(float), bins) / counts
@@ -126,6 +144,36 @@ def reliability(probs: np.ndarray, classes: np.ndarray, bins: int = ECE_BINS) ->
 def ece(probs: np.ndarray, classes: np.ndarray, bins: int = ECE_BINS) -> float:
     """Expected calibration error of probs (N, K) against classes (N,); module docstring."""
     return reliability(probs, classes, bins).ece
+
+
+def ece_floor(
+    probs: np.ndarray, bins: int = ECE_BINS, draws: int = FLOOR_DRAWS, seed: int = 0
+) -> float:
+    """Expected ECE of a perfectly calibrated predictor with probs (N, K) on these N frames
+    (module docstring): per draw, frame ``i`` is right with probability ``conf_i``, and the
+    ECE is ``sum_m |sum_{i in B_m} (right_i - conf_i)| / N``. 0.0 for no frames."""
+    confidence = np.asarray(probs, np.float64).max(axis=1)
+    n = len(confidence)
+    if n == 0:
+        return 0.0
+    members = np.zeros((n, bins))
+    members[np.arange(n), _bin_index(confidence, bins)] = 1.0
+    right = np.random.default_rng(seed).random((draws, n)) < confidence
+    gaps = (right - confidence) @ members  # (draws, M): per bin, count x (acc - conf)
+    return float(np.abs(gaps).sum(axis=1).mean() / n)
+
+
+def crossfit_probabilities(
+    logits: np.ndarray, classes: np.ndarray, parts: int = CROSSFIT_PARTS
+) -> np.ndarray:
+    """``softmax(z / T)`` of logits (N, K) with each of ``parts`` contiguous runs of frames
+    scaled by the temperature fitted on the others (module docstring); (N, K)."""
+    z = np.asarray(logits, np.float64)
+    out = np.empty_like(z)
+    for part in np.array_split(np.arange(len(z)), parts):
+        rest = np.setdiff1d(np.arange(len(z)), part)
+        out[part] = softmax(z[part], fit_temperature(z[rest], classes[rest]))
+    return out
 
 
 @dataclass(frozen=True)
