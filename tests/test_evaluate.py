@@ -18,7 +18,7 @@ from train_tables import make_table, tiny_config
 
 from slamperf.cli import main
 from slamperf.errors import TrackingError, TrainingError
-from slamperf.evaluate.evaluate import evaluate_run
+from slamperf.evaluate.evaluate import evaluate_run, read_evaluation
 from slamperf.tracking.observer import MlflowObserver
 from slamperf.tracking.runs import find_training_run
 from slamperf.tracking.store import init_store, sqlite_uri
@@ -64,6 +64,13 @@ def test_val_evaluation_reproduces_training_and_scores_baselines(logged_run, tmp
     # the observer hears once, after the files exist, the record as written
     assert recorder.calls == [(ev.record, ev.files)] and all(p.is_file() for p in ev.files)
     assert json.loads((tmp_path / "eval" / "evaluation.json").read_text()) == ev.record
+    assert read_evaluation(tmp_path / "eval") == ev.record
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "evaluation.json").write_text("[1, 2]")
+    with pytest.raises(TrainingError, match=r"bad/evaluation.json: not an evaluation record"):
+        read_evaluation(tmp_path / "bad")
+    with pytest.raises(TrainingError, match=r"none/evaluation.json: unreadable evaluation"):
+        read_evaluation(tmp_path / "none")
     record, result = ev.record, logged_run["result"]
     assert ev.split == "val" and record["counts"] == {"train": 16, "val": 8}
     # same final model, same split, deterministic CPU: training's last-epoch val numbers

@@ -297,6 +297,20 @@ def _reliability_figure(
     return save_figure(fig, stem)
 
 
+def read_evaluation(out_dir: str | Path) -> dict[str, Any]:
+    """The record :func:`evaluate_run` wrote into ``out_dir`` (its ``evaluation.json``)."""
+    path = Path(out_dir) / EVALUATION_FILE
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise TrainingError(
+            f"{path}: unreadable evaluation ({err}); expected the JSON `slamperf evaluate` writes"
+        ) from err
+    if not isinstance(record, dict) or "split" not in record:
+        raise TrainingError(f"{path}: not an evaluation record (expected an object with 'split')")
+    return record
+
+
 def evaluate_run(
     run_dir: str | Path,
     out_dir: str | Path,
