@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import torchvision
 from lidar_scans import LIDAR_SIZE, add_scans
 from train_tables import make_table, tiny_config
 
@@ -16,9 +17,9 @@ from slamperf.cache.cache import LidarParams, build_cache
 from slamperf.cache.range_image import RangeImageParams
 from slamperf.errors import ConfigError, DatasetError, TrainingError
 from slamperf.train.baselines import lidar_features, pair_features, scan_features
-from slamperf.train.config import InputKind, parse_train_config
+from slamperf.train.config import Arch, InputKind, parse_train_config
 from slamperf.train.data import LidarDataset, load_splits
-from slamperf.train.model import AzimuthConv, FusedNet, LidarNet, build_network
+from slamperf.train.model import AzimuthConv, FusedNet, LidarNet, _lidar_backbone, build_network
 from slamperf.train.train import build_datasets, train
 
 RANGE_IMAGE = {"rows": LIDAR_SIZE[0], "cols": LIDAR_SIZE[1]}
@@ -148,3 +149,42 @@ def test_a_lidar_model_needs_scans(tmp_path: Path) -> None:
     table = make_table(tmp_path / "data")  # velodyne paths that do not exist
     with pytest.raises(DatasetError, match=r"row 0, column velodyne: scan .* does not exist"):
         train(_config(table, "lidar"), tmp_path / "run")
+
+
+def test_azimuth_padding_of_a_strided_depthwise_conv_matches_numpy_wrap() -> None:
+    """A depthwise (groups = channels) 5x5 stride-2 conv, as MobileNet has: the wrapped conv
+    equals the unpadded conv of numpy's wrap-padded (width) / zero-padded (height) input."""
+    torch.manual_seed(1)
+    conv = torch.nn.Conv2d(4, 4, 5, stride=2, padding=2, groups=4, bias=False)
+    x = torch.rand(1, 4, 6, 16)
+    padded = np.pad(x.numpy(), ((0, 0), (0, 0), (0, 0), (2, 2)), mode="wrap")
+    padded = np.pad(padded, ((0, 0), (0, 0), (2, 2), (0, 0)))
+    want = torch.nn.functional.conv2d(torch.from_numpy(padded), conv.weight, stride=2, groups=4)
+    got = AzimuthConv(conv)(x)
+    assert got.shape == (1, 4, 3, 8)
+    torch.testing.assert_close(got, want)
+
+
+def test_mobilenet_lidar_net_is_invariant_to_an_azimuth_roll_by_its_stride() -> None:
+    """Every MobileNetV3-Small convolution pads circularly in azimuth and the net pools
+    globally, so rolling the range image by a multiple of the total stride (32) leaves the
+    output unchanged; conv1 takes the 3 range-image channels."""
+    torch.manual_seed(0)
+    backbone, width = _lidar_backbone(Arch.MOBILENET_V3_SMALL, None)
+    net = LidarNet(Arch.MOBILENET_V3_SMALL, backbone, width, 5, 80.0).eval()
+    # the width torchvision's own model feeds its 1000-way layer
+    assert width == torchvision.models.mobilenet_v3_small().classifier[3].in_features
+    first = next(m for m in net.modules() if isinstance(m, torch.nn.Conv2d))
+    assert first.in_channels == 3
+    image = torch.rand(2, 3, *LIDAR_SIZE) * 50
+    with torch.no_grad():  # the penultimate features (the fresh heads' logits are ~1e-7)
+        out = net.features(image)
+        rolled = net.features(torch.roll(image, 64, dims=-1))
+        shifted = net.features(torch.roll(image, 5, dims=-1))
+    scale = float(out.abs().max())
+    assert scale > 0
+    torch.testing.assert_close(rolled, out, atol=1e-5 * scale, rtol=1e-5)
+    assert float((shifted - out).abs().max()) > 1e-3 * scale  # the comparison can fail
+    wrapped = [m.conv for m in net.modules() if isinstance(m, AzimuthConv)]
+    padded = [m for m in net.modules() if isinstance(m, torch.nn.Conv2d) and m.kernel_size[1] > 1]
+    assert len(wrapped) == len(padded) and any(c.groups > 1 for c in wrapped)

@@ -48,7 +48,12 @@ def test_wide_input_sizes_work_without_retraining_the_layout() -> None:
 
 
 @pytest.mark.parametrize(
-    ("arch", "layer"), [(Arch.ALEXNET, "features.0"), (Arch.RESNET18, "conv1")]
+    ("arch", "layer"),
+    [
+        (Arch.ALEXNET, "features.0"),
+        (Arch.RESNET18, "conv1"),
+        (Arch.MOBILENET_V3_SMALL, "features.0.0"),
+    ],
 )
 def test_a_torchvision_layout_without_the_expected_conv1_is_named(arch: Arch, layer: str) -> None:
     """A first layer that is not a Conv2d (another torchvision layout) is refused by name."""
@@ -190,3 +195,102 @@ def test_too_small_an_input_is_refused_naming_the_key(arch: str) -> None:
     }
     with pytest.raises(ConfigError, match=r"^train\.model\.range_image: \[32, 512\] is too small"):
         resolve_section({"train": lidar})
+
+
+def test_mobilenet_groups_cover_torchvision_layers_and_pretrained_weights_load(tmp_path) -> None:
+    """MobileNetV3-Small against torchvision's own model: every parameter of the adapted
+    net is one of torchvision's (conv1 reshaped, the 1000-way layer gone) and in a group;
+    only the stem block is ``new``; a state dict of torchvision's layout loads into the
+    other layers and (conv1_init pretrained) into conv1 as the RGB filters halved."""
+    torch.manual_seed(3)
+    reference = torchvision.models.mobilenet_v3_small(weights=None)
+    state = reference.state_dict()
+    path = tmp_path / "mobilenet-test.pth"
+    torch.save(state, path)
+    loaded = weights.load_state(Arch.MOBILENET_V3_SMALL, path)
+    # `slamperf weights fetch --arch mobilenet_v3_small` fills torchvision's own file name,
+    # checked against the SHA-256 prefix that name carries
+    url = torchvision.models.MobileNet_V3_Small_Weights.DEFAULT.url
+    assert weights.cache_path(Arch.MOBILENET_V3_SMALL).name == Path(url).name
+    assert Path(url).stem.endswith(weights.expected_sha256(Path(url).name))
+    model = build_model(
+        Arch.MOBILENET_V3_SMALL, 5, Formulation.CLASSIFICATION, Conv1Init.PRETRAINED, loaded
+    )
+    ours = {n.removeprefix("backbone."): p for n, p in model.named_parameters()}
+    theirs = dict(reference.named_parameters())
+    assert set(ours) - {"head_t.weight", "head_t.bias", "head_r.weight", "head_r.bias"} == (
+        set(theirs) - {"classifier.3.weight", "classifier.3.bias"}
+    )
+    groups = {n: model.group_of(f"backbone.{n}") for n in ours if not n.startswith("head_")}
+    assert {n for n, g in groups.items() if g == Group.NEW} == {
+        "features.0.0.weight", "features.0.1.weight", "features.0.1.bias"}  # fmt: skip
+    assert set(groups.values()) == {Group.NEW, Group.CONV, Group.CONV5, Group.FC_LAST}
+    assert (
+        groups["features.12.0.weight"] == Group.CONV5
+        and groups["features.1.block.0.0.weight"] == Group.CONV
+    )
+    w = state["features.0.0.weight"]
+    torch.testing.assert_close(ours["features.0.0.weight"], torch.cat([w, w], dim=1) / 2)
+    for name in ("features.5.block.1.0.weight", "features.12.1.bias", "classifier.0.weight"):
+        torch.testing.assert_close(ours[name], state[name])
+    # the network's output is torchvision's features of the normalised stereo input
+    model.eval(), reference.eval()
+    pair = torch.randint(0, 256, (2, 2, *TEST_SIZE)).float()
+    with torch.no_grad():
+        grey = (pair / 255.0).repeat_interleave(3, dim=1)
+        mean = torch.tensor([0.485, 0.456, 0.406] * 2).view(1, 6, 1, 1)
+        std = torch.tensor([0.229, 0.224, 0.225] * 2).view(1, 6, 1, 1)
+        x = (grey - mean) / std
+        rgb = (x[:, :3] + x[:, 3:]) / 2  # conv1 is linear: halved filters on both = one on the mean
+        reference.classifier[3] = torch.nn.Identity()
+        torch.testing.assert_close(model.features(pair), reference(rgb), atol=1e-4, rtol=1e-4)
+
+
+def test_mobilenet_gradual_unfreezing_follows_its_groups() -> None:
+    model = build_model(
+        Arch.MOBILENET_V3_SMALL, 5, Formulation.CLASSIFICATION, Conv1Init.RANDOM, None
+    )
+
+    def trainable() -> set[str]:
+        return {n for n, p in model.named_parameters() if p.requires_grad}
+
+    freezing.apply(model, freezing.trainable_groups("new-only", 0))
+    assert {n.split(".")[0] for n in trainable()} == {"backbone", "head_t", "head_r"}
+    assert all(n.startswith(("backbone.features.0.", "head_")) for n in trainable())
+    freezing.apply(model, freezing.trainable_groups("+fc-last", 0))
+    assert "backbone.classifier.0.weight" in trainable()
+    freezing.apply(model, freezing.trainable_groups("+conv5", 0))
+    assert "backbone.features.9.block.0.0.weight" in trainable()
+    assert "backbone.features.8.block.0.0.weight" not in trainable()
+    freezing.apply(model, freezing.trainable_groups("all", 0))
+    assert len(trainable()) == len(list(model.parameters()))
+
+
+def test_mobilenet_takes_the_smallest_inputs_the_schema_allows() -> None:
+    """torchvision's own MobileNetV3-Small pads every convolution, so it takes the schema's
+    smallest sizes (a 32x32 stereo input, a 1x8 range image) where AlexNet's features fail
+    (the reference); the train config accepts them for it and refuses them for AlexNet."""
+    from torchvision.models import alexnet, mobilenet_v3_small
+
+    from slamperf.errors import ConfigError
+    from slamperf.train.config import resolve_section
+
+    reference = mobilenet_v3_small(weights=None).eval()
+    with torch.no_grad():
+        for size in ((32, 32), (1, 8)):
+            assert reference(torch.zeros(1, 3, *size)).shape == (1, 1000)
+        with pytest.raises(RuntimeError):
+            alexnet(weights=None).features(torch.zeros(1, 3, 1, 8))
+    small = {"rows": 1, "cols": 8}
+    lidar = {"table": "t.parquet", "augment": {"brightness": 0.0, "contrast": 0.0}}
+    for arch in ("mobilenet_v3_small", "alexnet"):
+        sections = [
+            {"table": "t.parquet", "model": {"arch": arch, "input_size": [32, 32]}},
+            {**lidar, "model": {"arch": arch, "input": "lidar", "range_image": small}},
+        ]
+        for section in sections:
+            if arch == "alexnet":
+                with pytest.raises(ConfigError, match=r"too small for alexnet"):
+                    resolve_section({"train": section})
+            else:
+                assert resolve_section({"train": section})["model"]["arch"] == arch

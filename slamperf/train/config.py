@@ -23,12 +23,13 @@ from slamperf.errors import ConfigError
 class Arch(enum.StrEnum):
     ALEXNET = "alexnet"
     RESNET18 = "resnet18"
+    MOBILENET_V3_SMALL = "mobilenet_v3_small"
 
 
 #: the smallest image side each backbone's features take: AlexNet's conv1 (11, stride 4,
 #: pad 2) and three 3x3 stride-2 max-pools leave a cell only from 63 pixels (below, a
-#: traceback deep in training, after the grid launched); ResNet-18's padded layers take any
-#: size the schema allows
+#: traceback deep in training, after the grid launched); ResNet-18's and MobileNetV3-Small's
+#: padded layers take any size the schema allows
 MIN_SIDE = {Arch.ALEXNET: 63}
 
 

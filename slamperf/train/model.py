@@ -38,6 +38,7 @@ layers, last and the others), ``conv5`` (last conv block) and ``conv`` (earlier 
 from __future__ import annotations
 
 import enum
+import functools
 from collections.abc import Mapping
 from typing import Protocol, TypeVar
 
@@ -151,6 +152,15 @@ def _layer(net: nn.Module, name: str, kind: type[M]) -> M:
     return layer
 
 
+def _adapt(net: nn.Module, conv1: str, last: str, from_rgb: bool, channels: int) -> int:
+    """:meth:`Backbone.adapt` for a layout whose first conv is ``conv1`` and whose 1000-way
+    layer is ``last``: swap the one (:func:`_first_conv`), drop the other, return its width."""
+    net.set_submodule(conv1, _first_conv(_layer(net, conv1, nn.Conv2d), from_rgb, channels))
+    width = _layer(net, last, nn.Linear).in_features
+    net.set_submodule(last, nn.Identity())
+    return width
+
+
 class AlexNetBackbone:
     weights_enum = torchvision.models.AlexNet_Weights
 
@@ -158,11 +168,7 @@ class AlexNetBackbone:
         return torchvision.models.alexnet(weights=None)
 
     def adapt(self, net: nn.Module, conv1_from_rgb: bool, channels: int = 6) -> int:
-        conv1 = _first_conv(_layer(net, "features.0", nn.Conv2d), conv1_from_rgb, channels)
-        net.set_submodule("features.0", conv1)
-        width = _layer(net, "classifier.6", nn.Linear).in_features
-        net.set_submodule("classifier.6", nn.Identity())
-        return width
+        return _adapt(net, "features.0", "classifier.6", conv1_from_rgb, channels)
 
     def groups(self) -> Mapping[str, Group]:
         return {
@@ -185,11 +191,7 @@ class ResNet18Backbone:
         return torchvision.models.resnet18(weights=None)
 
     def adapt(self, net: nn.Module, conv1_from_rgb: bool, channels: int = 6) -> int:
-        conv1 = _first_conv(_layer(net, "conv1", nn.Conv2d), conv1_from_rgb, channels)
-        net.set_submodule("conv1", conv1)
-        width = _layer(net, "fc", nn.Linear).in_features
-        net.set_submodule("fc", nn.Identity())
-        return width
+        return _adapt(net, "conv1", "fc", conv1_from_rgb, channels)
 
     def groups(self) -> Mapping[str, Group]:
         return {
@@ -202,9 +204,46 @@ class ResNet18Backbone:
         }
 
 
+class MobileNetV3SmallBackbone:
+    """MobileNetV3-Small: depthwise-separable blocks, 1.5 M parameters, a 576 -> 1024 -> 1000
+    classifier (its last layer dropped).
+
+    For the online lidar predictor: on one CPU thread at the default 64x1024 range image
+    it runs in a fraction of AlexNet's time (whose batch-1 cost is its 9216 -> 4096 -> 4096
+    classifier, memory-bound, and wide convolutions), so fp32 meets issue 16's latency
+    target without a quantisation the negligible-change rule must admit
+    (docs/benchmarks.md). conv1 comes with its BatchNorm in block ``features.0``; both are
+    ``new`` (the norm's statistics describe the replaced filters' outputs). ``conv5`` is the
+    last resolution stage (blocks 9-12, stride 32), ``fc_last`` the one pretrained
+    classifier layer kept. Its convolutions pad, so any input size works (no ``MIN_SIDE``).
+    """
+
+    weights_enum = torchvision.models.MobileNet_V3_Small_Weights
+
+    def build(self) -> nn.Module:
+        # BatchNorm momentum: torchvision's 0.01 suits ImageNet's long training; after the
+        # ~100 steps of a short study on a few hundred frames it would leave eval's running
+        # statistics two-thirds of the way from their initial 0 / 1. PyTorch's default 0.1
+        # (the layout, hence every state dict, is the same).
+        norm = functools.partial(nn.BatchNorm2d, eps=0.001, momentum=0.1)
+        return torchvision.models.mobilenet_v3_small(weights=None, norm_layer=norm)
+
+    def adapt(self, net: nn.Module, conv1_from_rgb: bool, channels: int = 6) -> int:
+        return _adapt(net, "features.0.0", "classifier.3", conv1_from_rgb, channels)
+
+    def groups(self) -> Mapping[str, Group]:
+        return {
+            "features.0.": Group.NEW,
+            **{f"features.{i}.": Group.CONV for i in range(1, 9)},
+            **{f"features.{i}.": Group.CONV5 for i in range(9, 13)},
+            "classifier.0.": Group.FC_LAST,
+        }
+
+
 BACKBONES: dict[Arch, Backbone] = {
     Arch.ALEXNET: AlexNetBackbone(),
     Arch.RESNET18: ResNet18Backbone(),
+    Arch.MOBILENET_V3_SMALL: MobileNetV3SmallBackbone(),
 }
 
 
