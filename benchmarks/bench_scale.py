@@ -45,7 +45,10 @@ For each stage, the cost at three sizes and the fitted exponent b of cost = a * 
   its one-query-per-run metric read (``*_before_s``: ``get_metric_history`` per metric),
   in the same process.
 - ``merge_ways``: the same stores merged into SQLite, into PostgreSQL, and from an
-  ``http://`` server of the merged SQLite store (``--http-merge-upto``), no before.
+  ``http://`` server of the merged SQLite store (``--http-merge-upto``), no before; each
+  merge's wall and CPU seconds (this process; the server's session, its workers included,
+  as ``merge_http_server_cpu_s``; PostgreSQL's server is not counted).
+- ``merge_http``: the same without PostgreSQL, from ``http://`` at every size.
 - ``table``: the results table's own work (compact table, markdown, HTML) on synthetic full
   tables of 300 / 1,000 / 3,000 runs, no store.
 - ``labels``: RPE + classes + split per frame on a quarter, half and all of KITTI 00-10.
@@ -918,12 +921,12 @@ def _metric_by_metric() -> Iterator[None]:
     ``get_metric_history``, one query per metric (as on a source that is not a database)."""
     from slamperf.tracking import merge
 
-    saved = merge._database_engine
-    merge._database_engine = lambda _uri: None
+    saved = merge.database_engine
+    merge.database_engine = lambda _uri: None
     try:
         yield
     finally:
-        merge._database_engine = saved
+        merge.database_engine = saved
 
 
 def bench_merge(tmp: Path, sizes: tuple[int, ...]) -> dict[str, Any]:
@@ -961,16 +964,34 @@ def _timed_merge(what: str, sources: list[str], into: str, n: int, extra: int = 
     """Seconds of one merge of ``n`` task runs (+ ``extra`` other runs) into ``into``."""
     from slamperf.tracking.merge import merge
 
-    start = time.perf_counter()
-    report = merge(sources, into)
-    spent = time.perf_counter() - start
+    spent: dict[str, float] = {}
+    with timed(spent):
+        report = merge(sources, into)
     if report.copied != n + extra:
         raise SystemExit(f"merge {what} of {n} runs copied {report.copied}")
-    return {f"merge_{what}_s": round(spent, 2),
-            f"merge_{what}_per_run_ms": round(1000 * spent / n, 1)}  # fmt: skip
+    return {f"merge_{what}_s": round(spent["wall_s"], 2),
+            f"merge_{what}_per_run_ms": round(1000 * spent["wall_s"] / n, 1),
+            f"merge_{what}_cpu_s": round(spent["cpu_s"], 2),
+            f"merge_{what}_cpu_per_run_ms": round(1000 * spent["cpu_s"] / n, 1)}  # fmt: skip
 
 
-def bench_merge_ways(tmp: Path, sizes: tuple[int, ...], http_upto: int) -> dict[str, Any]:
+def _server_cpu() -> float:
+    """CPU seconds so far of the server this process started (``serve.running``: its own
+    session) and every process of that session (its workers), from /proc: the workers are
+    killed with the server, so their time never reaches this process's children's."""
+    tick = os.sysconf("SC_CLK_TCK")
+    stats = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        with contextlib.suppress(OSError):
+            # after "pid (comm)": state ppid pgrp session ... utime stime (fields 14, 15)
+            stats.append(stat.read_text().rsplit(")", 1)[1].split())
+    sessions = {int(f[3]) for f in stats if int(f[1]) == os.getpid() and int(f[3]) != os.getsid(0)}
+    return sum(int(f[11]) + int(f[12]) for f in stats if int(f[3]) in sessions) / tick
+
+
+def bench_merge_ways(
+    tmp: Path, sizes: tuple[int, ...], http_upto: int, postgres: bool = True
+) -> dict[str, Any]:
     """``slamperf mlflow merge`` of n per-task SQLite stores (as ``merge``) into a copy of the
     SQLite target, into PostgreSQL (a fresh schema a size, the launch's run copied there
     first), and from an ``http://`` server serving the SQLite target the first merge made
@@ -978,6 +999,7 @@ def bench_merge_ways(tmp: Path, sizes: tuple[int, ...], http_upto: int) -> dict[
 
     In PostgreSQL the tasks' parent link names the SQLite target's launch run, which is not
     there: each copy keeps it (the merge warns) after one ``get_run`` looking for it.
+    ``postgres`` False (section ``merge_http``): SQLite and ``http://`` only.
     """
     import logging
     import shutil
@@ -996,7 +1018,7 @@ def bench_merge_ways(tmp: Path, sizes: tuple[int, ...], http_upto: int) -> dict[
         shutil.copyfile(target, into)
         out.update(_timed_merge("sqlite", sources[:n], str(into), n))
         with postgres_schema() as uri:
-            if uri is not None:
+            if uri is not None and postgres:
                 merge([str(target)], uri)  # the launch's run
                 out.update(_timed_merge("postgres", sources[:n], uri, n))
         if n <= http_upto:
@@ -1004,8 +1026,10 @@ def bench_merge_ways(tmp: Path, sizes: tuple[int, ...], http_upto: int) -> dict[
             shutil.copyfile(target, again)
             spec = ServerSpec(backend_uri=sqlite_uri(into), artifacts=tmp / f"served-{n}", port=0)
             with running(spec, timeout=300, log=tmp / f"server-{n}.log") as url:
+                server = _server_cpu()
                 # the served store also holds the launch's run, which the copy keeps
                 out.update(_timed_merge("http", [url], str(again), n, extra=1))
+                out["merge_http_server_cpu_s"] = round(_server_cpu() - server, 2)
             again.unlink()
         into.unlink()  # the VM's disk is small
         out["load"] = round(os.getloadavg()[0], 2)
@@ -1099,6 +1123,9 @@ def main() -> None:
         if "merge_ways" in only:
             sizes = tuple(int(s) for s in args.merge_sizes.split(","))
             figures["merge_ways"] = bench_merge_ways(tmp, sizes, args.http_merge_upto)
+        if "merge_http" in only:
+            sizes = tuple(int(s) for s in args.merge_sizes.split(","))
+            figures["merge_http"] = bench_merge_ways(tmp, sizes, max(sizes), postgres=False)
     figures["load_at_end"] = os.getloadavg()[0]
     for section in only:  # a --merge keeps each section's own date and load
         if isinstance(figures.get(section), dict):

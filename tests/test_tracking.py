@@ -365,6 +365,73 @@ def test_a_merged_store_equals_its_sources(tmp_path, migrated_db):
         assert len(step3) == 2 and 5.5 in step3
 
 
+def test_a_store_merged_from_a_server_equals_it(tmp_path, migrated_db, monkeypatch):
+    """From an ``http://`` server the histories come a metric at a time for many runs
+    (``get-history-bulk``), whose answers the server cuts at 25,000 rows without saying so:
+    answers cut between runs and within one (5-row answers), and a history longer than the
+    server's own cap, come over whole. Every run, param, tag and history equals the served
+    store's as ``MlflowClient`` reads it from the SQLite file (the long one: as logged)."""
+    from mlflow.entities import Metric
+
+    from slamperf.tracking import merge as merging
+    from slamperf.tracking.serve import ServerSpec, running
+
+    uri, ids = _logged_store(tmp_path / "served.db", migrated_db, 0)
+    client = MlflowClient(uri)
+    exp = client.get_experiment_by_name("study").experiment_id
+    paged: list[str] = []  # the histories the merge read through get_metric_history
+    by_metric = MlflowClient.get_metric_history
+
+    def counted(self, run_id, key):
+        paged.append(key)
+        return by_metric(self, run_id, key)
+
+    def merged_copies(url: str, name: str, runs: int) -> tuple[MlflowClient, dict]:
+        target = init_store(store_copy(migrated_db, tmp_path / name), "study")
+        paged.clear()
+        assert merge([url], target.tracking_uri).copied == runs
+        merged = MlflowClient(target.tracking_uri)
+        found = merged.search_runs([target.experiment_id])
+        return merged, {r.data.tags[MERGED_FROM_TAG]: r for r in found}
+
+    full_answers = merging.SERVED_ROWS
+    spec = ServerSpec(uri, tmp_path / "artifacts", port=0)
+    with running(spec, timeout=300, log=tmp_path / "server.log") as url:
+        monkeypatch.setattr(MlflowClient, "get_metric_history", counted)
+        monkeypatch.setattr(merging, "SERVED_ROWS", 5)
+        merged, copies = merged_copies(url, "small-answers.db", 3)
+        # every history of more than 4 values was paged alone, after its answers were halved
+        assert sorted(paged) == sorted([f"m.{k}" for k in range(12)] * 2)
+        assert copies.keys() == set(ids)
+        for run_id in ids:
+            assert _run_view(merged, copies[run_id]) == _run_view(client, client.get_run(run_id))
+        odd = [m.value for m in merged.get_metric_history(copies[ids[2]].info.run_id, "odd")]
+        assert math.isnan(odd[0]) and odd[1:] == [np.finfo(float).max, -2.0]
+
+        monkeypatch.setattr(merging, "SERVED_ROWS", full_answers)
+        long_run = client.create_run(exp, tags={PARENT_TAG: ids[0]}).info.run_id
+        steps = 25_001  # one more than the server's cap on a get-history-bulk answer
+        history = [Metric("long", step / 7, 10_000 + step, step) for step in range(steps)]
+        for start in range(0, steps, 1000):
+            client.log_batch(long_run, metrics=history[start : start + 1000])
+        client.log_batch(long_run, metrics=[Metric("m.0", 1.5, 5, 0), Metric("m.0", 2.5, 6, 1)])
+        client.set_terminated(long_run, "FINISHED")
+        merged, copies = merged_copies(url, "main.db", 4)
+        assert paged == ["long"]  # only the history longer than an answer was paged
+    copy = copies[long_run]
+    assert copy.data.tags[PARENT_TAG] == copies[ids[0]].info.run_id
+    assert sorted(merged.get_metric_history(copy.info.run_id, "m.0"), key=lambda m: m.step) == [
+        Metric("m.0", 1.5, 5, 0),
+        Metric("m.0", 2.5, 6, 1),
+    ]
+    got = merged.get_metric_history(copy.info.run_id, "long")
+    assert sorted((m.step, m.timestamp, m.value) for m in got) == [
+        (m.step, m.timestamp, m.value) for m in history
+    ]
+    for run_id in ids:  # the 3 runs of the first merge, copied again in full
+        assert _run_view(merged, copies[run_id]) == _run_view(client, client.get_run(run_id))
+
+
 def test_cli_init_and_launch(tmp_path, capsys, migrated_db):
     uri = store_copy(migrated_db, tmp_path / "cli.db")
     assert main(["mlflow", "init", "--tracking-uri", uri, "--experiment", "s"]) == 0

@@ -135,39 +135,103 @@ class _Target:
         return True
 
 
-def _run_metrics(src, run, engine: sa.Engine | None) -> list[Metric]:
-    """Every logged value of every metric of ``run``: the full histories.
+#: runs whose histories an ``http(s)://`` source is asked for together: MLflow's server takes
+#: at most 100 run ids per ``get-history-bulk`` request
+SERVED_RUNS = 100
+#: rows asked of one ``get-history-bulk`` request, MLflow's server's own cap (25,000 in 3.18),
+#: which it applies by cutting the answer short without saying so: an answer this long may be
+#: cut, so its runs are asked again in halves, and one run's history that long is paged by
+#: ``get_metric_history``
+SERVED_ROWS = 25_000
+BULK_ENDPOINT = "/ajax-api/2.0/mlflow/metrics/get-history-bulk"
 
-    On a database store one query for the run's rows of MLflow's ``metrics`` table
+
+def _histories(src, runs: Sequence[Run], engine: sa.Engine | None) -> dict[str, list[Metric]]:
+    """Every logged value of every metric of each of ``runs``: the full histories, by run id.
+
+    On a database store one query a run for its rows of MLflow's ``metrics`` table
     (``mlflow.store.tracking.dbmodels``, the schema the source's client checked; NaN as
-    MLflow's own ``SqlMetric.to_mlflow_entity`` turns it back). Why: ``get_metric_history``
-    is one query per metric, 66 a run in this project, a fifth of a merge's time. Any
-    other store (an ``http://`` server) goes through ``get_metric_history``.
+    MLflow's own ``SqlMetric.to_mlflow_entity`` turns it back). An ``http(s)://`` server:
+    one ``get-history-bulk`` request a metric for up to :data:`SERVED_RUNS` runs
+    (:func:`_served_histories`). Why: ``get_metric_history`` is one query (or REST call) per
+    metric, 66 a run in this project: a fifth of a merge's time on SQLite, ~20 s a run over
+    REST. Any other store goes through ``get_metric_history``.
     """
     from mlflow.entities import Metric
 
-    run_id = run.info.run_id
+    if _served(src):
+        return _served_histories(src, runs)
     if engine is None:
-        return [
-            Metric(m.key, m.value, m.timestamp, m.step)
-            for key in run.data.metrics
-            for m in src.get_metric_history(run_id, key)
-        ]
+        return {
+            run.info.run_id: [
+                Metric(m.key, m.value, m.timestamp, m.step)
+                for key in run.data.metrics
+                for m in src.get_metric_history(run.info.run_id, key)
+            ]
+            for run in runs
+        }
     import sqlalchemy as sa
     from mlflow.store.tracking.dbmodels.models import SqlMetric
 
-    rows = sa.select(
-        SqlMetric.key, SqlMetric.value, SqlMetric.timestamp, SqlMetric.step, SqlMetric.is_nan
-    ).where(SqlMetric.run_uuid == run_id)
+    out = {}
     with engine.connect() as conn:
-        return [
-            Metric(key, math.nan if is_nan else float(value), timestamp, step)
-            for key, value, timestamp, step, is_nan in conn.execute(rows)
-        ]
+        for run in runs:
+            columns = (SqlMetric.key, SqlMetric.value, SqlMetric.timestamp, SqlMetric.step)
+            rows = sa.select(*columns, SqlMetric.is_nan).where(
+                SqlMetric.run_uuid == run.info.run_id
+            )
+            out[run.info.run_id] = [
+                Metric(key, math.nan if is_nan else float(value), timestamp, step)
+                for key, value, timestamp, step, is_nan in conn.execute(rows)
+            ]
+    return out
+
+
+def _served(src) -> bool:
+    """Whether the client ``src`` talks to a tracking server (MLflow's REST store)."""
+    from mlflow.store.tracking.rest_store import RestStore
+
+    return isinstance(src._tracking_client.store, RestStore)
+
+
+def _served_histories(src, runs: Sequence[Run]) -> dict[str, list[Metric]]:
+    """The histories of ``runs`` (at most :data:`SERVED_RUNS`) from an MLflow server: for each
+    metric key, one ``get-history-bulk`` request (the route MLflow's UI charts use) for the
+    runs that logged it; an answer of :data:`SERVED_ROWS` rows may be cut, so its runs are
+    asked again in halves, down to one run paged by ``get_metric_history``."""
+    from mlflow.entities import Metric
+    from mlflow.utils.rest_utils import http_request, verify_rest_response
+
+    out: dict[str, list[Metric]] = {run.info.run_id: [] for run in runs}
+    by_key: dict[str, list[str]] = {}
+    for run in runs:
+        for key in run.data.metrics:
+            by_key.setdefault(key, []).append(run.info.run_id)
+    for key, run_ids in by_key.items():
+        pending = [run_ids]
+        while pending:
+            ids = pending.pop()
+            query = {"run_id": ids, "metric_key": key, "max_results": SERVED_ROWS}
+            creds = src._tracking_client.store.get_host_creds()
+            response = http_request(creds, BULK_ENDPOINT, "GET", params=query)
+            rows = verify_rest_response(response, BULK_ENDPOINT).json().get("metrics", [])
+            if len(rows) < SERVED_ROWS:
+                for row in rows:
+                    out[row["run_id"]].append(
+                        Metric(key, float(row["value"]), int(row["timestamp"]), int(row["step"]))
+                    )
+            elif len(ids) > 1:
+                pending += [ids[: len(ids) // 2], ids[len(ids) // 2 :]]
+            else:
+                out[ids[0]] += [
+                    Metric(key, m.value, m.timestamp, m.step)
+                    for m in src.get_metric_history(ids[0], key)
+                ]
+    return out
 
 
 def _copy_run(
-    src, target: _Target, run, exp_id: str, id_map: dict[str, str], engine: sa.Engine | None
+    src, target: _Target, run, exp_id: str, id_map: dict[str, str], metrics: list[Metric]
 ) -> str:
     from mlflow.entities import Param
 
@@ -188,7 +252,6 @@ def _copy_run(
     params = [Param(k, v) for k, v in run.data.params.items()]
     for start in range(0, len(params), 100):
         client.log_batch(new_id, params=params[start : start + 100])
-    metrics = _run_metrics(src, run, engine)
     for start in range(0, len(metrics), 1000):
         client.log_batch(new_id, metrics=metrics[start : start + 1000])
     if src.list_artifacts(run.info.run_id):
@@ -261,18 +324,35 @@ def _merge_source(src, engine: sa.Engine | None, target: _Target, report: MergeR
         report.experiments.add(experiment.name)
         id_map: dict[str, str] = {}
         fresh: dict[str, str] = {}
-        for run in tqdm(_parents_first(runs), desc=f"merge {experiment.name}", leave=False):
-            rid = run.info.run_id
-            existing = target.copies.get(rid)
-            if existing is not None and existing.data.tags.get(MERGE_COMPLETE_TAG) == "true":
-                id_map[rid] = existing.info.run_id
-                report.skipped += 1
-                continue
-            if existing is not None:
-                target.client.delete_run(existing.info.run_id)
-                report.redone += 1
-            id_map[rid] = fresh[rid] = _copy_run(src, target, run, exp_id, id_map, engine)
-            report.copied += 1
+        ordered = _parents_first(runs)
+        done = {
+            rid: copy.info.run_id
+            for rid, copy in target.copies.items()
+            if copy.data.tags.get(MERGE_COMPLETE_TAG) == "true"
+        }
+        todo = [run for run in ordered if run.info.run_id not in done]
+        id_map.update(
+            {r.info.run_id: done[r.info.run_id] for r in ordered if r.info.run_id in done}
+        )
+        report.skipped += len(ordered) - len(todo)
+        bar = tqdm(total=len(todo), desc=f"merge {experiment.name}", leave=False)
+        # a server's runs are read SERVED_RUNS at a time; a database's one at a time, so that
+        # long histories are never all in memory at once
+        step = SERVED_RUNS if _served(src) else 1
+        for start in range(0, len(todo), step):
+            chunk = todo[start : start + step]
+            histories = _histories(src, chunk, engine)
+            for run in chunk:
+                rid = run.info.run_id
+                existing = target.copies.get(rid)
+                if existing is not None:
+                    target.client.delete_run(existing.info.run_id)
+                    report.redone += 1
+                metrics = histories.pop(rid)
+                id_map[rid] = fresh[rid] = _copy_run(src, target, run, exp_id, id_map, metrics)
+                report.copied += 1
+                bar.update()
+        bar.close()
         report.models += _copy_models(src, target, experiment.experiment_id, exp_id, fresh)
         for run in runs:
             if run.info.run_id in fresh:
