@@ -34,6 +34,9 @@ the camera recipe less the photometric augmentation at the default 64x1024 range
     slamperf synth (3 x 400, seed 1) -> slamperf slam run --backend kiss-icp (each)
     -> slamperf label build (02 held out) -> train (input lidar, 4 epochs)
 
+``--lidar mobilenet_v3_small`` trains the same recipe with that backbone on the same world
+and labels, into ``train-mobilenet_v3_small/`` (``trained_lidar_run(arch=...)``).
+
 Built once on 2026-12-20 in 41 min on the 2 shared cores under nice 19 at load 5-18 (synth
 6 min, KISS-ICP ~1 min a sequence, epochs 4-21 min): val kappa 0.25 / 0.08 (t / r; hand
 features 0.27 / 0.14), its translation outputs still near-ties (docs/benchmarks.md).
@@ -151,23 +154,31 @@ def lidar_labelled_world(root: Path = LIDAR_ROOT) -> Path:
     return _label_table(root, world, runs, LIDAR_VAL_SEQUENCE)
 
 
-def lidar_train_config(table: Path, epochs: int = LIDAR_EPOCHS) -> dict:
-    """The default lidar model (AlexNet on the default 64x1024 range image) on CPU, with the
-    camera model's recipe less its photometric augmentation."""
+def lidar_train_config(table: Path, epochs: int = LIDAR_EPOCHS, arch: str = "alexnet") -> dict:
+    """A lidar model (``arch``, AlexNet by default, on the default 64x1024 range image) on
+    CPU, with the camera model's recipe less its photometric augmentation."""
     config = train_config(table, epochs=epochs)
     config["train"]["model"]["input"] = "lidar"
+    config["train"]["model"]["arch"] = arch
     del config["train"]["augment"]  # brightness/contrast: camera images only
     return config
 
 
-def trained_lidar_run(root: Path = LIDAR_ROOT) -> tuple[Path, Path]:
-    """(lidar training run directory, label table), trained once; resumes an interrupted run."""
+def trained_lidar_run(root: Path = LIDAR_ROOT, arch: str = "alexnet") -> tuple[Path, Path]:
+    """(lidar training run directory, label table), trained once; resumes an interrupted run.
+
+    AlexNet's run is ``train/`` (its name before the backbone was choosable), another
+    backbone's ``train-<arch>/``, all on the same world and labels.
+    """
     table = lidar_labelled_world(root)
-    run = root / "train"
-    train(lidar_train_config(table), run, resume=True)
+    run = root / ("train" if arch == "alexnet" else f"train-{arch}")
+    train(lidar_train_config(table, arch=arch), run, resume=True)
     return run, table
 
 
 if __name__ == "__main__":
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    print(trained_lidar_run() if sys.argv[1:] == ["--lidar"] else trained_run())
+    # --lidar [ARCH]: the lidar model (AlexNet unless ARCH is given); nothing: the camera one
+    args = sys.argv[1:]
+    print(trained_lidar_run(arch=(args[1:] or ["alexnet"])[0]) if args[:1] == ["--lidar"]
+          else trained_run())  # fmt: skip

@@ -23,7 +23,12 @@ corridor in each sequence (``_trained_model.trained_lidar_run``), cached in
 ORB-SLAM3 labels, learned next to nothing (val kappa 0.04): its near-uniform outputs made
 every quantised variant's verdict a matter of near-ties.
 
-    .venv/bin/python benchmarks/bench_latency_lidar.py [--rounds 300] [--model RUN --table TABLE]
+``--arch mobilenet_v3_small`` times the same world's model with that backbone instead
+(``train-mobilenet_v3_small/``, the same recipe; results in
+``latency_lidar_mobilenet_v3_small.json``), the backbone meant to meet the target in fp32.
+
+    .venv/bin/python benchmarks/bench_latency_lidar.py [--rounds 300] [--arch ARCH]
+        [--model RUN --table TABLE]
 """
 
 from __future__ import annotations
@@ -48,6 +53,7 @@ from slamperf.kitti import load_velodyne  # noqa: E402
 from slamperf.predict import quantize  # noqa: E402
 from slamperf.predict.predictor import InferenceBackend, Precision, Predictor  # noqa: E402
 from slamperf.predict.release import labelled_splits  # noqa: E402
+from slamperf.train.config import Arch  # noqa: E402
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti" / "velodyne_unposed"
 VARIANTS = (
@@ -94,12 +100,18 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=300)
     parser.add_argument("--model", help="lidar training run directory (else the cached one)")
     parser.add_argument("--table", help="label table whose val split judges int8 (with --model)")
+    parser.add_argument(
+        "--arch", default="alexnet", choices=[a.value for a in Arch],
+        help="backbone of the cached model trained here (without --model)",
+    )  # fmt: skip
     args = parser.parse_args()
     if bool(args.model) != bool(args.table):
         parser.error("--model and --table go together")
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
-    run, table = (Path(args.model), Path(args.table)) if args.model else trained_lidar_run()
+    run, table = (
+        (Path(args.model), Path(args.table)) if args.model else trained_lidar_run(arch=args.arch)
+    )
     points, source = scans()
     params = RangeImageParams.from_config()
     fp32 = Predictor.load(run, InferenceBackend.ONNXRUNTIME, Precision.FP32, threads=1)
@@ -121,6 +133,7 @@ def main() -> None:
         "threads": 1,
         "rounds": args.rounds,
         "model": str(run),
+        "arch": fp32.info.arch,
         "targets_ms": {"median": 15, "p99": 25},
         "auto_choice": auto.info.precision,
         "auto_measured": {
@@ -133,7 +146,8 @@ def main() -> None:
     figures["load_before"] = [round(v, 2) for v in os.getloadavg()]
     figures["latency"] = time_round_robin(calls, [(scan, None) for scan in points], args.rounds)
     figures["load_after"] = [round(v, 2) for v in os.getloadavg()]
-    write_result("latency_lidar", figures)
+    arch = fp32.info.arch  # AlexNet's file keeps its name; another backbone's gets its own
+    write_result("latency_lidar" if arch == Arch.ALEXNET else f"latency_lidar_{arch}", figures)
 
 
 if __name__ == "__main__":

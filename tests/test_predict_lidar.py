@@ -1,6 +1,8 @@
 """Lidar and stereo+lidar models through the online predictor and every export: the same
 calibrated probabilities and out-of-distribution scores as the PyTorch model in eval mode,
 on the range images the cache stage makes of synthetic scans and of real KITTI HDL-64E scans.
+The exports are checked for both lidar backbones: AlexNet (the default) and MobileNetV3-Small
+(depthwise convolutions padded circularly, BatchNorm, squeeze-excitation pooling).
 
 The runs are real (one epoch of ``train`` on scans whose returns thin out with the class,
 so the checkpoint holds what training writes: the resolved config with the projection,
@@ -37,6 +39,10 @@ from slamperf.train.data import load_pair
 from slamperf.train.train import train
 
 KINDS = ("lidar", "stereo+lidar")
+#: the lidar backbone besides AlexNet (the default) whose exports are checked too; a run of
+#: it is keyed "kind:arch" in world["runs"]
+MOBILENET = "mobilenet_v3_small"
+MODELS = (*KINDS, *(f"{kind}:{MOBILENET}" for kind in KINDS))
 RANGE_IMAGE = {"rows": LIDAR_SIZE[0], "cols": LIDAR_SIZE[1]}
 FORMATS = [
     (ExportFormat.TORCHSCRIPT, InferenceBackend.TORCHSCRIPT, "model.ts"),
@@ -44,15 +50,15 @@ FORMATS = [
 ]
 
 
-def _sharpen(world: dict, kind: str, spread: float = 4.0) -> None:
+def _sharpen(world: dict, key: str, spread: float = 4.0) -> None:
     """Scale each head's weights so that its calibrated logits spread by about ``spread``
     over the classes on val (probabilities far from uniform and from one-hot, as after a
     longer training); everything else in the checkpoint is kept as training wrote it."""
-    path = world["runs"][kind] / "checkpoint.pt"
+    path = world["runs"][key] / "checkpoint.pt"
     ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    net, info = load_trained(world["runs"][kind])
+    net, info = load_trained(world["runs"][key])
     with torch.no_grad():
-        features = net.features(*(torch.from_numpy(x) for x in _inputs(world, kind)))
+        features = net.features(*(torch.from_numpy(x) for x in _inputs(world, key)))
     for h, head in enumerate(("t", "r")):
         weight = ckpt["model"][f"head_{head}.weight"]
         logits = features @ weight.T
@@ -68,24 +74,37 @@ def world(tmp_path_factory: pytest.TempPathFactory) -> dict:
     cache = root / "lidar-cache"
     build_cache(table, cache, LidarParams(RangeImageParams.from_config(RANGE_IMAGE)), 1)
     runs = {}
-    for kind in KINDS:
+    for key in MODELS:
+        kind, _, arch = key.partition(":")
         base = tiny_config(table)
-        model = {**base["model"], "input": kind, "range_image": RANGE_IMAGE}
-        run = root / kind.replace("+", "-")
-        train(tiny_config(table, model=model, epochs=1), run)
-        runs[kind] = run
+        model = {**base["model"], "input": kind, "range_image": RANGE_IMAGE,
+                 "arch": arch or "alexnet"}  # fmt: skip
+        run = root / _stem(key)
+        # MobileNet's BatchNorm: 1 epoch of 3 steps leaves its eval statistics near their
+        # initial 0 / 1, its features near-constant across frames, and the OOD score's
+        # standardisation ill-conditioned in float32; 3 epochs of batch 2 (18 steps) do not
+        steps = {"epochs": 3, "batch_size": 2} if arch else {"epochs": 1}
+        train(tiny_config(table, model=model, **steps), run)
+        runs[key] = run
     world = {"root": root, "table": table, "cache": cache, "runs": runs}
-    for kind in KINDS:
-        _sharpen(world, kind)
+    for key in MODELS:
+        _sharpen(world, key)
     return world
 
 
-def _inputs(world: dict, kind: str, split: str = "val") -> tuple[np.ndarray, ...]:
+def _stem(key: str) -> str:
+    """A file-name stem for a run key ("stereo+lidar:mobilenet_v3_small" ->
+    "stereo-lidar-mobilenet_v3_small")."""
+    return key.replace("+", "-").replace(":", "-")
+
+
+def _inputs(world: dict, key: str, split: str = "val") -> tuple[np.ndarray, ...]:
     """The model's batch inputs for the split's rows: stereo pairs resized as training does,
     range images as the lidar cache holds them."""
     rows = read_rows(world["table"])
     rows = rows[rows["split"] == split].reset_index(drop=True)
-    projection = load_trained(world["runs"][kind])[1].projection
+    projection = load_trained(world["runs"][key])[1].projection
+    kind = key.partition(":")[0]
     images = CachedLidarDataset(rows, world["cache"], projection, 5)
     lidar = np.stack([images[i][0].numpy() for i in range(len(rows))])
     if kind == "lidar":
@@ -126,9 +145,20 @@ def _real_inputs(kitti_root: Path, kind: str, run: Path) -> tuple[np.ndarray, ..
     return np.stack([[grey[i], grey[i + 1]] for i in range(6)]), lidar
 
 
-def _diff(got: tuple[np.ndarray, np.ndarray], want: tuple[np.ndarray, np.ndarray]) -> float:
-    np.testing.assert_allclose(got[1], want[1], rtol=1e-4, atol=1e-5)  # ood, as for stereo
+def _diff(
+    got: tuple[np.ndarray, np.ndarray], want: tuple[np.ndarray, np.ndarray], ood_rtol: float = 1e-4
+) -> float:
+    np.testing.assert_allclose(got[1], want[1], rtol=ood_rtol, atol=1e-5)  # ood, as for stereo
     return float(np.abs(got[0] - want[0]).max())
+
+
+def _ood_rtol(key: str) -> float:
+    """How close a model's float32 OOD score can be to the float64 reference: 1e-4, but
+    1e-2 for the briefly trained MobileNet, whose features barely vary across frames, so its
+    standardisation (mean / scale up to ~1e5) turns float32 rounding into a relative OOD
+    error of ~2e-4 (TorchScript) to ~2e-3 (ONNX Runtime's other summation order) on these
+    frames; its probabilities are held to FP32_TOLERANCE all the same."""
+    return 1e-2 if key.endswith(MOBILENET) else 1e-4
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -162,45 +192,46 @@ def test_eager_scores_a_scan_as_the_model_reads_its_cached_range_image(
     assert eager.temperature != (1.0, 1.0) and eager.ood_threshold is not None
 
 
-@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("key", MODELS)
 @pytest.mark.parametrize(("fmt", "backend", "name"), FORMATS)
 def test_fp32_exports_match_pytorch_on_synthetic_and_real_scans(
-    world: dict, kitti_root: Path, kind: str, fmt: ExportFormat, backend: InferenceBackend,
+    world: dict, kitti_root: Path, key: str, fmt: ExportFormat, backend: InferenceBackend,
     name: str,
 ) -> None:  # fmt: skip
-    run = world["runs"][kind]
-    out = world["root"] / f"{kind.replace('+', '-')}-{name}"
+    run = world["runs"][key]
+    kind = key.partition(":")[0]
+    out = world["root"] / f"{_stem(key)}-{name}"
     export_release(run, fmt, out, ExportPrecision.FP32)
     fmt_read, info = read_info(out)
     assert fmt_read == fmt and info == load_trained(run)[1]  # kind, projection, T, threshold
     loaded = Predictor.load(out, backend)
     direct = Predictor.load(run, backend, Precision.FP32)  # exported in memory
     for source, inputs in (
-        ("synthetic", _inputs(world, kind)),
+        ("synthetic", _inputs(world, key)),
         ("kitti", _real_inputs(kitti_root, kind, run)),
     ):
         want = _reference(run, inputs)
         spread = want[0].max(axis=2) - want[0].min(axis=2)
         assert spread.min() > 0.05 and want[0].max() < 0.999, source  # neither flat nor one-hot
-        file_diff = _diff(loaded.score_batch(*inputs), want)
-        memory_diff = _diff(direct.score_batch(*inputs), want)
-        print(f"{kind} {fmt} {source}: max |dp| file {file_diff:.2e}, in memory {memory_diff:.2e}")
+        file_diff = _diff(loaded.score_batch(*inputs), want, _ood_rtol(key))
+        memory_diff = _diff(direct.score_batch(*inputs), want, _ood_rtol(key))
+        print(f"{key} {fmt} {source}: max |dp| file {file_diff:.2e}, in memory {memory_diff:.2e}")
         assert file_diff <= FP32_TOLERANCE and memory_diff <= FP32_TOLERANCE
     # one batch equals frame by frame
-    inputs = _inputs(world, kind)
+    inputs = _inputs(world, key)
     single = np.stack([loaded.score_batch(*(x[i : i + 1] for x in inputs))[0][0] for i in range(3)])
     assert np.abs(single - loaded.score_batch(*inputs)[0][:3]).max() <= FP32_TOLERANCE
 
 
-@pytest.mark.parametrize("kind", KINDS)
-def test_int8_exports_are_measured_and_stay_close(world: dict, kind: str) -> None:
+@pytest.mark.parametrize("key", MODELS)
+def test_int8_exports_are_measured_and_stay_close(world: dict, key: str) -> None:
     """Dynamic int8 (TorchScript, ONNX) and calibrated static int8 (ONNX, calibrated on the
     lidar cache's train frames): each file gives the numbers export measured it by, and
     those are near fp32 (quantised: not equal); the file keeps the run's temperatures."""
-    run = world["runs"][kind]
-    inputs = _inputs(world, kind)
+    run = world["runs"][key]
+    inputs = _inputs(world, key)
     want = _reference(run, inputs)
-    stem = world["root"] / f"int8-{kind.replace('+', '-')}"
+    stem = world["root"] / f"int8-{_stem(key)}"
     for fmt, precision, name in (
         ("torchscript", "int8", "dyn.ts"),
         ("onnx", "int8", "dyn.onnx"),
@@ -221,7 +252,7 @@ def test_int8_exports_are_measured_and_stay_close(world: dict, kind: str) -> Non
         probs, _ = loaded.score_batch(*inputs)
         diff = float(np.abs(probs - want[0]).max())
         report = summary["quantization"][precision]
-        print(f"{kind} {fmt} {precision}: max |dp| vs fp32 {diff:.4f}; agreement "
+        print(f"{key} {fmt} {precision}: max |dp| vs fp32 {diff:.4f}; agreement "
               f"{report['agreement']}")  # fmt: skip
         assert report["frames"] == 8
         assert report["max_abs_prob_diff"] == pytest.approx(diff, abs=1e-5)
