@@ -25,8 +25,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import write_result  # noqa: E402
 
 from slamperf.evaluate.evaluate import EVALUATION_FILE, read_evaluation  # noqa: E402
+from slamperf.train.baselines import HEADS  # noqa: E402
 
-HEADS = ("t", "r")
 KEYS = ("ece_uncalibrated", "ece", "ece_crossfit", "ece_floor", "temperature")
 
 
